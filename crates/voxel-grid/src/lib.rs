@@ -1,0 +1,404 @@
+//! Voxel grids of extinction coefficients, and every way into one.
+//!
+//! Everything else in voxtau — the exact tracer, the dataset, the neural model and the compositor —
+//! reads a [`VoxelGrid`], so this crate is the one place where a grid is checked. A `VoxelGrid` can
+//! only be built through constructors that validate it (finite bounds with `max > min`, every
+//! resolution ≥ 1, a voxel count under [`MAX_VOXELS`] checked before anything is allocated, and every
+//! σ_t finite and ≥ 0); code downstream never re-checks and never meets a NaN from here.
+//!
+//! The layout is Mitsuba 3's `.vol`: σ_t as `f32` in 1/world units, x fastest, so voxel
+//! `(ix, iy, iz)` lives at index `(iz·ny + iy)·nx + ix` and fills the box
+//! `min + [ix, ix+1]·h × [iy, iy+1]·h × [iz, iz+1]·h` with `h = (max − min) / resolution`.
+//! Outside the box σ_t is zero. Keeping Mitsuba's layout means a grid written by [`io`] loads in
+//! Mitsuba unchanged and a reference computed there compares voxel for voxel.
+//!
+//! The modules are the ways in and the derived views:
+//! - [`io`]: Mitsuba `.vol` and NumPy `.npy`, strict readers and atomic writers;
+//! - [`voxelize`]: OBJ meshes (tobj) to grids, surface or solid, with an obvhs BVH;
+//! - [`generate`]: seeded procedural shapes that need no files;
+//! - [`bricks`]: sub-volumes with content hashes, for sharing identical bricks;
+//! - [`morphology`]: dilate / erode / open / close of the occupancy;
+//! - [`lod`]: downsampling by two for levels of detail.
+
+pub mod bricks;
+pub mod generate;
+pub mod io;
+pub mod lod;
+pub mod morphology;
+pub mod voxelize;
+
+pub use glam::Vec3;
+
+/// The largest number of voxels a grid may hold: 2³⁰ (a 1024³ grid, 4 GiB of σ_t).
+///
+/// Checked before any allocation, so a lying file header or a typo in a resolution is an error
+/// rather than an out-of-memory abort.
+pub const MAX_VOXELS: u64 = 1 << 30;
+
+/// Errors from building or validating a grid. Each carries the offending value.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum GridError {
+    #[error("resolution {resolution:?} has a zero axis; every axis needs at least one voxel")]
+    ZeroResolution { resolution: [usize; 3] },
+    #[error(
+        "resolution {resolution:?} has {count} voxels, more than the limit of {limit} (MAX_VOXELS)"
+    )]
+    TooManyVoxels {
+        resolution: [usize; 3],
+        count: u128,
+        limit: u64,
+    },
+    #[error("bounds min {min:?} max {max:?} are invalid: they must be finite with max > min on every axis")]
+    InvalidBounds { min: [f32; 3], max: [f32; 3] },
+    #[error(
+        "sigma_t at voxel {voxel:?} is {value}; it must be finite and >= 0 (1/world units)"
+    )]
+    InvalidSigma { voxel: [usize; 3], value: f32 },
+    #[error("{found} sigma_t values given for resolution {resolution:?}, which needs {expected}")]
+    LengthMismatch {
+        resolution: [usize; 3],
+        expected: usize,
+        found: usize,
+    },
+    #[error("brick size {brick_size} is invalid: it must be at least 1")]
+    InvalidBrickSize { brick_size: usize },
+}
+
+/// An axis-aligned box in world units, finite with `max > min` on every axis.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Bounds {
+    min: Vec3,
+    max: Vec3,
+}
+
+impl Bounds {
+    /// A validated box: finite corners with `max > min` on every axis.
+    pub fn new(min: Vec3, max: Vec3) -> Result<Self, GridError> {
+        let ok = min.is_finite() && max.is_finite() && max.cmpgt(min).all();
+        // `max - min` must also be finite, or voxel sizes would be infinite.
+        if !ok || !(max - min).is_finite() {
+            return Err(GridError::InvalidBounds {
+                min: min.to_array(),
+                max: max.to_array(),
+            });
+        }
+        Ok(Self { min, max })
+    }
+
+    /// The unit cube `[0, 1]³`.
+    pub fn unit() -> Self {
+        Self {
+            min: Vec3::ZERO,
+            max: Vec3::ONE,
+        }
+    }
+
+    /// Lower corner, world units.
+    pub fn min(&self) -> Vec3 {
+        self.min
+    }
+
+    /// Upper corner, world units.
+    pub fn max(&self) -> Vec3 {
+        self.max
+    }
+
+    /// `max − min`, world units.
+    pub fn extent(&self) -> Vec3 {
+        self.max - self.min
+    }
+
+    /// The centre of the box, world units.
+    pub fn centre(&self) -> Vec3 {
+        (self.min + self.max) * 0.5
+    }
+}
+
+/// Checks a resolution against zero axes and [`MAX_VOXELS`]; returns the voxel count.
+pub fn checked_voxel_count(resolution: [usize; 3]) -> Result<usize, GridError> {
+    if resolution.contains(&0) {
+        return Err(GridError::ZeroResolution { resolution });
+    }
+    let count = resolution.iter().map(|&n| n as u128).product::<u128>();
+    if count > MAX_VOXELS as u128 {
+        return Err(GridError::TooManyVoxels {
+            resolution,
+            count,
+            limit: MAX_VOXELS,
+        });
+    }
+    Ok(count as usize)
+}
+
+/// A dense grid of extinction coefficients σ_t (1/world units) over a box (world units).
+///
+/// Invariants, established by every constructor: resolution ≥ 1 on each axis, at most
+/// [`MAX_VOXELS`] voxels, valid [`Bounds`], every σ_t finite and ≥ 0 (and `-0.0` stored as `0.0`, so
+/// equal grids have equal bits).
+#[derive(Debug, Clone, PartialEq)]
+pub struct VoxelGrid {
+    resolution: [usize; 3],
+    bounds: Bounds,
+    sigma_t: Vec<f32>,
+}
+
+impl VoxelGrid {
+    /// A grid from σ_t values in x-fastest order (`(iz·ny + iy)·nx + ix`).
+    pub fn new(
+        resolution: [usize; 3],
+        bounds: Bounds,
+        mut sigma_t: Vec<f32>,
+    ) -> Result<Self, GridError> {
+        let expected = checked_voxel_count(resolution)?;
+        if sigma_t.len() != expected {
+            return Err(GridError::LengthMismatch {
+                resolution,
+                expected,
+                found: sigma_t.len(),
+            });
+        }
+        for (i, s) in sigma_t.iter_mut().enumerate() {
+            if !(s.is_finite() && *s >= 0.0) {
+                return Err(GridError::InvalidSigma {
+                    voxel: unflatten(i, resolution),
+                    value: *s,
+                });
+            }
+            // Canonical zero: -0.0 and 0.0 are the same medium and must hash the same.
+            if *s == 0.0 {
+                *s = 0.0;
+            }
+        }
+        Ok(Self {
+            resolution,
+            bounds,
+            sigma_t,
+        })
+    }
+
+    /// A grid with the same σ_t (1/world units) in every voxel.
+    pub fn filled(resolution: [usize; 3], bounds: Bounds, sigma_t: f32) -> Result<Self, GridError> {
+        let count = checked_voxel_count(resolution)?;
+        if !(sigma_t.is_finite() && sigma_t >= 0.0) {
+            return Err(GridError::InvalidSigma {
+                voxel: [0, 0, 0],
+                value: sigma_t,
+            });
+        }
+        Self::new(resolution, bounds, vec![sigma_t; count])
+    }
+
+    /// A grid whose σ_t at voxel `[ix, iy, iz]` is `sigma_at(voxel)`.
+    pub fn from_fn(
+        resolution: [usize; 3],
+        bounds: Bounds,
+        mut sigma_at: impl FnMut([usize; 3]) -> f32,
+    ) -> Result<Self, GridError> {
+        let count = checked_voxel_count(resolution)?;
+        let mut sigma_t = Vec::with_capacity(count);
+        for iz in 0..resolution[2] {
+            for iy in 0..resolution[1] {
+                for ix in 0..resolution[0] {
+                    sigma_t.push(sigma_at([ix, iy, iz]));
+                }
+            }
+        }
+        Self::new(resolution, bounds, sigma_t)
+    }
+
+    /// Voxels along x, y, z.
+    pub fn resolution(&self) -> [usize; 3] {
+        self.resolution
+    }
+
+    /// The world box the grid fills.
+    pub fn bounds(&self) -> Bounds {
+        self.bounds
+    }
+
+    /// σ_t per voxel, 1/world units, x fastest.
+    pub fn sigma_t(&self) -> &[f32] {
+        &self.sigma_t
+    }
+
+    /// Consumes the grid, returning its σ_t values.
+    pub fn into_sigma_t(self) -> Vec<f32> {
+        self.sigma_t
+    }
+
+    /// Number of voxels.
+    pub fn voxel_count(&self) -> usize {
+        self.sigma_t.len()
+    }
+
+    /// Edge lengths of one voxel, world units.
+    pub fn voxel_size(&self) -> Vec3 {
+        self.bounds.extent() / self.resolution_vec()
+    }
+
+    /// The resolution as a float vector.
+    pub fn resolution_vec(&self) -> Vec3 {
+        Vec3::new(
+            self.resolution[0] as f32,
+            self.resolution[1] as f32,
+            self.resolution[2] as f32,
+        )
+    }
+
+    /// Flat index of voxel `[ix, iy, iz]` (x fastest).
+    #[inline]
+    pub fn index(&self, voxel: [usize; 3]) -> usize {
+        (voxel[2] * self.resolution[1] + voxel[1]) * self.resolution[0] + voxel[0]
+    }
+
+    /// σ_t of voxel `[ix, iy, iz]`, 1/world units. Panics if the voxel is outside the grid.
+    #[inline]
+    pub fn sigma_at(&self, voxel: [usize; 3]) -> f32 {
+        assert!(
+            voxel.iter().zip(self.resolution).all(|(&i, n)| i < n),
+            "voxel {voxel:?} outside resolution {:?}",
+            self.resolution
+        );
+        self.sigma_t[self.index(voxel)]
+    }
+
+    /// The world box of voxel `[ix, iy, iz]`.
+    pub fn voxel_bounds(&self, voxel: [usize; 3]) -> (Vec3, Vec3) {
+        let h = self.voxel_size();
+        let lo = Vec3::new(voxel[0] as f32, voxel[1] as f32, voxel[2] as f32);
+        (self.bounds.min + lo * h, self.bounds.min + (lo + 1.0) * h)
+    }
+
+    /// The world position of the centre of voxel `[ix, iy, iz]`.
+    pub fn voxel_centre(&self, voxel: [usize; 3]) -> Vec3 {
+        let h = self.voxel_size();
+        let c = Vec3::new(voxel[0] as f32, voxel[1] as f32, voxel[2] as f32) + 0.5;
+        self.bounds.min + c * h
+    }
+
+    /// Number of voxels with σ_t > 0.
+    pub fn occupied_count(&self) -> usize {
+        self.sigma_t.iter().filter(|&&s| s > 0.0).count()
+    }
+
+    /// Smallest and largest σ_t over all voxels, 1/world units.
+    pub fn sigma_range(&self) -> (f32, f32) {
+        self.sigma_t
+            .iter()
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &s| {
+                (lo.min(s), hi.max(s))
+            })
+    }
+
+    /// Smallest and largest σ_t over the occupied voxels (σ_t > 0), or `None` if all are empty.
+    pub fn occupied_sigma_range(&self) -> Option<(f32, f32)> {
+        let (lo, hi) = self
+            .sigma_t
+            .iter()
+            .filter(|&&s| s > 0.0)
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &s| {
+                (lo.min(s), hi.max(s))
+            });
+        (lo <= hi).then_some((lo, hi))
+    }
+
+    /// Bytes the grid holds in memory (σ_t storage plus the struct itself).
+    pub fn memory_bytes(&self) -> usize {
+        self.sigma_t.len() * std::mem::size_of::<f32>() + std::mem::size_of::<Self>()
+    }
+
+    /// Occupancy (σ_t > 0) per voxel, x fastest.
+    pub fn occupancy(&self) -> Vec<bool> {
+        self.sigma_t.iter().map(|&s| s > 0.0).collect()
+    }
+
+    /// The same voxels over another box.
+    pub fn with_bounds(mut self, bounds: Bounds) -> Self {
+        self.bounds = bounds;
+        self
+    }
+}
+
+/// Voxel index `[ix, iy, iz]` of flat index `i` (x fastest).
+#[inline]
+pub fn unflatten(i: usize, resolution: [usize; 3]) -> [usize; 3] {
+    let ix = i % resolution[0];
+    let rest = i / resolution[0];
+    [ix, rest % resolution[1], rest / resolution[1]]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rejects_invalid_grids_with_the_value() {
+        let b = Bounds::unit();
+        assert_eq!(
+            VoxelGrid::new([0, 1, 1], b, vec![]),
+            Err(GridError::ZeroResolution {
+                resolution: [0, 1, 1]
+            })
+        );
+        assert!(matches!(
+            VoxelGrid::filled([2048, 2048, 2048], b, 1.0),
+            Err(GridError::TooManyVoxels { .. })
+        ));
+        let err = VoxelGrid::new([2, 1, 1], b, vec![1.0, f32::NAN]).unwrap_err();
+        assert!(
+            matches!(err, GridError::InvalidSigma { voxel: [1, 0, 0], value } if value.is_nan())
+        );
+        assert_eq!(
+            VoxelGrid::new([1, 2, 1], b, vec![0.5, -1.0]),
+            Err(GridError::InvalidSigma {
+                voxel: [0, 1, 0],
+                value: -1.0
+            })
+        );
+        assert!(matches!(
+            VoxelGrid::new([1, 1, 1], b, vec![f32::INFINITY]),
+            Err(GridError::InvalidSigma { .. })
+        ));
+        assert!(matches!(
+            VoxelGrid::new([2, 2, 2], b, vec![0.0; 7]),
+            Err(GridError::LengthMismatch {
+                expected: 8,
+                found: 7,
+                ..
+            })
+        ));
+        for (min, max) in [
+            (Vec3::ZERO, Vec3::new(1.0, 0.0, 1.0)),
+            (Vec3::ONE, Vec3::ZERO),
+            (Vec3::ZERO, Vec3::new(f32::NAN, 1.0, 1.0)),
+            (Vec3::splat(-f32::MAX), Vec3::splat(f32::MAX)),
+        ] {
+            assert!(matches!(
+                Bounds::new(min, max),
+                Err(GridError::InvalidBounds { .. })
+            ));
+        }
+    }
+
+    #[test]
+    fn layout_is_x_fastest_and_voxel_boxes_tile_the_bounds() {
+        let b = Bounds::new(Vec3::new(-1.0, 0.0, 2.0), Vec3::new(1.0, 3.0, 6.0)).unwrap();
+        let g = VoxelGrid::from_fn([2, 3, 4], b, |[x, y, z]| (x + 10 * y + 100 * z) as f32).unwrap();
+        assert_eq!(g.sigma_t()[1], 1.0);
+        assert_eq!(g.sigma_t()[2], 10.0);
+        assert_eq!(g.sigma_t()[6], 100.0);
+        assert_eq!(g.sigma_at([1, 2, 3]), 321.0);
+        assert_eq!(unflatten(g.index([1, 2, 3]), [2, 3, 4]), [1, 2, 3]);
+        assert_eq!(g.voxel_size(), Vec3::ONE);
+        assert_eq!(g.voxel_bounds([1, 2, 3]), (Vec3::new(0.0, 2.0, 5.0), b.max()));
+        assert_eq!(g.voxel_centre([0, 0, 0]), Vec3::new(-0.5, 0.5, 2.5));
+    }
+
+    #[test]
+    fn negative_zero_is_stored_as_zero() {
+        let g = VoxelGrid::new([1, 1, 1], Bounds::unit(), vec![-0.0]).unwrap();
+        assert_eq!(g.sigma_t()[0].to_bits(), 0);
+        assert_eq!(g.occupied_count(), 0);
+        assert_eq!(g.occupied_sigma_range(), None);
+    }
+}
