@@ -107,7 +107,8 @@ impl VoxelGrid {
                         }
                     }
                     let lo = Vec3::from_array(first.map(|f| f as f32));
-                    let hi = Vec3::from_array(std::array::from_fn(|a| (first[a] + brick_res[a]) as f32));
+                    let hi =
+                        Vec3::from_array(std::array::from_fn(|a| (first[a] + brick_res[a]) as f32));
                     // The last brick ends exactly on the grid's max, whatever the rounding.
                     let upper = Vec3::from_array(std::array::from_fn(|a| {
                         if first[a] + brick_res[a] == res[a] {
@@ -180,8 +181,12 @@ mod tests {
     #[test]
     fn split_tiles_the_grid_with_smaller_far_bricks() {
         let b = Bounds::new(Vec3::ZERO, Vec3::new(5.0, 3.0, 2.0)).unwrap();
-        let g = VoxelGrid::from_fn([5, 3, 2], b, |[x, y, z]| if x == 4 { (y + z) as f32 } else { 0.0 })
-            .unwrap();
+        let g = VoxelGrid::from_fn(
+            [5, 3, 2],
+            b,
+            |[x, y, z]| if x == 4 { (y + z) as f32 } else { 0.0 },
+        )
+        .unwrap();
         let bg = g.split_into_bricks(2).unwrap();
         assert_eq!(bg.bricks_per_axis, [3, 2, 1]);
         let last = bg.brick([2, 1, 0]);
@@ -195,13 +200,20 @@ mod tests {
         assert!(bg.brick([0, 0, 0]).is_empty);
         assert_eq!(bg.occupied_bricks(), 2);
         assert_eq!(bg.reassemble(), g);
-        assert!(matches!(g.split_into_bricks(0), Err(GridError::InvalidBrickSize { .. })));
+        assert!(matches!(
+            g.split_into_bricks(0),
+            Err(GridError::InvalidBrickSize { .. })
+        ));
     }
 
     #[test]
     fn identical_bricks_share_a_hash_and_different_ones_do_not() {
-        let g = VoxelGrid::from_fn([4, 4, 4], Bounds::unit(), |[x, _, _]| if x < 2 { 1.0 } else { 2.0 })
-            .unwrap();
+        let g = VoxelGrid::from_fn(
+            [4, 4, 4],
+            Bounds::unit(),
+            |[x, _, _]| if x < 2 { 1.0 } else { 2.0 },
+        )
+        .unwrap();
         let bg = g.split_into_bricks(2).unwrap();
         let a = bg.brick([0, 0, 0]);
         let b = bg.brick([0, 1, 1]);
@@ -210,6 +222,9 @@ mod tests {
         assert_eq!(a.content_hash, b.content_hash);
         assert_ne!(a.content_hash, c.content_hash);
         assert!(!a.same_content(c));
-        assert_ne!(content_hash([1, 1, 2], &[1.0, 1.0]), content_hash([2, 1, 1], &[1.0, 1.0]));
+        assert_ne!(
+            content_hash([1, 1, 2], &[1.0, 1.0]),
+            content_hash([2, 1, 1], &[1.0, 1.0])
+        );
     }
 }

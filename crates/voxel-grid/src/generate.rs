@@ -62,7 +62,13 @@ pub enum Shape {
 
 impl Shape {
     /// Every shape, for listings and tests.
-    pub const ALL: [Shape; 5] = [Shape::Sphere, Shape::Torus, Shape::Menger, Shape::Cloud, Shape::Random];
+    pub const ALL: [Shape; 5] = [
+        Shape::Sphere,
+        Shape::Torus,
+        Shape::Menger,
+        Shape::Cloud,
+        Shape::Random,
+    ];
 
     /// The shape's lower-case name.
     pub fn name(self) -> &'static str {
@@ -153,9 +159,7 @@ pub fn menger(res: usize, sigma_t: f32) -> Result<VoxelGrid, GridError> {
 
 /// Value noise in [0, 1] at lattice point `(x, y, z)` for `seed`.
 fn lattice_value(x: i64, y: i64, z: i64, seed: u64) -> f64 {
-    let h = mix64(
-        seed ^ mix64(x as u64 ^ mix64(y as u64 ^ mix64(z as u64 ^ 0x5151_7e57))),
-    );
+    let h = mix64(seed ^ mix64(x as u64 ^ mix64(y as u64 ^ mix64(z as u64 ^ 0x5151_7e57))));
     (h >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
 }
 
@@ -173,7 +177,12 @@ fn value_noise(p: [f64; 3], frequency: f64, seed: u64) -> f64 {
         let w: f64 = (0..3)
             .map(|a| if d[a] == 1 { f[a] } else { 1.0 - f[a] })
             .product();
-        acc += w * lattice_value(i[0] + d[0] as i64, i[1] + d[1] as i64, i[2] + d[2] as i64, seed);
+        acc += w * lattice_value(
+            i[0] + d[0] as i64,
+            i[1] + d[1] as i64,
+            i[2] + d[2] as i64,
+            seed,
+        );
     }
     acc
 }
@@ -184,7 +193,8 @@ pub fn fractal_noise(p: [f64; 3], seed: u64) -> f64 {
     let mut norm = 0.0;
     for octave in 0..4 {
         let amplitude = 0.5f64.powi(octave);
-        sum += amplitude * value_noise(p, 3.0 * 2f64.powi(octave), seed.wrapping_add(octave as u64));
+        sum +=
+            amplitude * value_noise(p, 3.0 * 2f64.powi(octave), seed.wrapping_add(octave as u64));
         norm += amplitude;
     }
     sum / norm
@@ -215,7 +225,11 @@ pub fn random_occupancy(
 ) -> Result<VoxelGrid, GridError> {
     let n = checked_voxel_count([res; 3])?;
     validate_sigma(max_sigma_t)?;
-    let fill = if fill_fraction.is_finite() { fill_fraction.clamp(0.0, 1.0) } else { 0.0 };
+    let fill = if fill_fraction.is_finite() {
+        fill_fraction.clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
     let occupied = (fill * n as f64).round() as usize;
     let mut rng = SplitMix64::new(seed);
     // Partial Fisher–Yates: the first `occupied` entries are a uniform random subset.
@@ -284,7 +298,10 @@ mod tests {
     #[test]
     fn generators_reject_bad_arguments() {
         assert!(sphere(0, 1.0).is_err());
-        assert!(matches!(sphere(100_000, 1.0), Err(GridError::TooManyVoxels { .. })));
+        assert!(matches!(
+            sphere(100_000, 1.0),
+            Err(GridError::TooManyVoxels { .. })
+        ));
         assert!(cloud(4, f32::NAN, 0).is_err());
         assert!(random_occupancy(4, 0.5, -1.0, 0).is_err());
     }

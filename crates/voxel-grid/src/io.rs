@@ -43,7 +43,9 @@ pub enum IoError {
         expected: u64,
         found: u64,
     },
-    #[error("'{path}' has {extra} bytes after the voxel data the header describes ({expected} bytes expected in all)")]
+    #[error(
+        "'{path}' has {extra} bytes after the voxel data the header describes ({expected} bytes expected in all)"
+    )]
     TrailingBytes {
         path: PathBuf,
         expected: u64,
@@ -55,14 +57,18 @@ pub enum IoError {
         format: &'static str,
         found: Vec<u8>,
     },
-    #[error("'{path}' has {format} version {version}, which is not supported (expected {supported})")]
+    #[error(
+        "'{path}' has {format} version {version}, which is not supported (expected {supported})"
+    )]
     UnsupportedVersion {
         path: PathBuf,
         format: &'static str,
         version: u32,
         supported: &'static str,
     },
-    #[error("'{path}' uses .vol encoding {encoding} ({name}); only encoding 1 (float32) is supported")]
+    #[error(
+        "'{path}' uses .vol encoding {encoding} ({name}); only encoding 1 (float32) is supported"
+    )]
     UnsupportedEncoding {
         path: PathBuf,
         encoding: i32,
@@ -230,8 +236,10 @@ pub fn read_vol(path: &Path) -> Result<VoxelGrid, IoError> {
             supported: "3",
         });
     }
-    let i32_at = |o: usize| i32::from_le_bytes([header[o], header[o + 1], header[o + 2], header[o + 3]]);
-    let f32_at = |o: usize| f32::from_le_bytes([header[o], header[o + 1], header[o + 2], header[o + 3]]);
+    let i32_at =
+        |o: usize| i32::from_le_bytes([header[o], header[o + 1], header[o + 2], header[o + 3]]);
+    let f32_at =
+        |o: usize| f32::from_le_bytes([header[o], header[o + 1], header[o + 2], header[o + 3]]);
     let encoding = i32_at(4);
     if encoding != 1 {
         return Err(IoError::UnsupportedEncoding {
@@ -379,8 +387,8 @@ pub fn read_npy(path: &Path, bounds: Bounds) -> Result<VoxelGrid, IoError> {
     }
     let mut header = vec![0u8; header_len as usize];
     read_exact(&mut file, &mut header, path)?;
-    let header = String::from_utf8(header)
-        .map_err(|_| header_err("the header is not text".to_owned()))?;
+    let header =
+        String::from_utf8(header).map_err(|_| header_err("the header is not text".to_owned()))?;
     let (descr, fortran, shape) = parse_npy_header(&header).map_err(header_err)?;
     if descr != "<f4" {
         return Err(header_err(format!(
@@ -440,7 +448,9 @@ fn parse_npy_header(header: &str) -> Result<(String, bool, Vec<u64>), String> {
     } else if fortran_v.starts_with("True") {
         true
     } else {
-        return Err(format!("fortran_order is neither True nor False: {fortran_v:?}"));
+        return Err(format!(
+            "fortran_order is neither True nor False: {fortran_v:?}"
+        ));
     };
     let shape_v = value_of("shape")?;
     let inner = shape_v
@@ -467,7 +477,11 @@ pub fn npy_header(shape: &[usize]) -> Vec<u8> {
         [n] => format!("({n},)"),
         _ => format!(
             "({})",
-            shape.iter().map(|n| n.to_string()).collect::<Vec<_>>().join(", ")
+            shape
+                .iter()
+                .map(|n| n.to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
         ),
     };
     let mut dict = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {dims}, }}");
@@ -538,8 +552,10 @@ mod tests {
 
     fn sample_grid() -> VoxelGrid {
         let b = Bounds::new(Vec3::new(-1.0, 2.0, 0.5), Vec3::new(3.0, 2.5, 0.75)).unwrap();
-        VoxelGrid::from_fn([3, 2, 5], b, |[x, y, z]| (x as f32) * 0.5 + y as f32 * 1e-3 + z as f32 * 7.0)
-            .unwrap()
+        VoxelGrid::from_fn([3, 2, 5], b, |[x, y, z]| {
+            (x as f32) * 0.5 + y as f32 * 1e-3 + z as f32 * 7.0
+        })
+        .unwrap()
     }
 
     #[test]
@@ -590,7 +606,9 @@ mod tests {
             parse_npy_header("{'shape':(7,), 'fortran_order':True, 'descr':'<f8'}").unwrap();
         assert_eq!(s, vec![7]);
         assert!(parse_npy_header("{'descr': '<f4'}").is_err());
-        assert!(parse_npy_header("{'descr': '<f4', 'fortran_order': False, 'shape': (a, 2)}").is_err());
+        assert!(
+            parse_npy_header("{'descr': '<f4', 'fortran_order': False, 'shape': (a, 2)}").is_err()
+        );
     }
 
     fn write_bytes(d: &Path, name: &str, bytes: &[u8]) -> PathBuf {
@@ -606,7 +624,17 @@ mod tests {
 
         let p = write_bytes(&d, "short.vol", &good[..20]);
         let e = read_vol(&p).unwrap_err();
-        assert!(matches!(e, IoError::Truncated { expected: 48, found: 20, .. }), "{e}");
+        assert!(
+            matches!(
+                e,
+                IoError::Truncated {
+                    expected: 48,
+                    found: 20,
+                    ..
+                }
+            ),
+            "{e}"
+        );
         assert!(e.to_string().contains("short.vol"));
 
         let mut bad = good.clone();
@@ -617,7 +645,10 @@ mod tests {
         let mut bad = good.clone();
         bad[3] = 2;
         let p = write_bytes(&d, "version.vol", &bad);
-        assert!(matches!(read_vol(&p), Err(IoError::UnsupportedVersion { version: 2, .. })));
+        assert!(matches!(
+            read_vol(&p),
+            Err(IoError::UnsupportedVersion { version: 2, .. })
+        ));
 
         let mut bad = good.clone();
         bad[4..8].copy_from_slice(&3i32.to_le_bytes());
@@ -628,7 +659,10 @@ mod tests {
         let mut bad = good.clone();
         bad[20..24].copy_from_slice(&3i32.to_le_bytes());
         let p = write_bytes(&d, "chan.vol", &bad);
-        assert!(matches!(read_vol(&p), Err(IoError::UnsupportedChannels { channels: 3, .. })));
+        assert!(matches!(
+            read_vol(&p),
+            Err(IoError::UnsupportedChannels { channels: 3, .. })
+        ));
 
         let p = write_bytes(&d, "data.vol", &good[..good.len() - 4]);
         assert!(matches!(read_vol(&p), Err(IoError::Truncated { .. })));
@@ -636,7 +670,10 @@ mod tests {
         let mut long = good.clone();
         long.extend_from_slice(&[0; 8]);
         let p = write_bytes(&d, "long.vol", &long);
-        assert!(matches!(read_vol(&p), Err(IoError::TrailingBytes { extra: 8, .. })));
+        assert!(matches!(
+            read_vol(&p),
+            Err(IoError::TrailingBytes { extra: 8, .. })
+        ));
 
         // A header that claims a huge grid must not allocate it.
         let mut huge = good[..48].to_vec();
@@ -645,7 +682,10 @@ mod tests {
         let p = write_bytes(&d, "huge.vol", &huge);
         assert!(matches!(
             read_vol(&p),
-            Err(IoError::Grid { source: GridError::TooManyVoxels { .. }, .. })
+            Err(IoError::Grid {
+                source: GridError::TooManyVoxels { .. },
+                ..
+            })
         ));
         let mut lying = good[..48].to_vec();
         lying[8..12].copy_from_slice(&1000i32.to_le_bytes());
@@ -663,7 +703,16 @@ mod tests {
             let p = write_bytes(&d, name, &bad);
             let e = read_vol(&p).unwrap_err();
             assert!(
-                matches!(e, IoError::Grid { source: GridError::InvalidSigma { voxel: [2, 0, 0], .. }, .. }),
+                matches!(
+                    e,
+                    IoError::Grid {
+                        source: GridError::InvalidSigma {
+                            voxel: [2, 0, 0],
+                            ..
+                        },
+                        ..
+                    }
+                ),
                 "{e}"
             );
         }
@@ -673,11 +722,20 @@ mod tests {
         let p = write_bytes(&d, "bounds.vol", &bad);
         assert!(matches!(
             read_vol(&p),
-            Err(IoError::Grid { source: GridError::InvalidBounds { .. }, .. })
+            Err(IoError::Grid {
+                source: GridError::InvalidBounds { .. },
+                ..
+            })
         ));
 
-        assert!(matches!(read_vol(&d.join("missing.vol")), Err(IoError::Read { .. })));
-        assert!(matches!(read_grid(&d.join("x.raw"), None), Err(IoError::UnknownExtension { .. })));
+        assert!(matches!(
+            read_vol(&d.join("missing.vol")),
+            Err(IoError::Read { .. })
+        ));
+        assert!(matches!(
+            read_grid(&d.join("x.raw"), None),
+            Err(IoError::UnknownExtension { .. })
+        ));
     }
 
     #[test]
@@ -689,11 +747,20 @@ mod tests {
         let good = std::fs::read(&p).unwrap();
 
         let p = write_bytes(&d, "short.npy", &good[..good.len() - 1]);
-        assert!(matches!(read_npy(&p, Bounds::unit()), Err(IoError::Truncated { .. })));
+        assert!(matches!(
+            read_npy(&p, Bounds::unit()),
+            Err(IoError::Truncated { .. })
+        ));
         let p = write_bytes(&d, "tiny.npy", &good[..5]);
-        assert!(matches!(read_npy(&p, Bounds::unit()), Err(IoError::Truncated { .. })));
+        assert!(matches!(
+            read_npy(&p, Bounds::unit()),
+            Err(IoError::Truncated { .. })
+        ));
         let p = write_bytes(&d, "header.npy", &good[..40]);
-        assert!(matches!(read_npy(&p, Bounds::unit()), Err(IoError::Truncated { .. })));
+        assert!(matches!(
+            read_npy(&p, Bounds::unit()),
+            Err(IoError::Truncated { .. })
+        ));
 
         let mut bad = good.clone();
         let at = bad.windows(3).position(|w| w == b"<f4").unwrap();
@@ -705,13 +772,19 @@ mod tests {
         let mut bad = good.clone();
         bad[1] = b'X';
         let p = write_bytes(&d, "magic.npy", &bad);
-        assert!(matches!(read_npy(&p, Bounds::unit()), Err(IoError::BadMagic { .. })));
+        assert!(matches!(
+            read_npy(&p, Bounds::unit()),
+            Err(IoError::BadMagic { .. })
+        ));
 
         let mut bad = good.clone();
         let at = bad.windows(5).position(|w| w == b"False").unwrap();
         bad[at..at + 5].copy_from_slice(b"True ");
         let p = write_bytes(&d, "fortran.npy", &bad);
-        assert!(matches!(read_npy(&p, Bounds::unit()), Err(IoError::NpyHeader { .. })));
+        assert!(matches!(
+            read_npy(&p, Bounds::unit()),
+            Err(IoError::NpyHeader { .. })
+        ));
 
         let mut bad = good.clone();
         let n = bad.len();
@@ -719,7 +792,13 @@ mod tests {
         let p = write_bytes(&d, "nan.npy", &bad);
         assert!(matches!(
             read_npy(&p, Bounds::unit()),
-            Err(IoError::Grid { source: GridError::InvalidSigma { voxel: [2, 1, 4], .. }, .. })
+            Err(IoError::Grid {
+                source: GridError::InvalidSigma {
+                    voxel: [2, 1, 4],
+                    ..
+                },
+                ..
+            })
         ));
     }
 }

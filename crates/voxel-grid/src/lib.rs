@@ -48,11 +48,11 @@ pub enum GridError {
         count: u128,
         limit: u64,
     },
-    #[error("bounds min {min:?} max {max:?} are invalid: they must be finite with max > min on every axis")]
-    InvalidBounds { min: [f32; 3], max: [f32; 3] },
     #[error(
-        "sigma_t at voxel {voxel:?} is {value}; it must be finite and >= 0 (1/world units)"
+        "bounds min {min:?} max {max:?} are invalid: they must be finite with max > min on every axis"
     )]
+    InvalidBounds { min: [f32; 3], max: [f32; 3] },
+    #[error("sigma_t at voxel {voxel:?} is {value}; it must be finite and >= 0 (1/world units)")]
     InvalidSigma { voxel: [usize; 3], value: f32 },
     #[error("{found} sigma_t values given for resolution {resolution:?}, which needs {expected}")]
     LengthMismatch {
@@ -157,17 +157,25 @@ impl VoxelGrid {
                 found: sigma_t.len(),
             });
         }
-        for (i, s) in sigma_t.iter_mut().enumerate() {
-            if !(s.is_finite() && *s >= 0.0) {
-                return Err(GridError::InvalidSigma {
-                    voxel: unflatten(i, resolution),
-                    value: *s,
-                });
-            }
-            // Canonical zero: -0.0 and 0.0 are the same medium and must hash the same.
-            if *s == 0.0 {
-                *s = 0.0;
-            }
+        // One branch-free pass that vectorises; the slow search for the culprit only on failure.
+        let all_valid = sigma_t
+            .iter()
+            .fold(true, |ok, &s| ok & (s >= 0.0) & (s < f32::INFINITY));
+        if !all_valid {
+            let (i, &value) = sigma_t
+                .iter()
+                .enumerate()
+                .find(|(_, s)| !(**s >= 0.0 && **s < f32::INFINITY))
+                .expect("an invalid value exists");
+            return Err(GridError::InvalidSigma {
+                voxel: unflatten(i, resolution),
+                value,
+            });
+        }
+        // Canonical zero: -0.0 and 0.0 are the same medium and must hash the same
+        // (-0.0 + 0.0 is +0.0; every other value is unchanged).
+        for s in &mut sigma_t {
+            *s += 0.0;
         }
         Ok(Self {
             resolution,
@@ -383,14 +391,18 @@ mod tests {
     #[test]
     fn layout_is_x_fastest_and_voxel_boxes_tile_the_bounds() {
         let b = Bounds::new(Vec3::new(-1.0, 0.0, 2.0), Vec3::new(1.0, 3.0, 6.0)).unwrap();
-        let g = VoxelGrid::from_fn([2, 3, 4], b, |[x, y, z]| (x + 10 * y + 100 * z) as f32).unwrap();
+        let g =
+            VoxelGrid::from_fn([2, 3, 4], b, |[x, y, z]| (x + 10 * y + 100 * z) as f32).unwrap();
         assert_eq!(g.sigma_t()[1], 1.0);
         assert_eq!(g.sigma_t()[2], 10.0);
         assert_eq!(g.sigma_t()[6], 100.0);
         assert_eq!(g.sigma_at([1, 2, 3]), 321.0);
         assert_eq!(unflatten(g.index([1, 2, 3]), [2, 3, 4]), [1, 2, 3]);
         assert_eq!(g.voxel_size(), Vec3::ONE);
-        assert_eq!(g.voxel_bounds([1, 2, 3]), (Vec3::new(0.0, 2.0, 5.0), b.max()));
+        assert_eq!(
+            g.voxel_bounds([1, 2, 3]),
+            (Vec3::new(0.0, 2.0, 5.0), b.max())
+        );
         assert_eq!(g.voxel_centre([0, 0, 0]), Vec3::new(-0.5, 0.5, 2.5));
     }
 

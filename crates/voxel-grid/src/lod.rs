@@ -62,8 +62,10 @@ mod tests {
 
     #[test]
     fn mean_and_max_of_even_grid() {
-        let g = VoxelGrid::from_fn([2, 2, 4], Bounds::unit(), |[x, y, z]| (x + 2 * y + 4 * z) as f32)
-            .unwrap();
+        let g = VoxelGrid::from_fn([2, 2, 4], Bounds::unit(), |[x, y, z]| {
+            (x + 2 * y + 4 * z) as f32
+        })
+        .unwrap();
         let m = g.downsample2(Reduction::Mean);
         assert_eq!(m.resolution(), [1, 1, 2]);
         assert_eq!(m.sigma_t(), &[3.5, 11.5]);

@@ -57,7 +57,8 @@ fn for_neighbours(res: [usize; 3], voxel: [usize; 3], offs: &[[i64; 3]], mut f: 
         let x = voxel[0] as i64 + o[0];
         let y = voxel[1] as i64 + o[1];
         let z = voxel[2] as i64 + o[2];
-        if x < 0 || y < 0 || z < 0 || x >= res[0] as i64 || y >= res[1] as i64 || z >= res[2] as i64 {
+        if x < 0 || y < 0 || z < 0 || x >= res[0] as i64 || y >= res[1] as i64 || z >= res[2] as i64
+        {
             continue;
         }
         f(((z as usize * res[1]) + y as usize) * res[0] + x as usize);
@@ -96,7 +97,9 @@ fn erode_sigma(sigma_t: &[f32], res: [usize; 3], offs: &[[i64; 3]]) -> Vec<f32> 
             continue;
         }
         let mut keep = true;
-        for_neighbours(res, crate::unflatten(i, res), offs, |j| keep &= sigma_t[j] > 0.0);
+        for_neighbours(res, crate::unflatten(i, res), offs, |j| {
+            keep &= sigma_t[j] > 0.0
+        });
         if !keep {
             *s = 0.0;
         }
@@ -146,7 +149,12 @@ mod tests {
     use crate::Bounds;
 
     fn single(res: usize, at: [usize; 3], sigma: f32) -> VoxelGrid {
-        VoxelGrid::from_fn([res; 3], Bounds::unit(), |v| if v == at { sigma } else { 0.0 }).unwrap()
+        VoxelGrid::from_fn(
+            [res; 3],
+            Bounds::unit(),
+            |v| if v == at { sigma } else { 0.0 },
+        )
+        .unwrap()
     }
 
     #[test]
@@ -160,12 +168,18 @@ mod tests {
         assert_eq!(d26.occupied_count(), 27);
         assert_eq!(d26.sigma_at([1, 1, 1]), 3.0);
         // Corner voxel: the neighbourhood is clipped to the grid.
-        assert_eq!(single(5, [0, 0, 0], 1.0).dilate(Neighbourhood::Full26).occupied_count(), 8);
+        assert_eq!(
+            single(5, [0, 0, 0], 1.0)
+                .dilate(Neighbourhood::Full26)
+                .occupied_count(),
+            8
+        );
     }
 
     #[test]
     fn new_voxels_get_the_mean_of_occupied_neighbours() {
-        let g = VoxelGrid::from_fn([3, 1, 1], Bounds::unit(), |[x, _, _]| [2.0, 0.0, 4.0][x]).unwrap();
+        let g =
+            VoxelGrid::from_fn([3, 1, 1], Bounds::unit(), |[x, _, _]| [2.0, 0.0, 4.0][x]).unwrap();
         assert_eq!(g.dilate(Neighbourhood::Face6).sigma_t(), &[2.0, 3.0, 4.0]);
     }
 
@@ -178,8 +192,13 @@ mod tests {
         let full = VoxelGrid::filled([3, 3, 3], Bounds::unit(), 1.0).unwrap();
         assert_eq!(full.erode(Neighbourhood::Full26), full);
         // A hole of one voxel is closed, with the mean σ of its neighbours.
-        let holed = VoxelGrid::from_fn([3, 3, 3], Bounds::unit(), |v| if v == [1, 1, 1] { 0.0 } else { 2.0 })
-            .unwrap();
-        assert_eq!(holed.close(Neighbourhood::Face6), VoxelGrid::filled([3, 3, 3], Bounds::unit(), 2.0).unwrap());
+        let holed = VoxelGrid::from_fn([3, 3, 3], Bounds::unit(), |v| {
+            if v == [1, 1, 1] { 0.0 } else { 2.0 }
+        })
+        .unwrap();
+        assert_eq!(
+            holed.close(Neighbourhood::Face6),
+            VoxelGrid::filled([3, 3, 3], Bounds::unit(), 2.0).unwrap()
+        );
     }
 }

@@ -5,8 +5,8 @@
 //!   triangle/box test (the 13 axes of Akenine-Möller), in f64 with the box grown by a relative
 //!   1e-6 so rounding never drops a touched voxel.
 //! - [`Mode::Solid`]: the surface plus the interior. The interior is decided at voxel centres by
-//!   casting one ray per grid column along each of the three axes through an obvhs BVH of the
-//!   triangles. A hit is decided in the column's 2D projection with exact-sign edge functions and a
+//!   following every grid column (a line through voxel centres) along each of the three axes; an
+//!   obvhs BVH of the triangles, queried once per 8×8 tile of columns, supplies the candidates. A hit is decided in the column's 2D projection with exact-sign edge functions and a
 //!   consistent tie rule for points on shared edges and vertices (the rasteriser's "top-left" rule),
 //!   so a column through an edge or vertex counts the crossing once, never twice or not at all.
 //!   Each column then votes for each voxel centre on it:
@@ -29,10 +29,10 @@
 
 use crate::{Bounds, GridError, VoxelGrid, checked_voxel_count};
 use glam::{Vec3, Vec3A};
-use obvhs::{BvhBuildParams, bvh2::Bvh2, ray::Ray, triangle::Triangle};
+use obvhs::{BvhBuildParams, bvh2::Bvh2, triangle::Triangle};
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicI8, AtomicU64, Ordering};
 
 /// Errors from loading meshes and voxelising them. File errors name the file.
 #[derive(Debug, thiserror::Error)]
@@ -55,7 +55,9 @@ pub enum MeshError {
         vertex: usize,
         value: f32,
     },
-    #[error("'{path}': triangle {triangle} refers to vertex {index}, but there are only {vertex_count} vertices")]
+    #[error(
+        "'{path}': triangle {triangle} refers to vertex {index}, but there are only {vertex_count} vertices"
+    )]
     IndexOutOfRange {
         path: PathBuf,
         triangle: usize,
@@ -165,18 +167,23 @@ pub fn load_obj(path: &Path) -> Result<Mesh, MeshError> {
         ignore_points: true,
         ignore_lines: true,
     };
-    let (models, _materials) =
-        tobj::load_obj_buf(&mut bytes.as_slice(), &options, |_| Err(tobj::LoadError::OpenFileFailed))
-            .map_err(|source| MeshError::Obj {
-                path: path.to_owned(),
-                source,
-            })?;
+    let (models, _materials) = tobj::load_obj_buf(&mut bytes.as_slice(), &options, |_| {
+        Err(tobj::LoadError::OpenFileFailed)
+    })
+    .map_err(|source| MeshError::Obj {
+        path: path.to_owned(),
+        source,
+    })?;
     let mut positions = Vec::new();
     let mut triangles = Vec::new();
     for model in &models {
         let m = &model.mesh;
         let base = positions.len();
-        positions.extend(m.positions.chunks_exact(3).map(|c| Vec3::new(c[0], c[1], c[2])));
+        positions.extend(
+            m.positions
+                .chunks_exact(3)
+                .map(|c| Vec3::new(c[0], c[1], c[2])),
+        );
         let local_count = m.positions.len() / 3;
         for (t, tri) in m.indices.chunks_exact(3).enumerate() {
             // Check against this model's own vertices before offsetting into the merged list.
@@ -274,26 +281,37 @@ pub fn voxelize(
         }
     }
     let occupied = occupancy(mesh, resolution, bounds, mode)?;
-    let shape = VoxelGrid::filled(resolution, bounds, 0.0)?;
-    let sigma: Vec<f32> = occupied
-        .par_iter()
-        .enumerate()
-        .map(|(i, &inside)| match (inside, sigma_t) {
-            (false, _) => 0.0,
-            (true, SigmaT::Constant(s)) => s,
-            (true, SigmaT::AtCentre(f)) => f(shape.voxel_centre(crate::unflatten(i, resolution))),
-        })
-        .collect();
-    if let Some((i, &value)) = sigma
-        .iter()
-        .enumerate()
-        .find(|(_, s)| !(s.is_finite() && **s >= 0.0))
-    {
-        return Err(MeshError::InvalidSigma {
-            voxel: crate::unflatten(i, resolution),
-            value,
-        });
-    }
+    let g = GridGeometry::new(resolution, bounds);
+    let sigma: Vec<f32> = match sigma_t {
+        SigmaT::Constant(s) => occupied
+            .par_iter()
+            .map(|&o| if o { s } else { 0.0 })
+            .collect(),
+        SigmaT::AtCentre(f) => {
+            let sigma: Vec<f32> = occupied
+                .par_iter()
+                .enumerate()
+                .map(|(i, &inside)| {
+                    if !inside {
+                        return 0.0;
+                    }
+                    let v = crate::unflatten(i, resolution);
+                    f(Vec3::from_array(std::array::from_fn(|a| g.centre(a, v[a]))))
+                })
+                .collect();
+            if let Some((i, &value)) = sigma
+                .iter()
+                .enumerate()
+                .find(|(_, s)| !(s.is_finite() && **s >= 0.0))
+            {
+                return Err(MeshError::InvalidSigma {
+                    voxel: crate::unflatten(i, resolution),
+                    value,
+                });
+            }
+            sigma
+        }
+    };
     Ok(VoxelGrid::new(resolution, bounds, sigma)?)
 }
 
@@ -306,17 +324,18 @@ pub fn occupancy(
 ) -> Result<Vec<bool>, MeshError> {
     let count = checked_voxel_count(resolution)?;
     let geometry = GridGeometry::new(resolution, bounds);
-    let surface = surface_bits(mesh, &geometry, count);
-    let mut occupied: Vec<bool> = (0..count)
-        .map(|i| surface[i / 64].load(Ordering::Relaxed) >> (i % 64) & 1 == 1)
+    // The surface test and the BVH-driven interior vote are independent: run them side by side.
+    let (surface, interior) = rayon::join(
+        || surface_bits(mesh, &geometry, count),
+        || (mode == Mode::Solid).then(|| interior_votes(mesh, &geometry)),
+    );
+    let occupied: Vec<bool> = (0..count)
+        .into_par_iter()
+        .map(|i| {
+            let on_surface = surface[i / 64].load(Ordering::Relaxed) >> (i % 64) & 1 == 1;
+            on_surface || interior.as_ref().is_some_and(|inside| inside[i])
+        })
         .collect();
-    if mode == Mode::Solid {
-        let interior = interior_votes(mesh, &geometry);
-        occupied
-            .par_iter_mut()
-            .zip(interior.par_iter())
-            .for_each(|(o, &inside)| *o |= inside);
-    }
     Ok(occupied)
 }
 
@@ -361,8 +380,10 @@ impl GridGeometry {
     }
 }
 
-/// Conservative triangle/box overlap by the separating-axis theorem. `c` box centre, `e` box
+/// Conservative triangle/box overlap by the separating-axis theorem, all 13 axes: the plain
+/// reference that [`PreparedTriangle`] is tested against. `c` box centre, `e` box
 /// half-extents; all in f64.
+#[cfg(test)]
 fn triangle_box_overlap(c: [f64; 3], e: [f64; 3], tri: [[f64; 3]; 3]) -> bool {
     let v: [[f64; 3]; 3] = tri.map(|p| std::array::from_fn(|a| p[a] - c[a]));
     // Box face normals.
@@ -375,10 +396,15 @@ fn triangle_box_overlap(c: [f64; 3], e: [f64; 3], tri: [[f64; 3]; 3]) -> bool {
     }
     let sub = |p: [f64; 3], q: [f64; 3]| -> [f64; 3] { std::array::from_fn(|a| p[a] - q[a]) };
     let cross = |p: [f64; 3], q: [f64; 3]| -> [f64; 3] {
-        [p[1] * q[2] - p[2] * q[1], p[2] * q[0] - p[0] * q[2], p[0] * q[1] - p[1] * q[0]]
+        [
+            p[1] * q[2] - p[2] * q[1],
+            p[2] * q[0] - p[0] * q[2],
+            p[0] * q[1] - p[1] * q[0],
+        ]
     };
     let dot = |p: [f64; 3], q: [f64; 3]| p[0] * q[0] + p[1] * q[1] + p[2] * q[2];
-    let radius = |axis: [f64; 3]| e[0] * axis[0].abs() + e[1] * axis[1].abs() + e[2] * axis[2].abs();
+    let radius =
+        |axis: [f64; 3]| e[0] * axis[0].abs() + e[1] * axis[1].abs() + e[2] * axis[2].abs();
     let edges = [sub(v[1], v[0]), sub(v[2], v[1]), sub(v[0], v[2])];
     // Triangle plane.
     let n = cross(edges[0], edges[1]);
@@ -402,36 +428,114 @@ fn triangle_box_overlap(c: [f64; 3], e: [f64; 3], tri: [[f64; 3]; 3]) -> bool {
     true
 }
 
+/// A triangle prepared for many separating-axis tests against equal boxes: for the plane normal and
+/// the nine edge × box-axis directions, the interval the triangle projects to and the box's
+/// projected radius. Testing a box is then one dot product and two comparisons per axis. The three
+/// box-face axes are not tested here: callers only offer boxes that overlap the triangle's bounding
+/// box.
+struct PreparedTriangle {
+    axes: [[f64; 3]; 10],
+    lo: [f64; 10],
+    hi: [f64; 10],
+    radius: [f64; 10],
+}
+
+impl PreparedTriangle {
+    fn new(tri: [[f64; 3]; 3], e: [f64; 3]) -> Self {
+        let sub = |p: [f64; 3], q: [f64; 3]| -> [f64; 3] { std::array::from_fn(|a| p[a] - q[a]) };
+        let cross = |p: [f64; 3], q: [f64; 3]| -> [f64; 3] {
+            [
+                p[1] * q[2] - p[2] * q[1],
+                p[2] * q[0] - p[0] * q[2],
+                p[0] * q[1] - p[1] * q[0],
+            ]
+        };
+        let dot = |p: [f64; 3], q: [f64; 3]| p[0] * q[0] + p[1] * q[1] + p[2] * q[2];
+        let edges = [
+            sub(tri[1], tri[0]),
+            sub(tri[2], tri[1]),
+            sub(tri[0], tri[2]),
+        ];
+        let mut axes = [[0.0; 3]; 10];
+        axes[0] = cross(edges[0], edges[1]);
+        for (i, edge) in edges.iter().enumerate() {
+            for a in 0..3 {
+                let mut unit = [0.0; 3];
+                unit[a] = 1.0;
+                axes[1 + 3 * i + a] = cross(unit, *edge);
+            }
+        }
+        let mut lo = [0.0; 10];
+        let mut hi = [0.0; 10];
+        let mut radius = [0.0; 10];
+        for (k, axis) in axes.iter().enumerate() {
+            let p = tri.map(|v| dot(*axis, v));
+            lo[k] = p[0].min(p[1]).min(p[2]);
+            hi[k] = p[0].max(p[1]).max(p[2]);
+            radius[k] = e[0] * axis[0].abs() + e[1] * axis[1].abs() + e[2] * axis[2].abs();
+        }
+        Self {
+            axes,
+            lo,
+            hi,
+            radius,
+        }
+    }
+
+    /// Does the box of half-extents `e` (as prepared) centred at `c` overlap the triangle, given
+    /// that it overlaps the triangle's bounding box?
+    #[inline]
+    fn overlaps(&self, c: [f64; 3]) -> bool {
+        (0..10).all(|k| {
+            let a = self.axes[k];
+            let p = a[0] * c[0] + a[1] * c[1] + a[2] * c[2];
+            self.lo[k] - p <= self.radius[k] && self.hi[k] - p >= -self.radius[k]
+        })
+    }
+}
+
 /// One bit per voxel: touched by some triangle.
 fn surface_bits(mesh: &Mesh, g: &GridGeometry, count: usize) -> Vec<AtomicU64> {
     let bits: Vec<AtomicU64> = (0..count.div_ceil(64)).map(|_| AtomicU64::new(0)).collect();
     // Grow the box by a relative 1e-6 so a triangle exactly on a face is never lost to rounding.
     let e: [f64; 3] = std::array::from_fn(|a| 0.5 * g.h[a] * (1.0 + 1e-6));
-    (0..mesh.triangles().len()).into_par_iter().for_each(|t| {
-        let tri = mesh.triangle(t).map(|p| p.as_dvec3().to_array());
-        let mut range = [(0usize, 0usize); 3];
-        for a in 0..3 {
-            let lo = tri[0][a].min(tri[1][a]).min(tri[2][a]) - e[a] * 1e-6;
-            let hi = tri[0][a].max(tri[1][a]).max(tri[2][a]) + e[a] * 1e-6;
-            match g.index_range(a, lo, hi) {
-                Some(r) => range[a] = r,
-                None => return,
+    let set = |x: usize, y: usize, z: usize| {
+        let i = (z * g.res[1] + y) * g.res[0] + x;
+        bits[i / 64].fetch_or(1 << (i % 64), Ordering::Relaxed);
+    };
+    (0..mesh.triangles().len())
+        .into_par_iter()
+        .with_min_len(256)
+        .for_each(|t| {
+            let tri = mesh.triangle(t).map(|p| p.as_dvec3().to_array());
+            let mut range = [(0usize, 0usize); 3];
+            for a in 0..3 {
+                let lo = tri[0][a].min(tri[1][a]).min(tri[2][a]) - e[a] * 1e-6;
+                let hi = tri[0][a].max(tri[1][a]).max(tri[2][a]) + e[a] * 1e-6;
+                match g.index_range(a, lo, hi) {
+                    Some(r) => range[a] = r,
+                    None => return,
+                }
             }
-        }
-        for z in range[2].0..=range[2].1 {
-            for y in range[1].0..=range[1].1 {
-                for x in range[0].0..=range[0].1 {
-                    let idx = [x, y, z];
-                    let c: [f64; 3] =
-                        std::array::from_fn(|a| g.min[a] + (idx[a] as f64 + 0.5) * g.h[a]);
-                    if triangle_box_overlap(c, e, tri) {
-                        let i = (z * g.res[1] + y) * g.res[0] + x;
-                        bits[i / 64].fetch_or(1 << (i % 64), Ordering::Relaxed);
+            if range.iter().all(|r| r.0 == r.1) {
+                // The triangle's bounding box lies in one voxel, so the triangle touches it.
+                set(range[0].0, range[1].0, range[2].0);
+                return;
+            }
+            let prepared = PreparedTriangle::new(tri, e);
+            for z in range[2].0..=range[2].1 {
+                for y in range[1].0..=range[1].1 {
+                    for x in range[0].0..=range[0].1 {
+                        let idx = [x, y, z];
+                        let c: [f64; 3] =
+                            std::array::from_fn(|a| g.min[a] + (idx[a] as f64 + 0.5) * g.h[a]);
+                        if prepared.overlaps(c) {
+                            set(x, y, z);
+                        }
                     }
                 }
             }
-        }
-    });
+        });
     bits
 }
 
@@ -448,7 +552,11 @@ fn column_crossing(p: [f64; 2], q: [[f64; 2]; 3], depth: [f64; 3]) -> Option<(f6
     for i in 0..3 {
         let (s, t) = (q[(i + 1) % 3], q[(i + 2) % 3]);
         // Canonical order: evaluate with the lexicographically smaller endpoint first.
-        let (a, b, flip) = if (s[0], s[1]) <= (t[0], t[1]) { (s, t, 1.0) } else { (t, s, -1.0) };
+        let (a, b, flip) = if (s[0], s[1]) <= (t[0], t[1]) {
+            (s, t, 1.0)
+        } else {
+            (t, s, -1.0)
+        };
         w[i] = flip * ((b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0]));
         dir[i] = [t[0] - s[0], t[1] - s[1]];
     }
@@ -473,6 +581,11 @@ fn column_crossing(p: [f64; 2], q: [[f64; 2]; 3], depth: [f64; 3]) -> Option<(f6
     Some((z, sign as i8))
 }
 
+/// Columns are gathered in square tiles of this many columns per side: one BVH query per tile
+/// finds the triangles whose boxes reach the tile, and each is then tested against only the
+/// columns under its projected bounding box.
+const TILE: usize = 8;
+
 /// Interior flags (x fastest) from the three-axis column vote; see the module docs.
 fn interior_votes(mesh: &Mesh, g: &GridGeometry) -> Vec<bool> {
     let tris: Vec<Triangle> = (0..mesh.triangles().len())
@@ -483,74 +596,110 @@ fn interior_votes(mesh: &Mesh, g: &GridGeometry) -> Vec<bool> {
         .collect();
     let params = BvhBuildParams {
         pre_split: false, // each triangle must sit in exactly one leaf, or hits would repeat
-        ..BvhBuildParams::fast_build()
+        ..BvhBuildParams::very_fast_build()
     };
-    let bvh: Bvh2 = obvhs::bvh2::builder::build_bvh2_from_tris(&tris, params, &mut Default::default());
-    let (mesh_lo, _) = mesh.bounding_box();
+    let bvh: Bvh2 =
+        obvhs::bvh2::builder::build_bvh2_from_tris(&tris, params, &mut Default::default());
     let [nx, ny, nz] = g.res;
-    // votes[i]: +1 per axis voting inside, -1 per axis voting outside.
-    let mut votes = vec![0i8; nx * ny * nz];
+    // votes[i]: +1 per axis voting inside, -1 per axis voting outside. Each voxel lies on exactly
+    // one column per axis and each column belongs to one tile, so within an axis every voxel is
+    // written by one task: relaxed loads and stores suffice, and the axes run one after another.
+    let votes: Vec<AtomicI8> = (0..nx * ny * nz).map(|_| AtomicI8::new(0)).collect();
+    let strides = [1, nx, nx * ny];
     for a in 0..3 {
         let (b, c) = ((a + 1) % 3, (a + 2) % 3);
         let (nb, nc, na) = (g.res[b], g.res[c], g.res[a]);
-        let start = (mesh_lo[a] as f64).min(g.min[a]) - 1.0 - g.h[a];
-        // One column per (j, k): its votes for the na voxels along it.
-        let column_votes: Vec<i8> = (0..nb * nc)
-            .into_par_iter()
-            .flat_map_iter(|col| {
-                let (j, k) = (col % nb, col / nb);
-                let pb = g.centre(b, j);
-                let pc = g.centre(c, k);
-                let mut origin = Vec3A::ZERO;
-                origin[a] = start as f32;
-                origin[b] = pb;
-                origin[c] = pc;
-                let mut direction = Vec3A::ZERO;
-                direction[a] = 1.0;
-                let ray = Ray::new_inf(origin, direction);
-                let p = [pb as f64, pc as f64];
-                let mut hits: Vec<(f64, i8)> = Vec::new();
-                bvh.ray_traverse_anyhit(ray, |_, id| {
-                    let t = &tris[bvh.primitive_indices[id] as usize];
+        let (tiles_b, tiles_c) = (nb.div_ceil(TILE), nc.div_ceil(TILE));
+        let centres_a: Vec<f64> = (0..na).map(|i| g.centre(a, i) as f64).collect();
+        (0..tiles_b * tiles_c).into_par_iter().for_each(|tile| {
+            let (tb, tc) = (tile % tiles_b, tile / tiles_b);
+            let j_range = (tb * TILE, ((tb + 1) * TILE).min(nb));
+            let k_range = (tc * TILE, ((tc + 1) * TILE).min(nc));
+            let mut lo = Vec3A::splat(f32::MIN);
+            let mut hi = Vec3A::splat(f32::MAX);
+            lo[b] = g.centre(b, j_range.0);
+            hi[b] = g.centre(b, j_range.1 - 1);
+            lo[c] = g.centre(c, k_range.0);
+            hi[c] = g.centre(c, k_range.1 - 1);
+            let query = obvhs::aabb::Aabb::new(lo, hi);
+            let mut hits: Vec<Vec<(f64, i8)>> = vec![Vec::new(); TILE * TILE];
+            bvh.aabb_traverse(query, |bvh, node_index| {
+                let node = &bvh.nodes[node_index as usize];
+                for slot in node.first_index..node.first_index + node.prim_count {
+                    let t = &tris[bvh.primitive_indices[slot as usize] as usize];
                     let vs = [t.v0, t.v1, t.v2];
                     let q = vs.map(|v| [v[b] as f64, v[c] as f64]);
                     let depth = vs.map(|v| v[a] as f64);
-                    if let Some(hit) = column_crossing(p, q, depth) {
-                        hits.push(hit);
-                    }
-                });
-                hits.sort_by(|x, y| x.0.total_cmp(&y.0));
-                let total: i32 = hits.iter().map(|h| h.1 as i32).sum();
-                let by_winding = total == 0;
-                let by_parity = !by_winding && hits.len() % 2 == 0;
-                let mut out = vec![0i8; na];
-                if by_winding || by_parity {
-                    let (mut next, mut winding, mut crossings) = (0usize, 0i32, 0usize);
-                    for (i, vote) in out.iter_mut().enumerate() {
-                        let centre = g.centre(a, i) as f64;
-                        while next < hits.len() && hits[next].0 < centre {
-                            winding += hits[next].1 as i32;
-                            crossings += 1;
-                            next += 1;
+                    let columns = |axis: usize, n_range: (usize, usize), k: usize| {
+                        let lo = q[0][k].min(q[1][k]).min(q[2][k]);
+                        let hi = q[0][k].max(q[1][k]).max(q[2][k]);
+                        // Columns whose centres lie in [lo, hi]: estimated, one extra each
+                        // side against rounding, then trimmed with the exact f32 centres.
+                        let mut first = (((lo - g.min[axis]) / g.h[axis] - 0.5).ceil() as i64 - 1)
+                            .max(n_range.0 as i64);
+                        let mut last = (((hi - g.min[axis]) / g.h[axis] - 0.5).floor() as i64 + 1)
+                            .min(n_range.1 as i64 - 1);
+                        while first <= last && (g.centre(axis, first as usize) as f64) < lo {
+                            first += 1;
                         }
-                        let inside = if by_winding { winding != 0 } else { crossings % 2 == 1 };
-                        *vote = if inside { 1 } else { -1 };
+                        while last >= first && (g.centre(axis, last as usize) as f64) > hi {
+                            last -= 1;
+                        }
+                        first..=last
+                    };
+                    for k in columns(c, k_range, 1) {
+                        let pc = g.centre(c, k as usize) as f64;
+                        for j in columns(b, j_range, 0) {
+                            let pb = g.centre(b, j as usize) as f64;
+                            if let Some(hit) = column_crossing([pb, pc], q, depth) {
+                                let local =
+                                    (k as usize - k_range.0) * TILE + (j as usize - j_range.0);
+                                hits[local].push(hit);
+                            }
+                        }
                     }
                 }
-                out
-            })
-            .collect();
-        // Scatter: column (j, k) holds voxel i at column_votes[(k·nb + j)·na + i].
-        votes.par_chunks_mut(nx).enumerate().for_each(|(row, line)| {
-            let (y, z) = (row % ny, row / ny);
-            for (x, v) in line.iter_mut().enumerate() {
-                let idx = [x, y, z];
-                let col = idx[c] * nb + idx[b];
-                *v += column_votes[col * na + idx[a]];
+                true
+            });
+            for k in k_range.0..k_range.1 {
+                for j in j_range.0..j_range.1 {
+                    let column = &mut hits[(k - k_range.0) * TILE + (j - j_range.0)];
+                    let base = j * strides[b] + k * strides[c];
+                    column_votes(column, &centres_a, |i, vote| {
+                        let v = &votes[base + i * strides[a]];
+                        v.store(v.load(Ordering::Relaxed) + vote, Ordering::Relaxed);
+                    });
+                }
             }
         });
     }
-    votes.into_iter().map(|v| v > 0).collect()
+    votes.into_iter().map(|v| v.into_inner() > 0).collect()
+}
+
+/// One column's votes for the voxel centres along it (+1 inside, -1 outside, 0 abstain), from its
+/// crossings `(coordinate, sign)`; see the module docs for the rule.
+fn column_votes(hits: &mut [(f64, i8)], centres: &[f64], mut emit: impl FnMut(usize, i8)) {
+    hits.sort_by(|x, y| x.0.total_cmp(&y.0));
+    let total: i32 = hits.iter().map(|h| h.1 as i32).sum();
+    let by_winding = total == 0;
+    let by_parity = !by_winding && hits.len() % 2 == 0;
+    if !(by_winding || by_parity) {
+        return;
+    }
+    let (mut next, mut winding, mut crossings) = (0usize, 0i32, 0usize);
+    for (i, &z) in centres.iter().enumerate() {
+        while next < hits.len() && hits[next].0 < z {
+            winding += hits[next].1 as i32;
+            crossings += 1;
+            next += 1;
+        }
+        let inside = if by_winding {
+            winding != 0
+        } else {
+            crossings % 2 == 1
+        };
+        emit(i, if inside { 1 } else { -1 });
+    }
 }
 
 #[cfg(test)]
@@ -560,9 +709,15 @@ mod tests {
     /// An axis-aligned box mesh with outward-facing triangles.
     fn box_mesh(lo: Vec3, hi: Vec3) -> Mesh {
         let p = |x: bool, y: bool, z: bool| {
-            Vec3::new(if x { hi.x } else { lo.x }, if y { hi.y } else { lo.y }, if z { hi.z } else { lo.z })
+            Vec3::new(
+                if x { hi.x } else { lo.x },
+                if y { hi.y } else { lo.y },
+                if z { hi.z } else { lo.z },
+            )
         };
-        let positions: Vec<Vec3> = (0..8).map(|i| p(i & 1 == 1, i & 2 == 2, i & 4 == 4)).collect();
+        let positions: Vec<Vec3> = (0..8)
+            .map(|i| p(i & 1 == 1, i & 2 == 2, i & 4 == 4))
+            .collect();
         // Quads (outward by right-hand rule), split into two triangles each.
         let quads = [
             [0, 2, 3, 1], // z-
@@ -591,6 +746,35 @@ mod tests {
     }
 
     #[test]
+    fn prepared_triangle_agrees_with_the_plain_sat_test() {
+        let mut rng = crate::generate::SplitMix64::new(11);
+        let mut r = || rng.next_f64() * 2.0 - 1.0;
+        let e = [0.3, 0.2, 0.25];
+        let mut overlapping = 0;
+        for _ in 0..20_000 {
+            let tri = [[r(), r(), r()], [r(), r(), r()], [r(), r(), r()]];
+            let c = [r(), r(), r()];
+            // Only boxes that overlap the triangle's bounding box are offered to `overlaps`.
+            let in_bbox = (0..3).all(|a| {
+                let lo = tri[0][a].min(tri[1][a]).min(tri[2][a]);
+                let hi = tri[0][a].max(tri[1][a]).max(tri[2][a]);
+                c[a] - e[a] <= hi && c[a] + e[a] >= lo
+            });
+            if !in_bbox {
+                continue;
+            }
+            let expected = triangle_box_overlap(c, e, tri);
+            overlapping += expected as usize;
+            assert_eq!(
+                PreparedTriangle::new(tri, e).overlaps(c),
+                expected,
+                "{tri:?} {c:?}"
+            );
+        }
+        assert!(overlapping > 1000);
+    }
+
+    #[test]
     fn solid_box_fills_exactly_its_voxels() {
         // A box covering voxels 2..6 in x and y, 1..7 in z of an 8³ unit grid, faces on voxel faces.
         let mesh = box_mesh(Vec3::new(0.25, 0.25, 0.125), Vec3::new(0.75, 0.75, 0.875));
@@ -604,7 +788,8 @@ mod tests {
             for y in 0..8 {
                 for x in 0..8 {
                     let inside = (2..6).contains(&x) && (2..6).contains(&y) && (1..7).contains(&z);
-                    let touching = (1..7).contains(&x) && (1..7).contains(&y) && (0..8).contains(&z);
+                    let touching =
+                        (1..7).contains(&x) && (1..7).contains(&y) && (0..8).contains(&z);
                     let s = g.sigma_at([x, y, z]);
                     if inside {
                         assert_eq!(s, 2.0, "{x} {y} {z}");
@@ -651,9 +836,16 @@ mod tests {
 
     #[test]
     fn bad_meshes_are_named_errors() {
-        assert!(matches!(Mesh::new(vec![Vec3::ZERO; 3], vec![], "m"), Err(MeshError::NoTriangles { .. })));
         assert!(matches!(
-            Mesh::new(vec![Vec3::ZERO, Vec3::X, Vec3::new(f32::NAN, 0.0, 0.0)], vec![[0, 1, 2]], "m"),
+            Mesh::new(vec![Vec3::ZERO; 3], vec![], "m"),
+            Err(MeshError::NoTriangles { .. })
+        ));
+        assert!(matches!(
+            Mesh::new(
+                vec![Vec3::ZERO, Vec3::X, Vec3::new(f32::NAN, 0.0, 0.0)],
+                vec![[0, 1, 2]],
+                "m"
+            ),
             Err(MeshError::NonFiniteVertex { vertex: 2, .. })
         ));
         assert!(matches!(

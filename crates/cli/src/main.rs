@@ -1,0 +1,70 @@
+//! `voxtau`: the command-line face of the voxtau libraries.
+//!
+//! This binary only parses arguments, reads and writes files, shows progress and reports errors;
+//! every computation lives in a library crate so it can be used and tested without the CLI.
+//! Errors print as one line, the cause chain joined by `: `, and exit with status 2 when the input
+//! was at fault (a malformed file, an invalid value) and 1 otherwise.
+
+mod grid_cmds;
+mod progress;
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(
+    name = "voxtau",
+    version,
+    about = "Neural and exact throughput of voxelised translucent media"
+)]
+struct Cli {
+    /// Print nothing but errors (no progress bars, no summaries).
+    #[arg(long, short, global = true)]
+    quiet: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Voxelise an OBJ mesh into a σ_t grid (.vol or .npy).
+    Voxelize(grid_cmds::VoxelizeArgs),
+    /// Describe a grid file: resolution, bounds, occupancy, σ_t range, memory.
+    Info(grid_cmds::InfoArgs),
+    /// Write a procedural grid (no input files needed).
+    Generate(grid_cmds::GenerateArgs),
+    /// The main job on a built-in scene: for now, generate a built-in cloud and describe it.
+    Demo(grid_cmds::DemoArgs),
+}
+
+/// Whether an error was caused by the user's input (exit 2) rather than by the environment.
+fn is_bad_input(err: &anyhow::Error) -> bool {
+    use voxel_grid::io::IoError;
+    err.chain().any(|cause| {
+        if let Some(e) = cause.downcast_ref::<IoError>() {
+            return !matches!(e, IoError::Write { .. });
+        }
+        cause.is::<voxel_grid::GridError>()
+            || cause.is::<voxel_grid::voxelize::MeshError>()
+            || cause.is::<grid_cmds::BadArgument>()
+    })
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let ui = progress::Ui::new(cli.quiet);
+    let result = match cli.command {
+        Command::Voxelize(args) => grid_cmds::voxelize(args, &ui),
+        Command::Info(args) => grid_cmds::info(args, &ui),
+        Command::Generate(args) => grid_cmds::generate(args, &ui),
+        Command::Demo(args) => grid_cmds::demo(args, &ui),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(err) => {
+            let chain: Vec<String> = err.chain().map(|c| c.to_string()).collect();
+            eprintln!("voxtau: error: {}", chain.join(": "));
+            ExitCode::from(if is_bad_input(&err) { 2 } else { 1 })
+        }
+    }
+}
