@@ -52,11 +52,11 @@ pub struct VoxelizeArgs {
     #[arg(long, value_enum, default_value = "solid")]
     mode: ModeArg,
     /// σ_t of occupied voxels, 1/world units.
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, allow_negative_numbers = true)]
     sigma: f32,
     /// Use this box (`xmin,ymin,zmin,xmax,ymax,zmax`, world units) with `res` voxels per axis
     /// instead of fitting the mesh.
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     bounds: Option<String>,
     /// Output grid, `.vol` (Mitsuba 3) or `.npy` ([z, y, x] float32).
     #[arg(long)]
@@ -102,7 +102,7 @@ pub struct InfoArgs {
     /// A `.vol` or `.npy` grid.
     grid: PathBuf,
     /// Bounds for a `.npy` grid (`xmin,ymin,zmin,xmax,ymax,zmax`); the unit cube by default.
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     bounds: Option<String>,
 }
 
@@ -186,7 +186,7 @@ pub struct GenerateArgs {
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// σ_t of solid shapes, or the largest σ_t of `cloud` and `random` (1/world units).
-    #[arg(long, default_value_t = 4.0)]
+    #[arg(long, default_value_t = 4.0, allow_negative_numbers = true)]
     sigma: f32,
     /// Output grid, `.vol` or `.npy`.
     #[arg(long)]

@@ -50,6 +50,23 @@ fn is_bad_input(err: &anyhow::Error) -> bool {
     })
 }
 
+/// The cause chain on one line, joined by `: `. Library errors already quote their source in their
+/// own message, so a cause that the line so far ends with is not repeated.
+fn one_line(err: &anyhow::Error) -> String {
+    let mut line = String::new();
+    for cause in err.chain() {
+        let text = cause.to_string().replace('\n', " ");
+        if line.ends_with(&text) {
+            continue;
+        }
+        if !line.is_empty() {
+            line.push_str(": ");
+        }
+        line.push_str(&text);
+    }
+    line
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let ui = progress::Ui::new(cli.quiet);
@@ -62,8 +79,7 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(err) => {
-            let chain: Vec<String> = err.chain().map(|c| c.to_string()).collect();
-            eprintln!("voxtau: error: {}", chain.join(": "));
+            eprintln!("voxtau: error: {}", one_line(&err));
             ExitCode::from(if is_bad_input(&err) { 2 } else { 1 })
         }
     }

@@ -86,10 +86,7 @@ fn validate_sigma(sigma_t: f32) -> Result<(), GridError> {
     if sigma_t.is_finite() && sigma_t >= 0.0 {
         Ok(())
     } else {
-        Err(GridError::InvalidSigma {
-            voxel: [0, 0, 0],
-            value: sigma_t,
-        })
+        Err(GridError::InvalidSigmaValue { value: sigma_t })
     }
 }
 

@@ -54,6 +54,8 @@ pub enum GridError {
     InvalidBounds { min: [f32; 3], max: [f32; 3] },
     #[error("sigma_t at voxel {voxel:?} is {value}; it must be finite and >= 0 (1/world units)")]
     InvalidSigma { voxel: [usize; 3], value: f32 },
+    #[error("sigma_t {value} is invalid: it must be finite and >= 0 (1/world units)")]
+    InvalidSigmaValue { value: f32 },
     #[error("{found} sigma_t values given for resolution {resolution:?}, which needs {expected}")]
     LengthMismatch {
         resolution: [usize; 3],
@@ -188,10 +190,7 @@ impl VoxelGrid {
     pub fn filled(resolution: [usize; 3], bounds: Bounds, sigma_t: f32) -> Result<Self, GridError> {
         let count = checked_voxel_count(resolution)?;
         if !(sigma_t.is_finite() && sigma_t >= 0.0) {
-            return Err(GridError::InvalidSigma {
-                voxel: [0, 0, 0],
-                value: sigma_t,
-            });
+            return Err(GridError::InvalidSigmaValue { value: sigma_t });
         }
         Self::new(resolution, bounds, vec![sigma_t; count])
     }

@@ -4,12 +4,21 @@
 //! - [`Mode::Surface`]: every voxel a triangle touches, by a conservative separating-axis
 //!   triangle/box test (the 13 axes of Akenine-Möller), in f64 with the box grown by a relative
 //!   1e-6 so rounding never drops a touched voxel.
-//! - [`Mode::Solid`]: the surface plus the interior. The interior is decided at voxel centres by
-//!   following every grid column (a line through voxel centres) along each of the three axes; an
-//!   obvhs BVH of the triangles, queried once per 8×8 tile of columns, supplies the candidates. A hit is decided in the column's 2D projection with exact-sign edge functions and a
-//!   consistent tie rule for points on shared edges and vertices (the rasteriser's "top-left" rule),
-//!   so a column through an edge or vertex counts the crossing once, never twice or not at all.
-//!   Each column then votes for each voxel centre on it:
+//! - [`Mode::Solid`]: the interior, plus the surface where the interior would lose it. A voxel is
+//!   interior when its centre is inside the mesh. The surface voxels added are those with no
+//!   interior voxel among their 26 neighbours: parts of the mesh thinner than a voxel (a sheet, a
+//!   thin ear) that sampling at centres would drop. Adding the whole conservative shell instead
+//!   would put about half a voxel of extra medium on every face (at 64³ some 4% of the voxels of
+//!   the test meshes, all with centres outside), which biases every optical depth through the
+//!   volume; this rule keeps the grid's medium where the mesh's is, as judged at voxel centres
+//!   (agreement with the generalised winding number ≥ 99.9% on the shared test meshes).
+//!
+//!   Inside is decided by following every grid column (a line through voxel centres) along each
+//!   of the three axes; an obvhs BVH of the triangles, queried once per 8×8 tile of columns,
+//!   supplies the candidates. A hit is decided in the column's 2D projection with exact-sign edge
+//!   functions and a consistent tie rule for points on shared edges and vertices (the
+//!   rasteriser's "top-left" rule), so a column through an edge or vertex counts the crossing
+//!   once, never twice or not at all. Each column then votes for each voxel centre on it:
 //!   - if the signed crossings sum to zero (the column leaves the mesh as often as it enters, and
 //!     the mesh is consistently oriented), a centre is inside where the running winding number is
 //!     non-zero — right for overlapping shells and self-intersections;
@@ -251,7 +260,8 @@ impl Placement {
 pub enum Mode {
     /// Every voxel a triangle touches.
     Surface,
-    /// The surface plus every voxel whose centre is inside.
+    /// Every voxel whose centre is inside, plus the surface voxels of parts thinner than a voxel
+    /// (see the module docs).
     Solid,
 }
 
@@ -274,10 +284,7 @@ pub fn voxelize(
     let (resolution, bounds) = placement.resolve(mesh)?;
     if let SigmaT::Constant(value) = sigma_t {
         if !(value.is_finite() && value >= 0.0) {
-            return Err(MeshError::InvalidSigma {
-                voxel: [0, 0, 0],
-                value,
-            });
+            return Err(GridError::InvalidSigmaValue { value }.into());
         }
     }
     let occupied = occupancy(mesh, resolution, bounds, mode)?;
@@ -329,14 +336,27 @@ pub fn occupancy(
         || surface_bits(mesh, &geometry, count),
         || (mode == Mode::Solid).then(|| interior_votes(mesh, &geometry)),
     );
-    let occupied: Vec<bool> = (0..count)
-        .into_par_iter()
-        .map(|i| {
-            let on_surface = surface[i / 64].load(Ordering::Relaxed) >> (i % 64) & 1 == 1;
-            on_surface || interior.as_ref().is_some_and(|inside| inside[i])
-        })
-        .collect();
+    let on_surface = |i: usize| surface[i / 64].load(Ordering::Relaxed) >> (i % 64) & 1 == 1;
+    let occupied: Vec<bool> = match &interior {
+        None => (0..count).into_par_iter().map(on_surface).collect(),
+        Some(inside) => (0..count)
+            .into_par_iter()
+            .map(|i| inside[i] || (on_surface(i) && !has_interior_neighbour(inside, resolution, i)))
+            .collect(),
+    };
     Ok(occupied)
+}
+
+/// Is any voxel in the 3×3×3 block around voxel `i` (clipped to the grid) interior?
+fn has_interior_neighbour(inside: &[bool], res: [usize; 3], i: usize) -> bool {
+    let [x, y, z] = crate::unflatten(i, res);
+    let range = |c: usize, n: usize| c.saturating_sub(1)..=(c + 1).min(n - 1);
+    range(z, res[2]).any(|zz| {
+        range(y, res[1]).any(|yy| {
+            let row = (zz * res[1] + yy) * res[0];
+            range(x, res[0]).any(|xx| inside[row + xx])
+        })
+    })
 }
 
 /// The grid's geometry in f64.
@@ -783,24 +803,45 @@ mod tests {
             resolution: [8; 3],
         };
         let g = voxelize(&mesh, placement, Mode::Solid, SigmaT::Constant(2.0)).unwrap();
-        // Interior centres: 4·4·6 = 96 voxels. The conservative surface adds the touching layer.
+        // Exactly the 4·4·6 voxels whose centres are inside; the touching layer outside has
+        // interior neighbours, so it is not added.
         for z in 0..8 {
             for y in 0..8 {
                 for x in 0..8 {
                     let inside = (2..6).contains(&x) && (2..6).contains(&y) && (1..7).contains(&z);
-                    let touching =
-                        (1..7).contains(&x) && (1..7).contains(&y) && (0..8).contains(&z);
-                    let s = g.sigma_at([x, y, z]);
-                    if inside {
-                        assert_eq!(s, 2.0, "{x} {y} {z}");
-                    } else if !touching {
-                        assert_eq!(s, 0.0, "{x} {y} {z}");
-                    }
+                    assert_eq!(
+                        g.sigma_at([x, y, z]),
+                        if inside { 2.0 } else { 0.0 },
+                        "{x} {y} {z}"
+                    );
                 }
             }
         }
-        let interior = occupancy(&mesh, [8; 3], Bounds::unit(), Mode::Solid).unwrap();
-        assert_eq!(interior.iter().filter(|&&o| o).count(), 6 * 6 * 8);
+        // The surface mode is conservative: it also has the voxels that only touch a face.
+        let surface = occupancy(&mesh, [8; 3], Bounds::unit(), Mode::Surface).unwrap();
+        // Faces lie on voxel faces, so both neighbours touch: 6·6·8 touching voxels, less the
+        // 2·2·4 in the middle that touch no face.
+        assert_eq!(
+            surface.iter().filter(|&&o| o).count(),
+            6 * 6 * 8 - 2 * 2 * 4
+        );
+    }
+
+    #[test]
+    fn solid_keeps_parts_thinner_than_a_voxel() {
+        // A flat square sheet at z = 0.33: no voxel centre is inside it, yet it must not vanish.
+        let positions = vec![
+            Vec3::new(0.25, 0.25, 0.33),
+            Vec3::new(0.75, 0.25, 0.33),
+            Vec3::new(0.75, 0.75, 0.33),
+            Vec3::new(0.25, 0.75, 0.33),
+        ];
+        let mesh = Mesh::new(positions, vec![[0, 1, 2], [0, 2, 3]], "sheet").unwrap();
+        let solid = occupancy(&mesh, [10; 3], Bounds::unit(), Mode::Solid).unwrap();
+        let surface = occupancy(&mesh, [10; 3], Bounds::unit(), Mode::Surface).unwrap();
+        assert_eq!(solid, surface);
+        // Voxels 2..=7 in x and y, in layer z = 3.
+        assert_eq!(solid.iter().filter(|&&o| o).count(), 6 * 6);
     }
 
     #[test]
