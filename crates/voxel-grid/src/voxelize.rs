@@ -828,6 +828,33 @@ mod tests {
     }
 
     #[test]
+    fn sigma_from_a_function_of_the_voxel_centre_is_validated() {
+        let mesh = box_mesh(Vec3::splat(0.25), Vec3::splat(0.75));
+        let placement = Placement::Explicit {
+            bounds: Bounds::unit(),
+            resolution: [4; 3],
+        };
+        let by_height = |p: Vec3| 10.0 * p.z;
+        let g = voxelize(&mesh, placement, Mode::Solid, SigmaT::AtCentre(&by_height)).unwrap();
+        assert_eq!(g.sigma_at([1, 1, 1]), 3.75);
+        assert_eq!(g.sigma_at([2, 2, 2]), 6.25);
+        assert_eq!(g.sigma_at([0, 0, 0]), 0.0);
+        let bad = |p: Vec3| if p.x > 0.5 { f32::NAN } else { 1.0 };
+        let err = voxelize(&mesh, placement, Mode::Solid, SigmaT::AtCentre(&bad)).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                MeshError::InvalidSigma {
+                    voxel: [2, 1, 1],
+                    ..
+                }
+            ),
+            "{err}"
+        );
+        assert!(voxelize(&mesh, placement, Mode::Solid, SigmaT::Constant(-1.0)).is_err());
+    }
+
+    #[test]
     fn solid_keeps_parts_thinner_than_a_voxel() {
         // A flat square sheet at z = 0.33: no voxel centre is inside it, yet it must not vanish.
         let positions = vec![
