@@ -1,0 +1,529 @@
+//! The Amanatides–Woo voxel walk, in f64 with plane times computed afresh, at two levels.
+
+use crate::{Ray, Throughput, ThroughputEstimator, TraceError, clip_to_box, grid_box};
+use glam::{DVec3, Vec3A};
+use obvhs::{BvhBuildParams, bvh2::Bvh2, ray::Ray as BvhRay};
+use rayon::prelude::*;
+use voxel_grid::VoxelGrid;
+
+/// How a tracer skips empty space.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Skipping {
+    /// Walk every voxel between entry and exit.
+    None,
+    /// Walk a coarse grid of bricks (`brick_size`³ voxels) and descend only into bricks with some
+    /// σ_t > 0; brick and voxel planes share one formula, so the two walks agree exactly.
+    BrickDda { brick_size: usize },
+    /// Find the non-empty bricks a ray meets with an obvhs BVH over their boxes, then walk each.
+    BrickBvh { brick_size: usize },
+}
+
+/// The default: the brick walk with 8³ bricks (the faster of the two skipping structures on the
+/// benchmark scenes, and no slower than no skipping on dense ones; see `BENCHMARKS.md`).
+impl Default for Skipping {
+    fn default() -> Self {
+        Skipping::BrickDda { brick_size: 8 }
+    }
+}
+
+/// Which bricks hold medium.
+struct BrickOccupancy {
+    size: i64,
+    per_axis: [i64; 3],
+    occupied: Vec<bool>,
+}
+
+impl BrickOccupancy {
+    fn new(grid: &VoxelGrid, size: usize) -> Self {
+        let res = grid.resolution();
+        let per_axis = res.map(|n| n.div_ceil(size));
+        let mut occupied = vec![false; per_axis.iter().product()];
+        for (i, &s) in grid.sigma_t().iter().enumerate() {
+            if s > 0.0 {
+                let [x, y, z] = voxel_grid::unflatten(i, res);
+                let b = ((z / size) * per_axis[1] + y / size) * per_axis[0] + x / size;
+                occupied[b] = true;
+            }
+        }
+        Self {
+            size: size as i64,
+            per_axis: per_axis.map(|n| n as i64),
+            occupied,
+        }
+    }
+}
+
+/// The BVH over non-empty bricks.
+struct BrickBvh {
+    size: i64,
+    bvh: Bvh2,
+    /// Brick index `[bx, by, bz]` of each BVH primitive.
+    bricks: Vec<[i64; 3]>,
+}
+
+enum SkipStructure {
+    None,
+    Dda(BrickOccupancy),
+    Bvh(BrickBvh),
+}
+
+/// The exact tracer over one grid. Cheap to build (one pass over the grid for the brick flags);
+/// borrow the grid for as long as you trace.
+pub struct DdaTracer<'g> {
+    grid: &'g VoxelGrid,
+    lo: DVec3,
+    hi: DVec3,
+    /// Voxel size, world units.
+    h: DVec3,
+    res: [i64; 3],
+    strides: [i64; 3],
+    skip: SkipStructure,
+    /// Stop once the optical depth exceeds this (infinite: never).
+    stop_optical_depth: f64,
+}
+
+/// Per-ray constants of the walk.
+struct RayFrame {
+    /// `min_a − o_a`.
+    base: [f64; 3],
+    /// `1 / u_a` (±∞ for zero components).
+    inv: [f64; 3],
+    /// `+1`, `−1` or `0` per axis.
+    step: [i64; 3],
+    origin: [f64; 3],
+    dir: [f64; 3],
+}
+
+/// Running sums along a ray.
+#[derive(Default)]
+struct Accumulator {
+    optical_depth: f64,
+    occluded: bool,
+    visited: u32,
+}
+
+impl<'g> DdaTracer<'g> {
+    /// An exact tracer with the default skipping ([`Skipping::default`]) and no early exit.
+    pub fn new(grid: &'g VoxelGrid) -> Self {
+        Self::with_options(grid, Skipping::default(), None).expect("default options are valid")
+    }
+
+    /// An exact tracer with the given skipping structure and optional early exit once τ < ε.
+    ///
+    /// Early exit stops a ray as soon as its optical depth exceeds `−ln ε`, reporting the partial
+    /// sums: the reported τ is then below ε, and the true τ lies in `[0, reported τ]`, so the
+    /// absolute error of τ is less than ε (the optical depth is a lower bound; `occluded` is exact,
+    /// since an exit needs medium first).
+    pub fn with_options(
+        grid: &'g VoxelGrid,
+        skipping: Skipping,
+        early_exit_below: Option<f64>,
+    ) -> Result<Self, TraceError> {
+        let stop_optical_depth = match early_exit_below {
+            None => f64::INFINITY,
+            Some(epsilon) if epsilon > 0.0 && epsilon < 1.0 => -epsilon.ln(),
+            Some(epsilon) => return Err(TraceError::InvalidEpsilon { epsilon }),
+        };
+        let skip = match skipping {
+            Skipping::None => SkipStructure::None,
+            Skipping::BrickDda { brick_size } | Skipping::BrickBvh { brick_size }
+                if brick_size == 0 =>
+            {
+                return Err(TraceError::InvalidBrickSize { brick_size });
+            }
+            Skipping::BrickDda { brick_size } => {
+                SkipStructure::Dda(BrickOccupancy::new(grid, brick_size))
+            }
+            Skipping::BrickBvh { brick_size } => {
+                SkipStructure::Bvh(build_brick_bvh(grid, brick_size))
+            }
+        };
+        let (lo, hi) = grid_box(grid);
+        let res = grid.resolution().map(|n| n as i64);
+        Ok(Self {
+            grid,
+            lo,
+            hi,
+            h: (hi - lo) / DVec3::new(res[0] as f64, res[1] as f64, res[2] as f64),
+            res,
+            strides: [1, res[0], res[0] * res[1]],
+            skip,
+            stop_optical_depth,
+        })
+    }
+
+    /// The grid being traced.
+    pub fn grid(&self) -> &VoxelGrid {
+        self.grid
+    }
+
+    fn frame(&self, ray: &Ray) -> RayFrame {
+        let o = ray.origin();
+        let u = ray.direction();
+        RayFrame {
+            base: std::array::from_fn(|a| self.lo[a] - o[a]),
+            inv: std::array::from_fn(|a| 1.0 / u[a]),
+            step: std::array::from_fn(|a| {
+                if u[a] > 0.0 {
+                    1
+                } else if u[a] < 0.0 {
+                    -1
+                } else {
+                    0
+                }
+            }),
+            origin: o.to_array(),
+            dir: u.to_array(),
+        }
+    }
+
+    /// Traces one ray.
+    pub fn trace_ray(&self, ray: &Ray) -> Throughput {
+        let Some((t0, t1)) = clip_to_box(ray, self.lo, self.hi) else {
+            return Throughput::CLEAR;
+        };
+        let f = self.frame(ray);
+        let mut acc = Accumulator::default();
+        let full = [
+            (0, self.res[0] - 1),
+            (0, self.res[1] - 1),
+            (0, self.res[2] - 1),
+        ];
+        match &self.skip {
+            SkipStructure::None => {
+                self.walk_voxels(&f, t0, t1, full, &mut acc);
+            }
+            SkipStructure::Dda(bricks) => {
+                let range = [
+                    (0, bricks.per_axis[0] - 1),
+                    (0, bricks.per_axis[1] - 1),
+                    (0, bricks.per_axis[2] - 1),
+                ];
+                walk(self, &f, bricks.size, range, t0, t1, |b, tb0, tb1| {
+                    let i =
+                        ((b[2] * bricks.per_axis[1] + b[1]) * bricks.per_axis[0] + b[0]) as usize;
+                    if !bricks.occupied[i] {
+                        return true;
+                    }
+                    self.walk_voxels(&f, tb0, tb1, self.brick_range(b, bricks.size), &mut acc)
+                });
+            }
+            SkipStructure::Bvh(bricks) => {
+                let mut hits: Vec<(f64, f64, [i64; 3])> = Vec::new();
+                let bvh_ray = BvhRay::new(
+                    Vec3A::from(ray.origin().as_vec3()),
+                    Vec3A::from(ray.direction().as_vec3()),
+                    0.0,
+                    (t1 * (1.0 + 1e-6) + 1e-6) as f32,
+                );
+                bricks.bvh.ray_traverse_anyhit(bvh_ray, |_, id| {
+                    let b = bricks.bricks[bricks.bvh.primitive_indices[id] as usize];
+                    let (blo, bhi) = self.brick_box(b, bricks.size);
+                    if let Some((s0, s1)) = clip_to_box(ray, blo, bhi) {
+                        hits.push((s0.max(t0), s1.min(t1), b));
+                    }
+                });
+                hits.sort_by(|x, y| x.0.total_cmp(&y.0));
+                for (s0, s1, b) in hits {
+                    if s0 <= s1
+                        && !self.walk_voxels(&f, s0, s1, self.brick_range(b, bricks.size), &mut acc)
+                    {
+                        break;
+                    }
+                }
+            }
+        }
+        Throughput {
+            tau: (-acc.optical_depth).exp(),
+            optical_depth: acc.optical_depth,
+            occluded: acc.occluded,
+            voxels_visited: acc.visited,
+        }
+    }
+
+    /// Voxel index range of brick `b`.
+    fn brick_range(&self, b: [i64; 3], size: i64) -> [(i64, i64); 3] {
+        std::array::from_fn(|a| (b[a] * size, ((b[a] + 1) * size).min(self.res[a]) - 1))
+    }
+
+    /// World box of brick `b`, from the same plane formula as the walk.
+    fn brick_box(&self, b: [i64; 3], size: i64) -> (DVec3, DVec3) {
+        let plane = |a: usize, k: i64| self.lo[a] + (k.min(self.res[a])) as f64 * self.h[a];
+        (
+            DVec3::from_array(std::array::from_fn(|a| plane(a, b[a] * size))),
+            DVec3::from_array(std::array::from_fn(|a| plane(a, (b[a] + 1) * size))),
+        )
+    }
+
+    /// Walks the voxels of `range` between `t0` and `t1`, adding to `acc`. Returns false once the
+    /// early-exit depth is reached.
+    fn walk_voxels(
+        &self,
+        f: &RayFrame,
+        t0: f64,
+        t1: f64,
+        range: [(i64, i64); 3],
+        acc: &mut Accumulator,
+    ) -> bool {
+        let sigma = self.grid.sigma_t();
+        let stop = self.stop_optical_depth;
+        walk(self, f, 1, range, t0, t1, |v, s0, s1| {
+            let i =
+                (v[0] * self.strides[0] + v[1] * self.strides[1] + v[2] * self.strides[2]) as usize;
+            let s = sigma[i] as f64;
+            let len = s1 - s0;
+            acc.visited += 1;
+            if s > 0.0 && len > 0.0 {
+                acc.optical_depth += s * len;
+                acc.occluded = true;
+            }
+            acc.optical_depth <= stop
+        })
+    }
+}
+
+/// Walks the cells of size `cell` voxels (1: voxels; S: bricks) that the ray crosses between `t0`
+/// and `t1`, within the inclusive cell `range`, calling `visit(cell index, t_in, t_out)` in ray
+/// order with `t0 ≤ t_in ≤ t_out ≤ t1`; the pieces tile `[t0, t1]`. Stops early when `visit`
+/// returns false, and returns false then.
+///
+/// Plane `k` (in voxel units, capped at the grid's far face) of axis `a` is met at
+/// `(min_a − o_a + k·h_a) / u_a`, computed afresh each time, so no error builds up.
+#[inline(always)]
+fn walk(
+    tracer: &DdaTracer<'_>,
+    f: &RayFrame,
+    cell: i64,
+    range: [(i64, i64); 3],
+    t0: f64,
+    t1: f64,
+    mut visit: impl FnMut([i64; 3], f64, f64) -> bool,
+) -> bool {
+    let res = tracer.res;
+    let h = tracer.h;
+    let plane_t = |a: usize, k: i64| (f.base[a] + (k * cell).min(res[a]) as f64 * h[a]) * f.inv[a];
+    // The starting cell: where the ray is at t0, rounded in the direction of travel so a point
+    // exactly on a plane belongs to the cell the ray moves into.
+    let mut idx = [0i64; 3];
+    let mut t_next = [f64::INFINITY; 3];
+    for a in 0..3 {
+        let x = (f.origin[a] + f.dir[a] * t0 - tracer.lo[a]) / (h[a] * cell as f64);
+        let i = if f.step[a] < 0 {
+            x.ceil() - 1.0
+        } else {
+            x.floor()
+        };
+        // Clamp in f64 first: `as i64` saturates, and the clamp keeps the cell in range.
+        idx[a] = (i.max(range[a].0 as f64).min(range[a].1 as f64)) as i64;
+        t_next[a] = match f.step[a] {
+            1 => plane_t(a, idx[a] + 1),
+            -1 => plane_t(a, idx[a]),
+            _ => f64::INFINITY,
+        };
+    }
+    let mut t = t0;
+    loop {
+        let axis = if t_next[0] < t_next[1] {
+            if t_next[0] < t_next[2] { 0 } else { 2 }
+        } else if t_next[1] < t_next[2] {
+            1
+        } else {
+            2
+        };
+        let tn = t_next[axis];
+        let end = tn.min(t1).max(t);
+        if !visit(idx, t, end) {
+            return false;
+        }
+        if tn >= t1 {
+            return true;
+        }
+        t = end;
+        idx[axis] += f.step[axis];
+        if idx[axis] < range[axis].0 || idx[axis] > range[axis].1 {
+            return true;
+        }
+        t_next[axis] = if f.step[axis] > 0 {
+            plane_t(axis, idx[axis] + 1)
+        } else {
+            plane_t(axis, idx[axis])
+        };
+    }
+}
+
+fn build_brick_bvh(grid: &VoxelGrid, size: usize) -> BrickBvh {
+    let occ = BrickOccupancy::new(grid, size);
+    let (lo, hi) = grid_box(grid);
+    let h = (hi - lo) / grid.resolution_vec().as_dvec3();
+    let res = grid.resolution().map(|n| n as i64);
+    let mut bricks = Vec::new();
+    let mut boxes = Vec::new();
+    for bz in 0..occ.per_axis[2] {
+        for by in 0..occ.per_axis[1] {
+            for bx in 0..occ.per_axis[0] {
+                let i = ((bz * occ.per_axis[1] + by) * occ.per_axis[0] + bx) as usize;
+                if !occ.occupied[i] {
+                    continue;
+                }
+                let b = [bx, by, bz];
+                let plane = |a: usize, k: i64| lo[a] + (k * occ.size).min(res[a]) as f64 * h[a];
+                let bmin = DVec3::from_array(std::array::from_fn(|a| plane(a, b[a])));
+                let bmax = DVec3::from_array(std::array::from_fn(|a| plane(a, b[a] + 1)));
+                // Grow the f32 box a little so f32 rounding never loses a brick; the exact f64
+                // clip decides what is walked.
+                let pad = (bmax - bmin) * 1e-5;
+                boxes.push(obvhs::aabb::Aabb::new(
+                    Vec3A::from((bmin - pad).as_vec3()),
+                    Vec3A::from((bmax + pad).as_vec3()),
+                ));
+                bricks.push(b);
+            }
+        }
+    }
+    let bvh = if boxes.is_empty() {
+        Bvh2::default()
+    } else {
+        obvhs::bvh2::builder::build_bvh2(
+            &boxes,
+            BvhBuildParams::fast_build(),
+            &mut Default::default(),
+        )
+    };
+    BrickBvh {
+        size: occ.size,
+        bvh,
+        bricks,
+    }
+}
+
+impl ThroughputEstimator for DdaTracer<'_> {
+    fn trace(&self, rays: &[Ray]) -> Vec<Throughput> {
+        rays.par_iter()
+            .with_min_len(256)
+            .map(|r| self.trace_ray(r))
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use voxel_grid::{Bounds, Vec3};
+
+    fn ray(o: [f64; 3], d: [f64; 3]) -> Ray {
+        Ray::new(DVec3::from_array(o), DVec3::from_array(d)).unwrap()
+    }
+
+    fn all_modes(grid: &VoxelGrid) -> Vec<DdaTracer<'_>> {
+        [
+            Skipping::None,
+            Skipping::BrickDda { brick_size: 2 },
+            Skipping::BrickDda { brick_size: 3 },
+            Skipping::BrickBvh { brick_size: 2 },
+        ]
+        .into_iter()
+        .map(|s| DdaTracer::with_options(grid, s, None).unwrap())
+        .collect()
+    }
+
+    #[test]
+    fn homogeneous_cube_gives_beer_lambert() {
+        let g = VoxelGrid::filled([4, 4, 4], Bounds::unit(), 2.0).unwrap();
+        for t in all_modes(&g) {
+            let r = t.trace_ray(&ray([-1.0, 0.3, 0.6], [1.0, 0.0, 0.0]));
+            assert!((r.optical_depth - 2.0).abs() < 1e-12, "{r:?}");
+            assert!((r.tau - (-2.0f64).exp()).abs() < 1e-12);
+            assert!(r.occluded);
+            // Diagonal through the cube: length √3.
+            let r = t.trace_ray(&ray([-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]));
+            assert!((r.optical_depth - 2.0 * 3f64.sqrt()).abs() < 1e-12, "{r:?}");
+        }
+    }
+
+    #[test]
+    fn heterogeneous_column_sums_voxels_in_order() {
+        let b = Bounds::new(Vec3::new(1.0, 2.0, 3.0), Vec3::new(5.0, 3.0, 4.0)).unwrap();
+        let g = VoxelGrid::from_fn([4, 1, 1], b, |[x, _, _]| [1.0, 0.0, 3.0, 0.5][x]).unwrap();
+        for t in all_modes(&g) {
+            let r = t.trace_ray(&ray([0.0, 2.5, 3.5], [1.0, 0.0, 0.0]));
+            assert!((r.optical_depth - 4.5).abs() < 1e-12, "{r:?}");
+            let back = t.trace_ray(&ray([9.0, 2.5, 3.5], [-2.0, 0.0, 0.0]));
+            assert!((back.optical_depth - 4.5).abs() < 1e-12);
+            // Starting inside voxel 2 at x = 3.5, going +x: half of voxel 2 plus voxel 3.
+            let r = t.trace_ray(&ray([3.5, 2.5, 3.5], [1.0, 0.0, 0.0]));
+            assert!((r.optical_depth - 2.0).abs() < 1e-12, "{r:?}");
+            // Only through the empty voxel: not occluded.
+            let r = t.trace_ray(&ray([2.25, 2.5, -1.0], [0.0, 0.0, 1.0]));
+            assert_eq!((r.optical_depth, r.occluded), (0.0, false));
+            // t_max cuts the ray inside voxel 0.
+            let r =
+                t.trace_ray(&Ray::with_t_max(DVec3::new(0.0, 2.5, 3.5), DVec3::X, 1.5).unwrap());
+            assert!((r.optical_depth - 0.5).abs() < 1e-12, "{r:?}");
+        }
+    }
+
+    #[test]
+    fn misses_grazes_and_faces() {
+        let g = VoxelGrid::filled([2, 2, 2], Bounds::unit(), 1.0).unwrap();
+        for t in all_modes(&g) {
+            let miss = t.trace_ray(&ray([2.0, 2.0, 2.0], [1.0, 0.0, 0.0]));
+            assert_eq!(miss, Throughput::CLEAR);
+            // Grazing an edge of the box: zero length.
+            let graze = t.trace_ray(&ray([-1.0, 1.0, 0.5], [1.0, -1.0, 0.0]));
+            assert!(graze.optical_depth < 1e-12 && !graze.occluded, "{graze:?}");
+            // Along a face, inside the closed box.
+            let face = t.trace_ray(&ray([-1.0, 1.0, 0.5], [1.0, 0.0, 0.0]));
+            assert!((face.optical_depth - 1.0).abs() < 1e-12, "{face:?}");
+            // Along an interior plane between voxels.
+            let mid = t.trace_ray(&ray([0.5, 0.5, -3.0], [0.0, 0.0, 1.0]));
+            assert!((mid.optical_depth - 1.0).abs() < 1e-12, "{mid:?}");
+        }
+    }
+
+    #[test]
+    fn extreme_sigma_stays_finite() {
+        for s in [1e-30f32, 1e30, f32::MAX] {
+            let g = VoxelGrid::filled([3, 1, 2], Bounds::unit(), s).unwrap();
+            for t in all_modes(&g) {
+                let r = t.trace_ray(&ray([-1.0, 0.5, 0.5], [1.0, 1e-30, 0.0]));
+                assert!(r.optical_depth.is_finite() && r.tau.is_finite(), "{r:?}");
+                assert!((r.optical_depth / s as f64 - 1.0).abs() < 1e-9, "{r:?}");
+                assert!((0.0..=1.0).contains(&r.tau));
+            }
+        }
+    }
+
+    #[test]
+    fn early_exit_bounds_the_error_by_epsilon() {
+        let g = VoxelGrid::filled([64, 1, 1], Bounds::unit(), 50.0).unwrap();
+        let exact = DdaTracer::with_options(&g, Skipping::None, None).unwrap();
+        let fast = DdaTracer::with_options(&g, Skipping::None, Some(1e-3)).unwrap();
+        let r = ray([-1.0, 0.5, 0.5], [1.0, 0.0, 0.0]);
+        let (e, f) = (exact.trace_ray(&r), fast.trace_ray(&r));
+        assert!(f.voxels_visited < e.voxels_visited);
+        assert!(f.tau >= e.tau && f.tau - e.tau < 1e-3 && f.tau < 1e-3);
+        assert!(DdaTracer::with_options(&g, Skipping::None, Some(1.5)).is_err());
+        assert!(DdaTracer::with_options(&g, Skipping::BrickDda { brick_size: 0 }, None).is_err());
+    }
+
+    #[test]
+    fn skipping_visits_fewer_voxels_in_sparse_grids() {
+        let g = VoxelGrid::from_fn([32, 32, 32], Bounds::unit(), |v| {
+            if v == [30, 16, 16] { 1.0 } else { 0.0 }
+        })
+        .unwrap();
+        let plain = DdaTracer::with_options(&g, Skipping::None, None).unwrap();
+        let r = ray([-1.0, 16.5 / 32.0, 16.5 / 32.0], [1.0, 0.0, 0.0]);
+        let a = plain.trace_ray(&r);
+        for t in all_modes(&g).into_iter().skip(1) {
+            let b = t.trace_ray(&r);
+            assert!((a.optical_depth - b.optical_depth).abs() < 1e-15);
+            assert!(
+                b.voxels_visited < a.voxels_visited,
+                "{} vs {}",
+                b.voxels_visited,
+                a.voxels_visited
+            );
+        }
+    }
+}

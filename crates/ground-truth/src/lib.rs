@@ -1,0 +1,257 @@
+//! Exact throughput of rays through voxel grids: the ground truth every other estimate is judged by.
+//!
+//! A ray `o + t·d/|d|` (`t ≥ 0`, world units, optionally up to `t_max`) through a [`VoxelGrid`]
+//! collects the optical depth `Σ σ_i · ℓ_i` (σ_t in 1/world units times the length of the ray
+//! inside voxel `i`), its throughput `τ = exp(−optical_depth)`, and whether it crossed any voxel
+//! with σ_t > 0 over a positive length (`occluded`).
+//!
+//! Why it is shaped like this:
+//! - **f64 throughout, crossings never accumulated.** The time at which the ray meets voxel plane
+//!   `k` of axis `a` is computed afresh as `(min_a + k·h_a − o_a) / d_a`, so its error does not
+//!   grow with the number of voxels crossed (an f32 `t += Δt` loses ~1e-4 relative optical depth
+//!   over long, nearly axis-aligned rays). Coarse (brick) and fine (voxel) planes use the same
+//!   formula, which keeps two-level traversal consistent to the last bit.
+//! - **Robust corner cases.** Zero and negative-zero direction components never cross a plane
+//!   (their plane times are +∞, and `-0.0` is treated as `0.0`); a point exactly on a plane belongs
+//!   to the voxel the ray is moving into; origins inside the box, on faces, edges or corners, and
+//!   rays that graze or miss are all handled by one inclusive slab test. σ_t from 1e-30 to 1e30
+//!   gives finite optical depths and τ that underflows cleanly to 0; nothing returns NaN.
+//! - **Skip what a scene does not need.** A ray that misses the box costs one slab test. Empty space
+//!   is skipped brick by brick ([`Skipping`]); see `BENCHMARKS.md` for which structure won.
+//! - **One interface.** [`ThroughputEstimator`] is what the neural model and the compositor
+//!   implement too, so benchmarks and metrics compare any two methods on the same rays.
+//!
+//! Angles: an illumination direction is given by `(phi, theta)` in radians, `theta` the polar angle
+//! from +z and `phi` the azimuth from +x towards +y; [`direction_towards_light`] is the unit vector
+//! pointing *to* the light, and light travels along its negative ([`light_travel_direction`]).
+
+mod dda;
+pub mod render;
+
+pub use dda::{DdaTracer, Skipping};
+pub use glam::DVec3;
+
+use voxel_grid::VoxelGrid;
+
+/// Errors from building rays and tracers. Each carries the offending value.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum TraceError {
+    #[error("ray origin {origin:?} has a non-finite component")]
+    NonFiniteOrigin { origin: [f64; 3] },
+    #[error("ray direction {direction:?} has a non-finite component")]
+    NonFiniteDirection { direction: [f64; 3] },
+    #[error("ray direction is zero; a ray needs a direction")]
+    ZeroDirection,
+    #[error("t_max {t_max} is invalid: it must be >= 0 (not NaN)")]
+    InvalidTMax { t_max: f64 },
+    #[error("brick size {brick_size} is invalid: it must be at least 1")]
+    InvalidBrickSize { brick_size: usize },
+    #[error("early-exit threshold {epsilon} is invalid: it must lie in (0, 1)")]
+    InvalidEpsilon { epsilon: f64 },
+}
+
+/// A validated ray: `origin + t·direction` with `direction` of unit length, `0 ≤ t ≤ t_max`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Ray {
+    origin: DVec3,
+    direction: DVec3,
+    t_max: f64,
+}
+
+impl Ray {
+    /// A ray from `origin` along `direction` (any non-zero length; normalised here in f64, so
+    /// components from 1e-30 to 1e30 are fine). Distances are world units along the direction.
+    pub fn new(origin: DVec3, direction: DVec3) -> Result<Self, TraceError> {
+        Self::with_t_max(origin, direction, f64::INFINITY)
+    }
+
+    /// A ray that ends at distance `t_max` (world units) from its origin.
+    pub fn with_t_max(origin: DVec3, direction: DVec3, t_max: f64) -> Result<Self, TraceError> {
+        if !origin.is_finite() {
+            return Err(TraceError::NonFiniteOrigin {
+                origin: origin.to_array(),
+            });
+        }
+        if !direction.is_finite() {
+            return Err(TraceError::NonFiniteDirection {
+                direction: direction.to_array(),
+            });
+        }
+        if t_max.is_nan() || t_max < 0.0 {
+            return Err(TraceError::InvalidTMax { t_max });
+        }
+        // Scale before squaring so 1e-300 or 1e300 components neither underflow nor overflow.
+        let scale = direction.abs().max_element();
+        if scale == 0.0 {
+            return Err(TraceError::ZeroDirection);
+        }
+        let scaled = direction / scale;
+        // `+ 0.0` turns -0.0 into +0.0, so zero components have one sign.
+        let unit = scaled / scaled.length() + DVec3::ZERO;
+        Ok(Self {
+            origin,
+            direction: unit,
+            t_max,
+        })
+    }
+
+    /// The origin, world units.
+    pub fn origin(&self) -> DVec3 {
+        self.origin
+    }
+
+    /// The unit direction.
+    pub fn direction(&self) -> DVec3 {
+        self.direction
+    }
+
+    /// The largest `t`, world units (infinite unless set).
+    pub fn t_max(&self) -> f64 {
+        self.t_max
+    }
+
+    /// The point at distance `t` (world units).
+    pub fn at(&self, t: f64) -> DVec3 {
+        self.origin + self.direction * t
+    }
+}
+
+/// What a ray keeps after crossing a volume.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Throughput {
+    /// `exp(−optical_depth)`, in [0, 1].
+    pub tau: f64,
+    /// `∫σ_t ds` along the ray, dimensionless, finite and ≥ 0.
+    pub optical_depth: f64,
+    /// The ray crossed a voxel with σ_t > 0 over a positive length.
+    pub occluded: bool,
+    /// Voxels the ray visited (including empty ones it was not able to skip).
+    pub voxels_visited: u32,
+}
+
+impl Throughput {
+    /// A ray that met nothing.
+    pub const CLEAR: Throughput = Throughput {
+        tau: 1.0,
+        optical_depth: 0.0,
+        occluded: false,
+        voxels_visited: 0,
+    };
+}
+
+/// Anything that answers "how much light survives along these rays", in input order.
+pub trait ThroughputEstimator: Sync {
+    /// Throughput of each ray, in the order given.
+    fn trace(&self, rays: &[Ray]) -> Vec<Throughput>;
+}
+
+/// The slab test: the parameter interval `[t0, t1]` (clipped to `[0, t_max]`) where `ray` is
+/// inside the closed box `[lo, hi]`, or `None` when it misses. Zero direction components use the
+/// origin's position alone, so rays parallel to a face are inside exactly when the origin is.
+pub fn clip_to_box(ray: &Ray, lo: DVec3, hi: DVec3) -> Option<(f64, f64)> {
+    let mut t0 = 0.0f64;
+    let mut t1 = ray.t_max;
+    for a in 0..3 {
+        let o = ray.origin[a];
+        let d = ray.direction[a];
+        if d == 0.0 {
+            if o < lo[a] || o > hi[a] {
+                return None;
+            }
+            continue;
+        }
+        let inv = 1.0 / d;
+        let (near, far) = if d > 0.0 {
+            ((lo[a] - o) * inv, (hi[a] - o) * inv)
+        } else {
+            ((hi[a] - o) * inv, (lo[a] - o) * inv)
+        };
+        t0 = t0.max(near);
+        t1 = t1.min(far);
+    }
+    (t0 <= t1).then_some((t0, t1))
+}
+
+/// The unit vector towards a light at polar angle `theta` (from +z) and azimuth `phi` (from +x
+/// towards +y), radians.
+pub fn direction_towards_light(phi: f64, theta: f64) -> DVec3 {
+    DVec3::new(
+        theta.sin() * phi.cos(),
+        theta.sin() * phi.sin(),
+        theta.cos(),
+    )
+}
+
+/// The direction light from `(phi, theta)` travels in: `−direction_towards_light(phi, theta)`.
+pub fn light_travel_direction(phi: f64, theta: f64) -> DVec3 {
+    -direction_towards_light(phi, theta)
+}
+
+/// The grid's box in f64, world units.
+pub fn grid_box(grid: &VoxelGrid) -> (DVec3, DVec3) {
+    (
+        grid.bounds().min().as_dvec3(),
+        grid.bounds().max().as_dvec3(),
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rays_are_validated_and_normalised_in_f64() {
+        let r = Ray::new(DVec3::ZERO, DVec3::new(1e30, 0.0, -1e30)).unwrap();
+        assert!((r.direction().length() - 1.0).abs() < 1e-15);
+        let tiny = Ray::new(DVec3::ZERO, DVec3::new(1e-300, -0.0, 0.0)).unwrap();
+        assert_eq!(tiny.direction(), DVec3::X);
+        assert_eq!(tiny.direction().y.to_bits(), 0, "-0.0 normalised to +0.0");
+        assert_eq!(
+            Ray::new(DVec3::ZERO, DVec3::ZERO),
+            Err(TraceError::ZeroDirection)
+        );
+        assert!(matches!(
+            Ray::new(DVec3::new(f64::NAN, 0.0, 0.0), DVec3::X),
+            Err(TraceError::NonFiniteOrigin { .. })
+        ));
+        assert!(matches!(
+            Ray::new(DVec3::ZERO, DVec3::new(f64::INFINITY, 0.0, 0.0)),
+            Err(TraceError::NonFiniteDirection { .. })
+        ));
+        assert!(Ray::with_t_max(DVec3::ZERO, DVec3::X, -1.0).is_err());
+    }
+
+    #[test]
+    fn slab_test_handles_faces_edges_and_misses() {
+        let (lo, hi) = (DVec3::ZERO, DVec3::ONE);
+        let r = Ray::new(DVec3::new(-1.0, 0.5, 0.5), DVec3::X).unwrap();
+        assert_eq!(clip_to_box(&r, lo, hi), Some((1.0, 2.0)));
+        // Along a face: inside (closed box).
+        let r = Ray::new(DVec3::new(-1.0, 1.0, 0.5), DVec3::X).unwrap();
+        assert_eq!(clip_to_box(&r, lo, hi), Some((1.0, 2.0)));
+        // Just outside a face: miss.
+        let r = Ray::new(DVec3::new(-1.0, 1.0 + 1e-12, 0.5), DVec3::X).unwrap();
+        assert_eq!(clip_to_box(&r, lo, hi), None);
+        // Origin inside: starts at 0.
+        let r = Ray::new(DVec3::splat(0.5), DVec3::new(0.0, 0.0, -1.0)).unwrap();
+        assert_eq!(clip_to_box(&r, lo, hi), Some((0.0, 0.5)));
+        // Pointing away.
+        let r = Ray::new(DVec3::splat(2.0), DVec3::ONE).unwrap();
+        assert_eq!(clip_to_box(&r, lo, hi), None);
+        // Grazing a corner: a single point.
+        let r = Ray::new(DVec3::new(-1.0, 1.0, 0.5), DVec3::new(1.0, -1.0, 0.0)).unwrap();
+        let (t0, t1) = clip_to_box(&r, lo, hi).unwrap();
+        assert!((t1 - t0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn angle_convention() {
+        let l = direction_towards_light(0.0, 0.0);
+        assert!((l - DVec3::Z).length() < 1e-15);
+        let l = direction_towards_light(std::f64::consts::FRAC_PI_2, std::f64::consts::FRAC_PI_2);
+        assert!((l - DVec3::Y).length() < 1e-15);
+        assert!(
+            (light_travel_direction(0.3, 1.1) + direction_towards_light(0.3, 1.1)).length() == 0.0
+        );
+    }
+}
