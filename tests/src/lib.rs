@@ -49,3 +49,91 @@ pub fn winding_numbers(mesh: &Mesh, points: &[DVec3]) -> Vec<f64> {
         .map(|&p| winding_number(mesh, p))
         .collect()
 }
+
+/// The exact optical depth by a different algorithm from the DDA: collect every voxel-plane
+/// crossing of the clipped ray, sort them, and sum σ_t × length per piece, looking σ_t up at each
+/// piece's midpoint. Returns `(optical depth, occluded, shortest piece / voxel size)`; the last
+/// says how ambiguous the answer is: which voxel a sliver (a ray within rounding of a voxel edge
+/// or corner, or of missing the box) falls into depends on rounding, and with σ_t up to 1e30 a
+/// sliver can carry any optical depth.
+pub fn plane_crossing_optical_depth(
+    grid: &voxel_grid::VoxelGrid,
+    origin: DVec3,
+    direction: DVec3,
+    t_max: f64,
+) -> (f64, bool, f64) {
+    let scale = direction.abs().max_element();
+    let d = direction / scale;
+    let d = d / d.length();
+    let lo = grid.bounds().min().as_dvec3();
+    let hi = grid.bounds().max().as_dvec3();
+    let res = grid.resolution();
+    let h = (hi - lo) / DVec3::new(res[0] as f64, res[1] as f64, res[2] as f64);
+    // Clip to the closed box (a zero component: inside exactly when the origin is).
+    let (mut t0, mut t1) = (0.0f64, t_max);
+    for a in 0..3 {
+        if d[a] == 0.0 {
+            if origin[a] < lo[a] || origin[a] > hi[a] {
+                return (0.0, false, f64::INFINITY);
+            }
+        } else {
+            let ta = (lo[a] - origin[a]) / d[a];
+            let tb = (hi[a] - origin[a]) / d[a];
+            t0 = t0.max(ta.min(tb));
+            t1 = t1.min(ta.max(tb));
+        }
+    }
+    if t0 >= t1 {
+        // A near miss by less than a sliver is as ambiguous as a sliver.
+        let gap = if t1 >= 0.0 {
+            (t0 - t1) / h.min_element()
+        } else {
+            f64::INFINITY
+        };
+        return (0.0, false, if gap < 1e-6 { 0.0 } else { f64::INFINITY });
+    }
+    let mut ts = vec![t0, t1];
+    for a in 0..3 {
+        if d[a] == 0.0 {
+            continue;
+        }
+        for k in 0..=res[a] {
+            let t = (lo[a] + k as f64 * h[a] - origin[a]) / d[a];
+            if t > t0 && t < t1 {
+                ts.push(t);
+            }
+        }
+    }
+    ts.sort_by(f64::total_cmp);
+    let mut od = 0.0;
+    let mut occluded = false;
+    let mut shortest = f64::INFINITY;
+    let min_h = h.min_element();
+    for w in ts.windows(2) {
+        let len = w[1] - w[0];
+        // Coincident crossings (a ray through a voxel edge or corner) count as slivers too: one
+        // ulp either way moves a piece into a neighbouring voxel.
+        shortest = shortest.min(len / min_h);
+        if len <= 0.0 {
+            continue;
+        }
+        let mid = origin + d * (0.5 * (w[0] + w[1]));
+        // A midpoint exactly on a plane (a direction component too small to move it off in f64)
+        // lies in the voxel the ray is heading into.
+        let v: [usize; 3] = std::array::from_fn(|a| {
+            let x = (mid[a] - lo[a]) / h[a];
+            let i = if x == x.floor() && d[a] < 0.0 {
+                x - 1.0
+            } else {
+                x.floor()
+            };
+            (i.max(0.0) as usize).min(res[a] - 1)
+        });
+        let s = grid.sigma_at(v) as f64;
+        if s > 0.0 {
+            od += s * len;
+            occluded = true;
+        }
+    }
+    (od, occluded, shortest)
+}

@@ -88,7 +88,6 @@ impl VoxelGrid {
         }
         let res = self.resolution();
         let per_axis = res.map(|n| n.div_ceil(brick_size));
-        let h = self.voxel_size();
         let min = self.bounds().min();
         let grid_max = self.bounds().max();
         let mut bricks = Vec::with_capacity(per_axis.iter().product());
@@ -106,18 +105,22 @@ impl VoxelGrid {
                             sigma_t.extend_from_slice(&self.sigma_t()[row..row + brick_res[0]]);
                         }
                     }
-                    let lo = Vec3::from_array(first.map(|f| f as f32));
-                    let hi =
-                        Vec3::from_array(std::array::from_fn(|a| (first[a] + brick_res[a]) as f32));
-                    // The last brick ends exactly on the grid's max, whatever the rounding.
-                    let upper = Vec3::from_array(std::array::from_fn(|a| {
-                        if first[a] + brick_res[a] == res[a] {
+                    // Brick faces on the grid's own planes min + k·h, evaluated in f64 and rounded
+                    // once; the last brick ends exactly on the grid's max.
+                    let plane = |a: usize, k: usize| -> f32 {
+                        if k == res[a] {
                             grid_max[a]
                         } else {
-                            min[a] + hi[a] * h[a]
+                            (min[a] as f64
+                                + k as f64 * (grid_max[a] as f64 - min[a] as f64) / res[a] as f64)
+                                as f32
                         }
+                    };
+                    let lower = Vec3::from_array(std::array::from_fn(|a| plane(a, first[a])));
+                    let upper = Vec3::from_array(std::array::from_fn(|a| {
+                        plane(a, first[a] + brick_res[a])
                     }));
-                    let bounds = Bounds::new(min + lo * h, upper)?;
+                    let bounds = Bounds::new(lower, upper)?;
                     let max_sigma_t = sigma_t.iter().copied().fold(0.0f32, f32::max);
                     bricks.push(Brick {
                         brick_index: bi,

@@ -1,0 +1,162 @@
+//! Property tests of the exact tracer: invariances of Beer–Lambert transmittance that any correct
+//! tracer must satisfy, and agreement with an independent plane-crossing integrator.
+
+use ground_truth::{DVec3, DdaTracer, Ray, Skipping};
+use proptest::prelude::*;
+use voxel_grid::{Bounds, Vec3, VoxelGrid};
+use voxtau_tests::plane_crossing_optical_depth;
+
+/// Small random grids over random boxes, σ_t log-uniform over six decades or zero.
+fn grids() -> impl Strategy<Value = VoxelGrid> {
+    (
+        [1usize..6, 1usize..6, 1usize..6],
+        [-3.0f32..3.0, -3.0f32..3.0, -3.0f32..3.0],
+        [0.2f32..4.0, 0.2f32..4.0, 0.2f32..4.0],
+        0.0f64..1.0,
+        any::<u64>(),
+    )
+        .prop_map(|(res, min, size, fill, seed)| {
+            let mut rng = voxel_grid::generate::SplitMix64::new(seed);
+            let n = res.iter().product();
+            let sigma = (0..n)
+                .map(|_| {
+                    if rng.next_f64() < fill {
+                        10f64.powf(rng.next_f64() * 6.0 - 3.0) as f32
+                    } else {
+                        0.0
+                    }
+                })
+                .collect();
+            let min = Vec3::from_array(min);
+            VoxelGrid::new(
+                res,
+                Bounds::new(min, min + Vec3::from_array(size)).unwrap(),
+                sigma,
+            )
+            .unwrap()
+        })
+}
+
+/// A ray from a point around the grid's box towards a point in or near it, in box-relative
+/// coordinates (0..1 inside the box).
+fn relative_rays() -> impl Strategy<Value = ([f64; 3], [f64; 3])> {
+    (
+        [-1.0f64..2.0, -1.0f64..2.0, -1.0f64..2.0],
+        [-0.2f64..1.2, -0.2f64..1.2, -0.2f64..1.2],
+    )
+}
+
+fn world_ray(grid: &VoxelGrid, rel: ([f64; 3], [f64; 3])) -> Option<Ray> {
+    let lo = grid.bounds().min().as_dvec3();
+    let ext = grid.bounds().extent().as_dvec3();
+    let a = lo + DVec3::from_array(rel.0) * ext;
+    let b = lo + DVec3::from_array(rel.1) * ext;
+    Ray::new(a, b - a).ok()
+}
+
+fn close(a: f64, b: f64, rel: f64) -> bool {
+    (a - b).abs() <= rel * a.abs().max(b.abs()) + 1e-300
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(256))]
+
+    #[test]
+    fn agrees_with_the_plane_crossing_integrator(g in grids(), r in relative_rays()) {
+        let Some(ray) = world_ray(&g, r) else { return Ok(()) };
+        let (od, occ, shortest) = plane_crossing_optical_depth(&g, ray.origin(), ray.direction(), f64::INFINITY);
+        for skipping in [Skipping::None, Skipping::BrickDda { brick_size: 2 }, Skipping::BrickBvh { brick_size: 2 }] {
+            let t = DdaTracer::with_options(&g, skipping, None).unwrap().trace_ray(&ray);
+            prop_assert!(close(t.optical_depth, od, 1e-10), "{:?}: {} vs {}", skipping, t.optical_depth, od);
+            if shortest > 1e-6 {
+                prop_assert_eq!(t.occluded, occ);
+            }
+            prop_assert!((0.0..=1.0).contains(&t.tau));
+        }
+    }
+
+    #[test]
+    fn scaling_sigma_by_k_and_the_box_by_one_over_k_keeps_tau(g in grids(), r in relative_rays(), j in -8i32..8, fine in prop_oneof![Just(1.0f32), 0.5f32..2.0]) {
+        // A power of two scales the f32 bounds and σ_t exactly; other factors are checked to the
+        // f32 rounding of the scaled inputs themselves.
+        let k = 2f32.powi(j) * fine;
+        let Some(ray) = world_ray(&g, r) else { return Ok(()) };
+        let b = g.bounds();
+        let scaled_box = Bounds::new(b.min() / k, b.max() / k).unwrap();
+        let scaled = VoxelGrid::new(g.resolution(), scaled_box, g.sigma_t().iter().map(|s| s * k).collect()).unwrap();
+        let Some(scaled_ray) = world_ray(&scaled, r) else { return Ok(()) };
+        let a = DdaTracer::new(&g).trace_ray(&ray);
+        let s = DdaTracer::new(&scaled).trace_ray(&scaled_ray);
+        let tolerance = if fine == 1.0 { 1e-12 } else { 1e-4 };
+        prop_assert!(close(a.optical_depth, s.optical_depth, tolerance), "{} vs {}", a.optical_depth, s.optical_depth);
+    }
+
+    #[test]
+    fn refining_voxels_into_eight_children_keeps_tau(g in grids(), r in relative_rays()) {
+        let Some(ray) = world_ray(&g, r) else { return Ok(()) };
+        let [nx, ny, nz] = g.resolution();
+        let fine = VoxelGrid::from_fn([2 * nx, 2 * ny, 2 * nz], g.bounds(), |[x, y, z]| g.sigma_at([x / 2, y / 2, z / 2])).unwrap();
+        let a = DdaTracer::new(&g).trace_ray(&ray);
+        let f = DdaTracer::new(&fine).trace_ray(&ray);
+        prop_assert!(close(a.optical_depth, f.optical_depth, 1e-9), "{} vs {}", a.optical_depth, f.optical_depth);
+    }
+
+    #[test]
+    fn tau_of_the_whole_is_the_product_of_its_parts(g in grids(), r in relative_rays(), split in 0.0f64..1.0) {
+        let Some(ray) = world_ray(&g, r) else { return Ok(()) };
+        let tracer = DdaTracer::new(&g);
+        let whole = tracer.trace_ray(&ray);
+        let s = split * 3.0 * g.bounds().extent().length() as f64;
+        let first = Ray::with_t_max(ray.origin(), ray.direction(), s).unwrap();
+        let rest = Ray::new(ray.at(s), ray.direction()).unwrap();
+        let (a, b) = (tracer.trace_ray(&first), tracer.trace_ray(&rest));
+        prop_assert!(close(whole.optical_depth, a.optical_depth + b.optical_depth, 1e-9));
+        prop_assert!(close(whole.tau, a.tau * b.tau, 1e-9));
+    }
+
+    #[test]
+    fn tau_through_the_grid_is_the_product_over_its_bricks(g in grids(), r in relative_rays(), size in 1usize..4, corner in [-8i32..8, -8i32..8, -8i32..8]) {
+        // Brick boxes are f32 like every grid's, so put the voxel planes on exactly representable
+        // values (voxel edge 1/4, corner on a multiple of 1/4): then every brick face is exactly a
+        // grid plane and the product must hold to rounding.
+        let min = Vec3::from_array(corner.map(|c| c as f32 * 0.25));
+        let res = g.resolution();
+        let size_world = Vec3::new(res[0] as f32, res[1] as f32, res[2] as f32) * 0.25;
+        let g = g.with_bounds(Bounds::new(min, min + size_world).unwrap());
+        let Some(ray) = world_ray(&g, r) else { return Ok(()) };
+        let whole = DdaTracer::new(&g).trace_ray(&ray);
+        let bricks = g.split_into_bricks(size).unwrap();
+        let mut od = 0.0;
+        for b in &bricks.bricks {
+            od += DdaTracer::new(&b.to_grid()).trace_ray(&ray).optical_depth;
+        }
+        prop_assert!(close(whole.optical_depth, od, 1e-9), "{} vs {}", whole.optical_depth, od);
+    }
+
+    #[test]
+    fn a_reversed_segment_has_the_same_tau(g in grids(), r in relative_rays()) {
+        let lo = g.bounds().min().as_dvec3();
+        let ext = g.bounds().extent().as_dvec3();
+        let a = lo + DVec3::from_array(r.0) * ext;
+        let b = lo + DVec3::from_array(r.1) * ext;
+        let len = (b - a).length();
+        if len == 0.0 { return Ok(()) }
+        let tracer = DdaTracer::new(&g);
+        let fwd = tracer.trace_ray(&Ray::with_t_max(a, b - a, len).unwrap());
+        let back = tracer.trace_ray(&Ray::with_t_max(b, a - b, len).unwrap());
+        prop_assert!(close(fwd.optical_depth, back.optical_depth, 1e-9), "{} vs {}", fwd.optical_depth, back.optical_depth);
+    }
+
+    #[test]
+    fn tau_never_increases_when_sigma_increases(g in grids(), r in relative_rays(), voxel in any::<prop::sample::Index>(), add in 0.0f32..10.0) {
+        let Some(ray) = world_ray(&g, r) else { return Ok(()) };
+        let mut sigma = g.sigma_t().to_vec();
+        let i = voxel.index(sigma.len());
+        sigma[i] += add;
+        let denser = VoxelGrid::new(g.resolution(), g.bounds(), sigma).unwrap();
+        let a = DdaTracer::new(&g).trace_ray(&ray);
+        let d = DdaTracer::new(&denser).trace_ray(&ray);
+        prop_assert!(d.tau <= a.tau, "{} > {}", d.tau, a.tau);
+        prop_assert!((0.0..=1.0).contains(&d.tau));
+    }
+}
