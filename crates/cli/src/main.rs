@@ -5,8 +5,10 @@
 //! Errors print as one line, the cause chain joined by `: `, and exit with status 2 when the input
 //! was at fault (a malformed file, an invalid value) and 1 otherwise.
 
+mod bench_cmds;
 mod grid_cmds;
 mod progress;
+mod trace_cmds;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -33,6 +35,13 @@ enum Command {
     Info(grid_cmds::InfoArgs),
     /// Write a procedural grid (no input files needed).
     Generate(grid_cmds::GenerateArgs),
+    /// Throughput of rays (CSV or .npy) through a grid, one result per ray in order.
+    Trace(trace_cmds::TraceArgs),
+    /// An orthographic throughput image of a grid under a directional light.
+    Render(trace_cmds::RenderArgs),
+    /// Benchmarks; results are printed as a Markdown table.
+    #[command(subcommand)]
+    Bench(bench_cmds::BenchCommand),
     /// The main job on a built-in scene: for now, generate a built-in cloud and describe it.
     Demo(grid_cmds::DemoArgs),
 }
@@ -44,8 +53,15 @@ fn is_bad_input(err: &anyhow::Error) -> bool {
         if let Some(e) = cause.downcast_ref::<IoError>() {
             return !matches!(e, IoError::Write { .. });
         }
+        if let Some(e) = cause.downcast_ref::<ground_truth::rays_io::RaysFileError>() {
+            return !matches!(
+                e,
+                ground_truth::rays_io::RaysFileError::Io(IoError::Write { .. })
+            );
+        }
         cause.is::<voxel_grid::GridError>()
             || cause.is::<voxel_grid::voxelize::MeshError>()
+            || cause.is::<ground_truth::TraceError>()
             || cause.is::<grid_cmds::BadArgument>()
     })
 }
@@ -74,6 +90,9 @@ fn main() -> ExitCode {
         Command::Voxelize(args) => grid_cmds::voxelize(args, &ui),
         Command::Info(args) => grid_cmds::info(args, &ui),
         Command::Generate(args) => grid_cmds::generate(args, &ui),
+        Command::Trace(args) => trace_cmds::trace(args, &ui),
+        Command::Render(args) => trace_cmds::render(args, &ui),
+        Command::Bench(command) => bench_cmds::run(command, &ui),
         Command::Demo(args) => grid_cmds::demo(args, &ui),
     };
     match result {

@@ -28,7 +28,6 @@ impl Ui {
     }
 
     /// A bar over `len` items; hidden when quiet or not on a terminal.
-    #[allow(dead_code)]
     pub fn bar(&self, len: u64, message: &str) -> ProgressBar {
         if self.quiet {
             return ProgressBar::hidden();

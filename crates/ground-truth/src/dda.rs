@@ -9,20 +9,25 @@ use voxel_grid::VoxelGrid;
 /// How a tracer skips empty space.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Skipping {
+    /// [`Skipping::BrickDda`] with 8³ bricks when at most half of the bricks hold medium,
+    /// otherwise [`Skipping::None`]: in a dense grid there is nothing to skip and the brick walk
+    /// only costs (see `BENCHMARKS.md`).
+    Auto,
     /// Walk every voxel between entry and exit.
     None,
-    /// Walk a coarse grid of bricks (`brick_size`³ voxels) and descend only into bricks with some
-    /// σ_t > 0; brick and voxel planes share one formula, so the two walks agree exactly.
+    /// Walk coarse cells of (4·`brick_size`)³ voxels, then bricks of `brick_size`³, and descend
+    /// only where some σ_t > 0, walking each run of consecutive occupied bricks in one voxel walk;
+    /// all levels share one plane formula, so they agree exactly.
     BrickDda { brick_size: usize },
     /// Find the non-empty bricks a ray meets with an obvhs BVH over their boxes, then walk each.
     BrickBvh { brick_size: usize },
 }
 
-/// The default: the brick walk with 8³ bricks (the faster of the two skipping structures on the
-/// benchmark scenes, and no slower than no skipping on dense ones; see `BENCHMARKS.md`).
+/// The default: [`Skipping::Auto`]. Of the two skipping structures the brick walk matched or beat
+/// the BVH on every benchmark scene (see `BENCHMARKS.md`).
 impl Default for Skipping {
     fn default() -> Self {
-        Skipping::BrickDda { brick_size: 8 }
+        Skipping::Auto
     }
 }
 
@@ -34,6 +39,15 @@ struct BrickOccupancy {
 }
 
 impl BrickOccupancy {
+    /// The inclusive brick index range.
+    fn range(&self) -> [(i64, i64); 3] {
+        self.per_axis.map(|n| (0, n - 1))
+    }
+
+    fn is_occupied(&self, b: [i64; 3]) -> bool {
+        self.occupied[((b[2] * self.per_axis[1] + b[1]) * self.per_axis[0] + b[0]) as usize]
+    }
+
     fn new(grid: &VoxelGrid, size: usize) -> Self {
         let res = grid.resolution();
         let per_axis = res.map(|n| n.div_ceil(size));
@@ -61,9 +75,15 @@ struct BrickBvh {
     bricks: Vec<[i64; 3]>,
 }
 
+/// Bricks and the coarse cells (4×4×4 bricks) above them.
+struct BrickLevels {
+    fine: BrickOccupancy,
+    coarse: BrickOccupancy,
+}
+
 enum SkipStructure {
     None,
-    Dda(BrickOccupancy),
+    Dda(BrickLevels),
     Bvh(BrickBvh),
 }
 
@@ -76,18 +96,22 @@ pub struct DdaTracer<'g> {
     /// Voxel size, world units.
     h: DVec3,
     res: [i64; 3],
-    strides: [i64; 3],
+    /// σ_t (1/world units) in tiles of 4³ voxels, so a ray's next voxel is usually in a cache line
+    /// it has just touched: voxel (x, y, z) is at `tile_offset[0][x] + tile_offset[1][y] +
+    /// tile_offset[2][z]`.
+    tiled_sigma: Vec<f32>,
+    tile_offset: [Vec<u32>; 3],
     skip: SkipStructure,
     /// Stop once the optical depth exceeds this (infinite: never).
     stop_optical_depth: f64,
 }
 
-/// Per-ray constants of the walk.
+/// Per-ray constants of the walk. Voxel plane `k` of axis `a` is met at `c0[a] + k·c1[a]`.
 struct RayFrame {
-    /// `min_a − o_a`.
-    base: [f64; 3],
-    /// `1 / u_a` (±∞ for zero components).
-    inv: [f64; 3],
+    /// `(min_a − o_a) / u_a`.
+    c0: [f64; 3],
+    /// `h_a / u_a`.
+    c1: [f64; 3],
     /// `+1`, `−1` or `0` per axis.
     step: [i64; 3],
     origin: [f64; 3],
@@ -126,27 +150,42 @@ impl<'g> DdaTracer<'g> {
         };
         let skip = match skipping {
             Skipping::None => SkipStructure::None,
+            Skipping::Auto => {
+                let fine = BrickOccupancy::new(grid, 8);
+                let occupied = fine.occupied.iter().filter(|&&o| o).count();
+                if 2 * occupied > fine.occupied.len() {
+                    SkipStructure::None
+                } else {
+                    SkipStructure::Dda(BrickLevels {
+                        fine,
+                        coarse: BrickOccupancy::new(grid, 32),
+                    })
+                }
+            }
             Skipping::BrickDda { brick_size } | Skipping::BrickBvh { brick_size }
                 if brick_size == 0 =>
             {
                 return Err(TraceError::InvalidBrickSize { brick_size });
             }
-            Skipping::BrickDda { brick_size } => {
-                SkipStructure::Dda(BrickOccupancy::new(grid, brick_size))
-            }
+            Skipping::BrickDda { brick_size } => SkipStructure::Dda(BrickLevels {
+                fine: BrickOccupancy::new(grid, brick_size),
+                coarse: BrickOccupancy::new(grid, brick_size.saturating_mul(4)),
+            }),
             Skipping::BrickBvh { brick_size } => {
                 SkipStructure::Bvh(build_brick_bvh(grid, brick_size))
             }
         };
         let (lo, hi) = grid_box(grid);
         let res = grid.resolution().map(|n| n as i64);
+        let (tiled_sigma, tile_offset) = tile(grid);
         Ok(Self {
             grid,
             lo,
             hi,
             h: (hi - lo) / DVec3::new(res[0] as f64, res[1] as f64, res[2] as f64),
             res,
-            strides: [1, res[0], res[0] * res[1]],
+            tiled_sigma,
+            tile_offset,
             skip,
             stop_optical_depth,
         })
@@ -161,8 +200,8 @@ impl<'g> DdaTracer<'g> {
         let o = ray.origin();
         let u = ray.direction();
         RayFrame {
-            base: std::array::from_fn(|a| self.lo[a] - o[a]),
-            inv: std::array::from_fn(|a| 1.0 / u[a]),
+            c0: std::array::from_fn(|a| (self.lo[a] - o[a]) / u[a]),
+            c1: std::array::from_fn(|a| self.h[a] / u[a]),
             step: std::array::from_fn(|a| {
                 if u[a] > 0.0 {
                     1
@@ -193,20 +232,46 @@ impl<'g> DdaTracer<'g> {
             SkipStructure::None => {
                 self.walk_voxels(&f, t0, t1, full, &mut acc);
             }
-            SkipStructure::Dda(bricks) => {
-                let range = [
-                    (0, bricks.per_axis[0] - 1),
-                    (0, bricks.per_axis[1] - 1),
-                    (0, bricks.per_axis[2] - 1),
-                ];
-                walk(self, &f, bricks.size, range, t0, t1, |b, tb0, tb1| {
-                    let i =
-                        ((b[2] * bricks.per_axis[1] + b[1]) * bricks.per_axis[0] + b[0]) as usize;
-                    if !bricks.occupied[i] {
-                        return true;
-                    }
-                    self.walk_voxels(&f, tb0, tb1, self.brick_range(b, bricks.size), &mut acc)
-                });
+            SkipStructure::Dda(levels) => {
+                // Walk coarse cells, then the bricks of occupied coarse cells, and walk voxels
+                // over each run of consecutive occupied bricks in one go (a dense grid is one run).
+                let (fine, coarse) = (&levels.fine, &levels.coarse);
+                let ratio = coarse.size / fine.size;
+                let mut run: Option<f64> = None;
+                let mut going = true;
+                walk(
+                    self,
+                    &f,
+                    coarse.size,
+                    coarse.range(),
+                    t0,
+                    t1,
+                    |cb, c_in, c_out| {
+                        if !coarse.is_occupied(cb) {
+                            if let Some(start) = run.take() {
+                                going = self.walk_voxels(&f, start, c_in, full, &mut acc);
+                            }
+                            return going;
+                        }
+                        let range = std::array::from_fn(|a| {
+                            (
+                                cb[a] * ratio,
+                                ((cb[a] + 1) * ratio).min(fine.per_axis[a]) - 1,
+                            )
+                        });
+                        walk(self, &f, fine.size, range, c_in, c_out, |b, b_in, _| {
+                            if fine.is_occupied(b) {
+                                run.get_or_insert(b_in);
+                            } else if let Some(start) = run.take() {
+                                going = self.walk_voxels(&f, start, b_in, full, &mut acc);
+                            }
+                            going
+                        })
+                    },
+                );
+                if going && let Some(start) = run {
+                    self.walk_voxels(&f, start, t1, full, &mut acc);
+                }
             }
             SkipStructure::Bvh(bricks) => {
                 let mut hits: Vec<(f64, f64, [i64; 3])> = Vec::new();
@@ -257,6 +322,10 @@ impl<'g> DdaTracer<'g> {
 
     /// Walks the voxels of `range` between `t0` and `t1`, adding to `acc`. Returns false once the
     /// early-exit depth is reached.
+    ///
+    /// The hot loop of every trace, written out rather than through [`walk`]: the three axes' next
+    /// plane times live in registers, the axis to step is chosen without branches, and the voxel's
+    /// flat index is updated by one stride per step.
     fn walk_voxels(
         &self,
         f: &RayFrame,
@@ -265,20 +334,105 @@ impl<'g> DdaTracer<'g> {
         range: [(i64, i64); 3],
         acc: &mut Accumulator,
     ) -> bool {
-        let sigma = self.grid.sigma_t();
         let stop = self.stop_optical_depth;
-        walk(self, f, 1, range, t0, t1, |v, s0, s1| {
-            let i =
-                (v[0] * self.strides[0] + v[1] * self.strides[1] + v[2] * self.strides[2]) as usize;
-            let s = sigma[i] as f64;
-            let len = s1 - s0;
-            acc.visited += 1;
-            if s > 0.0 && len > 0.0 {
-                acc.optical_depth += s * len;
-                acc.occluded = true;
+        // Starting voxel and the plane index of the next crossing on each axis.
+        let mut idx = [0i64; 3];
+        let mut k = [0f64; 3];
+        let mut tn = [f64::INFINITY; 3];
+        for a in 0..3 {
+            let x = (f.origin[a] + f.dir[a] * t0 - self.lo[a]) / self.h[a];
+            let i = if f.step[a] < 0 {
+                x.ceil() - 1.0
+            } else {
+                x.floor()
+            };
+            idx[a] = i.max(range[a].0 as f64).min(range[a].1 as f64) as i64;
+            if f.step[a] != 0 {
+                k[a] = (idx[a] + (f.step[a] > 0) as i64) as f64;
+                tn[a] = f.c0[a] + k[a] * f.c1[a];
             }
-            acc.optical_depth <= stop
-        })
+        }
+        let _ = tn;
+        // Along each axis the ray meets planes k₀, k₀ ± 1, … at times b + n·g (n = 0, 1, …), with
+        // b the first crossing and g > 0 the spacing: few live values, one add to step an axis.
+        let base: [f64; 3] = std::array::from_fn(|a| {
+            if f.step[a] == 0 {
+                f64::INFINITY
+            } else {
+                f.c0[a] + k[a] * f.c1[a]
+            }
+        });
+        let gap: [f64; 3] = std::array::from_fn(|a| {
+            if f.step[a] == 0 {
+                0.0
+            } else {
+                f.c1[a] * f.step[a] as f64
+            }
+        });
+        // End the walk at the first plane that leaves `range` — evaluated by the same expression
+        // the loop uses — so the voxel index can never step outside it, whatever the rounding.
+        let mut t_end = t1;
+        for a in 0..3 {
+            let exit_plane = match f.step[a] {
+                1 => range[a].1 + 1,
+                -1 => range[a].0,
+                _ => continue,
+            };
+            let steps = (exit_plane as f64 - k[a]).abs();
+            let t_exit = base[a] + steps * gap[a];
+            t_end = if t_exit < t_end { t_exit } else { t_end };
+        }
+        let [bx, by, bz] = base;
+        let [gx, gy, gz] = gap;
+        let (mut nx, mut ny, mut nz) = (0.0f64, 0.0f64, 0.0f64);
+        let [mut ix, mut iy, mut iz] = idx.map(|i| i as usize);
+        let [sx, sy, sz] = f.step.map(|s| s as usize);
+        let [ox, oy, oz] = [
+            &self.tile_offset[0],
+            &self.tile_offset[1],
+            &self.tile_offset[2],
+        ];
+        let sigma = &self.tiled_sigma;
+        let mut t = t0;
+        let mut od = acc.optical_depth;
+        let mut visited = acc.visited;
+        let keep_going = loop {
+            let tx = bx + nx * gx;
+            let ty = by + ny * gy;
+            let tz = bz + nz * gz;
+            let (le_xy, le_xz, le_yz) = (tx <= ty, tx <= tz, ty <= tz);
+            let mx = le_xy & le_xz;
+            let my = !le_xy & le_yz;
+            let mz = !(mx | my);
+            // `a < b ? a : b` (one minsd each; no NaN reaches here) rather than a branchy select.
+            let min = |a: f64, b: f64| if a < b { a } else { b };
+            let tmin = min(min(tx, ty), tz);
+            let end = min(tmin, t_end);
+            let end = if end > t { end } else { t };
+            let voxel = (ox[ix] + oy[iy] + oz[iz]) as usize;
+            od += sigma[voxel] as f64 * (end - t);
+            visited += 1;
+            if tmin >= t_end {
+                break true;
+            }
+            if od > stop {
+                break false;
+            }
+            t = end;
+            nx += (mx as u8) as f64;
+            ny += (my as u8) as f64;
+            nz += (mz as u8) as f64;
+            ix = ix.wrapping_add(if mx { sx } else { 0 });
+            iy = iy.wrapping_add(if my { sy } else { 0 });
+            iz = iz.wrapping_add(if mz { sz } else { 0 });
+        };
+        // σ_t ≥ 0 and lengths ≥ 0, so the ray met medium over a positive length exactly when some
+        // term was positive, i.e. when the optical depth is.
+        let occluded = acc.occluded | (od > 0.0);
+        acc.optical_depth = od;
+        acc.occluded = occluded;
+        acc.visited = visited;
+        keep_going
     }
 }
 
@@ -288,7 +442,8 @@ impl<'g> DdaTracer<'g> {
 /// returns false, and returns false then.
 ///
 /// Plane `k` (in voxel units, capped at the grid's far face) of axis `a` is met at
-/// `(min_a − o_a + k·h_a) / u_a`, computed afresh each time, so no error builds up.
+/// `c0_a + k·c1_a`, computed afresh each time, so no error builds up; [`DdaTracer::walk_voxels`]
+/// uses the same expression, so brick and voxel walks agree on every shared plane.
 #[inline(always)]
 fn walk(
     tracer: &DdaTracer<'_>,
@@ -301,7 +456,7 @@ fn walk(
 ) -> bool {
     let res = tracer.res;
     let h = tracer.h;
-    let plane_t = |a: usize, k: i64| (f.base[a] + (k * cell).min(res[a]) as f64 * h[a]) * f.inv[a];
+    let plane_t = |a: usize, k: i64| f.c0[a] + (k * cell).min(res[a]) as f64 * f.c1[a];
     // The starting cell: where the ray is at t0, rounded in the direction of travel so a point
     // exactly on a plane belongs to the cell the ray moves into.
     let mut idx = [0i64; 3];
@@ -349,6 +504,36 @@ fn walk(
             plane_t(axis, idx[axis])
         };
     }
+}
+
+/// Edge of the cache tiles of [`DdaTracer`]'s σ_t copy, voxels.
+const TILE: usize = 4;
+
+/// σ_t rearranged in tiles of `TILE`³ voxels, and per-axis offset tables into it.
+fn tile(grid: &VoxelGrid) -> (Vec<f32>, [Vec<u32>; 3]) {
+    let res = grid.resolution();
+    let tiles = res.map(|n| n.div_ceil(TILE));
+    let tile_volume = TILE * TILE * TILE;
+    // Offsets: tile part plus the position inside the tile, x fastest within a tile.
+    let mut offsets: [Vec<u32>; 3] = Default::default();
+    let tile_strides = [
+        tile_volume,
+        tile_volume * tiles[0],
+        tile_volume * tiles[0] * tiles[1],
+    ];
+    let inner = [1, TILE, TILE * TILE];
+    for a in 0..3 {
+        offsets[a] = (0..res[a])
+            .map(|i| ((i / TILE) * tile_strides[a] + (i % TILE) * inner[a]) as u32)
+            .collect();
+    }
+    let total = tiles.iter().product::<usize>() * tile_volume;
+    let mut tiled = vec![0.0f32; total];
+    for (i, &s) in grid.sigma_t().iter().enumerate() {
+        let [x, y, z] = voxel_grid::unflatten(i, res);
+        tiled[(offsets[0][x] + offsets[1][y] + offsets[2][z]) as usize] = s;
+    }
+    (tiled, offsets)
 }
 
 fn build_brick_bvh(grid: &VoxelGrid, size: usize) -> BrickBvh {

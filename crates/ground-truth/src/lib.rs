@@ -26,6 +26,7 @@
 //! pointing *to* the light, and light travels along its negative ([`light_travel_direction`]).
 
 mod dda;
+pub mod rays_io;
 pub mod render;
 
 pub use dda::{DdaTracer, Skipping};

@@ -303,14 +303,28 @@ pub fn write_vol(path: &Path, grid: &VoxelGrid) -> Result<(), IoError> {
     write_atomically(path, |w| w.write_all(&vol_bytes(grid)))
 }
 
-/// Reads a NumPy `.npy` grid: little-endian `f32`, C order, shape `[z, y, x]`, over `bounds`.
-pub fn read_npy(path: &Path, bounds: Bounds) -> Result<VoxelGrid, IoError> {
+/// The parsed preamble and header of a `.npy` file, positioned at the start of the data.
+struct NpyHeader {
+    file: File,
+    len: u64,
+    data_start: u64,
+    descr: String,
+    shape: Vec<u64>,
+}
+
+/// Opens a `.npy` file and parses its header; rejects Fortran order.
+fn open_npy(path: &Path) -> Result<NpyHeader, IoError> {
     let (mut file, len) = open_with_len(path)?;
     let header_err = |reason: String| IoError::NpyHeader {
         path: path.to_owned(),
         reason,
     };
-    let mut preamble = [0u8; 8];
+    let truncated = |what: &'static str, expected: u64| IoError::Truncated {
+        path: path.to_owned(),
+        what,
+        expected,
+        found: len,
+    };
     if len < 8 {
         let mut start = vec![0u8; len as usize];
         read_exact(&mut file, &mut start, path)?;
@@ -321,13 +335,9 @@ pub fn read_npy(path: &Path, bounds: Bounds) -> Result<VoxelGrid, IoError> {
                 found: start,
             });
         }
-        return Err(IoError::Truncated {
-            path: path.to_owned(),
-            what: "the .npy preamble",
-            expected: 10,
-            found: len,
-        });
+        return Err(truncated("the .npy preamble", 10));
     }
+    let mut preamble = [0u8; 8];
     read_exact(&mut file, &mut preamble, path)?;
     if &preamble[0..6] != b"\x93NUMPY" {
         return Err(IoError::BadMagic {
@@ -336,34 +346,9 @@ pub fn read_npy(path: &Path, bounds: Bounds) -> Result<VoxelGrid, IoError> {
             found: preamble[0..6].to_vec(),
         });
     }
-    let major = preamble[6];
-    let (len_bytes, header_len): (u64, u64) = match major {
-        1 => {
-            let mut b = [0u8; 2];
-            if len < 10 {
-                return Err(IoError::Truncated {
-                    path: path.to_owned(),
-                    what: "the .npy preamble",
-                    expected: 10,
-                    found: len,
-                });
-            }
-            read_exact(&mut file, &mut b, path)?;
-            (2, u16::from_le_bytes(b) as u64)
-        }
-        2 | 3 => {
-            let mut b = [0u8; 4];
-            if len < 12 {
-                return Err(IoError::Truncated {
-                    path: path.to_owned(),
-                    what: "the .npy preamble",
-                    expected: 12,
-                    found: len,
-                });
-            }
-            read_exact(&mut file, &mut b, path)?;
-            (4, u32::from_le_bytes(b) as u64)
-        }
+    let len_bytes: u64 = match preamble[6] {
+        1 => 2,
+        2 | 3 => 4,
         v => {
             return Err(IoError::UnsupportedVersion {
                 path: path.to_owned(),
@@ -373,14 +358,15 @@ pub fn read_npy(path: &Path, bounds: Bounds) -> Result<VoxelGrid, IoError> {
             });
         }
     };
+    if len < 8 + len_bytes {
+        return Err(truncated("the .npy preamble", 8 + len_bytes));
+    }
+    let mut b = [0u8; 4];
+    read_exact(&mut file, &mut b[..len_bytes as usize], path)?;
+    let header_len = u32::from_le_bytes(b) as u64;
     let data_start = 8 + len_bytes + header_len;
     if len < data_start {
-        return Err(IoError::Truncated {
-            path: path.to_owned(),
-            what: "the .npy header",
-            expected: data_start,
-            found: len,
-        });
+        return Err(truncated("the .npy header", data_start));
     }
     if header_len > 1 << 20 {
         return Err(header_err(format!("header length {header_len} is absurd")));
@@ -390,16 +376,34 @@ pub fn read_npy(path: &Path, bounds: Bounds) -> Result<VoxelGrid, IoError> {
     let header =
         String::from_utf8(header).map_err(|_| header_err("the header is not text".to_owned()))?;
     let (descr, fortran, shape) = parse_npy_header(&header).map_err(header_err)?;
-    if descr != "<f4" {
-        return Err(header_err(format!(
-            "dtype '{descr}' is not supported; a σ_t grid is little-endian float32 ('<f4')"
-        )));
-    }
     if fortran {
         return Err(header_err(
-            "fortran_order is True; only C order ([z, y, x], x fastest) is supported".to_owned(),
+            "fortran_order is True; only C order is supported".to_owned(),
         ));
     }
+    Ok(NpyHeader {
+        file,
+        len,
+        data_start,
+        descr,
+        shape,
+    })
+}
+
+/// Reads a NumPy `.npy` grid: little-endian `f32`, C order, shape `[z, y, x]`, over `bounds`.
+pub fn read_npy(path: &Path, bounds: Bounds) -> Result<VoxelGrid, IoError> {
+    let mut npy = open_npy(path)?;
+    let header_err = |reason: String| IoError::NpyHeader {
+        path: path.to_owned(),
+        reason,
+    };
+    if npy.descr != "<f4" {
+        return Err(header_err(format!(
+            "dtype '{}' is not supported; a σ_t grid is little-endian float32 ('<f4')",
+            npy.descr
+        )));
+    }
+    let shape = &npy.shape;
     if shape.len() != 3 {
         return Err(header_err(format!(
             "shape {shape:?} has {} axes; a grid is [z, y, x]",
@@ -412,11 +416,92 @@ pub fn read_npy(path: &Path, bounds: Bounds) -> Result<VoxelGrid, IoError> {
     check_length(
         path,
         "the voxel data the header declares",
-        data_start + 4 * count as u64,
-        len,
+        npy.data_start + 4 * count as u64,
+        npy.len,
     )?;
-    let sigma_t = read_f32s(&mut file, count, path)?;
+    let sigma_t = read_f32s(&mut npy.file, count, path)?;
     VoxelGrid::new(resolution, bounds, sigma_t).map_err(grid_err(path))
+}
+
+/// The most values [`read_npy_matrix`] accepts (2³⁰, 8 GiB as f64).
+pub const MAX_NPY_VALUES: u64 = 1 << 30;
+
+/// Reads a 2D `.npy` array of little-endian `f32` or `f64` (C order) as `(rows, columns, values)`,
+/// values row-major in f64, checking the column count against `columns`.
+pub fn read_npy_matrix(path: &Path, columns: usize) -> Result<(usize, Vec<f64>), IoError> {
+    let mut npy = open_npy(path)?;
+    let header_err = |reason: String| IoError::NpyHeader {
+        path: path.to_owned(),
+        reason,
+    };
+    let width: u64 = match npy.descr.as_str() {
+        "<f4" => 4,
+        "<f8" => 8,
+        other => {
+            return Err(header_err(format!(
+                "dtype '{other}' is not supported; use little-endian float32 ('<f4') or float64 ('<f8')"
+            )));
+        }
+    };
+    let [rows, cols] = npy.shape[..] else {
+        return Err(header_err(format!(
+            "shape {:?} is not [n, {columns}]",
+            npy.shape
+        )));
+    };
+    if cols != columns as u64 {
+        return Err(header_err(format!(
+            "shape {:?} is not [n, {columns}]",
+            npy.shape
+        )));
+    }
+    let count = rows.saturating_mul(cols);
+    if count > MAX_NPY_VALUES {
+        return Err(header_err(format!(
+            "{count} values are more than the limit of {MAX_NPY_VALUES}"
+        )));
+    }
+    check_length(
+        path,
+        "the array data the header declares",
+        npy.data_start + width * count,
+        npy.len,
+    )?;
+    let mut bytes = vec![0u8; (width * count) as usize];
+    read_exact(&mut npy.file, &mut bytes, path)?;
+    let values = if width == 4 {
+        bytes
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64)
+            .collect()
+    } else {
+        bytes
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+            .collect()
+    };
+    Ok((rows as usize, values))
+}
+
+/// Writes a 2D `.npy` array of little-endian `f64` (`'<f8'`), `rows × columns`, atomically.
+pub fn write_npy_matrix_f64(
+    path: &Path,
+    rows: usize,
+    columns: usize,
+    values: &[f64],
+) -> Result<(), IoError> {
+    assert_eq!(
+        values.len(),
+        rows * columns,
+        "a matrix of {rows} × {columns} values"
+    );
+    write_atomically(path, |w| {
+        w.write_all(&npy_header_of("<f8", &[rows, columns]))?;
+        for v in values {
+            w.write_all(&v.to_le_bytes())?;
+        }
+        Ok(())
+    })
 }
 
 /// Parses the Python-literal header dict: `{'descr': '<f4', 'fortran_order': False, 'shape': (z, y, x), }`.
@@ -473,6 +558,11 @@ fn parse_npy_header(header: &str) -> Result<(String, bool, Vec<u64>), String> {
 /// The `.npy` (version 1.0) header for an `f32` array of `shape`, padded so data starts on a
 /// 64-byte boundary.
 pub fn npy_header(shape: &[usize]) -> Vec<u8> {
+    npy_header_of("<f4", shape)
+}
+
+/// The `.npy` (version 1.0) header for an array of dtype `descr` and `shape`.
+fn npy_header_of(descr: &str, shape: &[usize]) -> Vec<u8> {
     let dims = match shape {
         [n] => format!("({n},)"),
         _ => format!(
@@ -484,7 +574,7 @@ pub fn npy_header(shape: &[usize]) -> Vec<u8> {
                 .join(", ")
         ),
     };
-    let mut dict = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {dims}, }}");
+    let mut dict = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {dims}, }}");
     let unpadded = 10 + dict.len() + 1;
     dict.push_str(&" ".repeat(unpadded.next_multiple_of(64) - unpadded));
     dict.push('\n');

@@ -1,0 +1,167 @@
+//! `voxtau bench …`: reproducible benchmarks that print Markdown tables for `BENCHMARKS.md`.
+
+use crate::progress::{Ui, print_line};
+use anyhow::Result;
+use clap::{Args, Subcommand};
+use ground_truth::{DVec3, DdaTracer, Ray, Skipping, ThroughputEstimator};
+use std::path::PathBuf;
+use std::time::Instant;
+use voxel_grid::generate::{SplitMix64, random_occupancy};
+use voxel_grid::voxelize::{Mode, Placement, SigmaT, load_obj, voxelize};
+use voxel_grid::{Bounds, VoxelGrid};
+
+#[derive(Subcommand)]
+pub enum BenchCommand {
+    /// Exact tracer: rays/s and voxel steps/s on dense, sparse and mesh scenes, with and without
+    /// empty-space skipping, on 1 and 2 threads.
+    Trace(BenchTraceArgs),
+}
+
+#[derive(Args)]
+pub struct BenchTraceArgs {
+    /// Mesh for the bunny scenes (voxelised solid at 64 and 256, σ_t = 30); skipped if absent.
+    #[arg(long, default_value = "../shared/models/stanford-bunny.obj")]
+    mesh: PathBuf,
+    /// Rays per scene.
+    #[arg(long, default_value_t = 1_000_000)]
+    rays: usize,
+    /// Timed runs per configuration (the median is reported).
+    #[arg(long, default_value_t = 5)]
+    runs: usize,
+}
+
+pub fn run(command: BenchCommand, ui: &Ui) -> Result<()> {
+    match command {
+        BenchCommand::Trace(args) => bench_trace(args, ui),
+    }
+}
+
+/// A few balls in a 256³ unit cube, about 1% of the voxels occupied.
+fn sparse_balls(res: usize, seed: u64) -> VoxelGrid {
+    let mut rng = SplitMix64::new(seed);
+    let balls: Vec<(DVec3, f64)> = (0..5)
+        .map(|_| {
+            let c = DVec3::new(rng.next_f64(), rng.next_f64(), rng.next_f64()) * 0.7 + 0.15;
+            (c, 0.078)
+        })
+        .collect();
+    let inv = 1.0 / res as f64;
+    VoxelGrid::from_fn([res; 3], Bounds::unit(), |[x, y, z]| {
+        let p = (DVec3::new(x as f64, y as f64, z as f64) + 0.5) * inv;
+        if balls
+            .iter()
+            .any(|(c, r)| (p - *c).length_squared() <= r * r)
+        {
+            5.0
+        } else {
+            0.0
+        }
+    })
+    .expect("a 256³ grid is within the limits")
+}
+
+/// Rays from a sphere around the box towards uniform random points inside it.
+pub fn random_rays(grid: &VoxelGrid, count: usize, seed: u64) -> Vec<Ray> {
+    let mut rng = SplitMix64::new(seed);
+    let lo = grid.bounds().min().as_dvec3();
+    let ext = grid.bounds().extent().as_dvec3();
+    let centre = lo + ext * 0.5;
+    let radius = ext.length();
+    (0..count)
+        .map(|_| {
+            let z = rng.next_f64() * 2.0 - 1.0;
+            let phi = rng.next_f64() * std::f64::consts::TAU;
+            let s = (1.0 - z * z).sqrt();
+            let origin = centre + DVec3::new(s * phi.cos(), s * phi.sin(), z) * radius;
+            let target = lo + ext * DVec3::new(rng.next_f64(), rng.next_f64(), rng.next_f64());
+            Ray::new(origin, target - origin).expect("distinct points")
+        })
+        .collect()
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+fn bench_trace(args: BenchTraceArgs, ui: &Ui) -> Result<()> {
+    let mut scenes: Vec<(String, VoxelGrid)> = Vec::new();
+    for res in [64, 128, 256] {
+        scenes.push((
+            format!("dense random {res}³"),
+            random_occupancy(res, 1.0, 10.0, res as u64)?,
+        ));
+    }
+    let sparse = sparse_balls(256, 7);
+    let fill = 100.0 * sparse.occupied_count() as f64 / sparse.voxel_count() as f64;
+    scenes.push((format!("sparse balls 256³ ({fill:.1}% occupied)"), sparse));
+    match load_obj(&args.mesh) {
+        Ok(mesh) => {
+            for res in [64, 256] {
+                let g = voxelize(
+                    &mesh,
+                    Placement::Fit { resolution: res },
+                    Mode::Solid,
+                    SigmaT::Constant(30.0),
+                )?;
+                let [x, y, z] = g.resolution();
+                scenes.push((format!("bunny {x}×{y}×{z}"), g));
+            }
+        }
+        Err(e) => ui.say(format!("(bunny scenes skipped: {e})")),
+    }
+    print_line(&format!(
+        "{} random rays per scene (from a sphere around the box towards uniform points inside it), median of {} runs\n",
+        args.rays, args.runs
+    ));
+    print_line("| scene | skipping | threads | median time | rays/s | voxel steps/s | steps/ray |");
+    print_line("| --- | --- | --- | --- | --- | --- | --- |");
+    let bar = ui.bar((scenes.len() * 6) as u64, "benchmarking");
+    for (name, grid) in &scenes {
+        let rays = random_rays(grid, args.rays, 42);
+        for skipping in [
+            Skipping::None,
+            Skipping::BrickDda { brick_size: 8 },
+            Skipping::BrickBvh { brick_size: 8 },
+        ] {
+            let tracer = DdaTracer::with_options(grid, skipping, None)?;
+            for threads in [1, 2] {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()?;
+                let mut times = Vec::new();
+                let mut steps = 0u64;
+                for _ in 0..args.runs.max(1) {
+                    let start = Instant::now();
+                    let out = pool.install(|| tracer.trace(&rays));
+                    times.push(start.elapsed().as_secs_f64());
+                    steps = out.iter().map(|t| t.voxels_visited as u64).sum();
+                }
+                let t = median(times);
+                let label = match skipping {
+                    Skipping::Auto => "auto".to_owned(),
+                    Skipping::None => "none".to_owned(),
+                    Skipping::BrickDda { brick_size } => format!("brick DDA {brick_size}³"),
+                    Skipping::BrickBvh { brick_size } => format!("brick BVH {brick_size}³"),
+                };
+                bar.suspend(|| {
+                    print_line(&format!(
+                        "| {name} | {label} | {threads} | {:.1} ms | {:.2} M | {:.0} M | {:.1} |",
+                        t * 1e3,
+                        rays.len() as f64 / t / 1e6,
+                        steps as f64 / t / 1e6,
+                        steps as f64 / rays.len() as f64
+                    ))
+                });
+                bar.inc(1);
+            }
+        }
+    }
+    bar.finish_and_clear();
+    Ok(())
+}

@@ -1,0 +1,339 @@
+//! Ray and throughput files: CSV for people, `.npy` for big batches.
+//!
+//! - Rays CSV: header `ox,oy,oz,dx,dy,dz`, one ray per row, world units (directions need not be
+//!   normalised). Rays `.npy`: `[n, 6]` float32 or float64, the same columns.
+//! - Throughput CSV: header `tau,optical_depth,occluded`, one row per ray in input order, floats in
+//!   the shortest form that reads back to the same f64, `occluded` as 0/1. Throughput `.npy`:
+//!   `[n, 3]` float64, the same columns (float64 because optical depths can exceed f32's range).
+//!
+//! Parsing is parallel (the file is cut at line boundaries into one chunk per thread), and every
+//! error names the file and the 1-based line.
+
+use crate::{DVec3, Ray, Throughput, TraceError};
+use rayon::prelude::*;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use voxel_grid::io::{IoError, read_npy_matrix, write_atomically, write_npy_matrix_f64};
+
+/// Errors from ray and throughput files.
+#[derive(Debug, thiserror::Error)]
+pub enum RaysFileError {
+    #[error(transparent)]
+    Io(#[from] IoError),
+    #[error("'{path}' line 1: expected the header 'ox,oy,oz,dx,dy,dz', found {found:?}")]
+    BadHeader { path: PathBuf, found: String },
+    #[error("'{path}' line {line}: {reason}")]
+    BadRow {
+        path: PathBuf,
+        line: usize,
+        reason: String,
+    },
+    #[error("'{path}' line {line}: {source}")]
+    BadRay {
+        path: PathBuf,
+        line: usize,
+        source: TraceError,
+    },
+    #[error("'{path}' is not a ray file this tool knows: use a .csv or .npy extension")]
+    UnknownExtension { path: PathBuf },
+}
+
+/// The ray file formats.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RaysFormat {
+    Csv,
+    Npy,
+}
+
+impl RaysFormat {
+    /// The format named by a path's extension.
+    pub fn from_path(path: &Path) -> Result<Self, RaysFileError> {
+        match path
+            .extension()
+            .and_then(|e| e.to_str())
+            .map(|e| e.to_ascii_lowercase())
+            .as_deref()
+        {
+            Some("csv") => Ok(Self::Csv),
+            Some("npy") => Ok(Self::Npy),
+            _ => Err(RaysFileError::UnknownExtension {
+                path: path.to_owned(),
+            }),
+        }
+    }
+}
+
+/// Reads rays from a `.csv` or `.npy` file.
+pub fn read_rays(path: &Path) -> Result<Vec<Ray>, RaysFileError> {
+    match RaysFormat::from_path(path)? {
+        RaysFormat::Csv => {
+            let bytes = std::fs::read(path).map_err(|source| IoError::Read {
+                path: path.to_owned(),
+                source,
+            })?;
+            parse_rays_csv(&bytes, path)
+        }
+        RaysFormat::Npy => {
+            let (rows, values) = read_npy_matrix(path, 6)?;
+            (0..rows)
+                .into_par_iter()
+                .map(|r| {
+                    let v = &values[6 * r..6 * r + 6];
+                    make_ray(v, path, r + 1)
+                })
+                .collect()
+        }
+    }
+}
+
+fn make_ray(v: &[f64], path: &Path, line: usize) -> Result<Ray, RaysFileError> {
+    Ray::new(DVec3::new(v[0], v[1], v[2]), DVec3::new(v[3], v[4], v[5])).map_err(|source| {
+        RaysFileError::BadRay {
+            path: path.to_owned(),
+            line,
+            source,
+        }
+    })
+}
+
+/// Parses a rays CSV held in memory; `path` names it in errors.
+pub fn parse_rays_csv(bytes: &[u8], path: &Path) -> Result<Vec<Ray>, RaysFileError> {
+    let text = std::str::from_utf8(bytes).map_err(|e| {
+        let line = bytes[..e.valid_up_to()]
+            .iter()
+            .filter(|&&b| b == b'\n')
+            .count()
+            + 1;
+        RaysFileError::BadRow {
+            path: path.to_owned(),
+            line,
+            reason: "the line is not UTF-8 text".to_owned(),
+        }
+    })?;
+    let (header, body) = text.split_once('\n').unwrap_or((text, ""));
+    let header_fields: Vec<&str> = header
+        .trim_end_matches('\r')
+        .split(',')
+        .map(str::trim)
+        .collect();
+    if header_fields != ["ox", "oy", "oz", "dx", "dy", "dz"] {
+        return Err(RaysFileError::BadHeader {
+            path: path.to_owned(),
+            found: header.trim_end().chars().take(80).collect(),
+        });
+    }
+    // Cut the body into chunks at line ends, one per thread or so, and note each chunk's first
+    // line number.
+    let chunks = line_chunks(body, rayon::current_num_threads() * 4);
+    let parsed: Vec<Vec<Ray>> = chunks
+        .par_iter()
+        .map(|&(first_line, chunk)| {
+            let mut rays = Vec::with_capacity(chunk.len() / 60 + 1);
+            for (k, line) in chunk.split('\n').enumerate() {
+                let line = line.trim_end_matches('\r');
+                if line.trim().is_empty() {
+                    continue;
+                }
+                let line_no = first_line + k;
+                let mut v = [0.0f64; 6];
+                let mut fields = line.split(',');
+                for (i, slot) in v.iter_mut().enumerate() {
+                    let field = fields.next().ok_or_else(|| RaysFileError::BadRow {
+                        path: path.to_owned(),
+                        line: line_no,
+                        reason: format!("{} fields, expected 6 (ox,oy,oz,dx,dy,dz)", i),
+                    })?;
+                    *slot = field
+                        .trim()
+                        .parse::<f64>()
+                        .map_err(|_| RaysFileError::BadRow {
+                            path: path.to_owned(),
+                            line: line_no,
+                            reason: format!("field {} ({:?}) is not a number", i + 1, field.trim()),
+                        })?;
+                }
+                if fields.next().is_some() {
+                    return Err(RaysFileError::BadRow {
+                        path: path.to_owned(),
+                        line: line_no,
+                        reason: "more than 6 fields".to_owned(),
+                    });
+                }
+                rays.push(make_ray(&v, path, line_no)?);
+            }
+            Ok(rays)
+        })
+        .collect::<Result<_, RaysFileError>>()?;
+    Ok(parsed.concat())
+}
+
+/// Splits `body` (which starts on file line 2) into about `parts` pieces at line boundaries,
+/// returning each piece with the file line number of its first line.
+fn line_chunks(body: &str, parts: usize) -> Vec<(usize, &str)> {
+    let target = body.len().div_ceil(parts.max(1)).max(1);
+    let mut out = Vec::new();
+    let mut start = 0;
+    let mut line = 2;
+    while start < body.len() {
+        let mut end = (start + target).min(body.len());
+        if end < body.len() {
+            // Search bytes: `end` may fall inside a multi-byte character; a '\n' never does.
+            end = match body.as_bytes()[end..].iter().position(|&b| b == b'\n') {
+                Some(p) => end + p,
+                None => body.len(),
+            };
+        }
+        let piece = &body[start..end];
+        out.push((line, piece));
+        line += piece.matches('\n').count() + 1;
+        start = end + 1;
+    }
+    out
+}
+
+/// The throughput CSV text.
+pub fn throughput_csv(results: &[Throughput]) -> Vec<u8> {
+    let pieces: Vec<Vec<u8>> = results
+        .par_chunks(4096)
+        .map(|chunk| {
+            let mut s = Vec::with_capacity(chunk.len() * 48);
+            for t in chunk {
+                writeln!(s, "{},{},{}", t.tau, t.optical_depth, t.occluded as u8)
+                    .expect("writing to memory");
+            }
+            s
+        })
+        .collect();
+    let mut out = b"tau,optical_depth,occluded\n".to_vec();
+    for p in pieces {
+        out.extend_from_slice(&p);
+    }
+    out
+}
+
+/// Writes throughputs to a `.csv` or `.npy` file, atomically.
+pub fn write_throughputs(path: &Path, results: &[Throughput]) -> Result<(), RaysFileError> {
+    match RaysFormat::from_path(path)? {
+        RaysFormat::Csv => {
+            let text = throughput_csv(results);
+            write_atomically(path, |w| w.write_all(&text))?;
+        }
+        RaysFormat::Npy => {
+            let values: Vec<f64> = results
+                .iter()
+                .flat_map(|t| [t.tau, t.optical_depth, t.occluded as u8 as f64])
+                .collect();
+            write_npy_matrix_f64(path, results.len(), 3, &values)?;
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn csv_parses_in_order_and_names_bad_lines() {
+        let mut text = String::from("ox,oy,oz,dx,dy,dz\r\n");
+        for i in 0..1000 {
+            text.push_str(&format!("{i},0,0,1,0,0\r\n"));
+        }
+        let rays = parse_rays_csv(text.as_bytes(), Path::new("r.csv")).unwrap();
+        assert_eq!(rays.len(), 1000);
+        assert!(
+            rays.iter()
+                .enumerate()
+                .all(|(i, r)| r.origin().x == i as f64)
+        );
+
+        let bad = |body: &str| {
+            parse_rays_csv(
+                format!("ox,oy,oz,dx,dy,dz\n{body}").as_bytes(),
+                Path::new("r.csv"),
+            )
+        };
+        let e = bad("0,0,0,1,0,0\n0,0,0,1,0\n").unwrap_err();
+        assert!(matches!(e, RaysFileError::BadRow { line: 3, .. }), "{e}");
+        let e = bad("0,0,0,1,0,0\n0,0,0,1,x,0\n").unwrap_err();
+        assert!(
+            e.to_string().contains("line 3") && e.to_string().contains("\"x\""),
+            "{e}"
+        );
+        let e = bad("0,0,nan,1,0,0\n").unwrap_err();
+        assert!(
+            matches!(
+                e,
+                RaysFileError::BadRay {
+                    line: 2,
+                    source: TraceError::NonFiniteOrigin { .. },
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        let e = bad("0,0,0,inf,0,0\n").unwrap_err();
+        assert!(matches!(
+            e,
+            RaysFileError::BadRay {
+                source: TraceError::NonFiniteDirection { .. },
+                ..
+            }
+        ));
+        let e = bad("0,0,0,0,0,0\n").unwrap_err();
+        assert!(matches!(
+            e,
+            RaysFileError::BadRay {
+                source: TraceError::ZeroDirection,
+                ..
+            }
+        ));
+        let e = bad("0,0,0,1,0,0,7\n").unwrap_err();
+        assert!(matches!(e, RaysFileError::BadRow { line: 2, .. }));
+        let e = parse_rays_csv(b"x,y,z\n", Path::new("r.csv")).unwrap_err();
+        assert!(matches!(e, RaysFileError::BadHeader { .. }));
+        assert_eq!(
+            parse_rays_csv(b"ox,oy,oz,dx,dy,dz\n", Path::new("r.csv"))
+                .unwrap()
+                .len(),
+            0
+        );
+    }
+
+    #[test]
+    fn line_chunks_cover_every_line_once() {
+        let body = (0..97)
+            .map(|i| format!("line{i}"))
+            .collect::<Vec<_>>()
+            .join("\n");
+        for parts in [1, 2, 7, 50, 500] {
+            let chunks = line_chunks(&body, parts);
+            let mut seen = Vec::new();
+            for (first, piece) in chunks {
+                for (k, l) in piece.split('\n').enumerate() {
+                    assert_eq!(l, format!("line{}", first + k - 2));
+                    seen.push(first + k);
+                }
+            }
+            assert_eq!(seen, (2..99).collect::<Vec<_>>());
+        }
+    }
+
+    #[test]
+    fn throughput_csv_round_trips_floats() {
+        let t = Throughput {
+            tau: 0.1 + 0.2,
+            optical_depth: 1.2039728043259361,
+            occluded: true,
+            voxels_visited: 3,
+        };
+        let text = String::from_utf8(throughput_csv(&[t, Throughput::CLEAR])).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines[0], "tau,optical_depth,occluded");
+        let f: Vec<&str> = lines[1].split(',').collect();
+        assert_eq!(f[0].parse::<f64>().unwrap(), 0.1 + 0.2);
+        assert_eq!(f[1].parse::<f64>().unwrap(), 1.2039728043259361);
+        assert_eq!(f[2], "1");
+        assert_eq!(lines[2], "1,0,0");
+    }
+}
