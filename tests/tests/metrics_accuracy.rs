@@ -57,8 +57,8 @@ fn a_million_values_give_the_same_answer_in_any_order() {
     // Values near 1 with tiny differences: where naive accumulation loses digits.
     let (mut a, mut f) = data(1_000_000, 9);
     for (x, y) in a.iter_mut().zip(f.iter_mut()) {
-        *x = 1e6 + *x;
-        *y = 1e6 + *y;
+        *x += 1e6;
+        *y += 1e6;
     }
     let forward = (concordance(&a, &f).unwrap(), wmape(&a, &f).unwrap());
     let mut rng = SplitMix64::new(1);

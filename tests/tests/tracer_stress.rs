@@ -33,7 +33,7 @@ fn adversarial_rays(grid: &VoxelGrid, count: usize, seed: u64) -> Vec<Ray> {
     while rays.len() < count {
         let kind = rng.below(4);
         // A coordinate on a voxel plane (exactly, for the dyadic boxes used here), or anywhere.
-        let mut coord = |a: usize, rng: &mut SplitMix64| -> f64 {
+        let coord = |a: usize, rng: &mut SplitMix64| -> f64 {
             if rng.below(2) == 0 {
                 let k = rng.below(res[a] as u64 + 1) as f64;
                 lo[a] + (hi[a] - lo[a]) * k / res[a] as f64
@@ -134,11 +134,7 @@ fn adversarial_rays_are_finite_bounded_and_exact() {
                     (0.0..=1.0).contains(&t.tau) && t.optical_depth >= 0.0,
                     "{ray:?} {t:?}"
                 );
-                assert_eq!(
-                    t.tau == 1.0 && t.optical_depth > 1e-15,
-                    false,
-                    "{ray:?} {t:?}"
-                );
+                assert!(!(t.tau == 1.0 && t.optical_depth > 1e-15), "{ray:?} {t:?}");
             }
             if skipping != Skipping::None {
                 continue;

@@ -18,7 +18,7 @@ pub enum MethodArg {
 
 #[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
 pub enum SkippingArg {
-    /// The brick walk when at most half the 8³ bricks hold medium, else none (the default).
+    /// By brick occupancy: none over 50%, the brick BVH under 5%, the brick walk between (default).
     Auto,
     /// Walk coarse cells and bricks, descend into non-empty ones.
     BrickDda,

@@ -153,3 +153,177 @@ fn bad_inputs_exit_2_with_one_line_naming_the_file() {
     ]);
     assert_bad_input(&o, &["NaN"]);
 }
+
+/// A homogeneous unit cube of σ_t = 2 in a .vol file.
+fn cube_grid(d: &Path) -> String {
+    let g = voxel_grid::VoxelGrid::filled([4, 4, 4], voxel_grid::Bounds::unit(), 2.0).unwrap();
+    let p = d.join("cube.vol");
+    voxel_grid::io::write_vol(&p, &g).unwrap();
+    p.to_str().unwrap().to_owned()
+}
+
+#[test]
+fn trace_csv_gives_beer_lambert_per_row_in_order() {
+    let d = scratch("trace");
+    let grid = cube_grid(&d);
+    // Along x through the cube (length 1), diagonal (√3), a miss, and from inside (0.25).
+    let rays = write(
+        &d,
+        "rays.csv",
+        b"ox,oy,oz,dx,dy,dz\n-1,0.5,0.5,1,0,0\n-1,-1,-1,2,2,2\n5,5,5,1,0,0\n0.5,0.5,0.75,0,0,3\n",
+    );
+    let out = d.join("out.csv");
+    let o = voxtau(&[
+        "trace",
+        "--grid",
+        &grid,
+        "--rays",
+        &rays,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = std::fs::read_to_string(&out).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(lines.next(), Some("tau,optical_depth,occluded"));
+    let expected = [2.0, 2.0 * 3f64.sqrt(), 0.0, 0.5];
+    for (line, od) in lines.zip(expected) {
+        let f: Vec<&str> = line.split(',').collect();
+        let got: f64 = f[1].parse().unwrap();
+        assert!((got - od).abs() < 1e-12, "{line} vs {od}");
+        assert!((f[0].parse::<f64>().unwrap() - (-od).exp()).abs() < 1e-12);
+        assert_eq!(f[2], if od > 0.0 { "1" } else { "0" });
+    }
+    // The binary path gives the same numbers.
+    let npy_out = d.join("out.npy");
+    let mut rays_npy = voxel_grid::io::npy_header(&[4, 6]);
+    for v in [
+        [-1.0f32, 0.5, 0.5, 1.0, 0.0, 0.0],
+        [-1.0, -1.0, -1.0, 2.0, 2.0, 2.0],
+        [5.0, 5.0, 5.0, 1.0, 0.0, 0.0],
+        [0.5, 0.5, 0.75, 0.0, 0.0, 3.0],
+    ] {
+        for x in v {
+            rays_npy.extend_from_slice(&x.to_le_bytes());
+        }
+    }
+    let rays_npy_path = write(&d, "rays.npy", &rays_npy);
+    let o = voxtau(&[
+        "trace",
+        "--grid",
+        &grid,
+        "--rays",
+        &rays_npy_path,
+        "--out",
+        npy_out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let (rows, values) = voxel_grid::io::read_npy_matrix(&npy_out, 3).unwrap();
+    assert_eq!(rows, 4);
+    for (r, od) in expected.iter().enumerate() {
+        assert!((values[3 * r + 1] - od).abs() < 1e-6, "{values:?}");
+    }
+}
+
+#[test]
+fn trace_names_the_bad_row() {
+    let d = scratch("trace-bad");
+    let grid = cube_grid(&d);
+    let out = d.join("out.csv");
+    let out_s = out.to_str().unwrap();
+    for (name, body, mention) in [
+        (
+            "short.csv",
+            "ox,oy,oz,dx,dy,dz\n0,0,0,1,0,0\n0,0,0,1\n",
+            "line 3",
+        ),
+        (
+            "nan.csv",
+            "ox,oy,oz,dx,dy,dz\n0,0,0,1,0,0\n0,0,0,1,0,0\nnan,0,0,1,0,0\n",
+            "line 4",
+        ),
+        ("inf.csv", "ox,oy,oz,dx,dy,dz\n0,0,0,inf,0,0\n", "line 2"),
+        ("zero.csv", "ox,oy,oz,dx,dy,dz\n0,0,0,0,0,0\n", "zero"),
+        (
+            "text.csv",
+            "ox,oy,oz,dx,dy,dz\n0,0,zero,1,0,0\n",
+            "not a number",
+        ),
+        ("header.csv", "x,y,z\n", "header"),
+    ] {
+        let rays = write(&d, name, body.as_bytes());
+        let o = voxtau(&["trace", "--grid", &grid, "--rays", &rays, "--out", out_s]);
+        assert_bad_input(&o, &[name, mention]);
+        assert!(!out.exists());
+    }
+}
+
+#[test]
+fn render_writes_png_and_exr_with_the_documented_mapping() {
+    let d = scratch("render");
+    let grid = cube_grid(&d);
+    let png = d.join("tau.png");
+    let exr = d.join("tau.exr");
+    let occ = d.join("occ.png");
+    // Light from straight above: every pixel over the cube sees depth 1, τ = e^-2.
+    let o = voxtau(&[
+        "-q",
+        "render",
+        "--grid",
+        &grid,
+        "--phi",
+        "0",
+        "--theta",
+        "0",
+        "--size",
+        "16x8",
+        "--out",
+        png.to_str().unwrap(),
+        "--occlusion",
+        occ.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let img = image::open(&png).unwrap().to_luma8();
+    assert_eq!(img.dimensions(), (16, 8));
+    let expected = ((-2.0f64).exp() * 255.0).round() as u8;
+    assert_eq!(img.get_pixel(8, 4).0[0], expected);
+    // Square pixels: the 1 × 1 cube fills the middle 8 columns of the 16 × 8 image.
+    assert_eq!(img.get_pixel(0, 4).0[0], 255);
+    assert_eq!(
+        image::open(&occ).unwrap().to_luma8().get_pixel(8, 4).0[0],
+        255
+    );
+    let o = voxtau(&[
+        "-q",
+        "render",
+        "--grid",
+        &grid,
+        "--phi",
+        "0",
+        "--theta",
+        "0",
+        "--size",
+        "16x8",
+        "--samples",
+        "2",
+        "--out",
+        exr.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let img = image::open(&exr).unwrap().to_rgb32f();
+    assert!((img.get_pixel(8, 4).0[0] - (-2.0f32).exp()).abs() < 1e-6);
+    let o = voxtau(&[
+        "render",
+        "--grid",
+        &grid,
+        "--phi",
+        "0",
+        "--theta",
+        "0",
+        "--size",
+        "0x8",
+        "--out",
+        png.to_str().unwrap(),
+    ]);
+    assert_bad_input(&o, &["0x8"]);
+}

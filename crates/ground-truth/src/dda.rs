@@ -9,9 +9,10 @@ use voxel_grid::VoxelGrid;
 /// How a tracer skips empty space.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Skipping {
-    /// [`Skipping::BrickDda`] with 8³ bricks when at most half of the bricks hold medium,
-    /// otherwise [`Skipping::None`]: in a dense grid there is nothing to skip and the brick walk
-    /// only costs (see `BENCHMARKS.md`).
+    /// Chosen from the fraction of 8³ bricks that hold medium, as the benchmarks found best
+    /// (see `BENCHMARKS.md`): over a half, [`Skipping::None`] (nothing to skip; the brick walk only
+    /// costs); under 5%, [`Skipping::BrickBvh`] (most rays meet no brick at all); in between,
+    /// [`Skipping::BrickDda`].
     Auto,
     /// Walk every voxel between entry and exit.
     None,
@@ -23,8 +24,7 @@ pub enum Skipping {
     BrickBvh { brick_size: usize },
 }
 
-/// The default: [`Skipping::Auto`]. Of the two skipping structures the brick walk matched or beat
-/// the BVH on every benchmark scene (see `BENCHMARKS.md`).
+/// The default: [`Skipping::Auto`].
 impl Default for Skipping {
     fn default() -> Self {
         Skipping::Auto
@@ -52,11 +52,16 @@ impl BrickOccupancy {
         let res = grid.resolution();
         let per_axis = res.map(|n| n.div_ceil(size));
         let mut occupied = vec![false; per_axis.iter().product()];
-        for (i, &s) in grid.sigma_t().iter().enumerate() {
-            if s > 0.0 {
-                let [x, y, z] = voxel_grid::unflatten(i, res);
-                let b = ((z / size) * per_axis[1] + y / size) * per_axis[0] + x / size;
-                occupied[b] = true;
+        let sigma = grid.sigma_t();
+        for z in 0..res[2] {
+            for y in 0..res[1] {
+                let row = &sigma[(z * res[1] + y) * res[0]..][..res[0]];
+                let base = ((z / size) * per_axis[1] + y / size) * per_axis[0];
+                for (bx, piece) in row.chunks(size).enumerate() {
+                    if piece.iter().any(|&s| s > 0.0) {
+                        occupied[base + bx] = true;
+                    }
+                }
             }
         }
         Self {
@@ -153,8 +158,11 @@ impl<'g> DdaTracer<'g> {
             Skipping::Auto => {
                 let fine = BrickOccupancy::new(grid, 8);
                 let occupied = fine.occupied.iter().filter(|&&o| o).count();
-                if 2 * occupied > fine.occupied.len() {
+                let fraction = occupied as f64 / fine.occupied.len() as f64;
+                if fraction > 0.5 {
                     SkipStructure::None
+                } else if fraction < 0.05 {
+                    SkipStructure::Bvh(build_brick_bvh(grid, 8))
                 } else {
                     SkipStructure::Dda(BrickLevels {
                         fine,
@@ -529,9 +537,15 @@ fn tile(grid: &VoxelGrid) -> (Vec<f32>, [Vec<u32>; 3]) {
     }
     let total = tiles.iter().product::<usize>() * tile_volume;
     let mut tiled = vec![0.0f32; total];
-    for (i, &s) in grid.sigma_t().iter().enumerate() {
-        let [x, y, z] = voxel_grid::unflatten(i, res);
-        tiled[(offsets[0][x] + offsets[1][y] + offsets[2][z]) as usize] = s;
+    let sigma = grid.sigma_t();
+    for z in 0..res[2] {
+        for y in 0..res[1] {
+            let row = &sigma[(z * res[1] + y) * res[0]..][..res[0]];
+            let base = offsets[1][y] + offsets[2][z];
+            for (x, &s) in row.iter().enumerate() {
+                tiled[(offsets[0][x] + base) as usize] = s;
+            }
+        }
     }
     (tiled, offsets)
 }

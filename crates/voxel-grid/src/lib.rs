@@ -159,7 +159,9 @@ impl VoxelGrid {
                 found: sigma_t.len(),
             });
         }
-        // One branch-free pass that vectorises; the slow search for the culprit only on failure.
+        // One branch-free pass that vectorises (hence `&`, not `contains`); the slow search for
+        // the culprit only on failure.
+        #[allow(clippy::manual_range_contains)]
         let all_valid = sigma_t
             .iter()
             .fold(true, |ok, &s| ok & (s >= 0.0) & (s < f32::INFINITY));

@@ -880,7 +880,7 @@ mod tests {
         let interior = interior_votes(&mesh, &g);
         // Centres at 0.125 and 0.375 lie on the boundary or inside along every axis; at least the
         // strictly interior centre [1, 1, 1] must be inside and nothing beyond 0.625 may be.
-        assert!(interior[(1 * 4 + 1) * 4 + 1]);
+        assert!(interior[(4 + 1) * 4 + 1]);
         for z in 0..4 {
             for y in 0..4 {
                 for x in 0..4 {
