@@ -17,8 +17,7 @@ pub enum Skipping {
     /// Walk every voxel between entry and exit.
     None,
     /// Walk coarse cells of (4·`brick_size`)³ voxels, then bricks of `brick_size`³, and descend
-    /// only where some σ_t > 0, walking each run of consecutive occupied bricks in one voxel walk;
-    /// all levels share one plane formula, so they agree exactly.
+    /// only where some σ_t > 0, walking each run of consecutive occupied bricks in one voxel walk.
     BrickDda { brick_size: usize },
     /// Find the non-empty bricks a ray meets with an obvhs BVH over their boxes, then walk each.
     BrickBvh { brick_size: usize },
@@ -346,7 +345,6 @@ impl<'g> DdaTracer<'g> {
         // Starting voxel and the plane index of the next crossing on each axis.
         let mut idx = [0i64; 3];
         let mut k = [0f64; 3];
-        let mut tn = [f64::INFINITY; 3];
         for a in 0..3 {
             let x = (f.origin[a] + f.dir[a] * t0 - self.lo[a]) / self.h[a];
             let i = if f.step[a] < 0 {
@@ -357,10 +355,8 @@ impl<'g> DdaTracer<'g> {
             idx[a] = i.max(range[a].0 as f64).min(range[a].1 as f64) as i64;
             if f.step[a] != 0 {
                 k[a] = (idx[a] + (f.step[a] > 0) as i64) as f64;
-                tn[a] = f.c0[a] + k[a] * f.c1[a];
             }
         }
-        let _ = tn;
         // Along each axis the ray meets planes k₀, k₀ ± 1, … at times b + n·g (n = 0, 1, …), with
         // b the first crossing and g > 0 the spacing: few live values, one add to step an axis.
         let base: [f64; 3] = std::array::from_fn(|a| {
@@ -450,8 +446,7 @@ impl<'g> DdaTracer<'g> {
 /// returns false, and returns false then.
 ///
 /// Plane `k` (in voxel units, capped at the grid's far face) of axis `a` is met at
-/// `c0_a + k·c1_a`, computed afresh each time, so no error builds up; [`DdaTracer::walk_voxels`]
-/// uses the same expression, so brick and voxel walks agree on every shared plane.
+/// `c0_a + k·c1_a`, computed afresh each time, so no error builds up.
 #[inline(always)]
 fn walk(
     tracer: &DdaTracer<'_>,

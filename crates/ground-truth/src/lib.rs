@@ -6,11 +6,12 @@
 //! with σ_t > 0 over a positive length (`occluded`).
 //!
 //! Why it is shaped like this:
-//! - **f64 throughout, crossings never accumulated.** The time at which the ray meets voxel plane
-//!   `k` of axis `a` is computed afresh as `(min_a + k·h_a − o_a) / d_a`, so its error does not
-//!   grow with the number of voxels crossed (an f32 `t += Δt` loses ~1e-4 relative optical depth
-//!   over long, nearly axis-aligned rays). Coarse (brick) and fine (voxel) planes use the same
-//!   formula, which keeps two-level traversal consistent to the last bit.
+//! - **f64 throughout, crossings never accumulated.** The time at which the ray meets the `n`-th
+//!   voxel plane along an axis is computed afresh as `b + n·g` (first crossing `b`, spacing `g`,
+//!   each rounded once), so its error stays an ulp or two of `t` however many voxels the ray
+//!   crosses (an f32 `t += Δt` loses ~1e-4 relative optical depth over long, nearly axis-aligned
+//!   rays). Brick walks use `(min_a − o_a)/u_a + k·h_a/u_a`; where the two levels meet, every walk
+//!   clamps its pieces to the interval it was given, so they tile the ray with no gap or overlap.
 //! - **Robust corner cases.** Zero and negative-zero direction components never cross a plane
 //!   (their plane times are +∞, and `-0.0` is treated as `0.0`); a point exactly on a plane belongs
 //!   to the voxel the ray is moving into; origins inside the box, on faces, edges or corners, and
