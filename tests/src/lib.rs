@@ -27,6 +27,26 @@ pub fn shared_file(rel: &str, test: &str) -> Option<PathBuf> {
     }
 }
 
+/// The reference cases in ../shared/reference/gt: `(name, grid path)` for every `.vol`, sorted,
+/// or `None` (with a message naming `test`) when the folder is absent.
+pub fn reference_gt_cases(test: &str) -> Option<Vec<(String, PathBuf)>> {
+    let Some(dir) = shared_dir()
+        .map(|d| d.join("reference/gt"))
+        .filter(|d| d.is_dir())
+    else {
+        eprintln!("skipping {test}: ../shared/reference/gt is not available");
+        return None;
+    };
+    let mut cases: Vec<(String, PathBuf)> = std::fs::read_dir(&dir)
+        .expect("the reference folder is readable")
+        .map(|e| e.expect("a readable entry").path())
+        .filter(|p| p.extension().is_some_and(|e| e == "vol"))
+        .map(|p| (p.file_stem().unwrap().to_string_lossy().into_owned(), p))
+        .collect();
+    cases.sort();
+    Some(cases)
+}
+
 /// The generalised winding number of `mesh` at `p`: the sum of the signed solid angles of its
 /// triangles over 4π (van Oosterom–Strackee), by brute force in f64. 1 inside a closed outward
 /// mesh, 0 outside, fractional near holes.

@@ -2,7 +2,7 @@
 //! read here by an independent byte-level parser, and with the resolution its name states.
 
 use voxel_grid::io::read_vol;
-use voxtau_tests::shared_dir;
+use voxtau_tests::reference_gt_cases;
 
 fn le_i32(b: &[u8], at: usize) -> i32 {
     i32::from_le_bytes(b[at..at + 4].try_into().unwrap())
@@ -14,19 +14,11 @@ fn le_f32(b: &[u8], at: usize) -> f32 {
 
 #[test]
 fn reference_vol_files_load_with_their_resolution_and_bounds() {
-    let Some(dir) = shared_dir()
-        .map(|d| d.join("reference/gt"))
-        .filter(|d| d.is_dir())
-    else {
-        eprintln!("skipping: ../shared/reference/gt is not available");
+    let Some(cases) = reference_gt_cases("the reference grid check") else {
         return;
     };
     let mut checked = 0;
-    for entry in std::fs::read_dir(&dir).unwrap() {
-        let path = entry.unwrap().path();
-        if path.extension().is_none_or(|e| e != "vol") {
-            continue;
-        }
+    for (stem, path) in cases {
         let bytes = std::fs::read(&path).unwrap();
         let grid = read_vol(&path).unwrap_or_else(|e| panic!("{e}"));
         let res = [le_i32(&bytes, 8), le_i32(&bytes, 12), le_i32(&bytes, 16)].map(|n| n as usize);
@@ -36,7 +28,6 @@ fn reference_vol_files_load_with_their_resolution_and_bounds() {
         assert_eq!(grid.bounds().min().to_array(), min);
         assert_eq!(grid.bounds().max().to_array(), max);
         // Names like rand3_8x8x8 state the resolution.
-        let stem = path.file_stem().unwrap().to_str().unwrap();
         if let Some(dims) = stem.rsplit('_').next().filter(|d| d.contains('x')) {
             let named: Vec<usize> = dims.split('x').map(|n| n.parse().unwrap()).collect();
             assert_eq!(grid.resolution().to_vec(), named, "{stem}");

@@ -3,7 +3,7 @@
 //! optical depth within 1e-4 relative, and the same occlusion flag — for every skipping mode.
 
 use ground_truth::{DVec3, DdaTracer, Ray, Skipping, ThroughputEstimator};
-use voxtau_tests::shared_dir;
+use voxtau_tests::reference_gt_cases;
 
 fn read_csv(path: &std::path::Path) -> Vec<Vec<f64>> {
     let text = std::fs::read_to_string(path).unwrap();
@@ -20,20 +20,12 @@ fn read_csv(path: &std::path::Path) -> Vec<Vec<f64>> {
 
 #[test]
 fn every_reference_case_matches() {
-    let Some(dir) = shared_dir()
-        .map(|d| d.join("reference/gt"))
-        .filter(|d| d.is_dir())
-    else {
-        eprintln!("skipping: ../shared/reference/gt is not available");
+    let Some(all) = reference_gt_cases("the reference comparison") else {
         return;
     };
     let mut cases = 0;
-    for entry in std::fs::read_dir(&dir).unwrap() {
-        let path = entry.unwrap().path();
-        if path.extension().is_none_or(|e| e != "vol") {
-            continue;
-        }
-        let stem = path.file_stem().unwrap().to_str().unwrap().to_owned();
+    for (stem, path) in all {
+        let dir = path.parent().unwrap();
         let grid = voxel_grid::io::read_vol(&path).unwrap();
         let rays: Vec<Ray> = read_csv(&dir.join(format!("{stem}.rays.csv")))
             .iter()

@@ -37,7 +37,7 @@
 //! inside test.
 
 use crate::{Bounds, GridError, VoxelGrid, checked_voxel_count};
-use glam::{Vec3, Vec3A};
+use glam::{DVec3, Vec3, Vec3A};
 use obvhs::{BvhBuildParams, bvh2::Bvh2, triangle::Triangle};
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
@@ -462,37 +462,25 @@ struct PreparedTriangle {
 
 impl PreparedTriangle {
     fn new(tri: [[f64; 3]; 3], e: [f64; 3]) -> Self {
-        let sub = |p: [f64; 3], q: [f64; 3]| -> [f64; 3] { std::array::from_fn(|a| p[a] - q[a]) };
-        let cross = |p: [f64; 3], q: [f64; 3]| -> [f64; 3] {
-            [
-                p[1] * q[2] - p[2] * q[1],
-                p[2] * q[0] - p[0] * q[2],
-                p[0] * q[1] - p[1] * q[0],
-            ]
-        };
-        let dot = |p: [f64; 3], q: [f64; 3]| p[0] * q[0] + p[1] * q[1] + p[2] * q[2];
-        let edges = [
-            sub(tri[1], tri[0]),
-            sub(tri[2], tri[1]),
-            sub(tri[0], tri[2]),
-        ];
+        let v = tri.map(DVec3::from_array);
+        let e = DVec3::from_array(e);
+        let edges = [v[1] - v[0], v[2] - v[1], v[0] - v[2]];
         let mut axes = [[0.0; 3]; 10];
-        axes[0] = cross(edges[0], edges[1]);
+        axes[0] = edges[0].cross(edges[1]).to_array();
         for (i, edge) in edges.iter().enumerate() {
-            for a in 0..3 {
-                let mut unit = [0.0; 3];
-                unit[a] = 1.0;
-                axes[1 + 3 * i + a] = cross(unit, *edge);
+            for (a, unit) in [DVec3::X, DVec3::Y, DVec3::Z].into_iter().enumerate() {
+                axes[1 + 3 * i + a] = unit.cross(*edge).to_array();
             }
         }
         let mut lo = [0.0; 10];
         let mut hi = [0.0; 10];
         let mut radius = [0.0; 10];
         for (k, axis) in axes.iter().enumerate() {
-            let p = tri.map(|v| dot(*axis, v));
+            let axis = DVec3::from_array(*axis);
+            let p = v.map(|q| axis.dot(q));
             lo[k] = p[0].min(p[1]).min(p[2]);
             hi[k] = p[0].max(p[1]).max(p[2]);
-            radius[k] = e[0] * axis[0].abs() + e[1] * axis[1].abs() + e[2] * axis[2].abs();
+            radius[k] = e.dot(axis.abs());
         }
         Self {
             axes,
