@@ -231,12 +231,28 @@ pub fn demo(args: DemoArgs, ui: &Ui) -> Result<()> {
             (grid, args.out.join("mesh.vol"))
         }
         None => (
-            voxel_grid::generate::cloud(64, 16.0, 1)?,
+            voxel_grid::generate::cloud(64, 4.0, 1)?,
             args.out.join("cloud.vol"),
         ),
     };
     io::write_grid(&path, &grid)?;
     print_line(&format!("wrote {}", path.display()));
     print_line(&describe(&grid));
+    // An exact render of the scene under light from (phi, theta) = (30°, 60°).
+    let tracer = ground_truth::DdaTracer::new(&grid);
+    let view = ground_truth::render::OrthoView::new(
+        grid.bounds(),
+        30f64.to_radians(),
+        60f64.to_radians(),
+        512,
+        512,
+    );
+    let image = crate::trace_cmds::render_image(&tracer, &view, 1, ui);
+    let png = args.out.join("exact_phi30_theta60.png");
+    crate::trace_cmds::write_image(&png, 512, 512, &image.tau)?;
+    print_line(&format!(
+        "wrote {} (exact throughput, 512x512, PNG value = round(255·τ))",
+        png.display()
+    ));
     Ok(())
 }

@@ -42,7 +42,8 @@ enum Command {
     /// Benchmarks; results are printed as a Markdown table.
     #[command(subcommand)]
     Bench(bench_cmds::BenchCommand),
-    /// The main job on a built-in scene: for now, generate a built-in cloud and describe it.
+    /// The main job on a built-in scene: for now, generate a built-in cloud, describe it and render
+    /// its exact throughput.
     Demo(grid_cmds::DemoArgs),
 }
 
