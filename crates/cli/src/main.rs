@@ -6,6 +6,7 @@
 //! was at fault (a malformed file, an invalid value) and 1 otherwise.
 
 mod bench_cmds;
+mod dataset_cmds;
 mod grid_cmds;
 mod progress;
 mod trace_cmds;
@@ -39,6 +40,8 @@ enum Command {
     Trace(trace_cmds::TraceArgs),
     /// An orthographic throughput image of a grid under a directional light.
     Render(trace_cmds::RenderArgs),
+    /// Generate a labelled training/evaluation dataset shard (volumes, queries, exact labels).
+    Dataset(dataset_cmds::DatasetArgs),
     /// Benchmarks; results are printed as a Markdown table.
     #[command(subcommand)]
     Bench(bench_cmds::BenchCommand),
@@ -63,6 +66,10 @@ fn is_bad_input(err: &anyhow::Error) -> bool {
         cause.is::<voxel_grid::GridError>()
             || cause.is::<voxel_grid::voxelize::MeshError>()
             || cause.is::<ground_truth::TraceError>()
+            || matches!(
+                cause.downcast_ref::<neural_model::dataset::DatasetError>(),
+                Some(e) if !matches!(e, neural_model::dataset::DatasetError::Io(IoError::Write { .. }))
+            )
             || cause.is::<grid_cmds::BadArgument>()
     })
 }
@@ -93,6 +100,7 @@ fn main() -> ExitCode {
         Command::Generate(args) => grid_cmds::generate(args, &ui),
         Command::Trace(args) => trace_cmds::trace(args, &ui),
         Command::Render(args) => trace_cmds::render(args, &ui),
+        Command::Dataset(args) => dataset_cmds::dataset(args, &ui),
         Command::Bench(command) => bench_cmds::run(command, &ui),
         Command::Demo(args) => grid_cmds::demo(args, &ui),
     };

@@ -327,3 +327,54 @@ fn render_writes_png_and_exr_with_the_documented_mapping() {
     ]);
     assert_bad_input(&o, &["0x8"]);
 }
+
+#[test]
+fn dataset_writes_a_finished_shard_and_rejects_bad_arguments() {
+    let d = scratch("dataset");
+    let out = d.join("ds");
+    let o = voxtau(&[
+        "-q",
+        "dataset",
+        "--sizes",
+        "1,4",
+        "--volumes",
+        "9",
+        "--queries-per-volume",
+        "7",
+        "--seed",
+        "5",
+        "--shard",
+        "1/2",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let shard = out.join("shard-001-of-002");
+    let manifest = std::fs::read_to_string(shard.join("manifest.json")).unwrap();
+    assert!(manifest.contains("\"volumes_in_shard\": 4"), "{manifest}");
+    let (rows, labels) =
+        voxel_grid::io::read_npy_matrix(&shard.join("size4_labels.npy"), 2).unwrap();
+    assert_eq!(rows, 4 * 7);
+    assert!(
+        labels
+            .chunks(2)
+            .all(|l| (0.0..=1.0).contains(&l[0]) && (l[1] == 0.0 || l[1] == 1.0))
+    );
+    for (args, mention) in [
+        (vec!["--sizes", "3"], "size 3"),
+        (vec!["--shard", "2/2"], "shard 2/2"),
+        (vec!["--shard", "x"], "shard 'x'"),
+    ] {
+        let mut all = vec![
+            "dataset",
+            "--volumes",
+            "4",
+            "--queries-per-volume",
+            "2",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        all.extend(args);
+        assert_bad_input(&voxtau(&all), &[mention]);
+    }
+}

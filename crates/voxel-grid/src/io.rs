@@ -483,6 +483,27 @@ pub fn read_npy_matrix(path: &Path, columns: usize) -> Result<(usize, Vec<f64>),
     Ok((rows as usize, values))
 }
 
+/// Writes a 2D `.npy` array of little-endian `f32` (`'<f4'`), `rows × columns`, atomically.
+pub fn write_npy_matrix_f32(
+    path: &Path,
+    rows: usize,
+    columns: usize,
+    values: &[f32],
+) -> Result<(), IoError> {
+    assert_eq!(
+        values.len(),
+        rows * columns,
+        "a matrix of {rows} × {columns} values"
+    );
+    write_atomically(path, |w| {
+        w.write_all(&npy_header(&[rows, columns]))?;
+        for v in values {
+            w.write_all(&v.to_le_bytes())?;
+        }
+        Ok(())
+    })
+}
+
 /// Writes a 2D `.npy` array of little-endian `f64` (`'<f8'`), `rows × columns`, atomically.
 pub fn write_npy_matrix_f64(
     path: &Path,
