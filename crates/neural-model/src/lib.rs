@@ -6,4 +6,6 @@
 //! depends on `ground-truth` only to label data; the candle model, its training and evaluation
 //! follow in this crate.
 
+pub mod conv;
 pub mod dataset;
+pub mod model;

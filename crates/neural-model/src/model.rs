@@ -1,0 +1,567 @@
+//! The network of the paper: f_σ → g_w (applied progressively) → g_τ(z_ω, ·) → f_τ(·, z_x).
+//!
+//! - f_σ encodes each voxel's σ_t into `latent` features: [`Encoder::Linear`] keeps the code linear
+//!   in σ (`σ·a`, and g_w a linear map), so the latent of a volume is a linear code of its grid —
+//!   optical depth is linear in σ, and a design that keeps that structure can learn it rather than
+//!   approximate it; [`Encoder::Mlp`] is the paper's nonlinear one (`MLP(σ)` and ReLU after g_w).
+//! - g_w is one kernel-2/stride-2 3D convolution ([`crate::conv::conv2x2x2`]) with the same weights
+//!   at every level, applied until one vector `w_n` is left, so any power-of-two N works —
+//!   including sizes never trained on; N = 1 is the voxel's own code.
+//! - z_ω = f_ω(φ, θ) and z_x = f_x(x): Fourier features (sin/cos of octaves of the direction vector
+//!   and of the entry point) or, as the paper has them, learned MLPs of the raw inputs.
+//! - g_τ(z_ω, w_n) → z_τ and f_τ(z_τ, z_x) → (optical depth ≥ 0, occlusion logit): MLPs; the
+//!   throughput is `τ̂ = exp(−softplus(·))`, so it lies in (0, 1] by construction.
+//!
+//! Models are saved as safetensors with their configuration in the file's metadata, so a file is
+//! self-describing and loading checks every tensor's name and shape against it.
+
+use crate::conv::conv2x2x2;
+use candle_core::{DType, Device, Module, Tensor};
+use candle_nn::{Linear, VarBuilder, VarMap, linear};
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+/// Errors from building, running, saving and loading models.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    #[error("model configuration is invalid: {0}")]
+    Config(String),
+    #[error("cube size {size} is not a power of two from 1 to 1024")]
+    InvalidSize { size: usize },
+    #[error("'{path}' is not a voxtau model: {reason}")]
+    BadModelFile { path: PathBuf, reason: String },
+    #[error(transparent)]
+    Io(#[from] voxel_grid::io::IoError),
+    #[error("tensor computation failed: {0}")]
+    Candle(#[from] candle_core::Error),
+}
+
+/// How f_σ and g_w encode the grid.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Encoder {
+    Linear,
+    Mlp,
+}
+
+/// How f_ω and f_x encode angles and positions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum InputEncoding {
+    /// sin/cos of `2^k·π·v` for `k < frequencies`, plus `v` itself.
+    Fourier,
+    /// A learned two-layer MLP of the raw input (the paper's f_x and f_ω).
+    Learned,
+}
+
+/// The hyper-parameters of a model (the `[model]` table of a config file).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// D: features per voxel and of the volume's latent w_n.
+    pub latent: usize,
+    /// Width of the hidden layers of g_τ and f_τ.
+    pub hidden: usize,
+    pub encoder: Encoder,
+    pub angle_encoding: InputEncoding,
+    pub position_encoding: InputEncoding,
+    /// Octaves of the Fourier features.
+    pub frequencies: usize,
+}
+
+impl ModelConfig {
+    pub fn validate(&self) -> Result<(), ModelError> {
+        let check = |ok: bool, what: &str| {
+            if ok {
+                Ok(())
+            } else {
+                Err(ModelError::Config(what.to_owned()))
+            }
+        };
+        check(
+            (1..=1024).contains(&self.latent),
+            "latent must lie in 1..=1024",
+        )?;
+        check(
+            (1..=4096).contains(&self.hidden),
+            "hidden must lie in 1..=4096",
+        )?;
+        check(self.frequencies <= 16, "frequencies must be at most 16")
+    }
+
+    /// Width of z_ω or z_x for an input of `dims` values.
+    fn encoded_width(&self, encoding: InputEncoding, dims: usize) -> usize {
+        match encoding {
+            InputEncoding::Fourier => dims * (1 + 2 * self.frequencies),
+            InputEncoding::Learned => self.hidden,
+        }
+    }
+}
+
+/// `ln(1 + eˣ)`, computed as `max(x, 0) + ln(1 + e^−|x|)` so it neither overflows nor loses
+/// small values.
+fn softplus(x: &Tensor) -> candle_core::Result<Tensor> {
+    x.relu()? + x.abs()?.neg()?.exp()?.affine(1.0, 1.0)?.log()?
+}
+
+/// A two-layer perceptron with ReLU.
+struct Mlp {
+    a: Linear,
+    b: Linear,
+}
+
+impl Mlp {
+    fn new(
+        input: usize,
+        hidden: usize,
+        output: usize,
+        vb: VarBuilder,
+    ) -> candle_core::Result<Self> {
+        Ok(Self {
+            a: linear(input, hidden, vb.pp("0"))?,
+            b: linear(hidden, output, vb.pp("1"))?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.b.forward(&self.a.forward(x)?.relu()?)
+    }
+}
+
+/// The network and its variables.
+pub struct Model {
+    pub config: ModelConfig,
+    vars: VarMap,
+    device: Device,
+    sigma_linear: Option<Tensor>,
+    sigma_mlp: Option<Mlp>,
+    conv_weight: Tensor,
+    conv_bias: Tensor,
+    angle_mlp: Option<Mlp>,
+    position_mlp: Option<Mlp>,
+    g_tau: Mlp,
+    f_tau: Mlp,
+}
+
+/// One batch of predictions.
+pub struct Prediction {
+    /// Optical depth ≥ 0, `[Q]`.
+    pub optical_depth: Tensor,
+    /// Occlusion logit, `[Q]`.
+    pub occlusion_logit: Tensor,
+}
+
+impl Prediction {
+    /// τ̂ = exp(−optical depth) ∈ (0, 1].
+    pub fn tau(&self) -> candle_core::Result<Tensor> {
+        self.optical_depth.neg()?.exp()
+    }
+
+    /// M̂ = sigmoid(logit).
+    pub fn occlusion(&self) -> candle_core::Result<Tensor> {
+        candle_nn::ops::sigmoid(&self.occlusion_logit)
+    }
+}
+
+impl Model {
+    /// A freshly initialised model on the CPU. Variables are created in a fixed order under fixed
+    /// names, so two models with the same config and candle seed start identical.
+    pub fn new(config: ModelConfig) -> Result<Self, ModelError> {
+        config.validate()?;
+        let device = Device::Cpu;
+        let vars = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vars, DType::F32, &device);
+        let d = config.latent;
+        let (sigma_linear, sigma_mlp) = match config.encoder {
+            Encoder::Linear => (
+                Some(vb.get_with_hints(
+                    (1, d),
+                    "f_sigma.weight",
+                    candle_nn::init::DEFAULT_KAIMING_NORMAL,
+                )?),
+                None,
+            ),
+            Encoder::Mlp => (None, Some(Mlp::new(1, d, d, vb.pp("f_sigma"))?)),
+        };
+        // g_w starts as the block mean of each channel (plus a little noise), so an untrained
+        // model already reads a sensible coarse grid.
+        let mean = Tensor::eye(d, DType::F32, &device)?
+            .repeat((8, 1))?
+            .affine(1.0 / 8.0, 0.0)?;
+        let conv_weight =
+            vb.get_with_hints((8 * d, d), "g_w.weight", candle_nn::Init::Const(0.0))?;
+        let noise = Tensor::randn(0f32, 0.01, (8 * d, d), &device)?;
+        vars.data()
+            .lock()
+            .expect("not poisoned")
+            .get("g_w.weight")
+            .expect("just created")
+            .set(&(mean + noise)?)?;
+        let conv_bias = vb.get_with_hints(d, "g_w.bias", candle_nn::Init::Const(0.0))?;
+        let angle_width = config.encoded_width(config.angle_encoding, 3);
+        let position_width = config.encoded_width(config.position_encoding, 3);
+        let angle_mlp = match config.angle_encoding {
+            InputEncoding::Learned => {
+                Some(Mlp::new(2, config.hidden, config.hidden, vb.pp("f_omega"))?)
+            }
+            InputEncoding::Fourier => None,
+        };
+        let position_mlp = match config.position_encoding {
+            InputEncoding::Learned => {
+                Some(Mlp::new(3, config.hidden, config.hidden, vb.pp("f_x"))?)
+            }
+            InputEncoding::Fourier => None,
+        };
+        let g_tau = Mlp::new(
+            d + angle_width,
+            config.hidden,
+            config.hidden,
+            vb.pp("g_tau"),
+        )?;
+        let f_tau = Mlp::new(
+            config.hidden + position_width,
+            config.hidden,
+            2,
+            vb.pp("f_tau"),
+        )?;
+        Ok(Self {
+            config,
+            vars,
+            device,
+            sigma_linear,
+            sigma_mlp,
+            conv_weight,
+            conv_bias,
+            angle_mlp,
+            position_mlp,
+            g_tau,
+            f_tau,
+        })
+    }
+
+    /// The model's variables, sorted by name (VarMap hands them out in hash order).
+    pub fn sorted_vars(&self) -> Vec<(String, candle_core::Var)> {
+        let data = self.vars.data().lock().expect("not poisoned");
+        let mut v: Vec<_> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// The latents w_n `[B, D]` of `B` volumes of `n³` voxels each (σ_t values x fastest).
+    pub fn encode(&self, sigma: &[f32], n: usize) -> Result<Tensor, ModelError> {
+        if !n.is_power_of_two() || n > 1024 {
+            return Err(ModelError::InvalidSize { size: n });
+        }
+        let voxels = n * n * n;
+        if sigma.is_empty() || sigma.len() % voxels != 0 {
+            return Err(ModelError::Config(format!(
+                "{} σ values are not whole {n}³ volumes",
+                sigma.len()
+            )));
+        }
+        let b = sigma.len() / voxels;
+        let x = Tensor::from_slice(sigma, (b, n, n, n, 1), &self.device)?;
+        let mut w = match (&self.sigma_linear, &self.sigma_mlp) {
+            (Some(a), _) => x.broadcast_mul(&a.reshape((1, 1, 1, 1, self.config.latent))?)?,
+            (None, Some(mlp)) => mlp.forward(&x.reshape((b * voxels, 1))?)?.reshape((
+                b,
+                n,
+                n,
+                n,
+                self.config.latent,
+            ))?,
+            _ => unreachable!("one encoder"),
+        };
+        let mut size = n;
+        while size > 1 {
+            w = conv2x2x2(&w, &self.conv_weight, Some(&self.conv_bias))?;
+            if self.config.encoder == Encoder::Mlp {
+                w = w.relu()?;
+            }
+            size /= 2;
+        }
+        Ok(w.reshape((b, self.config.latent))?)
+    }
+
+    fn fourier(&self, v: &Tensor) -> candle_core::Result<Tensor> {
+        let mut parts = vec![v.clone()];
+        for k in 0..self.config.frequencies {
+            let scaled = v.affine(std::f64::consts::PI * 2f64.powi(k as i32), 0.0)?;
+            parts.push(scaled.sin()?);
+            parts.push(scaled.cos()?);
+        }
+        Tensor::cat(&parts, 1)
+    }
+
+    /// Predictions for queries: `latents` `[B, D]`, `volume` `[Q]` (u32 index into the batch),
+    /// `angles` `[Q, 2]` (φ, θ radians), `entry` `[Q, 3]`.
+    pub fn predict(
+        &self,
+        latents: &Tensor,
+        volume: &Tensor,
+        angles: &Tensor,
+        entry: &Tensor,
+    ) -> Result<Prediction, ModelError> {
+        let w = latents.index_select(volume, 0)?;
+        let z_omega = match &self.angle_mlp {
+            Some(mlp) => mlp.forward(angles)?.relu()?,
+            None => {
+                // The unit vector towards the light, then Fourier features of it.
+                let phi = angles.narrow(1, 0, 1)?;
+                let theta = angles.narrow(1, 1, 1)?;
+                let dir = Tensor::cat(
+                    &[
+                        (theta.sin()? * phi.cos()?)?,
+                        (theta.sin()? * phi.sin()?)?,
+                        theta.cos()?,
+                    ],
+                    1,
+                )?;
+                self.fourier(&dir)?
+            }
+        };
+        let z_x = match &self.position_mlp {
+            Some(mlp) => mlp.forward(entry)?.relu()?,
+            None => self.fourier(entry)?,
+        };
+        let z_tau = self
+            .g_tau
+            .forward(&Tensor::cat(&[&w, &z_omega], 1)?)?
+            .relu()?;
+        let out = self.f_tau.forward(&Tensor::cat(&[&z_tau, &z_x], 1)?)?;
+        let optical_depth = softplus(&out.narrow(1, 0, 1)?.squeeze(1)?)?;
+        let occlusion_logit = out.narrow(1, 1, 1)?.squeeze(1)?;
+        Ok(Prediction {
+            optical_depth,
+            occlusion_logit,
+        })
+    }
+
+    /// Saves the variables and the configuration (as metadata) to a safetensors file, atomically.
+    pub fn save(&self, path: &Path) -> Result<(), ModelError> {
+        let vars = self.sorted_vars();
+        let tensors: Vec<(String, Tensor)> = vars
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+            .collect();
+        let config =
+            toml::to_string(&self.config).map_err(|e| ModelError::Config(e.to_string()))?;
+        let metadata = HashMap::from([
+            ("voxtau_model".to_owned(), config),
+            ("format".to_owned(), "voxtau-model-1".to_owned()),
+        ]);
+        let bytes =
+            safetensors::serialize(tensors.iter().map(|(k, t)| (k.as_str(), t)), Some(metadata))
+                .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        voxel_grid::io::write_atomically(path, |w| std::io::Write::write_all(w, &bytes))?;
+        Ok(())
+    }
+
+    /// Loads a model saved by [`Model::save`], checking the format, the config and every tensor.
+    pub fn load(path: &Path) -> Result<Self, ModelError> {
+        let bad = |reason: String| ModelError::BadModelFile {
+            path: path.to_owned(),
+            reason,
+        };
+        let bytes = std::fs::read(path).map_err(|source| voxel_grid::io::IoError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+            .map_err(|e| bad(format!("not a safetensors file ({e})")))?;
+        let info = meta.metadata().clone().unwrap_or_default();
+        if info.get("format").map(String::as_str) != Some("voxtau-model-1") {
+            return Err(bad(
+                "no voxtau-model-1 format tag in its metadata".to_owned()
+            ));
+        }
+        let config_text = info
+            .get("voxtau_model")
+            .ok_or_else(|| bad("no model configuration in its metadata".to_owned()))?;
+        let config: ModelConfig = toml::from_str(config_text)
+            .map_err(|e| bad(format!("its configuration is malformed: {e}")))?;
+        let model = Self::new(config).map_err(|e| bad(e.to_string()))?;
+        let stored = candle_core::safetensors::load_buffer(&bytes, &model.device)
+            .map_err(|e| bad(e.to_string()))?;
+        for (name, var) in model.sorted_vars() {
+            let tensor = stored
+                .get(&name)
+                .ok_or_else(|| bad(format!("tensor '{name}' is missing")))?;
+            if tensor.dims() != var.dims() {
+                return Err(bad(format!(
+                    "tensor '{name}' has shape {:?}, the config needs {:?}",
+                    tensor.dims(),
+                    var.dims()
+                )));
+            }
+            var.set(&tensor.to_dtype(DType::F32)?)?;
+        }
+        if stored.len() != model.sorted_vars().len() {
+            return Err(bad(format!(
+                "{} tensors stored, the config has {}",
+                stored.len(),
+                model.sorted_vars().len()
+            )));
+        }
+        Ok(model)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Var;
+
+    fn config(encoder: Encoder, encoding: InputEncoding) -> ModelConfig {
+        ModelConfig {
+            latent: 8,
+            hidden: 16,
+            encoder,
+            angle_encoding: encoding,
+            position_encoding: encoding,
+            frequencies: 3,
+        }
+    }
+
+    fn queries(q: usize, b: usize, dev: &Device) -> (Tensor, Tensor, Tensor) {
+        let volume = Tensor::from_vec(
+            (0..q as u32).map(|i| i % b as u32).collect::<Vec<_>>(),
+            q,
+            dev,
+        )
+        .unwrap();
+        let angles = Tensor::rand(0f32, 3.0, (q, 2), dev).unwrap();
+        let entry = Tensor::rand(0f32, 1.0, (q, 3), dev).unwrap();
+        (volume, angles, entry)
+    }
+
+    #[test]
+    fn latents_and_predictions_have_the_right_shapes_for_every_size() -> Result<(), ModelError> {
+        for (enc, inp) in [
+            (Encoder::Linear, InputEncoding::Fourier),
+            (Encoder::Mlp, InputEncoding::Learned),
+        ] {
+            let m = Model::new(config(enc, inp))?;
+            for n in [1usize, 2, 4, 8, 16] {
+                let sigma = vec![1.0f32; 3 * n * n * n];
+                let w = m.encode(&sigma, n)?;
+                assert_eq!(w.dims(), &[3, 8]);
+                let (v, a, e) = queries(7, 3, m.device());
+                let p = m.predict(&w, &v, &a, &e)?;
+                assert_eq!(p.optical_depth.dims(), &[7]);
+                let tau = p.tau()?.to_vec1::<f32>()?;
+                assert!(tau.iter().all(|t| *t > 0.0 && *t <= 1.0));
+            }
+            assert!(matches!(
+                m.encode(&[1.0; 27], 3),
+                Err(ModelError::InvalidSize { size: 3 })
+            ));
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn linear_encoder_latent_is_linear_in_sigma() -> Result<(), ModelError> {
+        let m = Model::new(config(Encoder::Linear, InputEncoding::Fourier))?;
+        // Zero bias: w(2σ) = 2·w(σ) and w(σ₁ + σ₂) = w(σ₁) + w(σ₂).
+        m.sorted_vars()
+            .iter()
+            .find(|(k, _)| k == "g_w.bias")
+            .unwrap()
+            .1
+            .set(&Tensor::zeros(8, DType::F32, m.device())?)?;
+        let a: Vec<f32> = (0..64).map(|i| (i % 7) as f32).collect();
+        let b: Vec<f32> = (0..64).map(|i| (i % 3) as f32 * 0.5).collect();
+        let sum: Vec<f32> = a.iter().zip(&b).map(|(x, y)| x + y).collect();
+        let wa = m.encode(&a, 4)?.to_vec2::<f32>()?;
+        let wb = m.encode(&b, 4)?.to_vec2::<f32>()?;
+        let ws = m.encode(&sum, 4)?.to_vec2::<f32>()?;
+        for k in 0..8 {
+            assert!((ws[0][k] - wa[0][k] - wb[0][k]).abs() < 1e-3, "{k}");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn save_then_load_gives_identical_predictions_and_bad_files_are_named() -> Result<(), ModelError>
+    {
+        let dir = std::env::temp_dir().join(format!("voxtau-model-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("m.safetensors");
+        let m = Model::new(config(Encoder::Mlp, InputEncoding::Fourier))?;
+        m.save(&path)?;
+        let back = Model::load(&path)?;
+        assert_eq!(back.config, m.config);
+        let sigma: Vec<f32> = (0..2 * 64).map(|i| (i % 5) as f32).collect();
+        let (v, a, e) = queries(9, 2, m.device());
+        let p1 = m
+            .predict(&m.encode(&sigma, 4)?, &v, &a, &e)?
+            .tau()?
+            .to_vec1::<f32>()?;
+        let p2 = back
+            .predict(&back.encode(&sigma, 4)?, &v, &a, &e)?
+            .tau()?
+            .to_vec1::<f32>()?;
+        assert_eq!(p1, p2);
+        // Corrupt and mismatched files.
+        let junk = dir.join("junk.safetensors");
+        std::fs::write(&junk, b"not a model").unwrap();
+        assert!(matches!(
+            Model::load(&junk),
+            Err(ModelError::BadModelFile { .. })
+        ));
+        let truncated = dir.join("short.safetensors");
+        let bytes = std::fs::read(&path).unwrap();
+        std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
+        assert!(matches!(
+            Model::load(&truncated),
+            Err(ModelError::BadModelFile { .. })
+        ));
+        let other = dir.join("plain.safetensors");
+        candle_core::safetensors::save(
+            &HashMap::from([("x", Tensor::zeros(2, DType::F32, m.device())?)]),
+            &other,
+        )?;
+        match Model::load(&other) {
+            Err(e) => assert!(e.to_string().contains("plain.safetensors"), "{e}"),
+            Ok(_) => panic!("a plain safetensors file loaded as a model"),
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn the_loss_falls_when_overfitting_a_tiny_set() -> Result<(), ModelError> {
+        use candle_nn::Optimizer;
+        let m = Model::new(config(Encoder::Linear, InputEncoding::Fourier))?;
+        let dev = m.device().clone();
+        let sigma: Vec<f32> = (0..4 * 8).map(|i| ((i * 7) % 5) as f32).collect();
+        let (v, a, e) = queries(32, 4, &dev);
+        let target = Tensor::rand(0.1f32, 0.9, 32, &dev)?;
+        let vars: Vec<Var> = m.sorted_vars().into_iter().map(|(_, v)| v).collect();
+        let mut opt = candle_nn::AdamW::new(
+            vars,
+            candle_nn::ParamsAdamW {
+                lr: 1e-2,
+                weight_decay: 0.0,
+                ..Default::default()
+            },
+        )?;
+        let loss_of = |m: &Model| -> Result<Tensor, ModelError> {
+            let p = m.predict(&m.encode(&sigma, 2)?, &v, &a, &e)?;
+            Ok((p.tau()? - &target)?.abs()?.mean_all()?)
+        };
+        let first = loss_of(&m)?.to_scalar::<f32>()?;
+        for _ in 0..200 {
+            let loss = loss_of(&m)?;
+            opt.backward_step(&loss)?;
+        }
+        let last = loss_of(&m)?.to_scalar::<f32>()?;
+        assert!(last < 0.5 * first, "{first} → {last}");
+        Ok(())
+    }
+}
