@@ -165,9 +165,45 @@ impl Prediction {
 }
 
 impl Model {
-    /// A freshly initialised model on the CPU. Variables are created in a fixed order under fixed
-    /// names, so two models with the same config and candle seed start identical.
-    pub fn new(config: ModelConfig) -> Result<Self, ModelError> {
+    /// A freshly initialised model on the CPU, the same for the same `config` and `seed` on every
+    /// machine (candle's CPU generator cannot be seeded, so every variable is drawn here, in name
+    /// order, from a seeded generator): weights normal with variance 2/fan-in, biases zero, and
+    /// g_w the block mean of each channel plus a little noise, so an untrained model already reads
+    /// a sensible coarse grid.
+    pub fn new(config: ModelConfig, seed: u64) -> Result<Self, ModelError> {
+        let model = Self::build(config)?;
+        let mut rng = voxel_grid::generate::SplitMix64::new(seed);
+        let mut normal = move || {
+            // Box–Muller.
+            let (u, v) = (1.0 - rng.next_f64(), rng.next_f64());
+            (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+        };
+        let d = model.config.latent;
+        for (name, var) in model.sorted_vars() {
+            let dims = var.dims().to_vec();
+            let count: usize = dims.iter().product();
+            let values: Vec<f32> = if name.ends_with(".bias") {
+                vec![0.0; count]
+            } else if name == "g_w.weight" {
+                (0..count)
+                    .map(|i| {
+                        let (row, col) = (i / d, i % d);
+                        let mean = if row % d == col { 0.125 } else { 0.0 };
+                        (mean + 0.01 * normal()) as f32
+                    })
+                    .collect()
+            } else {
+                let fan_in = if dims.len() == 2 { dims[1] } else { 1 } as f64;
+                let std = (2.0 / fan_in).sqrt();
+                (0..count).map(|_| (std * normal()) as f32).collect()
+            };
+            var.set(&Tensor::from_vec(values, dims, &model.device)?)?;
+        }
+        Ok(model)
+    }
+
+    /// The network with variables in place but not yet initialised.
+    fn build(config: ModelConfig) -> Result<Self, ModelError> {
         config.validate()?;
         let device = Device::Cpu;
         let vars = VarMap::new();
@@ -184,20 +220,8 @@ impl Model {
             ),
             Encoder::Mlp => (None, Some(Mlp::new(1, d, d, vb.pp("f_sigma"))?)),
         };
-        // g_w starts as the block mean of each channel (plus a little noise), so an untrained
-        // model already reads a sensible coarse grid.
-        let mean = Tensor::eye(d, DType::F32, &device)?
-            .repeat((8, 1))?
-            .affine(1.0 / 8.0, 0.0)?;
         let conv_weight =
             vb.get_with_hints((8 * d, d), "g_w.weight", candle_nn::Init::Const(0.0))?;
-        let noise = Tensor::randn(0f32, 0.01, (8 * d, d), &device)?;
-        vars.data()
-            .lock()
-            .expect("not poisoned")
-            .get("g_w.weight")
-            .expect("just created")
-            .set(&(mean + noise)?)?;
         let conv_bias = vb.get_with_hints(d, "g_w.bias", candle_nn::Init::Const(0.0))?;
         let angle_width = config.encoded_width(config.angle_encoding, 3);
         let position_width = config.encoded_width(config.position_encoding, 3);
@@ -344,6 +368,11 @@ impl Model {
 
     /// Saves the variables and the configuration (as metadata) to a safetensors file, atomically.
     pub fn save(&self, path: &Path) -> Result<(), ModelError> {
+        self.save_with(path, &[])
+    }
+
+    /// [`Model::save`] with extra metadata entries (for example a checkpoint's step).
+    pub fn save_with(&self, path: &Path, extra: &[(&str, String)]) -> Result<(), ModelError> {
         let vars = self.sorted_vars();
         let tensors: Vec<(String, Tensor)> = vars
             .iter()
@@ -351,10 +380,13 @@ impl Model {
             .collect();
         let config =
             toml::to_string(&self.config).map_err(|e| ModelError::Config(e.to_string()))?;
-        let metadata = HashMap::from([
+        let mut metadata = HashMap::from([
             ("voxtau_model".to_owned(), config),
             ("format".to_owned(), "voxtau-model-1".to_owned()),
         ]);
+        for (k, v) in extra {
+            metadata.insert((*k).to_owned(), v.clone());
+        }
         let bytes =
             safetensors::serialize(tensors.iter().map(|(k, t)| (k.as_str(), t)), Some(metadata))
                 .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
@@ -364,6 +396,11 @@ impl Model {
 
     /// Loads a model saved by [`Model::save`], checking the format, the config and every tensor.
     pub fn load(path: &Path) -> Result<Self, ModelError> {
+        Ok(Self::load_with_metadata(path)?.0)
+    }
+
+    /// [`Model::load`], also returning the file's metadata.
+    pub fn load_with_metadata(path: &Path) -> Result<(Self, HashMap<String, String>), ModelError> {
         let bad = |reason: String| ModelError::BadModelFile {
             path: path.to_owned(),
             reason,
@@ -385,7 +422,7 @@ impl Model {
             .ok_or_else(|| bad("no model configuration in its metadata".to_owned()))?;
         let config: ModelConfig = toml::from_str(config_text)
             .map_err(|e| bad(format!("its configuration is malformed: {e}")))?;
-        let model = Self::new(config).map_err(|e| bad(e.to_string()))?;
+        let model = Self::build(config).map_err(|e| bad(e.to_string()))?;
         let stored = candle_core::safetensors::load_buffer(&bytes, &model.device)
             .map_err(|e| bad(e.to_string()))?;
         for (name, var) in model.sorted_vars() {
@@ -408,7 +445,7 @@ impl Model {
                 model.sorted_vars().len()
             )));
         }
-        Ok(model)
+        Ok((model, info))
     }
 }
 
@@ -446,7 +483,7 @@ mod tests {
             (Encoder::Linear, InputEncoding::Fourier),
             (Encoder::Mlp, InputEncoding::Learned),
         ] {
-            let m = Model::new(config(enc, inp))?;
+            let m = Model::new(config(enc, inp), 1)?;
             for n in [1usize, 2, 4, 8, 16] {
                 let sigma = vec![1.0f32; 3 * n * n * n];
                 let w = m.encode(&sigma, n)?;
@@ -466,8 +503,22 @@ mod tests {
     }
 
     #[test]
+    fn the_same_seed_gives_the_same_model_and_another_seed_another() -> Result<(), ModelError> {
+        let weights = |seed| -> Result<Vec<Vec<f32>>, ModelError> {
+            let m = Model::new(config(Encoder::Mlp, InputEncoding::Learned), seed)?;
+            m.sorted_vars()
+                .iter()
+                .map(|(_, v)| Ok(v.as_tensor().flatten_all()?.to_vec1::<f32>()?))
+                .collect()
+        };
+        assert_eq!(weights(3)?, weights(3)?);
+        assert_ne!(weights(3)?, weights(4)?);
+        Ok(())
+    }
+
+    #[test]
     fn linear_encoder_latent_is_linear_in_sigma() -> Result<(), ModelError> {
-        let m = Model::new(config(Encoder::Linear, InputEncoding::Fourier))?;
+        let m = Model::new(config(Encoder::Linear, InputEncoding::Fourier), 1)?;
         // Zero bias: w(2σ) = 2·w(σ) and w(σ₁ + σ₂) = w(σ₁) + w(σ₂).
         m.sorted_vars()
             .iter()
@@ -493,7 +544,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("voxtau-model-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("m.safetensors");
-        let m = Model::new(config(Encoder::Mlp, InputEncoding::Fourier))?;
+        let m = Model::new(config(Encoder::Mlp, InputEncoding::Fourier), 1)?;
         m.save(&path)?;
         let back = Model::load(&path)?;
         assert_eq!(back.config, m.config);
@@ -537,7 +588,7 @@ mod tests {
     #[test]
     fn the_loss_falls_when_overfitting_a_tiny_set() -> Result<(), ModelError> {
         use candle_nn::Optimizer;
-        let m = Model::new(config(Encoder::Linear, InputEncoding::Fourier))?;
+        let m = Model::new(config(Encoder::Linear, InputEncoding::Fourier), 1)?;
         let dev = m.device().clone();
         let sigma: Vec<f32> = (0..4 * 8).map(|i| ((i * 7) % 5) as f32).collect();
         let (v, a, e) = queries(32, 4, &dev);
