@@ -10,6 +10,7 @@ mod dataset_cmds;
 mod grid_cmds;
 mod progress;
 mod trace_cmds;
+mod train_cmds;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -42,6 +43,8 @@ enum Command {
     Render(trace_cmds::RenderArgs),
     /// Generate a labelled training/evaluation dataset shard (volumes, queries, exact labels).
     Dataset(dataset_cmds::DatasetArgs),
+    /// Train a neural model on a dataset (config in TOML; see configs/).
+    Train(train_cmds::TrainArgs),
     /// Benchmarks; results are printed as a Markdown table.
     #[command(subcommand)]
     Bench(bench_cmds::BenchCommand),
@@ -66,6 +69,18 @@ fn is_bad_input(err: &anyhow::Error) -> bool {
         cause.is::<voxel_grid::GridError>()
             || cause.is::<voxel_grid::voxelize::MeshError>()
             || cause.is::<ground_truth::TraceError>()
+            || matches!(
+                cause.downcast_ref::<neural_model::train::TrainError>(),
+                Some(
+                    neural_model::train::TrainError::Config { .. }
+                        | neural_model::train::TrainError::NoData { .. }
+                        | neural_model::train::TrainError::EmptySplit { .. }
+                )
+            )
+            || matches!(
+                cause.downcast_ref::<neural_model::model::ModelError>(),
+                Some(neural_model::model::ModelError::BadModelFile { .. })
+            )
             || matches!(
                 cause.downcast_ref::<neural_model::dataset::DatasetError>(),
                 Some(e) if !matches!(e, neural_model::dataset::DatasetError::Io(IoError::Write { .. }))
@@ -101,6 +116,7 @@ fn main() -> ExitCode {
         Command::Trace(args) => trace_cmds::trace(args, &ui),
         Command::Render(args) => trace_cmds::render(args, &ui),
         Command::Dataset(args) => dataset_cmds::dataset(args, &ui),
+        Command::Train(args) => train_cmds::run(args, &ui),
         Command::Bench(command) => bench_cmds::run(command, &ui),
         Command::Demo(args) => grid_cmds::demo(args, &ui),
     };

@@ -378,3 +378,63 @@ fn dataset_writes_a_finished_shard_and_rejects_bad_arguments() {
         assert_bad_input(&voxtau(&all), &[mention]);
     }
 }
+
+#[test]
+fn train_writes_a_loadable_model_and_names_bad_configs() {
+    let d = scratch("train");
+    let data = d.join("data");
+    let o = voxtau(&[
+        "-q",
+        "dataset",
+        "--sizes",
+        "1,2",
+        "--volumes",
+        "40",
+        "--queries-per-volume",
+        "16",
+        "--out",
+        data.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let config = "[model]\nlatent = 8\nhidden = 16\nencoder = \"linear\"\nangle_encoding = \"fourier\"\nposition_encoding = \"fourier\"\nfrequencies = 2\n\n[training]\nsteps = 30\nlearning_rate = 1e-3\nweight_decay = 0.0\nbatch_volumes = 4\nqueries_per_volume = 8\nvalidation_percent = 20\nclip_norm = 1.0\nocclusion_weight = 0.1\ncheckpoint_every = 10\nseed = 3\n";
+    let cfg = write(&d, "tiny.toml", config.as_bytes());
+    let out = d.join("m.safetensors");
+    let o = voxtau(&[
+        "-q",
+        "train",
+        "--config",
+        &cfg,
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let model = neural_model::model::Model::load(&out).unwrap();
+    assert_eq!(model.config.latent, 8);
+    let bad = write(
+        &d,
+        "bad.toml",
+        config.replace("latent = 8", "latent = 0").as_bytes(),
+    );
+    let o = voxtau(&[
+        "train",
+        "--config",
+        &bad,
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_bad_input(&o, &["bad.toml", "latent"]);
+    let o = voxtau(&[
+        "train",
+        "--config",
+        &cfg,
+        "--data",
+        d.join("nothing").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_bad_input(&o, &["nothing"]);
+}

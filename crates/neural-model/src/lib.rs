@@ -9,3 +9,4 @@
 pub mod conv;
 pub mod dataset;
 pub mod model;
+pub mod train;

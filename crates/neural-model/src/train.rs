@@ -1,0 +1,482 @@
+//! Training: AdamW on L1(τ) + w·BCE(M), with gradient clipping, a NaN guard, a validation split
+//! and checkpoints.
+//!
+//! - **Loss.** The mean absolute error of τ — the metric the model is judged by (wMAPE is a
+//!   weighted L1) and, unlike a squared error, not dominated by the few opaque rays where τ ≈ 0
+//!   or the clear ones where τ ≈ 1, so small τ still pull — plus `occlusion_weight` times the
+//!   binary cross-entropy of the occlusion logit.
+//! - **Weight decay** is a choice, not candle's 0.01 default: the config says it (the shipped
+//!   configs use 0, because the latent is a code of the grid and shrinking it biases every optical
+//!   depth low).
+//! - **Batches.** Each step takes one cube size in turn, `batch_volumes` training volumes of it
+//!   and `queries_per_volume` of each volume's queries, all drawn from a generator seeded by
+//!   `(seed, step)`: a run is deterministic for a seed and thread count, and a resumed run sees the
+//!   same batches from its step on (Adam's moments restart; the checkpoint keeps weights and step).
+//! - **Validation.** Volumes whose global index has `index % 100 < validation_percent` are never
+//!   trained on; the validation loss is the same loss over all their queries.
+
+use crate::dataset::{DatasetError, SizeBlock, read_shard};
+use crate::model::{Model, ModelConfig, ModelError};
+use candle_core::{Tensor, Var};
+use candle_nn::Optimizer;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use voxel_grid::generate::{SplitMix64, mix64};
+
+/// Errors from training.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error("cannot read config '{path}': {reason}")]
+    Config { path: PathBuf, reason: String },
+    #[error("'{path}' holds no finished dataset shard (folders with a manifest.json)")]
+    NoData { path: PathBuf },
+    #[error("the dataset has no {what} volumes; change validation_percent or generate more")]
+    EmptySplit { what: &'static str },
+    #[error("training diverged at step {step}: the {what} is {value}")]
+    Diverged {
+        step: usize,
+        what: &'static str,
+        value: f64,
+    },
+    #[error(transparent)]
+    Dataset(#[from] DatasetError),
+    #[error(transparent)]
+    Model(#[from] ModelError),
+}
+
+impl From<candle_core::Error> for TrainError {
+    fn from(e: candle_core::Error) -> Self {
+        TrainError::Model(ModelError::Candle(e))
+    }
+}
+
+/// The `[training]` table of a config file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainingConfig {
+    pub steps: usize,
+    pub learning_rate: f64,
+    pub weight_decay: f64,
+    pub batch_volumes: usize,
+    pub queries_per_volume: usize,
+    pub validation_percent: u64,
+    /// Largest global gradient norm; larger gradients are scaled down to it.
+    pub clip_norm: f64,
+    pub occlusion_weight: f64,
+    /// Steps between validation and checkpoints.
+    pub checkpoint_every: usize,
+    pub seed: u64,
+}
+
+/// A config file: `[model]` and `[training]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ConfigFile {
+    pub model: ModelConfig,
+    pub training: TrainingConfig,
+}
+
+/// Reads and checks a TOML config file.
+pub fn read_config(path: &Path) -> Result<ConfigFile, TrainError> {
+    let bad = |reason: String| TrainError::Config {
+        path: path.to_owned(),
+        reason,
+    };
+    let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
+    let config: ConfigFile = toml::from_str(&text).map_err(|e| bad(e.to_string()))?;
+    config.model.validate().map_err(|e| bad(e.to_string()))?;
+    let t = &config.training;
+    if t.batch_volumes == 0 || t.queries_per_volume == 0 || t.checkpoint_every == 0 {
+        return Err(bad(
+            "batch_volumes, queries_per_volume and checkpoint_every must be at least 1".into(),
+        ));
+    }
+    let rates_ok = t.learning_rate > 0.0
+        && t.learning_rate.is_finite()
+        && t.weight_decay >= 0.0
+        && t.clip_norm > 0.0;
+    if !rates_ok {
+        return Err(bad(
+            "learning_rate and clip_norm must be > 0 and weight_decay >= 0".into(),
+        ));
+    }
+    if t.validation_percent >= 100 {
+        return Err(bad("validation_percent must be below 100".into()));
+    }
+    Ok(config)
+}
+
+/// All finished shards under a folder, merged by cube size.
+pub fn load_dataset(root: &Path) -> Result<Vec<SizeBlock>, TrainError> {
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(root)
+        .map_err(|_| TrainError::NoData {
+            path: root.to_owned(),
+        })?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.join("manifest.json").is_file())
+        .collect();
+    if root.join("manifest.json").is_file() {
+        dirs.push(root.to_owned());
+    }
+    dirs.sort();
+    if dirs.is_empty() {
+        return Err(TrainError::NoData {
+            path: root.to_owned(),
+        });
+    }
+    let mut merged: Vec<SizeBlock> = Vec::new();
+    for dir in dirs {
+        let (_, blocks) = read_shard(&dir)?;
+        for b in blocks {
+            match merged.iter_mut().find(|m| m.size == b.size) {
+                Some(m) => {
+                    m.meta.extend(b.meta);
+                    m.volumes.extend(b.volumes);
+                    m.queries.extend(b.queries);
+                    m.labels.extend(b.labels);
+                }
+                None => merged.push(b),
+            }
+        }
+    }
+    merged.sort_by_key(|b| b.size);
+    Ok(merged)
+}
+
+/// Is the volume with this global index in the validation split?
+pub fn is_validation(index: usize, percent: u64) -> bool {
+    mix64(index as u64 ^ 0x7a11_da7e) % 100 < percent
+}
+
+/// A batch as tensors.
+struct Batch {
+    sigma: Vec<f32>,
+    size: usize,
+    volume: Tensor,
+    angles: Tensor,
+    entry: Tensor,
+    tau: Tensor,
+    occluded: Tensor,
+}
+
+fn batch(
+    block: &SizeBlock,
+    volumes: &[usize],
+    queries: &[Vec<usize>],
+    device: &candle_core::Device,
+) -> candle_core::Result<Batch> {
+    let n3 = block.size.pow(3);
+    let q_per = block.queries.len() / block.meta.len();
+    let mut sigma = Vec::with_capacity(volumes.len() * n3);
+    let (mut vol, mut ang, mut ent, mut tau, mut occ) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for (slot, (&v, qs)) in volumes.iter().zip(queries).enumerate() {
+        sigma.extend_from_slice(&block.volumes[v * n3..(v + 1) * n3]);
+        for &q in qs {
+            let query = &block.queries[v * q_per + q];
+            let (t, m) = block.labels[v * q_per + q];
+            vol.push(slot as u32);
+            ang.extend([query.phi as f32, query.theta as f32]);
+            ent.extend([
+                query.entry.x as f32,
+                query.entry.y as f32,
+                query.entry.z as f32,
+            ]);
+            tau.push(t);
+            occ.push(m as u8 as f32);
+        }
+    }
+    let q = vol.len();
+    Ok(Batch {
+        sigma,
+        size: block.size,
+        volume: Tensor::from_vec(vol, q, device)?,
+        angles: Tensor::from_vec(ang, (q, 2), device)?,
+        entry: Tensor::from_vec(ent, (q, 3), device)?,
+        tau: Tensor::from_vec(tau, q, device)?,
+        occluded: Tensor::from_vec(occ, q, device)?,
+    })
+}
+
+/// Binary cross-entropy of logits `x` against 0/1 targets `t`, as
+/// `max(x, 0) − x·t + ln(1 + e^−|x|)`: finite for any logit (candle's version takes the log of a
+/// saturated sigmoid and returns NaN once the model grows confident).
+fn stable_bce_with_logits(x: &Tensor, t: &Tensor) -> candle_core::Result<Tensor> {
+    let log_term = x.abs()?.neg()?.exp()?.affine(1.0, 1.0)?.log()?;
+    ((x.relu()? - (x * t)?)? + log_term)?.mean_all()
+}
+
+/// The loss of a batch: mean |τ̂ − τ| + w·BCE(M̂, M), and its two parts.
+fn loss(model: &Model, b: &Batch, occlusion_weight: f64) -> Result<(Tensor, f64, f64), TrainError> {
+    let latents = model.encode(&b.sigma, b.size)?;
+    let p = model.predict(&latents, &b.volume, &b.angles, &b.entry)?;
+    let l1 = (p.tau()? - &b.tau)?.abs()?.mean_all()?;
+    let bce = stable_bce_with_logits(&p.occlusion_logit, &b.occluded)?;
+    let total = (&l1 + bce.affine(occlusion_weight, 0.0)?)?;
+    Ok((
+        total,
+        l1.to_scalar::<f32>()? as f64,
+        bce.to_scalar::<f32>()? as f64,
+    ))
+}
+
+/// The mean |τ̂ − τ| over every query of the validation volumes (NaN when there are none).
+pub fn validation_l1(
+    model: &Model,
+    config: &TrainingConfig,
+    data: &[SizeBlock],
+) -> Result<f64, TrainError> {
+    let device = model.device().clone();
+    let (mut sum, mut count) = (0.0, 0usize);
+    for b in data {
+        let vols: Vec<usize> = (0..b.meta.len())
+            .filter(|&v| is_validation(b.meta[v].0, config.validation_percent))
+            .collect();
+        let q_per = b.queries.len() / b.meta.len();
+        for chunk in vols.chunks(64) {
+            let qs: Vec<Vec<usize>> = chunk.iter().map(|_| (0..q_per).collect()).collect();
+            let batch = batch(b, chunk, &qs, &device)?;
+            let (_, l1, _) = loss(model, &batch, config.occlusion_weight)?;
+            let n = chunk.len() * q_per;
+            sum += l1 * n as f64;
+            count += n;
+        }
+    }
+    Ok(if count == 0 {
+        f64::NAN
+    } else {
+        sum / count as f64
+    })
+}
+
+/// What a training run reports per evaluation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Progress {
+    pub step: usize,
+    pub train_l1: f64,
+    pub validation_l1: f64,
+}
+
+/// Trains `model` from step `start` to `config.steps`. `report` sees each step's training L1;
+/// `checkpoint` is called every `checkpoint_every` steps and at the end with the validation L1.
+pub fn train(
+    model: &Model,
+    config: &TrainingConfig,
+    data: &[SizeBlock],
+    start: usize,
+    mut report: impl FnMut(usize, f64),
+    mut checkpoint: impl FnMut(&Model, Progress) -> Result<(), TrainError>,
+) -> Result<Progress, TrainError> {
+    let split = |val: bool| -> Vec<Vec<usize>> {
+        data.iter()
+            .map(|b| {
+                (0..b.meta.len())
+                    .filter(|&v| is_validation(b.meta[v].0, config.validation_percent) == val)
+                    .collect()
+            })
+            .collect()
+    };
+    let (train_sets, val_sets) = (split(false), split(true));
+    let usable: Vec<usize> = (0..data.len())
+        .filter(|&i| !train_sets[i].is_empty())
+        .collect();
+    if usable.is_empty() {
+        return Err(TrainError::EmptySplit { what: "training" });
+    }
+    if config.validation_percent > 0 && val_sets.iter().all(|v| v.is_empty()) {
+        return Err(TrainError::EmptySplit { what: "validation" });
+    }
+    let vars: Vec<Var> = model.sorted_vars().into_iter().map(|(_, v)| v).collect();
+    let mut opt = candle_nn::AdamW::new(
+        vars.clone(),
+        candle_nn::ParamsAdamW {
+            lr: config.learning_rate,
+            weight_decay: config.weight_decay,
+            ..Default::default()
+        },
+    )?;
+    let device = model.device().clone();
+    let validate = |model: &Model| validation_l1(model, config, data);
+    let mut last = Progress {
+        step: start,
+        train_l1: f64::NAN,
+        validation_l1: f64::NAN,
+    };
+    for step in start..config.steps {
+        let mut rng = SplitMix64::new(mix64(config.seed ^ mix64(step as u64)));
+        let block_index = usable[step % usable.len()];
+        let block = &data[block_index];
+        let pool = &train_sets[block_index];
+        let q_per = block.queries.len() / block.meta.len();
+        let volumes: Vec<usize> = (0..config.batch_volumes)
+            .map(|_| pool[rng.below(pool.len() as u64) as usize])
+            .collect();
+        let queries: Vec<Vec<usize>> = volumes
+            .iter()
+            .map(|_| {
+                (0..config.queries_per_volume)
+                    .map(|_| rng.below(q_per as u64) as usize)
+                    .collect()
+            })
+            .collect();
+        let b = batch(block, &volumes, &queries, &device)?;
+        let (total, l1, _) = loss(model, &b, config.occlusion_weight)?;
+        let value = total.to_scalar::<f32>()? as f64;
+        if !value.is_finite() {
+            return Err(TrainError::Diverged {
+                step,
+                what: "loss",
+                value,
+            });
+        }
+        let mut grads = total.backward()?;
+        // Global-norm clipping (candle has none built in).
+        let mut norm2 = 0.0f64;
+        for v in &vars {
+            if let Some(g) = grads.get(v.as_tensor()) {
+                norm2 += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+            }
+        }
+        let norm = norm2.sqrt();
+        if !norm.is_finite() {
+            return Err(TrainError::Diverged {
+                step,
+                what: "gradient norm",
+                value: norm,
+            });
+        }
+        if norm > config.clip_norm {
+            let scale = config.clip_norm / norm;
+            for v in &vars {
+                if let Some(g) = grads.remove(v.as_tensor()) {
+                    grads.insert(v.as_tensor(), g.affine(scale, 0.0)?);
+                }
+            }
+        }
+        opt.step(&grads)?;
+        report(step + 1, l1);
+        last.train_l1 = l1;
+        if (step + 1) % config.checkpoint_every == 0 || step + 1 == config.steps {
+            last = Progress {
+                step: step + 1,
+                train_l1: l1,
+                validation_l1: validate(model)?,
+            };
+            checkpoint(model, last)?;
+        }
+    }
+    Ok(last)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dataset::{DatasetSpec, generate_shard};
+    use crate::model::{Encoder, InputEncoding};
+
+    fn tiny() -> ConfigFile {
+        ConfigFile {
+            model: ModelConfig {
+                latent: 8,
+                hidden: 32,
+                encoder: Encoder::Linear,
+                angle_encoding: InputEncoding::Fourier,
+                position_encoding: InputEncoding::Fourier,
+                frequencies: 3,
+            },
+            training: TrainingConfig {
+                steps: 150,
+                learning_rate: 3e-3,
+                weight_decay: 0.0,
+                batch_volumes: 8,
+                queries_per_volume: 16,
+                validation_percent: 20,
+                clip_norm: 1.0,
+                occlusion_weight: 0.1,
+                checkpoint_every: 50,
+                seed: 9,
+            },
+        }
+    }
+
+    #[test]
+    fn training_lowers_the_validation_loss_deterministically() -> Result<(), TrainError> {
+        let spec = DatasetSpec {
+            sizes: vec![1, 2],
+            volumes: 64,
+            queries_per_volume: 32,
+            seed: 2,
+        };
+        let data = generate_shard(&spec, (0, 1), &|_| {})?;
+        let cfg = tiny();
+        let untrained = validation_l1(
+            &Model::new(cfg.model.clone(), cfg.training.seed)?,
+            &cfg.training,
+            &data,
+        )?;
+        let run = || -> Result<Vec<Progress>, TrainError> {
+            let model = Model::new(cfg.model.clone(), cfg.training.seed)?;
+            let mut seen = Vec::new();
+            train(
+                &model,
+                &cfg.training,
+                &data,
+                0,
+                |_, _| {},
+                |_, p| {
+                    seen.push(p);
+                    Ok(())
+                },
+            )?;
+            Ok(seen)
+        };
+        let first = run()?;
+        assert_eq!(first.len(), 3);
+        assert!(
+            first[2].validation_l1 < 0.8 * untrained,
+            "{untrained} → {first:?}"
+        );
+        assert_eq!(first, run()?, "same seed, same run");
+        Ok(())
+    }
+
+    #[test]
+    fn bce_is_finite_and_right_for_extreme_logits() -> candle_core::Result<()> {
+        let dev = candle_core::Device::Cpu;
+        let x = Tensor::new(&[100f32, -100.0, 0.0, 2.0], &dev)?;
+        let t = Tensor::new(&[1f32, 0.0, 1.0, 0.0], &dev)?;
+        let got = stable_bce_with_logits(&x, &t)?.to_scalar::<f32>()?;
+        // −ln σ(100) ≈ 0, −ln(1 − σ(−100)) ≈ 0, −ln σ(0) = ln 2, −ln(1 − σ(2)) = ln(1 + e²).
+        let expected = ((2f32).ln() + (1.0 + 2f32.exp()).ln()) / 4.0;
+        assert!((got - expected).abs() < 1e-5, "{got} vs {expected}");
+        Ok(())
+    }
+
+    #[test]
+    fn configs_are_checked() {
+        let dir = std::env::temp_dir().join(format!("voxtau-train-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let good = dir.join("good.toml");
+        std::fs::write(&good, toml::to_string(&tiny()).unwrap()).unwrap();
+        assert_eq!(read_config(&good).unwrap(), tiny());
+        let bad = dir.join("bad.toml");
+        std::fs::write(
+            &bad,
+            toml::to_string(&tiny())
+                .unwrap()
+                .replace("latent = 8", "latent = 0"),
+        )
+        .unwrap();
+        assert!(matches!(read_config(&bad), Err(TrainError::Config { .. })));
+        let unknown = dir.join("unknown.toml");
+        std::fs::write(
+            &unknown,
+            toml::to_string(&tiny()).unwrap() + "\n[extra]\nx = 1\n",
+        )
+        .unwrap();
+        assert!(matches!(
+            read_config(&unknown),
+            Err(TrainError::Config { .. })
+        ));
+    }
+}
