@@ -65,7 +65,7 @@ pub enum DatasetError {
     #[error("{what} must be at least 1, got {value}")]
     Empty { what: &'static str, value: usize },
     #[error(
-        "{volumes} volumes × {queries} queries is more than the limit of {limit} queries per size"
+        "{volumes} volumes × {queries} queries is over the limits ({limit} queries and 2^24 volumes per size)"
     )]
     TooLarge {
         volumes: usize,
@@ -124,6 +124,9 @@ pub struct DatasetSpec {
 /// The most queries one size of one shard may hold (2²⁸, 7 GiB of f32 queries and labels).
 pub const MAX_QUERIES: usize = 1 << 28;
 
+/// The most volumes per size: indices are stored as f32, which is exact up to 2²⁴.
+pub const MAX_VOLUMES: usize = 1 << 24;
+
 impl DatasetSpec {
     /// Checks sizes, counts and the shard.
     pub fn validate(&self, shard: (usize, usize)) -> Result<(), DatasetError> {
@@ -142,6 +145,14 @@ impl DatasetSpec {
             return Err(DatasetError::Empty {
                 what: "volumes",
                 value: 0,
+            });
+        }
+        // Volume and group indices are stored as f32, exact up to 2²⁴.
+        if self.volumes > MAX_VOLUMES {
+            return Err(DatasetError::TooLarge {
+                volumes: self.volumes,
+                queries: self.queries_per_volume,
+                limit: MAX_QUERIES,
             });
         }
         if self.queries_per_volume == 0 {
