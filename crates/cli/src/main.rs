@@ -7,6 +7,7 @@
 
 mod bench_cmds;
 mod dataset_cmds;
+mod eval_cmds;
 mod grid_cmds;
 mod progress;
 mod trace_cmds;
@@ -45,6 +46,8 @@ enum Command {
     Dataset(dataset_cmds::DatasetArgs),
     /// Train a neural model on a dataset (config in TOML; see configs/).
     Train(train_cmds::TrainArgs),
+    /// Score a model per cube size and family, beside the paper and a block-mean baseline.
+    Eval(eval_cmds::EvalArgs),
     /// Benchmarks; results are printed as a Markdown table.
     #[command(subcommand)]
     Bench(bench_cmds::BenchCommand),
@@ -117,6 +120,7 @@ fn main() -> ExitCode {
         Command::Render(args) => trace_cmds::render(args, &ui),
         Command::Dataset(args) => dataset_cmds::dataset(args, &ui),
         Command::Train(args) => train_cmds::run(args, &ui),
+        Command::Eval(args) => eval_cmds::run(args, &ui),
         Command::Bench(command) => bench_cmds::run(command, &ui),
         Command::Demo(args) => grid_cmds::demo(args, &ui),
     };

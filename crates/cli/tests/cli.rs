@@ -412,6 +412,30 @@ fn train_writes_a_loadable_model_and_names_bad_configs() {
     assert!(o.status.success(), "{}", stderr(&o));
     let model = neural_model::model::Model::load(&out).unwrap();
     assert_eq!(model.config.latent, 8);
+    let json = d.join("report.json");
+    let o = voxtau(&[
+        "eval",
+        "--model",
+        out.to_str().unwrap(),
+        "--data",
+        data.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let table = String::from_utf8(o.stdout).unwrap();
+    assert!(
+        table.contains("| 2 | all |") && table.contains("| 1 | blob |"),
+        "{table}"
+    );
+    assert!(
+        std::fs::read_to_string(&json)
+            .unwrap()
+            .contains("\"baseline\"")
+    );
+    let junk = write(&d, "junk.safetensors", b"junk");
+    let o = voxtau(&["eval", "--model", &junk, "--data", data.to_str().unwrap()]);
+    assert_bad_input(&o, &["junk.safetensors"]);
     let bad = write(
         &d,
         "bad.toml",

@@ -8,5 +8,6 @@
 
 pub mod conv;
 pub mod dataset;
+pub mod eval;
 pub mod model;
 pub mod train;

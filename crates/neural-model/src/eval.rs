@@ -1,0 +1,242 @@
+//! Evaluation: ρ_c and wMAPE of τ, accuracy and F1 of M, per cube size and family, beside the
+//! paper's figures and a non-learned baseline with as many numbers as the latent.
+//!
+//! The baseline reads each volume as its 4³ block mean (64 numbers; `N ≤ 4` grids are exactly
+//! representable, so there it is exact) and traces the queries through it exactly. It measures
+//! what the learning adds over simply storing a coarse grid.
+
+use crate::dataset::{Family, SizeBlock};
+use crate::model::Model;
+use crate::train::TrainError;
+use candle_core::Tensor;
+use ground_truth::{DdaTracer, Skipping};
+use serde::Serialize;
+use voxel_grid::lod::Reduction;
+use voxel_grid::{Bounds, VoxelGrid};
+
+/// The paper's figures (CVMP 2023) where it gives them: `(size, ρ_c, wMAPE)`.
+pub const PAPER: [(usize, f64, f64); 2] = [(4, 0.961, 0.049), (8, 0.920, 0.093)];
+
+/// Scores of one method on one slice of the data.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Scores {
+    pub queries: usize,
+    pub concordance: f64,
+    /// `None` when every τ is 0.
+    pub wmape: Option<f64>,
+    pub occlusion_accuracy: f64,
+    pub occlusion_f1: f64,
+}
+
+/// One row of the report: a size and a family (or all families).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Row {
+    pub size: usize,
+    pub family: String,
+    pub model: Scores,
+    pub baseline: Scores,
+    pub paper_concordance: Option<f64>,
+    pub paper_wmape: Option<f64>,
+}
+
+fn scores(truth: &[(f32, bool)], tau: &[f64], occluded: &[bool]) -> Scores {
+    let actual: Vec<f64> = truth.iter().map(|t| t.0 as f64).collect();
+    let (mut tp, mut fp, mut fneg, mut right) = (0usize, 0usize, 0usize, 0usize);
+    for (t, &m) in truth.iter().zip(occluded) {
+        right += (t.1 == m) as usize;
+        tp += (t.1 && m) as usize;
+        fp += (!t.1 && m) as usize;
+        fneg += (t.1 && !m) as usize;
+    }
+    let f1 = if tp == 0 {
+        if fp == 0 && fneg == 0 { 1.0 } else { 0.0 }
+    } else {
+        2.0 * tp as f64 / (2 * tp + fp + fneg) as f64
+    };
+    Scores {
+        queries: truth.len(),
+        concordance: metrics::concordance(&actual, tau).unwrap_or(f64::NAN),
+        wmape: metrics::wmape(&actual, tau).ok(),
+        occlusion_accuracy: right as f64 / truth.len().max(1) as f64,
+        occlusion_f1: f1,
+    }
+}
+
+/// The baseline's τ and occlusion for every query of a block.
+fn baseline(block: &SizeBlock) -> (Vec<f64>, Vec<bool>) {
+    let n = block.size;
+    let q_per = block.queries.len() / block.meta.len();
+    let mut tau = Vec::with_capacity(block.queries.len());
+    let mut occ = Vec::with_capacity(block.queries.len());
+    for v in 0..block.meta.len() {
+        let sigma = block.volumes[v * n * n * n..(v + 1) * n * n * n].to_vec();
+        let mut grid =
+            VoxelGrid::new([n; 3], Bounds::unit(), sigma).expect("dataset volumes are valid");
+        while grid.resolution()[0] > 4 {
+            grid = grid.downsample2(Reduction::Mean);
+        }
+        let tracer = DdaTracer::with_options(&grid, Skipping::None, None).expect("valid options");
+        for q in &block.queries[v * q_per..(v + 1) * q_per] {
+            let t = tracer.trace_ray(&q.ray());
+            tau.push(t.tau);
+            occ.push(t.occluded);
+        }
+    }
+    (tau, occ)
+}
+
+/// Evaluates `model` on every query of `blocks`, per size and per family.
+pub fn evaluate(model: &Model, blocks: &[SizeBlock]) -> Result<Vec<Row>, TrainError> {
+    let device = model.device().clone();
+    let mut rows = Vec::new();
+    for block in blocks {
+        let n = block.size;
+        let q_per = block.queries.len() / block.meta.len();
+        let mut tau = Vec::with_capacity(block.queries.len());
+        let mut occ = Vec::with_capacity(block.queries.len());
+        for chunk in (0..block.meta.len()).collect::<Vec<_>>().chunks(64) {
+            let sigma: Vec<f32> = chunk
+                .iter()
+                .flat_map(|&v| {
+                    block.volumes[v * n * n * n..(v + 1) * n * n * n]
+                        .iter()
+                        .copied()
+                })
+                .collect();
+            let latents = model.encode(&sigma, n)?;
+            let queries = &block.queries[chunk[0] * q_per..(chunk[chunk.len() - 1] + 1) * q_per];
+            let count = queries.len();
+            let volume = Tensor::from_vec(
+                (0..count as u32)
+                    .map(|i| i / q_per as u32)
+                    .collect::<Vec<_>>(),
+                count,
+                &device,
+            )?;
+            let angles: Vec<f32> = queries
+                .iter()
+                .flat_map(|q| [q.phi as f32, q.theta as f32])
+                .collect();
+            let entry: Vec<f32> = queries
+                .iter()
+                .flat_map(|q| [q.entry.x as f32, q.entry.y as f32, q.entry.z as f32])
+                .collect();
+            let p = model.predict(
+                &latents,
+                &volume,
+                &Tensor::from_vec(angles, (count, 2), &device)?,
+                &Tensor::from_vec(entry, (count, 3), &device)?,
+            )?;
+            tau.extend(p.tau()?.to_vec1::<f32>()?.into_iter().map(|t| t as f64));
+            occ.extend(
+                p.occlusion()?
+                    .to_vec1::<f32>()?
+                    .into_iter()
+                    .map(|m| m >= 0.5),
+            );
+        }
+        let (base_tau, base_occ) = baseline(block);
+        let paper = PAPER.iter().find(|p| p.0 == n);
+        let mut slice = |label: String, keep: &dyn Fn(Family) -> bool| {
+            let picked: Vec<usize> = (0..block.queries.len())
+                .filter(|&i| keep(block.meta[i / q_per].1))
+                .collect();
+            if picked.is_empty() {
+                return;
+            }
+            let truth: Vec<(f32, bool)> = picked.iter().map(|&i| block.labels[i]).collect();
+            let take = |v: &[f64]| picked.iter().map(|&i| v[i]).collect::<Vec<_>>();
+            let take_b = |v: &[bool]| picked.iter().map(|&i| v[i]).collect::<Vec<_>>();
+            rows.push(Row {
+                size: n,
+                family: label,
+                model: scores(&truth, &take(&tau), &take_b(&occ)),
+                baseline: scores(&truth, &take(&base_tau), &take_b(&base_occ)),
+                paper_concordance: paper.map(|p| p.1),
+                paper_wmape: paper.map(|p| p.2),
+            });
+        };
+        slice("all".to_owned(), &|_| true);
+        for family in Family::ALL {
+            slice(family.name().to_owned(), &|f| f == family);
+        }
+    }
+    Ok(rows)
+}
+
+/// The report as a Markdown table.
+pub fn markdown(rows: &[Row]) -> String {
+    let fmt = |x: Option<f64>| x.map_or("—".to_owned(), |v| format!("{v:.3}"));
+    let mut s = String::from(
+        "| size | family | queries | model ρ_c | model wMAPE | M accuracy | M F1 | baseline ρ_c | baseline wMAPE | paper ρ_c | paper wMAPE |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
+    );
+    for r in rows {
+        s.push_str(&format!(
+            "| {} | {} | {} | {:.3} | {} | {:.3} | {:.3} | {:.3} | {} | {} | {} |\n",
+            r.size,
+            r.family,
+            r.model.queries,
+            r.model.concordance,
+            fmt(r.model.wmape),
+            r.model.occlusion_accuracy,
+            r.model.occlusion_f1,
+            r.baseline.concordance,
+            fmt(r.baseline.wmape),
+            fmt(r.paper_concordance),
+            fmt(r.paper_wmape),
+        ));
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dataset::{DatasetSpec, generate_shard};
+    use crate::model::{Encoder, InputEncoding, ModelConfig};
+
+    #[test]
+    fn the_baseline_is_exact_up_to_size_four_and_rows_cover_every_family() -> Result<(), TrainError>
+    {
+        let spec = DatasetSpec {
+            sizes: vec![2, 4, 8],
+            volumes: 16,
+            queries_per_volume: 8,
+            seed: 4,
+        };
+        let blocks = generate_shard(&spec, (0, 1), &|_| {})?;
+        let config = ModelConfig {
+            latent: 8,
+            hidden: 16,
+            encoder: Encoder::Linear,
+            angle_encoding: InputEncoding::Fourier,
+            position_encoding: InputEncoding::Fourier,
+            frequencies: 2,
+        };
+        let rows = evaluate(&Model::new(config, 1)?, &blocks)?;
+        assert_eq!(rows.len(), 3 * 5);
+        for r in rows.iter().filter(|r| r.size <= 4) {
+            assert!(r.baseline.wmape.is_none_or(|w| w < 1e-6), "{r:?}");
+            assert_eq!(r.baseline.occlusion_accuracy, 1.0);
+        }
+        let eight = rows
+            .iter()
+            .find(|r| r.size == 8 && r.family == "all")
+            .unwrap();
+        assert_eq!(eight.paper_wmape, Some(0.093));
+        assert!(eight.baseline.wmape.unwrap() > 0.0);
+        assert!(markdown(&rows).contains("| 8 | all |"));
+        Ok(())
+    }
+
+    #[test]
+    fn scores_match_hand_counts() {
+        let truth = [(0.5f32, true), (1.0, false), (0.25, true), (1.0, false)];
+        let s = scores(&truth, &[0.5, 1.0, 0.25, 1.0], &[true, true, false, false]);
+        assert_eq!(s.occlusion_accuracy, 0.5);
+        // tp 1, fp 1, fn 1 → F1 = 2/4.
+        assert_eq!(s.occlusion_f1, 0.5);
+        assert_eq!(s.wmape, Some(0.0));
+        assert!((s.concordance - 1.0).abs() < 1e-12);
+    }
+}
