@@ -483,6 +483,19 @@ pub fn read_npy_matrix(path: &Path, columns: usize) -> Result<(usize, Vec<f64>),
     Ok((rows as usize, values))
 }
 
+/// Writes an `.npy` file of dtype `descr` and `shape` whose data `values` writes, atomically.
+fn write_npy_with(
+    path: &Path,
+    descr: &str,
+    shape: &[usize],
+    values: impl FnOnce(&mut BufWriter<File>) -> std::io::Result<()>,
+) -> Result<(), IoError> {
+    write_atomically(path, |w| {
+        w.write_all(&npy_header_of(descr, shape))?;
+        values(w)
+    })
+}
+
 /// Writes a 2D `.npy` array of little-endian `f32` (`'<f4'`), `rows × columns`, atomically.
 pub fn write_npy_matrix_f32(
     path: &Path,
@@ -495,12 +508,10 @@ pub fn write_npy_matrix_f32(
         rows * columns,
         "a matrix of {rows} × {columns} values"
     );
-    write_atomically(path, |w| {
-        w.write_all(&npy_header(&[rows, columns]))?;
-        for v in values {
-            w.write_all(&v.to_le_bytes())?;
-        }
-        Ok(())
+    write_npy_with(path, "<f4", &[rows, columns], |w| {
+        values
+            .iter()
+            .try_for_each(|v| w.write_all(&v.to_le_bytes()))
     })
 }
 
@@ -516,12 +527,10 @@ pub fn write_npy_matrix_f64(
         rows * columns,
         "a matrix of {rows} × {columns} values"
     );
-    write_atomically(path, |w| {
-        w.write_all(&npy_header_of("<f8", &[rows, columns]))?;
-        for v in values {
-            w.write_all(&v.to_le_bytes())?;
-        }
-        Ok(())
+    write_npy_with(path, "<f8", &[rows, columns], |w| {
+        values
+            .iter()
+            .try_for_each(|v| w.write_all(&v.to_le_bytes()))
     })
 }
 
@@ -608,12 +617,10 @@ fn npy_header_of(descr: &str, shape: &[usize]) -> Vec<u8> {
 /// Writes a NumPy `.npy` grid (`'<f4'`, shape `[z, y, x]`), atomically. The bounds are not stored.
 pub fn write_npy(path: &Path, grid: &VoxelGrid) -> Result<(), IoError> {
     let [nx, ny, nz] = grid.resolution();
-    write_atomically(path, |w| {
-        w.write_all(&npy_header(&[nz, ny, nx]))?;
-        for s in grid.sigma_t() {
-            w.write_all(&s.to_le_bytes())?;
-        }
-        Ok(())
+    write_npy_with(path, "<f4", &[nz, ny, nx], |w| {
+        grid.sigma_t()
+            .iter()
+            .try_for_each(|s| w.write_all(&s.to_le_bytes()))
     })
 }
 
