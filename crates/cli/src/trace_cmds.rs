@@ -155,25 +155,18 @@ pub fn parse_size(text: &str) -> Result<(usize, usize)> {
     Ok((w, h))
 }
 
-/// The image kinds `render` writes.
-fn check_image_path(path: &Path) -> Result<()> {
-    match path
-        .extension()
-        .and_then(|e| e.to_str())
-        .map(|e| e.to_ascii_lowercase())
-        .as_deref()
-    {
-        Some("png" | "exr") => Ok(()),
+/// The image kinds `render` writes: true for PNG, false for EXR, an error otherwise.
+fn image_is_png(path: &Path) -> Result<bool> {
+    match voxel_grid::io::lowercase_extension(path).as_deref() {
+        Some("png") => Ok(true),
+        Some("exr") => Ok(false),
         _ => Err(BadArgument(format!("'{}' must end in .png or .exr", path.display())).into()),
     }
 }
 
 /// Writes one channel of values in [0, 1] as PNG (8-bit, linear) or EXR (float32 RGB), atomically.
 pub fn write_image(path: &Path, width: usize, height: usize, values: &[f32]) -> Result<()> {
-    check_image_path(path)?;
-    let is_png = path
-        .extension()
-        .is_some_and(|e| e.eq_ignore_ascii_case("png"));
+    let is_png = image_is_png(path)?;
     let (w, h) = (width as u32, height as u32);
     let result = if is_png {
         let pixels: Vec<u8> = values
@@ -219,9 +212,9 @@ pub fn render_image(
 pub fn render(args: RenderArgs, ui: &Ui) -> Result<()> {
     let start = Instant::now();
     let (width, height) = parse_size(&args.size)?;
-    check_image_path(&args.out)?;
+    image_is_png(&args.out)?;
     if let Some(p) = &args.occlusion {
-        check_image_path(p)?;
+        image_is_png(p)?;
     }
     if !(args.phi.is_finite() && args.theta.is_finite()) {
         return Err(BadArgument(format!(

@@ -440,7 +440,7 @@ impl<'g> DdaTracer<'g> {
     }
 }
 
-/// Walks the cells of size `cell` voxels (1: voxels; S: bricks) that the ray crosses between `t0`
+/// Walks the cells of size `cell` voxels (bricks and coarse cells) that the ray crosses between `t0`
 /// and `t1`, within the inclusive cell `range`, calling `visit(cell index, t_in, t_out)` in ray
 /// order with `t0 ≤ t_in ≤ t_out ≤ t1`; the pieces tile `[t0, t1]`. Stops early when `visit`
 /// returns false, and returns false then.

@@ -13,7 +13,9 @@ use crate::{DVec3, Ray, Throughput, TraceError};
 use rayon::prelude::*;
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use voxel_grid::io::{IoError, read_npy_matrix, write_atomically, write_npy_matrix_f64};
+use voxel_grid::io::{
+    IoError, lowercase_extension, read_npy_matrix, write_atomically, write_npy_matrix_f64,
+};
 
 /// Errors from ray and throughput files.
 #[derive(Debug, thiserror::Error)]
@@ -48,12 +50,7 @@ pub enum RaysFormat {
 impl RaysFormat {
     /// The format named by a path's extension.
     pub fn from_path(path: &Path) -> Result<Self, RaysFileError> {
-        match path
-            .extension()
-            .and_then(|e| e.to_str())
-            .map(|e| e.to_ascii_lowercase())
-            .as_deref()
-        {
+        match lowercase_extension(path).as_deref() {
             Some("csv") => Ok(Self::Csv),
             Some("npy") => Ok(Self::Npy),
             _ => Err(RaysFileError::UnknownExtension {

@@ -107,15 +107,17 @@ pub enum GridFormat {
     Npy,
 }
 
+/// A path's extension in lower case, if it has one that is text.
+pub fn lowercase_extension(path: &Path) -> Option<String> {
+    path.extension()
+        .and_then(|e| e.to_str())
+        .map(|e| e.to_ascii_lowercase())
+}
+
 impl GridFormat {
     /// The format named by a path's extension (case-insensitive).
     pub fn from_path(path: &Path) -> Result<Self, IoError> {
-        match path
-            .extension()
-            .and_then(|e| e.to_str())
-            .map(|e| e.to_ascii_lowercase())
-            .as_deref()
-        {
+        match lowercase_extension(path).as_deref() {
             Some("vol") => Ok(Self::Vol),
             Some("npy") => Ok(Self::Npy),
             _ => Err(IoError::UnknownExtension {
