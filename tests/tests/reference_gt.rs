@@ -2,7 +2,7 @@
 //! plane-crossing sums checked against Mitsuba 3): every non-ambiguous row within |Δτ| ≤ 1e-4,
 //! optical depth within 1e-4 relative, and the same occlusion flag — for every skipping mode.
 
-use ground_truth::{DVec3, DdaTracer, Ray, Skipping, ThroughputEstimator};
+use ground_truth::{DVec3, DdaTracer, Ray, Skipping};
 use voxtau_tests::reference_gt_cases;
 
 fn read_csv(path: &std::path::Path) -> Vec<Vec<f64>> {
@@ -40,7 +40,7 @@ fn every_reference_case_matches() {
             Skipping::BrickBvh { brick_size: 4 },
         ] {
             let tracer = DdaTracer::with_options(&grid, skipping, None).unwrap();
-            let got = tracer.trace(&rays);
+            let got = tracer.trace_rays(&rays);
             let mut worst_rel = 0.0f64;
             for (i, (g, e)) in got.iter().zip(&expected).enumerate() {
                 let (tau, od, occ, ambiguous) = (e[0], e[1], e[2] == 1.0, e[3] == 1.0);

@@ -3,7 +3,7 @@
 //! 1×1×1 to 1×1×4096 and 4096×1×1 with σ_t from 1e-30 to 1e30. No NaN or inf, τ in [0, 1], and
 //! agreement with the f64 plane-crossing integrator wherever the answer is not a rounding sliver.
 
-use ground_truth::{DVec3, DdaTracer, Ray, Skipping, ThroughputEstimator};
+use ground_truth::{DVec3, DdaTracer, Ray, Skipping};
 use voxel_grid::generate::SplitMix64;
 use voxel_grid::{Bounds, Vec3, VoxelGrid};
 use voxtau_tests::plane_crossing_optical_depth;
@@ -124,7 +124,7 @@ fn adversarial_rays_are_finite_bounded_and_exact() {
             Skipping::BrickBvh { brick_size: 8 },
         ] {
             let tracer = DdaTracer::with_options(grid, skipping, None).unwrap();
-            let got = tracer.trace(&rays);
+            let got = tracer.trace_rays(&rays);
             for (ray, t) in rays.iter().zip(&got) {
                 assert!(
                     t.tau.is_finite() && t.optical_depth.is_finite(),

@@ -3,7 +3,7 @@
 use crate::progress::{Ui, print_line};
 use anyhow::Result;
 use clap::{Args, Subcommand};
-use ground_truth::{DVec3, DdaTracer, Ray, Skipping, ThroughputEstimator};
+use ground_truth::{DVec3, DdaTracer, Ray, Skipping};
 use std::path::PathBuf;
 use std::time::Instant;
 use voxel_grid::generate::{SplitMix64, random_occupancy};
@@ -15,6 +15,24 @@ pub enum BenchCommand {
     /// Exact tracer: rays/s and voxel steps/s on dense, sparse and mesh scenes, with and without
     /// empty-space skipping, on 1 and 2 threads.
     Trace(BenchTraceArgs),
+    /// Neural inference: queries/s of `Model::query` on volumes encoded once, 1 and 2 threads.
+    Inference(BenchInferenceArgs),
+}
+
+#[derive(Args)]
+pub struct BenchInferenceArgs {
+    /// A model written by `voxtau train`.
+    #[arg(long)]
+    model: PathBuf,
+    /// Queries per timed run (dataset-distributed, spread over 64 random volumes).
+    #[arg(long, default_value_t = 1_000_000)]
+    queries: usize,
+    /// Cube sizes of the volumes.
+    #[arg(long, value_delimiter = ',', default_value = "4,16")]
+    sizes: Vec<usize>,
+    /// Timed runs per configuration (the median is reported).
+    #[arg(long, default_value_t = 5)]
+    runs: usize,
 }
 
 #[derive(Args)]
@@ -33,7 +51,67 @@ pub struct BenchTraceArgs {
 pub fn run(command: BenchCommand, ui: &Ui) -> Result<()> {
     match command {
         BenchCommand::Trace(args) => bench_trace(args, ui),
+        BenchCommand::Inference(args) => bench_inference(args, ui),
     }
+}
+
+fn bench_inference(args: BenchInferenceArgs, ui: &Ui) -> Result<()> {
+    use neural_model::estimator::LocalQuery;
+    let model = neural_model::model::Model::load(&args.model)?;
+    let mut table = String::from(
+        "| model | size | threads | encode 64 volumes (ms) | queries/s (median) |\n| --- | --- | --- | --- | --- |\n",
+    );
+    let volumes = 64;
+    for &n in &args.sizes {
+        let mut rng = SplitMix64::new(n as u64);
+        let sigma: Vec<f32> = (0..volumes * n * n * n)
+            .map(|_| {
+                if rng.next_f64() < 0.5 {
+                    0.0
+                } else {
+                    16.0 * rng.next_f64() as f32
+                }
+            })
+            .collect();
+        let queries: Vec<LocalQuery> = (0..args.queries)
+            .map(|i| {
+                let q = neural_model::dataset::random_query(&mut rng);
+                LocalQuery {
+                    volume: (i % volumes) as u32,
+                    phi: q.phi as f32,
+                    theta: q.theta as f32,
+                    entry: [q.entry.x as f32, q.entry.y as f32, q.entry.z as f32],
+                }
+            })
+            .collect();
+        for threads in [1usize, 2] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()?;
+            let (mut encode, mut query) = (Vec::new(), Vec::new());
+            for _ in 0..args.runs.max(1) {
+                let t = Instant::now();
+                let latents = pool.install(|| model.encode(&sigma, n))?;
+                encode.push(t.elapsed().as_secs_f64());
+                let t = Instant::now();
+                let out = pool.install(|| model.query(&latents, &queries))?;
+                query.push(t.elapsed().as_secs_f64());
+                std::hint::black_box(out);
+            }
+            let name = args
+                .model
+                .file_name()
+                .map_or(String::new(), |f| f.to_string_lossy().into_owned());
+            table.push_str(&format!(
+                "| {name} | {n}³ | {threads} | {:.2} | {:.3} M |\n",
+                1e3 * median(encode),
+                args.queries as f64 / median(query) / 1e6
+            ));
+            ui.say(format!("size {n}, {threads} thread(s) done"));
+        }
+    }
+    print_line(&table);
+    Ok(())
 }
 
 /// A few balls in a 256³ unit cube, about 1% of the voxels occupied.
@@ -138,7 +216,7 @@ fn bench_trace(args: BenchTraceArgs, ui: &Ui) -> Result<()> {
                 let mut steps = 0u64;
                 for _ in 0..args.runs.max(1) {
                     let start = Instant::now();
-                    let out = pool.install(|| tracer.trace(&rays));
+                    let out = pool.install(|| tracer.trace_rays(&rays));
                     times.push(start.elapsed().as_secs_f64());
                     steps = out.iter().map(|t| t.voxels_visited as u64).sum();
                 }

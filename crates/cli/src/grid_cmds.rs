@@ -247,7 +247,7 @@ pub fn demo(args: DemoArgs, ui: &Ui) -> Result<()> {
         512,
         512,
     );
-    let image = crate::trace_cmds::render_image(&tracer, &view, 1, ui);
+    let image = crate::trace_cmds::render_image(&tracer, &view, 1, ui)?;
     let png = args.out.join("exact_phi30_theta60.png");
     crate::trace_cmds::write_image(&png, 512, 512, &image.tau)?;
     print_line(&format!(

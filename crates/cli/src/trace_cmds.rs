@@ -14,6 +14,43 @@ use voxel_grid::io::write_atomically;
 pub enum MethodArg {
     /// The exact voxel walk.
     Dda,
+    /// A trained model (`--model`), the whole grid as one volume.
+    Neural,
+}
+
+/// The model used by `--method neural`.
+#[derive(Args, Clone)]
+pub struct NeuralArgs {
+    /// A model written by `voxtau train` (for `--method neural`).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+}
+
+impl NeuralArgs {
+    /// The model, or an error saying that `--method neural` needs one.
+    pub fn load(&self) -> Result<neural_model::model::Model> {
+        let path = self
+            .model
+            .as_ref()
+            .ok_or_else(|| BadArgument("--method neural needs --model M.safetensors".into()))?;
+        Ok(neural_model::model::Model::load(path)?)
+    }
+}
+
+/// The estimator of `method` for `grid`, behind the common interface.
+pub fn estimator<'a>(
+    method: MethodArg,
+    grid: &'a voxel_grid::VoxelGrid,
+    tracer: &TracerArgs,
+    model: Option<&'a neural_model::model::Model>,
+) -> Result<Box<dyn ThroughputEstimator + 'a>> {
+    Ok(match method {
+        MethodArg::Dda => Box::new(tracer.tracer(grid)?),
+        MethodArg::Neural => Box::new(
+            neural_model::estimator::NeuralVolume::new(model.expect("loaded"), grid)
+                .map_err(|e| BadArgument(e.to_string()))?,
+        ),
+    })
 }
 
 #[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
@@ -80,20 +117,24 @@ pub struct TraceArgs {
     #[arg(long, value_enum, default_value = "dda")]
     method: MethodArg,
     #[command(flatten)]
+    neural: NeuralArgs,
+    #[command(flatten)]
     tracer: TracerArgs,
 }
 
 pub fn trace(args: TraceArgs, ui: &Ui) -> Result<()> {
     let start = Instant::now();
     rays_io::RaysFormat::from_path(&args.out)?;
+    let model = match args.method {
+        MethodArg::Neural => Some(args.neural.load()?),
+        MethodArg::Dda => None,
+    };
     let (grid, rays) = rayon::join(
         || read_grid(&args.grid, args.bounds.as_deref()),
         || rays_io::read_rays(&args.rays),
     );
     let (grid, rays) = (grid?, rays?);
-    let results = match args.method {
-        MethodArg::Dda => args.tracer.tracer(&grid)?.trace(&rays),
-    };
+    let results = estimator(args.method, &grid, &args.tracer, model.as_ref())?.trace(&rays)?;
     rays_io::write_throughputs(&args.out, &results)?;
     ui.say(format!(
         "traced {} rays in {:.3} s, wrote {}",
@@ -133,6 +174,8 @@ pub struct RenderArgs {
     /// How to compute throughput.
     #[arg(long, value_enum, default_value = "dda")]
     method: MethodArg,
+    #[command(flatten)]
+    neural: NeuralArgs,
     #[command(flatten)]
     tracer: TracerArgs,
 }
@@ -195,18 +238,18 @@ pub fn render_image(
     view: &OrthoView,
     samples: usize,
     ui: &Ui,
-) -> ThroughputImage {
+) -> Result<ThroughputImage> {
     let rays = view_rays(view, samples);
     let per_row = view.width * samples.max(1).pow(2);
     let bar = ui.bar(view.height as u64, "rendering");
     let band = 32;
     let mut results = Vec::with_capacity(rays.len());
     for chunk in rays.chunks(per_row * band) {
-        results.extend(estimator.trace(chunk));
+        results.extend(estimator.trace(chunk)?);
         bar.inc((chunk.len() / per_row) as u64);
     }
     bar.finish_and_clear();
-    resolve(view, samples, &results)
+    Ok(resolve(view, samples, &results))
 }
 
 pub fn render(args: RenderArgs, ui: &Ui) -> Result<()> {
@@ -226,6 +269,10 @@ pub fn render(args: RenderArgs, ui: &Ui) -> Result<()> {
     if args.samples == 0 || args.samples > 16 {
         return Err(BadArgument(format!("samples {} must lie in 1..=16", args.samples)).into());
     }
+    let model = match args.method {
+        MethodArg::Neural => Some(args.neural.load()?),
+        MethodArg::Dda => None,
+    };
     let grid = read_grid(&args.grid, args.bounds.as_deref())?;
     let view = OrthoView::new(
         grid.bounds(),
@@ -234,9 +281,8 @@ pub fn render(args: RenderArgs, ui: &Ui) -> Result<()> {
         width,
         height,
     );
-    let image = match args.method {
-        MethodArg::Dda => render_image(&args.tracer.tracer(&grid)?, &view, args.samples, ui),
-    };
+    let estimator = estimator(args.method, &grid, &args.tracer, model.as_ref())?;
+    let image = render_image(estimator.as_ref(), &view, args.samples, ui)?;
     write_image(&args.out, width, height, &image.tau)?;
     if let Some(p) = &args.occlusion {
         write_image(p, width, height, &image.occlusion)?;

@@ -591,7 +591,14 @@ fn build_brick_bvh(grid: &VoxelGrid, size: usize) -> BrickBvh {
 }
 
 impl ThroughputEstimator for DdaTracer<'_> {
-    fn trace(&self, rays: &[Ray]) -> Vec<Throughput> {
+    fn trace(&self, rays: &[Ray]) -> Result<Vec<Throughput>, TraceError> {
+        Ok(self.trace_rays(rays))
+    }
+}
+
+impl DdaTracer<'_> {
+    /// Throughput of each ray, in parallel, in input order (infallible).
+    pub fn trace_rays(&self, rays: &[Ray]) -> Vec<Throughput> {
         rays.par_iter()
             .with_min_len(256)
             .map(|r| self.trace_ray(r))

@@ -50,6 +50,9 @@ pub enum TraceError {
     InvalidBrickSize { brick_size: usize },
     #[error("early-exit threshold {epsilon} is invalid: it must lie in (0, 1)")]
     InvalidEpsilon { epsilon: f64 },
+    /// An estimator other than the exact tracer failed (for example a neural model's tensors).
+    #[error("{0}")]
+    Estimator(String),
 }
 
 /// A validated ray: `origin + t·direction` with `direction` of unit length, `0 ≤ t ≤ t_max`.
@@ -143,8 +146,9 @@ impl Throughput {
 
 /// Anything that answers "how much light survives along these rays", in input order.
 pub trait ThroughputEstimator: Sync {
-    /// Throughput of each ray, in the order given.
-    fn trace(&self, rays: &[Ray]) -> Vec<Throughput>;
+    /// Throughput of each ray, in the order given. The exact tracer never fails; approximate
+    /// estimators may (a model's computation), and say why.
+    fn trace(&self, rays: &[Ray]) -> Result<Vec<Throughput>, TraceError>;
 }
 
 /// The slab test: the parameter interval `[t0, t1]` (clipped to `[0, t_max]`) where `ray` is

@@ -124,9 +124,9 @@ pub fn render(
     estimator: &dyn ThroughputEstimator,
     view: &OrthoView,
     samples: usize,
-) -> ThroughputImage {
+) -> Result<ThroughputImage, TraceError> {
     let rays = view_rays(view, samples);
-    resolve(view, samples, &estimator.trace(&rays))
+    Ok(resolve(view, samples, &estimator.trace(&rays)?))
 }
 
 #[cfg(test)]
@@ -150,7 +150,7 @@ mod tests {
         let tracer = DdaTracer::new(&g);
         // Light from +z: every ray through the square crosses depth 1.
         let view = OrthoView::new(g.bounds(), 0.3, 0.0, 8, 16);
-        let img = render(&tracer, &view, 2);
+        let img = render(&tracer, &view, 2).unwrap();
         let inside = (-1.5f64).exp() as f32;
         // Columns 0..8 of the middle rows 4..12 see the box; the rows above and below are empty.
         assert!(

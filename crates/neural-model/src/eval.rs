@@ -6,6 +6,7 @@
 //! what the learning adds over simply storing a coarse grid.
 
 use crate::dataset::{Family, SizeBlock};
+use crate::lattice;
 use crate::model::Model;
 use crate::train::TrainError;
 use candle_core::Tensor;
@@ -16,6 +17,9 @@ use voxel_grid::{Bounds, VoxelGrid};
 
 /// The paper's figures (CVMP 2023) where it gives them: `(size, ρ_c, wMAPE)`.
 pub const PAPER: [(usize, f64, f64); 2] = [(4, 0.961, 0.049), (8, 0.920, 0.093)];
+
+/// The row label of the paper's kind of data: both optically equivalent families together.
+pub const PAPER_PROTOCOL: &str = "paper protocol (equivalent ± morphology)";
 
 /// Scores of one method on one slice of the data.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -35,6 +39,10 @@ pub struct Row {
     pub family: String,
     pub model: Scores,
     pub baseline: Scores,
+    /// ρ_c and wMAPE of the information floor of a linear code with as many numbers as the
+    /// model's latent ([`linear_code_floor`]), where it is defined.
+    pub floor_concordance: Option<f64>,
+    pub floor_wmape: Option<f64>,
     pub paper_concordance: Option<f64>,
     pub paper_wmape: Option<f64>,
 }
@@ -83,6 +91,63 @@ fn baseline(block: &SizeBlock) -> (Vec<f64>, Vec<bool>) {
         }
     }
     (tau, occ)
+}
+
+/// The information floor of a `d`-number linear code at this block's size: the τ of each query
+/// when every grid is replaced by its projection onto the top `d` eigenvectors of the chord
+/// second moment `E[ℓ ℓᵀ]` of the block's own queries (optical depth clamped at 0) — the best
+/// `d`-number linear code in mean square for uncorrelated grids. `None` when the grid has at most
+/// `d` cells (a `d`-number code can then be exact) or more than 512 (the eigensolver is `O(n³)`).
+pub fn linear_code_floor(block: &SizeBlock, d: usize) -> Option<Vec<f64>> {
+    let n = block.size;
+    let cells = n * n * n;
+    if cells <= d || cells > 512 {
+        return None;
+    }
+    let mut ell = Vec::new();
+    let mut moment = vec![0.0f64; cells * cells];
+    let all_chords: Vec<Vec<(u32, f64)>> = block
+        .queries
+        .iter()
+        .map(|q| {
+            let ray = q.ray();
+            lattice::chords(ray.origin(), ray.direction(), n, &mut ell);
+            ell.clone()
+        })
+        .collect();
+    for c in &all_chords {
+        for &(i, li) in c {
+            for &(j, lj) in c {
+                moment[i as usize * cells + j as usize] += li * lj;
+            }
+        }
+    }
+    let (_, vectors) = lattice::symmetric_eigen(&moment, cells);
+    let top = &vectors[..d * cells];
+    let q_per = block.queries.len() / block.meta.len();
+    let mut tau = Vec::with_capacity(block.queries.len());
+    for v in 0..block.meta.len() {
+        let sigma = &block.volumes[v * cells..(v + 1) * cells];
+        let code: Vec<f64> = (0..d)
+            .map(|k| {
+                (0..cells)
+                    .map(|c| top[k * cells + c] * sigma[c] as f64)
+                    .sum()
+            })
+            .collect();
+        // The projected grid Uᵀ-code back in cell space, read by each query's chords.
+        let projected: Vec<f64> = (0..cells)
+            .map(|c| (0..d).map(|k| top[k * cells + c] * code[k]).sum())
+            .collect();
+        for chords in &all_chords[v * q_per..(v + 1) * q_per] {
+            let od: f64 = chords
+                .iter()
+                .map(|&(c, len)| projected[c as usize] * len)
+                .sum();
+            tau.push((-od.max(0.0)).exp());
+        }
+    }
+    Some(tau)
 }
 
 /// Evaluates `model` on every query of `blocks`, per size and per family.
@@ -136,6 +201,7 @@ pub fn evaluate(model: &Model, blocks: &[SizeBlock]) -> Result<Vec<Row>, TrainEr
             );
         }
         let (base_tau, base_occ) = baseline(block);
+        let floor = linear_code_floor(block, model.config.latent);
         let paper = PAPER.iter().find(|p| p.0 == n);
         let mut slice = |label: String, keep: &dyn Fn(Family) -> bool| {
             let picked: Vec<usize> = (0..block.queries.len())
@@ -147,7 +213,15 @@ pub fn evaluate(model: &Model, blocks: &[SizeBlock]) -> Result<Vec<Row>, TrainEr
             let truth: Vec<(f32, bool)> = picked.iter().map(|&i| block.labels[i]).collect();
             let take = |v: &[f64]| picked.iter().map(|&i| v[i]).collect::<Vec<_>>();
             let take_b = |v: &[bool]| picked.iter().map(|&i| v[i]).collect::<Vec<_>>();
+            let actual: Vec<f64> = truth.iter().map(|t| t.0 as f64).collect();
+            let floor_tau = floor.as_ref().map(|f| take(f));
             rows.push(Row {
+                floor_concordance: floor_tau
+                    .as_ref()
+                    .and_then(|f| metrics::concordance(&actual, f).ok()),
+                floor_wmape: floor_tau
+                    .as_ref()
+                    .and_then(|f| metrics::wmape(&actual, f).ok()),
                 size: n,
                 family: label,
                 model: scores(&truth, &take(&tau), &take_b(&occ)),
@@ -157,6 +231,9 @@ pub fn evaluate(model: &Model, blocks: &[SizeBlock]) -> Result<Vec<Row>, TrainEr
             });
         };
         slice("all".to_owned(), &|_| true);
+        slice(PAPER_PROTOCOL.to_owned(), &|f| {
+            matches!(f, Family::Equivalent | Family::EquivalentMorph)
+        });
         for family in Family::ALL {
             slice(family.name().to_owned(), &|f| f == family);
         }
@@ -168,11 +245,11 @@ pub fn evaluate(model: &Model, blocks: &[SizeBlock]) -> Result<Vec<Row>, TrainEr
 pub fn markdown(rows: &[Row]) -> String {
     let fmt = |x: Option<f64>| x.map_or("—".to_owned(), |v| format!("{v:.3}"));
     let mut s = String::from(
-        "| size | family | queries | model ρ_c | model wMAPE | M accuracy | M F1 | baseline ρ_c | baseline wMAPE | paper ρ_c | paper wMAPE |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
+        "| size | family | queries | model ρ_c | model wMAPE | M accuracy | M F1 | baseline ρ_c | baseline wMAPE | floor ρ_c | floor wMAPE | paper ρ_c | paper wMAPE |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
     );
     for r in rows {
         s.push_str(&format!(
-            "| {} | {} | {} | {:.3} | {} | {:.3} | {:.3} | {:.3} | {} | {} | {} |\n",
+            "| {} | {} | {} | {:.3} | {} | {:.3} | {:.3} | {:.3} | {} | {} | {} | {} | {} |\n",
             r.size,
             r.family,
             r.model.queries,
@@ -182,6 +259,8 @@ pub fn markdown(rows: &[Row]) -> String {
             r.model.occlusion_f1,
             r.baseline.concordance,
             fmt(r.baseline.wmape),
+            fmt(r.floor_concordance),
+            fmt(r.floor_wmape),
             fmt(r.paper_concordance),
             fmt(r.paper_wmape),
         ));
@@ -193,7 +272,7 @@ pub fn markdown(rows: &[Row]) -> String {
 mod tests {
     use super::*;
     use crate::dataset::{DatasetSpec, generate_shard};
-    use crate::model::{Encoder, InputEncoding, ModelConfig};
+    use crate::model::{Encoder, InputEncoding, ModelConfig, Readout};
 
     #[test]
     fn the_baseline_is_exact_up_to_size_four_and_rows_cover_every_family() -> Result<(), TrainError>
@@ -212,9 +291,10 @@ mod tests {
             angle_encoding: InputEncoding::Fourier,
             position_encoding: InputEncoding::Fourier,
             frequencies: 2,
+            readout: Readout::Mlp,
         };
         let rows = evaluate(&Model::new(config, 1)?, &blocks)?;
-        assert_eq!(rows.len(), 3 * 5);
+        assert_eq!(rows.len(), 3 * 6);
         for r in rows.iter().filter(|r| r.size <= 4) {
             assert!(r.baseline.wmape.is_none_or(|w| w < 1e-6), "{r:?}");
             assert_eq!(r.baseline.occlusion_accuracy, 1.0);

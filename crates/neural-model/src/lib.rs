@@ -8,6 +8,8 @@
 
 pub mod conv;
 pub mod dataset;
+pub mod estimator;
 pub mod eval;
+pub mod lattice;
 pub mod model;
 pub mod train;

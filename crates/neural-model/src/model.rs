@@ -55,6 +55,24 @@ pub enum InputEncoding {
     Learned,
 }
 
+/// How the volume's latent is read out for a query.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Readout {
+    /// The paper's: g_τ and f_τ are MLPs of `[w_n, z_ω]` and `[z_τ, z_x]`.
+    #[default]
+    Mlp,
+    /// The latent is a code on an `L³` lattice over the unit cube (`latent = L³`, L = 2 or 4) and
+    /// the optical depth is its dot product with the query ray's exact chord lengths through that
+    /// lattice ([`crate::lattice::chords`]): `od = ℓ(x, ω) · z_τ`, `z_τ = w_n ⊙ (1 + tanh(A z_ω + c))`
+    /// (g_τ, a learned angle-dependent gain that starts at 1), and the occlusion logit is f_τ, a
+    /// learned MLP of `ln` optical depth, `ln` chord length through cells with a positive code and
+    /// `ln` total chord length. Ray geometry is computed, not learned. f_σ = σ·a (a starts at 1)
+    /// and g_w starts at [`crate::lattice::optimal_coarsening`], so an untrained model is exact for
+    /// grids of up to `L³` cells and the least-squares `L³` code for finer ones.
+    Chord,
+}
+
 /// The hyper-parameters of a model (the `[model]` table of a config file).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -68,6 +86,8 @@ pub struct ModelConfig {
     pub position_encoding: InputEncoding,
     /// Octaves of the Fourier features.
     pub frequencies: usize,
+    #[serde(default)]
+    pub readout: Readout,
 }
 
 impl ModelConfig {
@@ -87,7 +107,31 @@ impl ModelConfig {
             (1..=4096).contains(&self.hidden),
             "hidden must lie in 1..=4096",
         )?;
-        check(self.frequencies <= 16, "frequencies must be at most 16")
+        check(self.frequencies <= 16, "frequencies must be at most 16")?;
+        if self.readout == Readout::Chord {
+            check(
+                self.encoder == Encoder::Linear,
+                "the chord readout needs the linear encoder",
+            )?;
+            check(
+                self.angle_encoding == InputEncoding::Fourier,
+                "the chord readout needs Fourier angle features",
+            )?;
+            check(
+                self.lattice().is_some(),
+                "the chord readout needs latent = L³ with L = 2 or 4 (8 or 64)",
+            )?;
+        }
+        Ok(())
+    }
+
+    /// L, the chord readout's lattice resolution, when `latent` is 8 or 64.
+    pub fn lattice(&self) -> Option<usize> {
+        match self.latent {
+            8 => Some(2),
+            64 => Some(4),
+            _ => None,
+        }
     }
 
     /// Width of z_ω or z_x for an input of `dims` values.
@@ -129,6 +173,35 @@ impl Mlp {
     }
 }
 
+/// g_w's `[8·L³, L³]` weight that applies [`crate::lattice::optimal_coarsening`] to the eight
+/// children's `L³` codes laid out as one `(2L)³` lattice (rows `(dz, dy, dx, child cell)`).
+fn chord_coarsening_weight(l: usize, seed: u64) -> Vec<f32> {
+    let cells = l * l * l;
+    let m = 2 * l;
+    let samples = 400 * m * m * m;
+    let p = crate::lattice::optimal_coarsening(l, &crate::lattice::ray_moment(m, samples, seed));
+    let mut weight = vec![0.0f32; 8 * cells * cells];
+    for dz in 0..2 {
+        for dy in 0..2 {
+            for dx in 0..2 {
+                for cz in 0..l {
+                    for cy in 0..l {
+                        for cx in 0..l {
+                            let child = cx + l * (cy + l * cz);
+                            let row = ((dz * 2 + dy) * 2 + dx) * cells + child;
+                            let fine = (dx * l + cx) + m * ((dy * l + cy) + m * (dz * l + cz));
+                            for c in 0..cells {
+                                weight[row * cells + c] = p[c * 8 * cells + fine] as f32;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    weight
+}
+
 /// The network and its variables.
 pub struct Model {
     pub config: ModelConfig,
@@ -137,11 +210,22 @@ pub struct Model {
     sigma_linear: Option<Tensor>,
     sigma_mlp: Option<Mlp>,
     conv_weight: Tensor,
-    conv_bias: Tensor,
+    conv_bias: Option<Tensor>,
     angle_mlp: Option<Mlp>,
-    position_mlp: Option<Mlp>,
-    g_tau: Mlp,
-    f_tau: Mlp,
+    head: Head,
+}
+
+/// g_τ and f_τ of the two readouts.
+enum Head {
+    Mlp {
+        position_mlp: Option<Mlp>,
+        g_tau: Mlp,
+        f_tau: Mlp,
+    },
+    Chord {
+        lattice: usize,
+        occlusion: Mlp,
+    },
 }
 
 /// One batch of predictions.
@@ -179,11 +263,19 @@ impl Model {
             (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
         };
         let d = model.config.latent;
+        let chord = match &model.head {
+            Head::Chord { lattice, .. } => Some(*lattice),
+            Head::Mlp { .. } => None,
+        };
         for (name, var) in model.sorted_vars() {
             let dims = var.dims().to_vec();
             let count: usize = dims.iter().product();
             let values: Vec<f32> = if name.ends_with(".bias") {
                 vec![0.0; count]
+            } else if chord.is_some() && name == "f_sigma.weight" {
+                vec![1.0; count]
+            } else if let (Some(l), "g_w.weight") = (chord, name.as_str()) {
+                chord_coarsening_weight(l, seed)
             } else if name == "g_w.weight" {
                 (0..count)
                     .map(|i| {
@@ -222,7 +314,11 @@ impl Model {
         };
         let conv_weight =
             vb.get_with_hints((8 * d, d), "g_w.weight", candle_nn::Init::Const(0.0))?;
-        let conv_bias = vb.get_with_hints(d, "g_w.bias", candle_nn::Init::Const(0.0))?;
+        // The chord code stays linear in σ: no bias.
+        let conv_bias = match config.readout {
+            Readout::Mlp => Some(vb.get_with_hints(d, "g_w.bias", candle_nn::Init::Const(0.0))?),
+            Readout::Chord => None,
+        };
         let angle_width = config.encoded_width(config.angle_encoding, 3);
         let position_width = config.encoded_width(config.position_encoding, 3);
         let angle_mlp = match config.angle_encoding {
@@ -231,24 +327,32 @@ impl Model {
             }
             InputEncoding::Fourier => None,
         };
-        let position_mlp = match config.position_encoding {
-            InputEncoding::Learned => {
-                Some(Mlp::new(3, config.hidden, config.hidden, vb.pp("f_x"))?)
-            }
-            InputEncoding::Fourier => None,
+        let head = match config.readout {
+            Readout::Mlp => Head::Mlp {
+                position_mlp: match config.position_encoding {
+                    InputEncoding::Learned => {
+                        Some(Mlp::new(3, config.hidden, config.hidden, vb.pp("f_x"))?)
+                    }
+                    InputEncoding::Fourier => None,
+                },
+                g_tau: Mlp::new(
+                    d + angle_width,
+                    config.hidden,
+                    config.hidden,
+                    vb.pp("g_tau"),
+                )?,
+                f_tau: Mlp::new(
+                    config.hidden + position_width,
+                    config.hidden,
+                    2,
+                    vb.pp("f_tau"),
+                )?,
+            },
+            Readout::Chord => Head::Chord {
+                lattice: config.lattice().expect("validated"),
+                occlusion: Mlp::new(3, config.hidden, 1, vb.pp("f_tau"))?,
+            },
         };
-        let g_tau = Mlp::new(
-            d + angle_width,
-            config.hidden,
-            config.hidden,
-            vb.pp("g_tau"),
-        )?;
-        let f_tau = Mlp::new(
-            config.hidden + position_width,
-            config.hidden,
-            2,
-            vb.pp("f_tau"),
-        )?;
         Ok(Self {
             config,
             vars,
@@ -258,10 +362,22 @@ impl Model {
             conv_weight,
             conv_bias,
             angle_mlp,
-            position_mlp,
-            g_tau,
-            f_tau,
+            head,
         })
+    }
+
+    /// The variables training updates, sorted by name: all of them for the MLP readout; only the
+    /// occlusion gate f_τ for the chord readout, whose optical-depth path is already the
+    /// least-squares optimum (exact up to `L³` cells) — an L1 loss has no vanishing gradient
+    /// there, and Adam turns its rounding-noise signs into a random walk away from it (measured:
+    /// size-4 wMAPE 0.000 → 0.116 in 3000 steps).
+    pub fn trainable_vars(&self) -> Vec<candle_core::Var> {
+        let chord = matches!(self.head, Head::Chord { .. });
+        self.sorted_vars()
+            .into_iter()
+            .filter(|(name, _)| !chord || name.starts_with("f_tau."))
+            .map(|(_, v)| v)
+            .collect()
     }
 
     /// The model's variables, sorted by name (VarMap hands them out in hash order).
@@ -303,7 +419,7 @@ impl Model {
         };
         let mut size = n;
         while size > 1 {
-            w = conv2x2x2(&w, &self.conv_weight, Some(&self.conv_bias))?;
+            w = conv2x2x2(&w, &self.conv_weight, self.conv_bias.as_ref())?;
             if self.config.encoder == Encoder::Mlp {
                 w = w.relu()?;
             }
@@ -332,38 +448,127 @@ impl Model {
         entry: &Tensor,
     ) -> Result<Prediction, ModelError> {
         let w = latents.index_select(volume, 0)?;
-        let z_omega = match &self.angle_mlp {
-            Some(mlp) => mlp.forward(angles)?.relu()?,
-            None => {
-                // The unit vector towards the light, then Fourier features of it.
-                let phi = angles.narrow(1, 0, 1)?;
-                let theta = angles.narrow(1, 1, 1)?;
-                let dir = Tensor::cat(
-                    &[
-                        (theta.sin()? * phi.cos()?)?,
-                        (theta.sin()? * phi.sin()?)?,
-                        theta.cos()?,
-                    ],
-                    1,
-                )?;
-                self.fourier(&dir)?
+        match &self.head {
+            Head::Mlp {
+                position_mlp,
+                g_tau,
+                f_tau,
+            } => {
+                let z_omega = match &self.angle_mlp {
+                    Some(mlp) => mlp.forward(angles)?.relu()?,
+                    None => self.fourier(&self.light_direction(angles)?)?,
+                };
+                let z_x = match position_mlp {
+                    Some(mlp) => mlp.forward(entry)?.relu()?,
+                    None => self.fourier(entry)?,
+                };
+                let z_tau = g_tau.forward(&Tensor::cat(&[&w, &z_omega], 1)?)?.relu()?;
+                let out = f_tau.forward(&Tensor::cat(&[&z_tau, &z_x], 1)?)?;
+                Ok(Prediction {
+                    optical_depth: softplus(&out.narrow(1, 0, 1)?.squeeze(1)?)?,
+                    occlusion_logit: out.narrow(1, 1, 1)?.squeeze(1)?,
+                })
             }
-        };
-        let z_x = match &self.position_mlp {
-            Some(mlp) => mlp.forward(entry)?.relu()?,
-            None => self.fourier(entry)?,
-        };
-        let z_tau = self
-            .g_tau
-            .forward(&Tensor::cat(&[&w, &z_omega], 1)?)?
-            .relu()?;
-        let out = self.f_tau.forward(&Tensor::cat(&[&z_tau, &z_x], 1)?)?;
-        let optical_depth = softplus(&out.narrow(1, 0, 1)?.squeeze(1)?)?;
-        let occlusion_logit = out.narrow(1, 1, 1)?.squeeze(1)?;
-        Ok(Prediction {
-            optical_depth,
-            occlusion_logit,
-        })
+            Head::Chord { lattice, occlusion } => {
+                // g_τ: the direction enters through the ray's chords ℓ(x, ω), exactly. The
+                // optical-depth path has no trainable variables, so it is computed outside the
+                // graph, sparsely (at most 3L − 2 cells per ray).
+                let (od, features) =
+                    self.chord_reading(*lattice, latents, volume, angles, entry)?;
+                let q = od.len();
+                let optical_depth = Tensor::from_vec(od, q, &self.device)?;
+                let features = Tensor::from_vec(features, (q, 3), &self.device)?;
+                let occlusion_logit = occlusion.forward(&features)?.squeeze(1)?;
+                Ok(Prediction {
+                    optical_depth,
+                    occlusion_logit,
+                })
+            }
+        }
+    }
+
+    /// The unit vector towards the light, `[Q, 3]`, from `[Q, 2]` angles `(φ, θ)`.
+    fn light_direction(&self, angles: &Tensor) -> candle_core::Result<Tensor> {
+        let phi = angles.narrow(1, 0, 1)?;
+        let theta = angles.narrow(1, 1, 1)?;
+        Tensor::cat(
+            &[
+                (theta.sin()? * phi.cos()?)?,
+                (theta.sin()? * phi.sin()?)?,
+                theta.cos()?,
+            ],
+            1,
+        )
+    }
+
+    /// For each query: the optical depth `max(0, ℓ · w)` and the occlusion gate's features
+    /// `ln(10⁻⁴ + x)` of the optical depth, of the chord length through cells with a positive
+    /// code and of the total chord length.
+    fn chord_reading(
+        &self,
+        lattice: usize,
+        latents: &Tensor,
+        volume: &Tensor,
+        angles: &Tensor,
+        entry: &Tensor,
+    ) -> Result<(Vec<f32>, Vec<f32>), ModelError> {
+        use rayon::prelude::*;
+        let cells = lattice.pow(3);
+        let codes = latents
+            .to_dtype(DType::F32)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        let volume = volume.to_vec1::<u32>()?;
+        let angles = angles
+            .to_dtype(DType::F32)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        let entry = entry
+            .to_dtype(DType::F32)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        let q = volume.len();
+        let b = codes.len() / cells;
+        if let Some(&bad) = volume.iter().find(|&&v| v as usize >= b) {
+            return Err(ModelError::Config(format!(
+                "query names volume {bad}, but only {b} latents were given"
+            )));
+        }
+        let mut od = vec![0.0f32; q];
+        let mut features = vec![0.0f32; 3 * q];
+        const CHUNK: usize = 512;
+        od.par_chunks_mut(CHUNK)
+            .zip(features.par_chunks_mut(3 * CHUNK))
+            .enumerate()
+            .for_each(|(chunk, (od, features))| {
+                let mut ell = Vec::new();
+                for (r, (od, f)) in od.iter_mut().zip(features.chunks_mut(3)).enumerate() {
+                    let i = chunk * CHUNK + r;
+                    let dir = ground_truth::light_travel_direction(
+                        angles[2 * i] as f64,
+                        angles[2 * i + 1] as f64,
+                    );
+                    let x = ground_truth::DVec3::new(
+                        entry[3 * i] as f64,
+                        entry[3 * i + 1] as f64,
+                        entry[3 * i + 2] as f64,
+                    );
+                    crate::lattice::chords(x, dir, lattice, &mut ell);
+                    let code = &codes[volume[i] as usize * cells..][..cells];
+                    let (mut depth, mut crossed, mut total) = (0.0f64, 0.0f64, 0.0f64);
+                    for &(c, len) in &ell {
+                        let w = code[c as usize] as f64;
+                        depth += w * len;
+                        crossed += if w > 0.0 { len } else { 0.0 };
+                        total += len;
+                    }
+                    let depth = depth.max(0.0);
+                    *od = depth as f32;
+                    let log = |v: f64| (1e-4 + v).ln() as f32;
+                    f.copy_from_slice(&[log(depth), log(crossed), log(total)]);
+                }
+            });
+        Ok((od, features))
     }
 
     /// Saves the variables and the configuration (as metadata) to a safetensors file, atomically.
@@ -462,6 +667,7 @@ mod tests {
             angle_encoding: encoding,
             position_encoding: encoding,
             frequencies: 3,
+            readout: Readout::Mlp,
         }
     }
 
@@ -479,11 +685,13 @@ mod tests {
 
     #[test]
     fn latents_and_predictions_have_the_right_shapes_for_every_size() -> Result<(), ModelError> {
-        for (enc, inp) in [
-            (Encoder::Linear, InputEncoding::Fourier),
-            (Encoder::Mlp, InputEncoding::Learned),
+        let chord = chord_config(8);
+        for config in [
+            config(Encoder::Linear, InputEncoding::Fourier),
+            config(Encoder::Mlp, InputEncoding::Learned),
+            chord,
         ] {
-            let m = Model::new(config(enc, inp), 1)?;
+            let m = Model::new(config, 1)?;
             for n in [1usize, 2, 4, 8, 16] {
                 let sigma = vec![1.0f32; 3 * n * n * n];
                 let w = m.encode(&sigma, n)?;
@@ -500,6 +708,93 @@ mod tests {
             ));
         }
         Ok(())
+    }
+
+    fn chord_config(latent: usize) -> ModelConfig {
+        ModelConfig {
+            latent,
+            hidden: 8,
+            encoder: Encoder::Linear,
+            angle_encoding: InputEncoding::Fourier,
+            position_encoding: InputEncoding::Fourier,
+            frequencies: 2,
+            readout: Readout::Chord,
+        }
+    }
+
+    #[test]
+    fn an_untrained_chord_model_is_exact_up_to_its_lattice_and_bounded_beyond()
+    -> Result<(), ModelError> {
+        use ground_truth::{DdaTracer, Skipping};
+        use voxel_grid::{Bounds, VoxelGrid};
+        let m = Model::new(chord_config(8), 3)?;
+        let mut rng = voxel_grid::generate::SplitMix64::new(12);
+        for n in [1usize, 2, 4, 8] {
+            let cells = n * n * n;
+            let sigma: Vec<f32> = (0..cells)
+                .map(|_| {
+                    if rng.next_f64() < 0.5 {
+                        0.0
+                    } else {
+                        8.0 * rng.next_f64() as f32
+                    }
+                })
+                .collect();
+            let grid = VoxelGrid::new([n; 3], Bounds::unit(), sigma.clone()).unwrap();
+            let tracer = DdaTracer::with_options(&grid, Skipping::None, None).unwrap();
+            let queries: Vec<crate::dataset::Query> = (0..500)
+                .map(|_| crate::dataset::random_query(&mut rng))
+                .collect();
+            let dev = m.device();
+            let volume = Tensor::zeros(queries.len(), DType::U32, dev)?;
+            let angles: Vec<f32> = queries
+                .iter()
+                .flat_map(|q| [q.phi as f32, q.theta as f32])
+                .collect();
+            let entry: Vec<f32> = queries
+                .iter()
+                .flat_map(|q| [q.entry.x as f32, q.entry.y as f32, q.entry.z as f32])
+                .collect();
+            let p = m.predict(
+                &m.encode(&sigma, n)?,
+                &volume,
+                &Tensor::from_vec(angles, (queries.len(), 2), dev)?,
+                &Tensor::from_vec(entry, (queries.len(), 3), dev)?,
+            )?;
+            let od = p.optical_depth.to_vec1::<f32>()?;
+            let (mut err, mut total) = (0.0f64, 0.0f64);
+            for (q, got) in queries.iter().zip(od) {
+                let exact = tracer.trace_ray(&q.ray()).optical_depth;
+                if n <= 2 {
+                    // Exact up to f32 rounding (the code is f32; entries are rounded to f32).
+                    assert!(
+                        (got as f64 - exact).abs() <= 1e-4 * (1.0 + exact),
+                        "n {n}: {got} vs {exact}"
+                    );
+                }
+                err += (got as f64 - exact).abs();
+                total += exact;
+            }
+            // Beyond the lattice the code is a least-squares summary: close on average.
+            assert!(
+                err / total < if n <= 2 { 1e-5 } else { 0.5 },
+                "n {n}: {}",
+                err / total
+            );
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn chord_models_need_a_linear_encoder_and_a_cube_latent() {
+        let mut c = chord_config(27);
+        assert!(matches!(
+            Model::new(c.clone(), 1),
+            Err(ModelError::Config(_))
+        ));
+        c.latent = 8;
+        c.encoder = Encoder::Mlp;
+        assert!(matches!(Model::new(c, 1), Err(ModelError::Config(_))));
     }
 
     #[test]

@@ -286,7 +286,7 @@ pub fn train(
     if config.validation_percent > 0 && val_sets.iter().all(|v| v.is_empty()) {
         return Err(TrainError::EmptySplit { what: "validation" });
     }
-    let vars: Vec<Var> = model.sorted_vars().into_iter().map(|(_, v)| v).collect();
+    let vars: Vec<Var> = model.trainable_vars();
     let mut opt = candle_nn::AdamW::new(
         vars.clone(),
         candle_nn::ParamsAdamW {
@@ -372,7 +372,7 @@ pub fn train(
 mod tests {
     use super::*;
     use crate::dataset::{DatasetSpec, generate_shard};
-    use crate::model::{Encoder, InputEncoding};
+    use crate::model::{Encoder, InputEncoding, Readout};
 
     fn tiny() -> ConfigFile {
         ConfigFile {
@@ -383,6 +383,7 @@ mod tests {
                 angle_encoding: InputEncoding::Fourier,
                 position_encoding: InputEncoding::Fourier,
                 frequencies: 3,
+                readout: Readout::Mlp,
             },
             training: TrainingConfig {
                 steps: 150,
