@@ -225,6 +225,88 @@ fn trace_csv_gives_beer_lambert_per_row_in_order() {
     }
 }
 
+/// The committed model of the shipped default config.
+fn committed_model() -> String {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../models/default.safetensors")
+        .to_str()
+        .unwrap()
+        .to_owned()
+}
+
+#[test]
+fn trace_method_neural_uses_the_csv_columns_of_the_dda_and_is_exact_on_a_4_cube() {
+    let d = scratch("trace-neural");
+    // A 4³ grid of varied σ in a cubic box away from the origin, and rays that hit and miss.
+    let sigma: Vec<f32> = (0..64).map(|i| ((i * 7) % 5) as f32 * 0.8).collect();
+    let bounds = voxel_grid::Bounds::new([1.0, 0.0, -2.0].into(), [3.0, 2.0, 0.0].into()).unwrap();
+    let g = voxel_grid::VoxelGrid::new([4; 3], bounds, sigma).unwrap();
+    let grid = d.join("g.vol");
+    voxel_grid::io::write_vol(&grid, &g).unwrap();
+    let rays = write(
+        &d,
+        "rays.csv",
+        b"ox,oy,oz,dx,dy,dz
+0,0.3,-1.1,1,0.1,0
+2.2,1.7,3,0.05,-0.1,-1
+9,9,9,1,0,0
+-1,-1,-3,2,1.1,1.05
+",
+    );
+    let (exact, neural) = (d.join("exact.csv"), d.join("neural.csv"));
+    let run = |extra: &[&str], out: &Path| {
+        let mut args = vec!["trace", "--grid", grid.to_str().unwrap(), "--rays", &rays];
+        args.extend_from_slice(&["--out", out.to_str().unwrap()]);
+        args.extend_from_slice(extra);
+        voxtau(&args)
+    };
+    let o = run(&[], &exact);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let model = committed_model();
+    let o = run(&["--method", "neural", "--model", &model], &neural);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let (a, b) = (
+        std::fs::read_to_string(&exact).unwrap(),
+        std::fs::read_to_string(&neural).unwrap(),
+    );
+    assert_eq!(b.lines().next(), Some("tau,optical_depth,occluded"));
+    assert_eq!(a.lines().count(), b.lines().count());
+    for (la, lb) in a.lines().zip(b.lines()).skip(1) {
+        let fa: Vec<f64> = la.split(',').map(|x| x.parse().unwrap()).collect();
+        let fb: Vec<f64> = lb.split(',').map(|x| x.parse().unwrap()).collect();
+        assert!(
+            (fa[1] - fb[1]).abs() <= 1e-4 * (1.0 + fa[1]),
+            "{la} vs {lb}"
+        );
+        assert_eq!(fa[2], fb[2], "{la} vs {lb}");
+    }
+    // The miss is clear without the network.
+    assert_eq!(b.lines().nth(3), Some("1,0,0"));
+    // A grid the model cannot read, a missing model and a bad model file are clear errors.
+    let odd = d.join("odd.vol");
+    let g3 = voxel_grid::VoxelGrid::filled([3, 3, 3], voxel_grid::Bounds::unit(), 1.0).unwrap();
+    voxel_grid::io::write_vol(&odd, &g3).unwrap();
+    let o = voxtau(&[
+        "trace",
+        "--grid",
+        odd.to_str().unwrap(),
+        "--rays",
+        &rays,
+        "--out",
+        neural.to_str().unwrap(),
+        "--method",
+        "neural",
+        "--model",
+        &model,
+    ]);
+    assert_bad_input(&o, &["power of two", "3×3×3"]);
+    let o = run(&["--method", "neural"], &neural);
+    assert_bad_input(&o, &["--model"]);
+    let junk = write(&d, "junk.safetensors", b"nonsense");
+    let o = run(&["--method", "neural", "--model", &junk], &neural);
+    assert_bad_input(&o, &["junk.safetensors"]);
+}
+
 #[test]
 fn trace_names_the_bad_row() {
     let d = scratch("trace-bad");

@@ -1,10 +1,15 @@
 //! Neural representations of heterogeneous translucent voxel media, after Gillooly et al.,
 //! *Towards Neural Representations of Heterogeneous Translucent Voxelised Media* (CVMP 2023).
 //!
-//! So far this crate holds the [`dataset`]: optically equivalent and general volumes in the unit
-//! cube, queries (illumination angles and entry points) and exact labels from `ground-truth`. It
-//! depends on `ground-truth` only to label data; the candle model, its training and evaluation
-//! follow in this crate.
+//! - [`dataset`]: optically equivalent and general volumes in the unit cube, queries (illumination
+//!   angles and entry points) and exact labels from `ground-truth`;
+//! - [`model`] (candle), [`conv`] (kernel-2/stride-2 conv as a matmul) and [`lattice`] (exact
+//!   chords through a reference lattice, the least-squares coarsening, the eigensolver);
+//! - [`train`], [`eval`] (against the paper, a block-mean baseline and the information floor) and
+//!   [`estimator`] (batched queries; a whole grid behind `ThroughputEstimator`).
+//!
+//! It leans on `ground-truth` for labels, baselines and the ray/throughput types, so every method
+//! answers through the same interface.
 
 pub mod conv;
 pub mod dataset;

@@ -1,4 +1,6 @@
-//! The network of the paper: f_σ → g_w (applied progressively) → g_τ(z_ω, ·) → f_τ(·, z_x).
+//! The network of the paper: f_σ → g_w (applied progressively) → g_τ(z_ω, ·) → f_τ(·, z_x),
+//! with two readouts ([`Readout`]): the paper's MLPs, and the chord readout that reads a linear
+//! lattice code with each ray's exact chord lengths (the default config).
 //!
 //! - f_σ encodes each voxel's σ_t into `latent` features: [`Encoder::Linear`] keeps the code linear
 //!   in σ (`σ·a`, and g_w a linear map), so the latent of a volume is a linear code of its grid —
@@ -64,12 +66,13 @@ pub enum Readout {
     Mlp,
     /// The latent is a code on an `L³` lattice over the unit cube (`latent = L³`, L = 2 or 4) and
     /// the optical depth is its dot product with the query ray's exact chord lengths through that
-    /// lattice ([`crate::lattice::chords`]): `od = ℓ(x, ω) · z_τ`, `z_τ = w_n ⊙ (1 + tanh(A z_ω + c))`
-    /// (g_τ, a learned angle-dependent gain that starts at 1), and the occlusion logit is f_τ, a
-    /// learned MLP of `ln` optical depth, `ln` chord length through cells with a positive code and
-    /// `ln` total chord length. Ray geometry is computed, not learned. f_σ = σ·a (a starts at 1)
-    /// and g_w starts at [`crate::lattice::optimal_coarsening`], so an untrained model is exact for
-    /// grids of up to `L³` cells and the least-squares `L³` code for finer ones.
+    /// lattice ([`crate::lattice::chords`]): `od = ℓ(x, ω) · w_n`. The direction and entry point
+    /// (g_τ's and f_x's inputs) enter through `ℓ`, exactly: ray geometry is computed, not learned.
+    /// f_σ = σ·1 and g_w is [`crate::lattice::optimal_coarsening`] laid out as a kernel-2 map, so
+    /// the code is exact for grids of up to `L³` cells and the least-squares `L³` code of finer
+    /// ones. f_τ, the occlusion gate, is a learned MLP of `ln` optical depth, `ln` chord length
+    /// through cells with a positive code and `ln` total chord length; it is all that training
+    /// updates ([`Model::trainable_vars`]).
     Chord,
 }
 
@@ -502,7 +505,7 @@ impl Model {
     }
 
     /// For each query: the optical depth `max(0, ℓ · w)` and the occlusion gate's features
-    /// `ln(10⁻⁴ + x)` of the optical depth, of the chord length through cells with a positive
+    /// `ln(10⁻⁶ + x)` of the optical depth, of the chord length through cells with a positive
     /// code and of the total chord length.
     fn chord_reading(
         &self,
@@ -534,6 +537,12 @@ impl Model {
                 "query names volume {bad}, but only {b} latents were given"
             )));
         }
+        // A cell counts as occupied above 1e-4 of its volume's largest code value: g_w's f32
+        // sums leave rounding residue of about 1e-7 relative in cells that are empty.
+        let positive: Vec<f32> = codes
+            .chunks(cells)
+            .map(|c| 1e-4 * c.iter().fold(0.0f32, |m, w| m.max(w.abs())))
+            .collect();
         let mut od = vec![0.0f32; q];
         let mut features = vec![0.0f32; 3 * q];
         const CHUNK: usize = 512;
@@ -554,17 +563,18 @@ impl Model {
                         entry[3 * i + 2] as f64,
                     );
                     crate::lattice::chords(x, dir, lattice, &mut ell);
-                    let code = &codes[volume[i] as usize * cells..][..cells];
+                    let v = volume[i] as usize;
+                    let code = &codes[v * cells..][..cells];
                     let (mut depth, mut crossed, mut total) = (0.0f64, 0.0f64, 0.0f64);
                     for &(c, len) in &ell {
-                        let w = code[c as usize] as f64;
-                        depth += w * len;
-                        crossed += if w > 0.0 { len } else { 0.0 };
+                        let w = code[c as usize];
+                        depth += w as f64 * len;
+                        crossed += if w > positive[v] { len } else { 0.0 };
                         total += len;
                     }
                     let depth = depth.max(0.0);
                     *od = depth as f32;
-                    let log = |v: f64| (1e-4 + v).ln() as f32;
+                    let log = |v: f64| (1e-6 + v).ln() as f32;
                     f.copy_from_slice(&[log(depth), log(crossed), log(total)]);
                 }
             });
