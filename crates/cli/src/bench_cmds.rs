@@ -17,6 +17,193 @@ pub enum BenchCommand {
     Trace(BenchTraceArgs),
     /// Neural inference: queries/s of `Model::query` on volumes encoded once, 1 and 2 threads.
     Inference(BenchInferenceArgs),
+    /// Run time against error on one fixed set of rays: exact DDA with and without skipping,
+    /// downsampled grids, early exit, and the neural compositor at several brick sizes.
+    Tradeoff(BenchTradeoffArgs),
+}
+
+#[derive(Args)]
+pub struct BenchTradeoffArgs {
+    /// The grid, `.vol` or `.npy`.
+    #[arg(long)]
+    grid: PathBuf,
+    /// A model written by `voxtau train` (the committed default model when absent).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Brick sizes for the neural compositor.
+    #[arg(long, value_delimiter = ',', default_value = "4,8,16")]
+    bricks: Vec<usize>,
+    /// Output folder for `tradeoff.md` and `tradeoff.json`.
+    #[arg(long)]
+    out: PathBuf,
+    /// Timed runs per method (the median is reported).
+    #[arg(long, default_value_t = 3)]
+    runs: usize,
+}
+
+/// One method's row of the trade-off table.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct TradeoffRow {
+    pub method: String,
+    pub parameters: String,
+    pub median_seconds: f64,
+    pub rays_per_second: f64,
+    pub wmape: Option<f64>,
+    pub concordance: Option<f64>,
+    pub max_abs_error: Option<f64>,
+    /// Bytes of what the method reads (grid or latents plus brick index).
+    pub bytes: usize,
+}
+
+/// The committed default model, built into the binary so the demo works anywhere.
+pub fn builtin_model() -> Result<neural_model::model::Model> {
+    const BYTES: &[u8] = include_bytes!("../../../models/default.safetensors");
+    Ok(neural_model::model::Model::from_bytes(
+        BYTES,
+        std::path::Path::new("<built-in models/default.safetensors>"),
+    )?
+    .0)
+}
+
+/// Times every method on the rays of a 512×512 view at (φ, θ) = (30°, 60°); errors are against
+/// the exact DDA on the same rays, over the rays whose exact M = 1.
+pub fn tradeoff(
+    grid: &VoxelGrid,
+    model: &neural_model::model::Model,
+    bricks: &[usize],
+    runs: usize,
+    ui: &Ui,
+) -> Result<Vec<TradeoffRow>> {
+    use ground_truth::ThroughputEstimator;
+    let view = ground_truth::render::OrthoView::new(
+        grid.bounds(),
+        30f64.to_radians(),
+        60f64.to_radians(),
+        512,
+        512,
+    );
+    let rays = ground_truth::render::view_rays(&view, 1);
+    let reference = DdaTracer::with_options(grid, Skipping::None, None)?.trace_rays(&rays);
+    let covered: Vec<usize> = (0..rays.len()).filter(|&i| reference[i].occluded).collect();
+    let actual: Vec<f64> = covered.iter().map(|&i| reference[i].tau).collect();
+    let mut rows = Vec::new();
+    let mut measure = |method: &str,
+                       parameters: String,
+                       bytes: usize,
+                       estimator: &dyn ThroughputEstimator|
+     -> Result<()> {
+        let mut times = Vec::new();
+        let mut out = Vec::new();
+        for _ in 0..runs.max(1) {
+            let t = Instant::now();
+            out = estimator.trace(&rays)?;
+            times.push(t.elapsed().as_secs_f64());
+        }
+        let forecast: Vec<f64> = covered.iter().map(|&i| out[i].tau).collect();
+        let seconds = median(times);
+        rows.push(TradeoffRow {
+            method: method.to_owned(),
+            parameters,
+            median_seconds: seconds,
+            rays_per_second: rays.len() as f64 / seconds,
+            wmape: metrics::wmape(&actual, &forecast).ok(),
+            concordance: metrics::concordance(&actual, &forecast).ok(),
+            max_abs_error: metrics::max_abs_error(&actual, &forecast).ok(),
+            bytes,
+        });
+        ui.say(format!(
+            "{method} {} done",
+            rows.last().map_or("", |r| r.parameters.as_str())
+        ));
+        Ok(())
+    };
+    let dense = grid.sigma_t().len() * 4;
+    for (name, skipping) in [("auto", Skipping::Auto), ("none", Skipping::None)] {
+        let t = DdaTracer::with_options(grid, skipping, None)?;
+        measure("exact DDA", format!("skipping {name}"), dense, &t)?;
+    }
+    let mut coarse = grid.clone();
+    for factor in [2, 4] {
+        coarse = coarse.downsample2(voxel_grid::lod::Reduction::Mean);
+        let t = DdaTracer::with_options(&coarse, Skipping::Auto, None)?;
+        measure(
+            "DDA, downsampled grid",
+            format!("{factor}× (block mean)"),
+            coarse.sigma_t().len() * 4,
+            &t,
+        )?;
+    }
+    for eps in [1e-3, 1e-2] {
+        let t = DdaTracer::with_options(grid, Skipping::Auto, Some(eps))?;
+        measure("DDA, early exit", format!("τ < {eps}"), dense, &t)?;
+    }
+    for &b in bricks {
+        let t = Instant::now();
+        let comp = compositor::Compositor::new(model, grid, b)
+            .map_err(|e| crate::grid_cmds::BadArgument(e.to_string()))?;
+        let encode = t.elapsed().as_secs_f64();
+        let stats = comp.stats();
+        measure(
+            "neural compositor",
+            format!(
+                "brick {b} ({} latents, encoded in {:.0} ms)",
+                stats.unique_latents,
+                1e3 * encode
+            ),
+            stats.representation_bytes,
+            &comp,
+        )?;
+    }
+    Ok(rows)
+}
+
+/// The trade-off table as Markdown.
+pub fn tradeoff_markdown(rows: &[TradeoffRow]) -> String {
+    let f = |x: Option<f64>| x.map_or("—".to_owned(), |v| format!("{v:.4}"));
+    let mut s = String::from(
+        "| method | parameters | median time (s) | rays/s | wMAPE | ρ_c | max error | bytes |\n| --- | --- | --- | --- | --- | --- | --- | --- |\n",
+    );
+    for r in rows {
+        s.push_str(&format!(
+            "| {} | {} | {:.4} | {:.2} M | {} | {} | {} | {} |\n",
+            r.method,
+            r.parameters,
+            r.median_seconds,
+            r.rays_per_second / 1e6,
+            f(r.wmape),
+            f(r.concordance),
+            f(r.max_abs_error),
+            r.bytes
+        ));
+    }
+    s
+}
+
+/// Writes `tradeoff.md` and `tradeoff.json` into `out`.
+pub fn write_tradeoff(out: &std::path::Path, rows: &[TradeoffRow]) -> Result<()> {
+    use voxel_grid::io::write_atomically;
+    std::fs::create_dir_all(out)?;
+    let md = tradeoff_markdown(rows);
+    write_atomically(&out.join("tradeoff.md"), |w| {
+        std::io::Write::write_all(w, md.as_bytes())
+    })?;
+    let json = serde_json::to_string_pretty(rows)?;
+    write_atomically(&out.join("tradeoff.json"), |w| {
+        std::io::Write::write_all(w, json.as_bytes())
+    })?;
+    Ok(())
+}
+
+fn bench_tradeoff(args: BenchTradeoffArgs, ui: &Ui) -> Result<()> {
+    let grid = crate::grid_cmds::read_grid(&args.grid, None)?;
+    let model = match &args.model {
+        Some(p) => neural_model::model::Model::load(p)?,
+        None => builtin_model()?,
+    };
+    let rows = tradeoff(&grid, &model, &args.bricks, args.runs, ui)?;
+    write_tradeoff(&args.out, &rows)?;
+    print_line(&tradeoff_markdown(&rows));
+    Ok(())
 }
 
 #[derive(Args)]
@@ -52,6 +239,7 @@ pub fn run(command: BenchCommand, ui: &Ui) -> Result<()> {
     match command {
         BenchCommand::Trace(args) => bench_trace(args, ui),
         BenchCommand::Inference(args) => bench_inference(args, ui),
+        BenchCommand::Tradeoff(args) => bench_tradeoff(args, ui),
     }
 }
 

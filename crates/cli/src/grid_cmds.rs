@@ -238,21 +238,43 @@ pub fn demo(args: DemoArgs, ui: &Ui) -> Result<()> {
     io::write_grid(&path, &grid)?;
     print_line(&format!("wrote {}", path.display()));
     print_line(&describe(&grid));
-    // An exact render of the scene under light from (phi, theta) = (30°, 60°).
-    let tracer = ground_truth::DdaTracer::new(&grid);
-    let view = ground_truth::render::OrthoView::new(
-        grid.bounds(),
-        30f64.to_radians(),
-        60f64.to_radians(),
-        512,
-        512,
+    // Exact and neural renders of three views with the built-in model, and the trade-off table.
+    let model = crate::bench_cmds::builtin_model()?;
+    let brick = crate::compare_cmds::DEFAULT_BRICK;
+    let tracer_args = crate::trace_cmds::TracerArgs {
+        skipping: crate::trace_cmds::SkippingArg::Auto,
+        brick_size: 8,
+        early_exit: None,
+    };
+    let compare = crate::compare_cmds::compare(
+        &grid,
+        &model,
+        brick,
+        &crate::compare_cmds::view_angles(3),
+        (512, 512),
+        &tracer_args,
+        &args.out,
+        ui,
+    )?;
+    let rows = crate::bench_cmds::tradeoff(&grid, &model, &[4, 8, 16], 3, ui)?;
+    crate::bench_cmds::write_tradeoff(&args.out, &rows)?;
+    let report = format!(
+        "# voxtau demo\n\nScene: {} ({}).\n\n{}\n## Run time against error\n\nOn the 262,144 rays of a 512×512 view at (φ, θ) = (30°, 60°); errors against the exact DDA over the rays it finds occluded.\n\n{}\nFiles: `view_*.png` (exact | neural | |error| heat map with its colour bar), `view_*_{{exact,neural,error}}.exr` (linear f32), `summary.json`, `tradeoff.json`, the grid itself.\n",
+        path.display(),
+        describe(&grid).lines().next().unwrap_or(""),
+        crate::compare_cmds::markdown(&compare),
+        crate::bench_cmds::tradeoff_markdown(&rows),
     );
-    let image = crate::trace_cmds::render_image(&tracer, &view, 1, ui)?;
-    let png = args.out.join("exact_phi30_theta60.png");
-    crate::trace_cmds::write_image(&png, 512, 512, &image.tau)?;
+    let report_path = args.out.join("report.md");
+    io::write_atomically(&report_path, |w| {
+        std::io::Write::write_all(w, report.as_bytes())
+    })?;
     print_line(&format!(
-        "wrote {} (exact throughput, 512x512, PNG value = round(255·τ))",
-        png.display()
+        "over the covered pixels of {} views: rho_c {:.4}, wMAPE {:.4} (paper: 0.961 / 0.049 at size 4, 0.920 / 0.093 at size 8)",
+        compare.views.len(),
+        compare.concordance.unwrap_or(f64::NAN),
+        compare.wmape.unwrap_or(f64::NAN)
     ));
+    print_line(&format!("report: {}", report_path.display()));
     Ok(())
 }

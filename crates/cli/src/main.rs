@@ -6,6 +6,7 @@
 //! was at fault (a malformed file, an invalid value) and 1 otherwise.
 
 mod bench_cmds;
+mod compare_cmds;
 mod dataset_cmds;
 mod eval_cmds;
 mod grid_cmds;
@@ -48,6 +49,8 @@ enum Command {
     Train(train_cmds::TrainArgs),
     /// Score a model per cube size and family, beside the paper and a block-mean baseline.
     Eval(eval_cmds::EvalArgs),
+    /// Exact and neural renders of the same pixels, an error heat map and a summary.
+    Compare(compare_cmds::CompareArgs),
     /// Benchmarks; results are printed as a Markdown table.
     #[command(subcommand)]
     Bench(bench_cmds::BenchCommand),
@@ -123,6 +126,7 @@ fn main() -> ExitCode {
         Command::Eval(args) => eval_cmds::run(args, &ui),
         Command::Bench(command) => bench_cmds::run(command, &ui),
         Command::Demo(args) => grid_cmds::demo(args, &ui),
+        Command::Compare(args) => compare_cmds::run(args, &ui),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

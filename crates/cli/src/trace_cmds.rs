@@ -24,6 +24,10 @@ pub struct NeuralArgs {
     /// A model written by `voxtau train` (for `--method neural`).
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// Split the grid into bricks of this many voxels per axis (a power of two) and composite
+    /// them; without it the whole grid is one volume (an N³ grid, N a power of two).
+    #[arg(long)]
+    pub brick: Option<usize>,
 }
 
 impl NeuralArgs {
@@ -42,13 +46,19 @@ pub fn estimator<'a>(
     method: MethodArg,
     grid: &'a voxel_grid::VoxelGrid,
     tracer: &TracerArgs,
+    neural: &NeuralArgs,
     model: Option<&'a neural_model::model::Model>,
 ) -> Result<Box<dyn ThroughputEstimator + 'a>> {
-    Ok(match method {
-        MethodArg::Dda => Box::new(tracer.tracer(grid)?),
-        MethodArg::Neural => Box::new(
+    let bad = |e: &dyn std::fmt::Display| BadArgument(e.to_string());
+    Ok(match (method, neural.brick) {
+        (MethodArg::Dda, _) => Box::new(tracer.tracer(grid)?),
+        (MethodArg::Neural, None) => Box::new(
             neural_model::estimator::NeuralVolume::new(model.expect("loaded"), grid)
-                .map_err(|e| BadArgument(e.to_string()))?,
+                .map_err(|e| bad(&e))?,
+        ),
+        (MethodArg::Neural, Some(brick)) => Box::new(
+            compositor::Compositor::new(model.expect("loaded"), grid, brick)
+                .map_err(|e| bad(&e))?,
         ),
     })
 }
@@ -134,7 +144,14 @@ pub fn trace(args: TraceArgs, ui: &Ui) -> Result<()> {
         || rays_io::read_rays(&args.rays),
     );
     let (grid, rays) = (grid?, rays?);
-    let results = estimator(args.method, &grid, &args.tracer, model.as_ref())?.trace(&rays)?;
+    let results = estimator(
+        args.method,
+        &grid,
+        &args.tracer,
+        &args.neural,
+        model.as_ref(),
+    )?
+    .trace(&rays)?;
     rays_io::write_throughputs(&args.out, &results)?;
     ui.say(format!(
         "traced {} rays in {:.3} s, wrote {}",
@@ -281,7 +298,13 @@ pub fn render(args: RenderArgs, ui: &Ui) -> Result<()> {
         width,
         height,
     );
-    let estimator = estimator(args.method, &grid, &args.tracer, model.as_ref())?;
+    let estimator = estimator(
+        args.method,
+        &grid,
+        &args.tracer,
+        &args.neural,
+        model.as_ref(),
+    )?;
     let image = render_image(estimator.as_ref(), &view, args.samples, ui)?;
     write_image(&args.out, width, height, &image.tau)?;
     if let Some(p) = &args.occlusion {

@@ -544,3 +544,55 @@ fn train_writes_a_loadable_model_and_names_bad_configs() {
     ]);
     assert_bad_input(&o, &["nothing"]);
 }
+
+#[test]
+fn compare_writes_images_and_a_summary_and_is_exact_with_bricks_of_4() {
+    let d = scratch("compare");
+    let sigma: Vec<f32> = (0..8 * 8 * 8)
+        .map(|i| ((i * 13) % 7) as f32 * 0.5)
+        .collect();
+    let g = voxel_grid::VoxelGrid::new([8; 3], voxel_grid::Bounds::unit(), sigma).unwrap();
+    let grid = d.join("g.vol");
+    voxel_grid::io::write_vol(&grid, &g).unwrap();
+    let out = d.join("cmp");
+    let model = committed_model();
+    let o = voxtau(&[
+        "-q",
+        "compare",
+        "--grid",
+        grid.to_str().unwrap(),
+        "--model",
+        &model,
+        "--brick",
+        "4",
+        "--views",
+        "2",
+        "--size",
+        "64x48",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["views"].as_array().unwrap().len(), 2);
+    assert!(summary["wmape"].as_f64().unwrap() < 1e-5, "{summary}");
+    assert_eq!(summary["stats"]["bricks"], 8);
+    let png = image::open(out.join("view_phi30_theta60.png")).unwrap();
+    assert_eq!(png.height(), 48);
+    assert!(png.width() > 3 * 64);
+    assert!(out.join("view_phi30_theta60_error.exr").is_file());
+    // A brick size that is not a power of two is a one-line error.
+    let o = voxtau(&[
+        "compare",
+        "--grid",
+        grid.to_str().unwrap(),
+        "--model",
+        &model,
+        "--brick",
+        "3",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_bad_input(&o, &["brick size 3"]);
+}

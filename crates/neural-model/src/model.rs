@@ -616,15 +616,24 @@ impl Model {
 
     /// [`Model::load`], also returning the file's metadata.
     pub fn load_with_metadata(path: &Path) -> Result<(Self, HashMap<String, String>), ModelError> {
-        let bad = |reason: String| ModelError::BadModelFile {
-            path: path.to_owned(),
-            reason,
-        };
         let bytes = std::fs::read(path).map_err(|source| voxel_grid::io::IoError::Read {
             path: path.to_owned(),
             source,
         })?;
-        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+        Self::from_bytes(&bytes, path)
+    }
+
+    /// A model from the bytes of a file saved by [`Model::save`]; `path` names it in errors
+    /// (for example a model built into a binary).
+    pub fn from_bytes(
+        bytes: &[u8],
+        path: &Path,
+    ) -> Result<(Self, HashMap<String, String>), ModelError> {
+        let bad = |reason: String| ModelError::BadModelFile {
+            path: path.to_owned(),
+            reason,
+        };
+        let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
             .map_err(|e| bad(format!("not a safetensors file ({e})")))?;
         let info = meta.metadata().clone().unwrap_or_default();
         if info.get("format").map(String::as_str) != Some("voxtau-model-1") {
@@ -638,7 +647,7 @@ impl Model {
         let config: ModelConfig = toml::from_str(config_text)
             .map_err(|e| bad(format!("its configuration is malformed: {e}")))?;
         let model = Self::build(config).map_err(|e| bad(e.to_string()))?;
-        let stored = candle_core::safetensors::load_buffer(&bytes, &model.device)
+        let stored = candle_core::safetensors::load_buffer(bytes, &model.device)
             .map_err(|e| bad(e.to_string()))?;
         for (name, var) in model.sorted_vars() {
             let tensor = stored
