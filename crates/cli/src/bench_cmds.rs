@@ -179,7 +179,7 @@ pub fn tradeoff_markdown(rows: &[TradeoffRow]) -> String {
     s
 }
 
-/// Writes `tradeoff.md` and `tradeoff.json` into `out`.
+/// Writes `tradeoff.md`, `tradeoff.json` and the plot `tradeoff.{png,svg}` into `out`.
 pub fn write_tradeoff(out: &std::path::Path, rows: &[TradeoffRow]) -> Result<()> {
     use voxel_grid::io::write_atomically;
     std::fs::create_dir_all(out)?;
@@ -191,6 +191,36 @@ pub fn write_tradeoff(out: &std::path::Path, rows: &[TradeoffRow]) -> Result<()>
     write_atomically(&out.join("tradeoff.json"), |w| {
         std::io::Write::write_all(w, json.as_bytes())
     })?;
+    // Exact methods have wMAPE 0, which a log axis cannot show: they sit on a floor of 1e-6.
+    let methods: Vec<&str> = rows.iter().fold(Vec::new(), |mut m, r| {
+        if !m.contains(&r.method.as_str()) {
+            m.push(r.method.as_str());
+        }
+        m
+    });
+    let points: Vec<crate::plots::LabelledPoint> = rows
+        .iter()
+        .map(|r| crate::plots::LabelledPoint {
+            x: r.median_seconds,
+            y: r.wmape.unwrap_or(0.0).max(1e-6),
+            label: if r.wmape.unwrap_or(0.0) > 1e-6 || r.method.starts_with("neural") {
+                format!("  {}", r.parameters.split(" (").next().unwrap_or(""))
+            } else {
+                String::new()
+            },
+            series: methods.iter().position(|m| *m == r.method).unwrap_or(0),
+        })
+        .collect();
+    let series: Vec<String> = methods.iter().map(|m| m.to_string()).collect();
+    crate::plots::loglog_scatter(
+        &out.join("tradeoff.png"),
+        &out.join("tradeoff.svg"),
+        "Run time against error on the same rays",
+        "median time (s)",
+        "wMAPE over occluded rays (exact: 1e-6)",
+        &series,
+        &points,
+    )?;
     Ok(())
 }
 

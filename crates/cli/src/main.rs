@@ -10,9 +10,11 @@ mod compare_cmds;
 mod dataset_cmds;
 mod eval_cmds;
 mod grid_cmds;
+mod plots;
 mod progress;
 mod trace_cmds;
 mod train_cmds;
+mod tsne_cmds;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -51,6 +53,9 @@ enum Command {
     Eval(eval_cmds::EvalArgs),
     /// Exact and neural renders of the same pixels, an error heat map and a summary.
     Compare(compare_cmds::CompareArgs),
+    /// t-SNE of the angle-conditioned latent of optically equivalent structures, and how well it
+    /// clusters by angle.
+    Tsne(tsne_cmds::TsneArgs),
     /// Benchmarks; results are printed as a Markdown table.
     #[command(subcommand)]
     Bench(bench_cmds::BenchCommand),
@@ -127,6 +132,7 @@ fn main() -> ExitCode {
         Command::Bench(command) => bench_cmds::run(command, &ui),
         Command::Demo(args) => grid_cmds::demo(args, &ui),
         Command::Compare(args) => compare_cmds::run(args, &ui),
+        Command::Tsne(args) => tsne_cmds::run(args, &ui),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

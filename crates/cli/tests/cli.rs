@@ -596,3 +596,66 @@ fn compare_writes_images_and_a_summary_and_is_exact_with_bricks_of_4() {
     ]);
     assert_bad_input(&o, &["brick size 3"]);
 }
+
+#[test]
+fn tsne_and_tradeoff_write_their_tables_and_plots() {
+    let d = scratch("tsne");
+    let out = d.join("tsne");
+    let model = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../models/paper.safetensors")
+        .to_str()
+        .unwrap()
+        .to_owned();
+    let o = voxtau(&[
+        "-q",
+        "tsne",
+        "--model",
+        &model,
+        "--sizes",
+        "1,2",
+        "--volumes",
+        "4",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let scores: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("tsne.json")).unwrap()).unwrap();
+    assert_eq!(scores.as_array().unwrap().len(), 2);
+    let acc = scores[0]["knn_accuracy_latent"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&acc));
+    assert!(image::open(out.join("tsne.png")).is_ok());
+    // The trade-off table on a small grid: every method present, exact rows error-free.
+    let grid = d.join("g.vol");
+    let sigma: Vec<f32> = (0..16 * 16 * 16).map(|i| ((i * 7) % 5) as f32).collect();
+    let g = voxel_grid::VoxelGrid::new([16; 3], voxel_grid::Bounds::unit(), sigma).unwrap();
+    voxel_grid::io::write_vol(&grid, &g).unwrap();
+    let t = d.join("tradeoff");
+    let o = voxtau(&[
+        "-q",
+        "bench",
+        "tradeoff",
+        "--grid",
+        grid.to_str().unwrap(),
+        "--bricks",
+        "4,8",
+        "--runs",
+        "1",
+        "--out",
+        t.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let rows: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(t.join("tradeoff.json")).unwrap()).unwrap();
+    let rows = rows.as_array().unwrap();
+    assert_eq!(rows.len(), 8);
+    assert_eq!(rows[0]["wmape"].as_f64(), Some(0.0));
+    // Bricks of 4 are exact with the chord model.
+    assert!(rows[6]["wmape"].as_f64().unwrap() < 1e-5, "{:?}", rows[6]);
+    assert!(image::open(t.join("tradeoff.png")).is_ok());
+    assert!(
+        std::fs::read_to_string(t.join("tradeoff.svg"))
+            .unwrap()
+            .contains("<svg")
+    );
+}

@@ -6,11 +6,13 @@
 //! - [`model`] (candle), [`conv`] (kernel-2/stride-2 conv as a matmul) and [`lattice`] (exact
 //!   chords through a reference lattice, the least-squares coarsening, the eigensolver);
 //! - [`train`], [`eval`] (against the paper, a block-mean baseline and the information floor) and
-//!   [`estimator`] (batched queries; a whole grid behind `ThroughputEstimator`).
+//!   [`estimator`] (batched queries; a whole grid behind `ThroughputEstimator`);
+//! - [`analysis`]: z_τ of optically equivalent structures, t-SNE and k-NN accuracy by angle.
 //!
 //! It leans on `ground-truth` for labels, baselines and the ray/throughput types, so every method
 //! answers through the same interface.
 
+pub mod analysis;
 pub mod conv;
 pub mod dataset;
 pub mod estimator;

@@ -490,6 +490,44 @@ impl Model {
         }
     }
 
+    /// True for the chord readout.
+    pub fn is_chord(&self) -> bool {
+        matches!(self.head, Head::Chord { .. })
+    }
+
+    /// The MLP readout's angle-conditioned latent z_τ = g_τ(w_n, z_ω) of every volume of
+    /// `latents` `[B, D]` under every angle `(φ, θ)` (radians): row `v·A + a`, row-major. The chord
+    /// readout has no such vector (see [`crate::analysis`]).
+    pub fn angle_conditioned(
+        &self,
+        latents: &Tensor,
+        angles: &[(f64, f64)],
+    ) -> Result<Vec<f64>, ModelError> {
+        let Head::Mlp { g_tau, .. } = &self.head else {
+            return Err(ModelError::Config(
+                "the chord readout has no g_τ latent".to_owned(),
+            ));
+        };
+        let (b, a) = (latents.dim(0)?, angles.len());
+        let volume: Vec<u32> = (0..b * a).map(|i| (i / a) as u32).collect();
+        let flat: Vec<f32> = (0..b * a)
+            .flat_map(|i| [angles[i % a].0 as f32, angles[i % a].1 as f32])
+            .collect();
+        let angles = Tensor::from_vec(flat, (b * a, 2), &self.device)?;
+        let w = latents.index_select(&Tensor::from_vec(volume, b * a, &self.device)?, 0)?;
+        let z_omega = match &self.angle_mlp {
+            Some(mlp) => mlp.forward(&angles)?.relu()?,
+            None => self.fourier(&self.light_direction(&angles)?)?,
+        };
+        let z_tau = g_tau.forward(&Tensor::cat(&[&w, &z_omega], 1)?)?.relu()?;
+        Ok(z_tau
+            .flatten_all()?
+            .to_vec1::<f32>()?
+            .into_iter()
+            .map(f64::from)
+            .collect())
+    }
+
     /// The unit vector towards the light, `[Q, 3]`, from `[Q, 2]` angles `(φ, θ)`.
     fn light_direction(&self, angles: &Tensor) -> candle_core::Result<Tensor> {
         let phi = angles.narrow(1, 0, 1)?;
