@@ -231,3 +231,71 @@ fn bricks_outside_the_model_domain_are_traced_exactly_and_bad_settings_are_error
         .to_string();
     assert!(e.contains("cubic voxels"), "{e}");
 }
+
+#[test]
+fn splitting_within_a_budget_is_exact_when_unbounded_and_respects_the_budget_otherwise() {
+    use compositor::Options;
+    let model = chord_model();
+    let grid = random_grid(
+        [32, 16, 24],
+        Bounds::new([0.0; 3].into(), [2.0, 1.0, 1.5].into()).unwrap(),
+        0.3,
+        10.0,
+        31,
+    );
+    let exact = DdaTracer::with_options(&grid, Skipping::None, None).unwrap();
+    let rays = rays(grid.bounds(), 2000, 37);
+    // Unbounded: every brick with detail below its 4³ code is split into exact 4³ sub-bricks.
+    let options = |bits, max_bytes| Options {
+        brick_size: 8,
+        latent_bits: bits,
+        max_bytes,
+    };
+    let all = Compositor::with_options(&model, &grid, options(32, Some(usize::MAX / 2))).unwrap();
+    assert_eq!(all.stats().split_bricks, all.stats().occupied_bricks);
+    let (got, _) = all.trace_counted(&rays).unwrap();
+    for (r, g) in rays.iter().zip(&got) {
+        let e = exact.trace_ray(r);
+        assert!(
+            (g.optical_depth - e.optical_depth).abs() <= 1e-4 * (1.0 + e.optical_depth),
+            "{g:?} vs {e:?}"
+        );
+    }
+    // A budget between "no splits" and "all splits" is respected, and splits some bricks.
+    let none = Compositor::with_options(&model, &grid, options(32, None))
+        .unwrap()
+        .stats();
+    let budget = (none.representation_bytes + all.stats().representation_bytes) / 2;
+    let some = Compositor::with_options(&model, &grid, options(32, Some(budget)))
+        .unwrap()
+        .stats();
+    assert!(
+        some.representation_bytes <= budget,
+        "{some:?} over {budget}"
+    );
+    assert!(
+        some.split_bricks > 0 && some.split_bricks < some.occupied_bricks,
+        "{some:?}"
+    );
+    // 8-bit latents: a quarter of the latent bytes; each code value moves by at most half a step
+    // (its latent's largest value / 254), so a ray's optical depth moves by at most
+    // Σ chord × half-step ≤ √3 · max σ_local / 254 per brick crossed (here 5/254·√3 ≈ 0.034),
+    // and over many rays the errors mostly cancel.
+    let full = Compositor::with_options(&model, &grid, options(32, None)).unwrap();
+    let small = Compositor::with_options(&model, &grid, options(8, None)).unwrap();
+    assert_eq!(
+        small.stats().representation_bytes - small.stats().bricks * 4,
+        small.stats().unique_latents * (64 + 4)
+    );
+    let (a, _) = full.trace_counted(&rays).unwrap();
+    let (b, _) = small.trace_counted(&rays).unwrap();
+    let (mut moved, mut total) = (0.0, 0.0);
+    for (x, y) in a.iter().zip(&b) {
+        let d = (x.optical_depth - y.optical_depth).abs();
+        assert!(d <= 9.0 * 0.034, "{x:?} vs {y:?}");
+        moved += d;
+        total += x.optical_depth;
+    }
+    assert!(moved < 0.01 * total, "{moved} of {total}");
+    assert!(Compositor::with_options(&model, &grid, options(16, None)).is_err());
+}

@@ -55,6 +55,17 @@ pub struct TradeoffRow {
     pub bytes: usize,
 }
 
+/// The demo's operating point: bricks of [`crate::compare_cmds::DEFAULT_BRICK`], 8-bit latents,
+/// the most detailed bricks split while the representation stays
+/// [`crate::compare_cmds::DEFAULT_COMPRESSION`]× smaller than the dense grid.
+pub fn demo_options(grid: &VoxelGrid) -> compositor::Options {
+    compositor::Options {
+        brick_size: crate::compare_cmds::DEFAULT_BRICK,
+        latent_bits: 8,
+        max_bytes: Some(grid.sigma_t().len() * 4 / crate::compare_cmds::DEFAULT_COMPRESSION),
+    }
+}
+
 /// The committed default model, built into the binary so the demo works anywhere.
 pub fn builtin_model() -> Result<neural_model::model::Model> {
     const BYTES: &[u8] = include_bytes!("../../../models/default.safetensors");
@@ -137,16 +148,28 @@ pub fn tradeoff(
         let t = DdaTracer::with_options(grid, Skipping::Auto, Some(eps))?;
         measure("DDA, early exit", format!("τ < {eps}"), dense, &t)?;
     }
-    for &b in bricks {
+    let mut configs: Vec<(compositor::Options, String)> = bricks
+        .iter()
+        .map(|&b| (compositor::Options::new(b), format!("brick {b}")))
+        .collect();
+    configs.push((
+        demo_options(grid),
+        format!(
+            "brick {}, 8-bit latents, split within dense/{}",
+            crate::compare_cmds::DEFAULT_BRICK,
+            crate::compare_cmds::DEFAULT_COMPRESSION
+        ),
+    ));
+    for (options, name) in configs {
         let t = Instant::now();
-        let comp = compositor::Compositor::new(model, grid, b)
+        let comp = compositor::Compositor::with_options(model, grid, options)
             .map_err(|e| crate::grid_cmds::BadArgument(e.to_string()))?;
         let encode = t.elapsed().as_secs_f64();
         let stats = comp.stats();
         measure(
             "neural compositor",
             format!(
-                "brick {b} ({} latents, encoded in {:.0} ms)",
+                "{name} ({} latents, encoded in {:.0} ms)",
                 stats.unique_latents,
                 1e3 * encode
             ),

@@ -28,6 +28,13 @@ pub struct CompareArgs {
     /// Brick edge in voxels (a power of two).
     #[arg(long, default_value_t = DEFAULT_BRICK)]
     brick: usize,
+    /// Bits per stored latent number, 32 or 8 (8: one f32 scale per latent).
+    #[arg(long, default_value_t = 32)]
+    latent_bits: u8,
+    /// Split the most detailed bricks in eight while the representation stays within this many
+    /// bytes.
+    #[arg(long)]
+    max_bytes: Option<usize>,
     /// One view: light azimuth, degrees (with --theta).
     #[arg(long, allow_negative_numbers = true, requires = "theta")]
     phi: Option<f64>,
@@ -49,6 +56,9 @@ pub struct CompareArgs {
 
 /// The brick edge `compare` and the demo use unless told otherwise (see BENCHMARKS.md).
 pub const DEFAULT_BRICK: usize = 8;
+
+/// How many times smaller than the dense grid the demo's representation is (see BENCHMARKS.md).
+pub const DEFAULT_COMPRESSION: usize = 25;
 
 /// The absolute error that maps to the top of the heat map's colour bar.
 pub const HEAT_SCALE: f32 = 0.1;
@@ -77,6 +87,7 @@ pub struct ViewReport {
 pub struct CompareReport {
     pub grid_resolution: [usize; 3],
     pub brick: usize,
+    pub latent_bits: u8,
     pub encode_seconds: f64,
     pub stats: compositor::Stats,
     /// Dense grid bytes over representation bytes.
@@ -116,7 +127,11 @@ pub fn run(args: CompareArgs, ui: &Ui) -> Result<()> {
     let report = compare(
         &grid,
         &model,
-        args.brick,
+        compositor::Options {
+            brick_size: args.brick,
+            latent_bits: args.latent_bits,
+            max_bytes: args.max_bytes,
+        },
         &angles,
         (width, height),
         &args.tracer,
@@ -133,7 +148,7 @@ pub fn run(args: CompareArgs, ui: &Ui) -> Result<()> {
 pub fn compare(
     grid: &VoxelGrid,
     model: &Model,
-    brick: usize,
+    options: compositor::Options,
     angles: &[(f64, f64)],
     (width, height): (usize, usize),
     tracer_args: &TracerArgs,
@@ -144,8 +159,8 @@ pub fn compare(
         .with_context(|| format!("cannot create the output folder '{}'", out.display()))?;
     let tracer = tracer_args.tracer(grid)?;
     let start = Instant::now();
-    let comp =
-        compositor::Compositor::new(model, grid, brick).map_err(|e| BadArgument(e.to_string()))?;
+    let comp = compositor::Compositor::with_options(model, grid, options)
+        .map_err(|e| BadArgument(e.to_string()))?;
     let encode_seconds = start.elapsed().as_secs_f64();
     let stats = comp.stats();
     let mut views = Vec::new();
@@ -222,7 +237,8 @@ pub fn compare(
     }
     let report = CompareReport {
         grid_resolution: grid.resolution(),
-        brick,
+        brick: options.brick_size,
+        latent_bits: options.latent_bits,
         encode_seconds,
         stats,
         compression: stats.dense_bytes as f64 / stats.representation_bytes.max(1) as f64,
@@ -245,14 +261,16 @@ pub fn compare(
 pub fn markdown(r: &CompareReport) -> String {
     let f = |x: Option<f64>| x.map_or("—".to_owned(), |v| format!("{v:.4}"));
     let mut s = format!(
-        "# Exact vs neural throughput\n\nGrid {}×{}×{}, bricks of {} voxels: {} bricks, {} occupied, {} distinct latents, {} traced exactly (outside the model's σ domain). Representation {} bytes against {} dense ({:.1}× smaller); encoding took {:.3} s.\n\nρ_c and wMAPE are over the pixels the volume covers (exact M = 1); PSNR over the whole image. Images: exact | neural | |error| (black 0 → yellow {HEAT_SCALE} and above; colour bar on the right).\n\n| view (φ, θ) | covered pixels | ρ_c | wMAPE | PSNR (dB) | max error | M accuracy | exact (s) | neural (s) | image |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
+        "# Exact vs neural throughput\n\nGrid {}×{}×{}, bricks of {} voxels: {} bricks, {} occupied, {} split in eight, {} distinct latents of {}-bit numbers, {} traced exactly (outside the model's σ domain). Representation {} bytes against {} dense ({:.1}× smaller); encoding took {:.3} s.\n\nρ_c and wMAPE are over the pixels the volume covers (exact M = 1); PSNR over the whole image. Images: exact | neural | |error| (black 0 → yellow {HEAT_SCALE} and above; colour bar on the right).\n\n| view (φ, θ) | covered pixels | ρ_c | wMAPE | PSNR (dB) | max error | M accuracy | exact (s) | neural (s) | image |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
         r.grid_resolution[0],
         r.grid_resolution[1],
         r.grid_resolution[2],
         r.brick,
         r.stats.bricks,
         r.stats.occupied_bricks,
+        r.stats.split_bricks,
         r.stats.unique_latents,
+        r.latent_bits,
         r.stats.exact_bricks,
         r.stats.representation_bytes,
         r.stats.dense_bytes,

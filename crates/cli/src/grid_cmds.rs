@@ -240,7 +240,7 @@ pub fn demo(args: DemoArgs, ui: &Ui) -> Result<()> {
     print_line(&describe(&grid));
     // Exact and neural renders of three views with the built-in model, and the trade-off table.
     let model = crate::bench_cmds::builtin_model()?;
-    let brick = crate::compare_cmds::DEFAULT_BRICK;
+    let options = crate::bench_cmds::demo_options(&grid);
     let tracer_args = crate::trace_cmds::TracerArgs {
         skipping: crate::trace_cmds::SkippingArg::Auto,
         brick_size: 8,
@@ -249,7 +249,7 @@ pub fn demo(args: DemoArgs, ui: &Ui) -> Result<()> {
     let compare = crate::compare_cmds::compare(
         &grid,
         &model,
-        brick,
+        options,
         &crate::compare_cmds::view_angles(3),
         (512, 512),
         &tracer_args,

@@ -28,6 +28,24 @@ pub struct NeuralArgs {
     /// them; without it the whole grid is one volume (an N³ grid, N a power of two).
     #[arg(long)]
     pub brick: Option<usize>,
+    /// With --brick: bits per stored latent number, 32 or 8 (8: one f32 scale per latent).
+    #[arg(long, default_value_t = 32)]
+    pub latent_bits: u8,
+    /// With --brick: split the most detailed bricks in eight while the representation stays
+    /// within this many bytes.
+    #[arg(long)]
+    pub max_bytes: Option<usize>,
+}
+
+impl NeuralArgs {
+    /// The compositor options for `brick`.
+    pub fn options(&self, brick: usize) -> compositor::Options {
+        compositor::Options {
+            brick_size: brick,
+            latent_bits: self.latent_bits,
+            max_bytes: self.max_bytes,
+        }
+    }
 }
 
 impl NeuralArgs {
@@ -57,8 +75,12 @@ pub fn estimator<'a>(
                 .map_err(|e| bad(&e))?,
         ),
         (MethodArg::Neural, Some(brick)) => Box::new(
-            compositor::Compositor::new(model.expect("loaded"), grid, brick)
-                .map_err(|e| bad(&e))?,
+            compositor::Compositor::with_options(
+                model.expect("loaded"),
+                grid,
+                neural.options(brick),
+            )
+            .map_err(|e| bad(&e))?,
         ),
     })
 }

@@ -648,7 +648,7 @@ fn tsne_and_tradeoff_write_their_tables_and_plots() {
     let rows: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(t.join("tradeoff.json")).unwrap()).unwrap();
     let rows = rows.as_array().unwrap();
-    assert_eq!(rows.len(), 8);
+    assert_eq!(rows.len(), 9);
     assert_eq!(rows[0]["wmape"].as_f64(), Some(0.0));
     // Bricks of 4 are exact with the chord model.
     assert!(rows[6]["wmape"].as_f64().unwrap() < 1e-5, "{:?}", rows[6]);

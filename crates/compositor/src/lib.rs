@@ -16,6 +16,14 @@
 //! - **Out of the model's domain** (σ_local above [`neural_model::dataset::SIGMA_MAX`]) a brick is
 //!   traced exactly instead, segment by segment, and counted in [`Stats::exact_bricks`] — the
 //!   model would only extrapolate there, and the exact walk through one brick is cheap.
+//! - **Refinement within a byte budget** ([`Options::max_bytes`]): a brick of S³ voxels is read
+//!   through a 64-number code, which is exact only when its content is uniform over 2×2×2 blocks
+//!   (for the shipped 4³ lattice at S = 8). Bricks with the most detail (Σ|σ − its 2×2×2 block
+//!   mean|) are split into eight sub-bricks of (S/2)³, each with its own latent, for as long as the
+//!   representation stays within the budget.
+//! - **Latent storage** ([`Options::latent_bits`]): f32, or 8 bits per number with one f32 scale
+//!   per latent; the queries use exactly the stored (dequantised) values, so the measured error is
+//!   the error of what is stored.
 
 use ground_truth::{
     DVec3, DdaTracer, Ray, Skipping, Throughput, ThroughputEstimator, TraceError, clip_to_box,
@@ -35,6 +43,8 @@ pub enum CompositorError {
         "the compositor needs cubic voxels (bricks are read in the model's unit cube); this grid's voxels are {size:?} world units"
     )]
     NonCubicVoxels { size: [f64; 3] },
+    #[error("latent bits {bits} must be 32 or 8")]
+    InvalidLatentBits { bits: u8 },
     #[error(transparent)]
     Model(#[from] ModelError),
 }
@@ -50,10 +60,35 @@ pub struct Stats {
     pub unique_latents: usize,
     /// Occupied bricks whose σ_local leaves the model's domain, traced exactly.
     pub exact_bricks: usize,
+    /// Distinct bricks split into eight sub-bricks (within the byte budget).
+    pub split_bricks: usize,
     /// Bytes of the representation: the unique latents (f32) plus the brick index (u32 per brick).
     pub representation_bytes: usize,
     /// Bytes of the dense grid (f32 per voxel).
     pub dense_bytes: usize,
+}
+
+/// How a compositor is built.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Options {
+    /// Brick edge, voxels: a power of two from 1 to 256.
+    pub brick_size: usize,
+    /// Bits per stored latent number: 32 (f32) or 8 (with an f32 scale per latent).
+    pub latent_bits: u8,
+    /// Split the most detailed bricks into eight sub-bricks while the representation stays
+    /// within this many bytes (`None`: no splitting).
+    pub max_bytes: Option<usize>,
+}
+
+impl Options {
+    /// Bricks of `brick_size`, f32 latents, no splitting.
+    pub fn new(brick_size: usize) -> Self {
+        Options {
+            brick_size,
+            latent_bits: 32,
+            max_bytes: None,
+        }
+    }
 }
 
 /// Where a brick's answer comes from.
@@ -64,6 +99,8 @@ enum BrickSlot {
     Latent(u32),
     /// Traced exactly.
     Exact,
+    /// Eight sub-bricks (index into the split table), x fastest.
+    Split(u32),
 }
 
 /// One step of a ray's brick walk: the brick (x-fastest index) and the ray's parameter interval
@@ -73,6 +110,71 @@ pub struct BrickSegment {
     pub brick: usize,
     pub t0: f64,
     pub t1: f64,
+}
+
+/// The cells of the `n[0]×n[1]×n[2]` lattice of cubes of edge `edge` from `lo` that `ray`
+/// crosses over a positive length, in ray order (cell index x fastest).
+fn walk_lattice(ray: &Ray, lo: DVec3, edge: f64, n: [usize; 3], out: &mut Vec<BrickSegment>) {
+    out.clear();
+    let hi = lo + DVec3::new(n[0] as f64, n[1] as f64, n[2] as f64) * edge;
+    let Some((t0, t1)) = clip_to_box(ray, lo, hi) else {
+        return;
+    };
+    if t1 <= t0 {
+        return;
+    }
+    let (o, d) = (ray.origin(), ray.direction());
+    // Plane k of axis a lies at lo + k·edge; its crossing time is computed afresh.
+    let crossing = |a: usize, k: i64| (lo[a] + k as f64 * edge - o[a]) / d[a];
+    let mut next = [0i64; 3];
+    for a in 0..3 {
+        if d[a] == 0.0 {
+            continue;
+        }
+        let p = ((o[a] + t0 * d[a] - lo[a]) / edge).floor() as i64;
+        let mut k = if d[a] > 0.0 { p + 1 } else { p };
+        // Settle on the first plane strictly after t0 in the ray's direction.
+        let step = if d[a] > 0.0 { 1 } else { -1 };
+        while crossing(a, k - step) > t0 {
+            k -= step;
+        }
+        while crossing(a, k) <= t0 {
+            k += step;
+        }
+        next[a] = k;
+    }
+    let mut t = t0;
+    while t < t1 {
+        let mut t_next = t1;
+        for a in 0..3 {
+            if d[a] != 0.0 {
+                t_next = t_next.min(crossing(a, next[a]));
+            }
+        }
+        if t_next > t {
+            let mid = o + (0.5 * (t + t_next)) * d;
+            let cell =
+                |a: usize| (((mid[a] - lo[a]) / edge).floor().max(0.0) as usize).min(n[a] - 1);
+            let brick = cell(0) + n[0] * (cell(1) + n[1] * cell(2));
+            // A plane time that rounds to just past the entry can split one brick's segment
+            // in two; a ray crosses a convex brick once, so such pieces are one segment (the
+            // model answers from the entry point to the brick's exit).
+            match out.last_mut() {
+                Some(last) if last.brick == brick => last.t1 = t_next,
+                _ => out.push(BrickSegment {
+                    brick,
+                    t0: t,
+                    t1: t_next,
+                }),
+            }
+        }
+        for a in 0..3 {
+            if d[a] != 0.0 && crossing(a, next[a]) <= t_next {
+                next[a] += if d[a] > 0.0 { 1 } else { -1 };
+            }
+        }
+        t = t_next;
+    }
 }
 
 /// A grid as bricks, each distinct non-empty brick encoded once.
@@ -86,20 +188,120 @@ pub struct Compositor<'a> {
     /// World edge of a brick.
     edge: f64,
     slots: Vec<BrickSlot>,
+    splits: Vec<[BrickSlot; 8]>,
     latents: Option<candle_core::Tensor>,
     stats: Stats,
 }
 
+/// Each latent stored as 8-bit signed integers with one f32 scale (its largest |value| / 127),
+/// returned dequantised: the values queries will see.
+fn quantise(latents: &candle_core::Tensor) -> Result<candle_core::Tensor, ModelError> {
+    let (b, d) = latents.dims2()?;
+    let values = latents.flatten_all()?.to_vec1::<f32>()?;
+    let mut out = Vec::with_capacity(values.len());
+    for row in values.chunks(d) {
+        let scale = row.iter().fold(0.0f32, |m, v| m.max(v.abs())) / 127.0;
+        out.extend(row.iter().map(|&v| {
+            if scale > 0.0 {
+                (v / scale).round().clamp(-127.0, 127.0) * scale
+            } else {
+                0.0
+            }
+        }));
+    }
+    Ok(candle_core::Tensor::from_vec(
+        out,
+        (b, d),
+        latents.device(),
+    )?)
+}
+
+/// Sub-brick `k` (x fastest) of a brick of `s³` voxels (x fastest), `(s/2)³` voxels.
+fn sub_brick(sigma: &[f32], s: usize, k: usize) -> Vec<f32> {
+    let h = s / 2;
+    let (ox, oy, oz) = ((k & 1) * h, ((k >> 1) & 1) * h, (k >> 2) * h);
+    let mut out = Vec::with_capacity(h * h * h);
+    for z in 0..h {
+        for y in 0..h {
+            let row = ox + s * (oy + y + s * (oz + z));
+            out.extend_from_slice(&sigma[row..row + h]);
+        }
+    }
+    out
+}
+
+/// Σ|σ − its 2×2×2 block mean| over a brick of `s³` voxels: zero exactly when the brick is
+/// uniform over 2×2×2 blocks.
+fn detail(sigma: &[f32], s: usize) -> f64 {
+    if s < 2 {
+        return 0.0;
+    }
+    let mut total = 0.0f64;
+    for z in (0..s).step_by(2) {
+        for y in (0..s).step_by(2) {
+            for x in (0..s).step_by(2) {
+                let at = |dx: usize, dy: usize, dz: usize| {
+                    sigma[x + dx + s * (y + dy + s * (z + dz))] as f64
+                };
+                let cells: Vec<f64> = (0..8).map(|k| at(k & 1, (k >> 1) & 1, k >> 2)).collect();
+                let mean = cells.iter().sum::<f64>() / 8.0;
+                total += cells.iter().map(|c| (c - mean).abs()).sum::<f64>();
+            }
+        }
+    }
+    total
+}
+
+/// Distinct contents: hash → ids, with a content check on every hash match.
+#[derive(Default)]
+struct Distinct {
+    by_hash: HashMap<u64, Vec<u32>>,
+    contents: Vec<Vec<f32>>,
+}
+
+impl Distinct {
+    /// The id of `content`, adding it when new; `true` when it was new.
+    fn id(&mut self, content: &[f32]) -> (u32, bool) {
+        let h = voxel_grid::bricks::content_hash([content.len(), 1, 1], content);
+        let same = self.by_hash.entry(h).or_default();
+        if let Some(&id) = same
+            .iter()
+            .find(|&&id| self.contents[id as usize] == content)
+        {
+            return (id, false);
+        }
+        let id = self.contents.len() as u32;
+        same.push(id);
+        self.contents.push(content.to_vec());
+        (id, true)
+    }
+}
+
 impl<'a> Compositor<'a> {
     /// Splits `grid` into bricks of `brick_size` voxels per axis and encodes the distinct
-    /// occupied ones (in batches, so memory stays bounded).
+    /// occupied ones (f32 latents, no splitting).
     pub fn new(
         model: &'a Model,
         grid: &'a VoxelGrid,
         brick_size: usize,
     ) -> Result<Self, CompositorError> {
+        Self::with_options(model, grid, Options::new(brick_size))
+    }
+
+    /// [`Compositor::new`] with latent storage and a byte budget for splitting.
+    pub fn with_options(
+        model: &'a Model,
+        grid: &'a VoxelGrid,
+        options: Options,
+    ) -> Result<Self, CompositorError> {
+        let brick_size = options.brick_size;
         if !brick_size.is_power_of_two() || brick_size > 256 {
             return Err(CompositorError::InvalidBrickSize { brick_size });
+        }
+        if options.latent_bits != 32 && options.latent_bits != 8 {
+            return Err(CompositorError::InvalidLatentBits {
+                bits: options.latent_bits,
+            });
         }
         let (lo, hi) = ground_truth::grid_box(grid);
         let res = grid.resolution();
@@ -114,65 +316,137 @@ impl<'a> Compositor<'a> {
             .split_into_bricks(brick_size)
             .expect("brick size checked above");
         let s3 = brick_size.pow(3);
+        let domain = neural_model::dataset::SIGMA_MAX as f64;
+        // Every occupied in-domain brick padded to S³ and rescaled into the unit cube.
+        let local = |b: &voxel_grid::bricks::Brick| {
+            let mut sigma = vec![0.0f32; s3];
+            let [rx, ry, _] = b.resolution;
+            for (j, &v) in b.sigma_t.iter().enumerate() {
+                let (x, y, z) = (j % rx, (j / rx) % ry, j / (rx * ry));
+                sigma[x + brick_size * (y + brick_size * z)] = (v as f64 * edge) as f32;
+            }
+            sigma
+        };
         let mut slots = Vec::with_capacity(split.bricks.len());
-        // Distinct bricks by content: hash → indices of the distinct bricks with that hash.
-        let mut by_hash: HashMap<u64, Vec<usize>> = HashMap::new();
-        let mut distinct: Vec<usize> = Vec::new();
+        let mut bricks = Distinct::default();
         let (mut occupied, mut exact) = (0, 0);
-        for (i, brick) in split.bricks.iter().enumerate() {
+        for brick in &split.bricks {
             if brick.is_empty {
                 slots.push(BrickSlot::Empty);
                 continue;
             }
             occupied += 1;
-            if brick.max_sigma_t as f64 * edge > neural_model::dataset::SIGMA_MAX as f64 {
+            if brick.max_sigma_t as f64 * edge > domain {
                 exact += 1;
                 slots.push(BrickSlot::Exact);
                 continue;
             }
-            let same = by_hash.entry(brick.content_hash).or_default();
-            let found = same
-                .iter()
-                .map(|&d| distinct[d])
-                .position(|j| split.bricks[j].same_content(brick));
-            let id = match found {
-                Some(k) => same[k],
-                None => {
-                    distinct.push(i);
-                    same.push(distinct.len() - 1);
-                    distinct.len() - 1
-                }
-            };
-            slots.push(BrickSlot::Latent(id as u32));
+            slots.push(BrickSlot::Latent(bricks.id(&local(brick)).0));
         }
-        // Encode the distinct bricks, padded to S³ and rescaled into the unit cube.
-        let mut parts = Vec::new();
-        for chunk in distinct.chunks(256) {
-            let mut sigma = vec![0.0f32; chunk.len() * s3];
-            for (k, &i) in chunk.iter().enumerate() {
-                let b = &split.bricks[i];
-                let [rx, ry, _] = b.resolution;
-                for (j, &s) in b.sigma_t.iter().enumerate() {
-                    let (x, y, z) = (j % rx, (j / rx) % ry, j / (rx * ry));
-                    sigma[k * s3 + x + brick_size * (y + brick_size * z)] =
-                        (s as f64 * edge) as f32;
+        let latent_bytes = model.config.latent * options.latent_bits as usize / 8
+            + if options.latent_bits == 8 { 4 } else { 0 };
+        let index_bytes = split.bricks.len() * 4 + exact * s3 * 4;
+        // Splitting, most detailed distinct brick first, while the budget allows.
+        let mut subs = Distinct::default();
+        let mut splits: Vec<[BrickSlot; 8]> = Vec::new();
+        let mut split_of: HashMap<u32, u32> = HashMap::new();
+        let mut bytes = index_bytes + bricks.contents.len() * latent_bytes;
+        if let (Some(budget), true) = (options.max_bytes, brick_size >= 2) {
+            let mut order: Vec<(f64, u32)> = bricks
+                .contents
+                .iter()
+                .enumerate()
+                .map(|(id, c)| (detail(c, brick_size), id as u32))
+                .filter(|(d, _)| *d > 0.0)
+                .collect();
+            order.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+            for (_, id) in order {
+                let parts: Vec<Vec<f32>> = (0..8)
+                    .map(|k| sub_brick(&bricks.contents[id as usize], brick_size, k))
+                    .collect();
+                let new = parts
+                    .iter()
+                    .filter(|p| p.iter().any(|&v| v != 0.0))
+                    .filter(|p| {
+                        let h = voxel_grid::bricks::content_hash([p.len(), 1, 1], p);
+                        !subs.by_hash.get(&h).is_some_and(|ids| {
+                            ids.iter().any(|&i| subs.contents[i as usize] == **p)
+                        })
+                    })
+                    .count();
+                let cost = new * latent_bytes + 8 * 4;
+                if bytes + cost > budget + latent_bytes {
+                    continue;
+                }
+                bytes = bytes + cost - latent_bytes;
+                let table: [BrickSlot; 8] = std::array::from_fn(|k| {
+                    if parts[k].iter().all(|&v| v == 0.0) {
+                        BrickSlot::Empty
+                    } else {
+                        BrickSlot::Latent(subs.id(&parts[k]).0)
+                    }
+                });
+                split_of.insert(id, splits.len() as u32);
+                splits.push(table);
+            }
+        }
+        // Bricks that were split point at their table; the others keep their latent.
+        for slot in &mut slots {
+            if let BrickSlot::Latent(id) = *slot {
+                if let Some(&t) = split_of.get(&id) {
+                    *slot = BrickSlot::Split(t);
                 }
             }
+        }
+        // Encode: whole bricks first (only those still used), then the sub-bricks.
+        let mut used = vec![u32::MAX; bricks.contents.len()];
+        let mut whole: Vec<usize> = Vec::new();
+        for slot in &mut slots {
+            if let BrickSlot::Latent(id) = slot {
+                if used[*id as usize] == u32::MAX {
+                    used[*id as usize] = whole.len() as u32;
+                    whole.push(*id as usize);
+                }
+                *id = used[*id as usize];
+            }
+        }
+        let offset = whole.len() as u32;
+        for table in &mut splits {
+            for sub in table.iter_mut() {
+                if let BrickSlot::Latent(id) = sub {
+                    *id += offset;
+                }
+            }
+        }
+        let mut parts = Vec::new();
+        for chunk in whole.chunks(256) {
+            let sigma: Vec<f32> = chunk
+                .iter()
+                .flat_map(|&i| bricks.contents[i].iter().copied())
+                .collect();
             parts.push(model.encode(&sigma, brick_size)?);
         }
-        let latents = if parts.is_empty() {
+        for chunk in subs.contents.chunks(256) {
+            // Sub-bricks hold σ scaled by the parent's edge; their own edge is half of it.
+            let sigma: Vec<f32> = chunk.iter().flatten().map(|v| 0.5 * v).collect();
+            parts.push(model.encode(&sigma, brick_size / 2)?);
+        }
+        let mut latents = if parts.is_empty() {
             None
         } else {
             Some(candle_core::Tensor::cat(&parts, 0).map_err(ModelError::from)?)
         };
+        if options.latent_bits == 8 {
+            latents = latents.map(|l| quantise(&l)).transpose()?;
+        }
+        let unique = whole.len() + subs.contents.len();
         let stats = Stats {
             bricks: split.bricks.len(),
             occupied_bricks: occupied,
-            unique_latents: distinct.len(),
+            unique_latents: unique,
             exact_bricks: exact,
-            representation_bytes: distinct.len() * model.config.latent * 4
-                + split.bricks.len() * 4
-                + exact * s3 * 4,
+            split_bricks: splits.len(),
+            representation_bytes: unique * latent_bytes + index_bytes + splits.len() * 8 * 4,
             dense_bytes: res.iter().product::<usize>() * 4,
         };
         Ok(Self {
@@ -185,6 +459,7 @@ impl<'a> Compositor<'a> {
             lo,
             edge,
             slots,
+            splits,
             latents,
             stats,
         })
@@ -200,68 +475,7 @@ impl<'a> Compositor<'a> {
 
     /// The bricks `ray` crosses over a positive length, in ray order (the padded lattice).
     pub fn walk(&self, ray: &Ray, out: &mut Vec<BrickSegment>) {
-        out.clear();
-        let n = self.per_axis;
-        let hi = self.lo + DVec3::new(n[0] as f64, n[1] as f64, n[2] as f64) * self.edge;
-        let Some((t0, t1)) = clip_to_box(ray, self.lo, hi) else {
-            return;
-        };
-        if t1 <= t0 {
-            return;
-        }
-        let (o, d) = (ray.origin(), ray.direction());
-        // Plane k of axis a lies at lo + k·edge; its crossing time is computed afresh.
-        let crossing = |a: usize, k: i64| (self.lo[a] + k as f64 * self.edge - o[a]) / d[a];
-        let mut next = [0i64; 3];
-        for a in 0..3 {
-            if d[a] == 0.0 {
-                continue;
-            }
-            let p = ((o[a] + t0 * d[a] - self.lo[a]) / self.edge).floor() as i64;
-            let mut k = if d[a] > 0.0 { p + 1 } else { p };
-            // Settle on the first plane strictly after t0 in the ray's direction.
-            let step = if d[a] > 0.0 { 1 } else { -1 };
-            while crossing(a, k - step) > t0 {
-                k -= step;
-            }
-            while crossing(a, k) <= t0 {
-                k += step;
-            }
-            next[a] = k;
-        }
-        let mut t = t0;
-        while t < t1 {
-            let mut t_next = t1;
-            for a in 0..3 {
-                if d[a] != 0.0 {
-                    t_next = t_next.min(crossing(a, next[a]));
-                }
-            }
-            if t_next > t {
-                let mid = o + (0.5 * (t + t_next)) * d;
-                let cell = |a: usize| {
-                    (((mid[a] - self.lo[a]) / self.edge).floor().max(0.0) as usize).min(n[a] - 1)
-                };
-                let brick = cell(0) + n[0] * (cell(1) + n[1] * cell(2));
-                // A plane time that rounds to just past the entry can split one brick's segment
-                // in two; a ray crosses a convex brick once, so such pieces are one segment (the
-                // model answers from the entry point to the brick's exit).
-                match out.last_mut() {
-                    Some(last) if last.brick == brick => last.t1 = t_next,
-                    _ => out.push(BrickSegment {
-                        brick,
-                        t0: t,
-                        t1: t_next,
-                    }),
-                }
-            }
-            for a in 0..3 {
-                if d[a] != 0.0 && crossing(a, next[a]) <= t_next {
-                    next[a] += if d[a] > 0.0 { 1 } else { -1 };
-                }
-            }
-            t = t_next;
-        }
+        walk_lattice(ray, self.lo, self.edge, self.per_axis, out);
     }
 
     /// The world box of brick `index` (padded to a full cube).
@@ -277,27 +491,54 @@ impl<'a> Compositor<'a> {
         let per_ray: Vec<(Vec<LocalQuery>, f64, bool)> = rays
             .par_iter()
             .with_min_len(64)
-            .map_init(Vec::new, |segments, ray| {
-                self.walk(ray, segments);
-                let (mut queries, mut exact_od, mut occluded) = (Vec::new(), 0.0f64, false);
-                for s in segments.iter() {
-                    match self.slots[s.brick] {
-                        BrickSlot::Empty => {}
-                        BrickSlot::Latent(id) => {
-                            let entry = (ray.at(s.t0) - self.brick_lo(s.brick)) / self.edge;
-                            queries.push(LocalQuery::from_travel(id, entry, ray.direction()));
-                        }
-                        BrickSlot::Exact => {
-                            let part = Ray::with_t_max(ray.at(s.t0), ray.direction(), s.t1 - s.t0)
-                                .expect("a valid ray's sub-segment is valid");
-                            let t = self.exact.trace_ray(&part);
-                            exact_od += t.optical_depth;
-                            occluded |= t.occluded;
+            .map_init(
+                || (Vec::new(), Vec::new()),
+                |(segments, inner), ray| {
+                    self.walk(ray, segments);
+                    let (mut queries, mut exact_od, mut occluded) = (Vec::new(), 0.0f64, false);
+                    for s in segments.iter() {
+                        match self.slots[s.brick] {
+                            BrickSlot::Empty => {}
+                            BrickSlot::Latent(id) => {
+                                let entry = (ray.at(s.t0) - self.brick_lo(s.brick)) / self.edge;
+                                queries.push(LocalQuery::from_travel(id, entry, ray.direction()));
+                            }
+                            BrickSlot::Split(t) => {
+                                let (lo, half) = (self.brick_lo(s.brick), 0.5 * self.edge);
+                                walk_lattice(ray, lo, half, [2, 2, 2], inner);
+                                for sub in inner.iter() {
+                                    if let BrickSlot::Latent(id) =
+                                        self.splits[t as usize][sub.brick]
+                                    {
+                                        let k = sub.brick;
+                                        let sub_lo = lo
+                                            + DVec3::new(
+                                                (k & 1) as f64,
+                                                ((k >> 1) & 1) as f64,
+                                                (k >> 2) as f64,
+                                            ) * half;
+                                        let entry = (ray.at(sub.t0) - sub_lo) / half;
+                                        queries.push(LocalQuery::from_travel(
+                                            id,
+                                            entry,
+                                            ray.direction(),
+                                        ));
+                                    }
+                                }
+                            }
+                            BrickSlot::Exact => {
+                                let part =
+                                    Ray::with_t_max(ray.at(s.t0), ray.direction(), s.t1 - s.t0)
+                                        .expect("a valid ray's sub-segment is valid");
+                                let t = self.exact.trace_ray(&part);
+                                exact_od += t.optical_depth;
+                                occluded |= t.occluded;
+                            }
                         }
                     }
-                }
-                (queries, exact_od, occluded)
-            })
+                    (queries, exact_od, occluded)
+                },
+            )
             .collect();
         let all: Vec<LocalQuery> = per_ray.iter().flat_map(|r| r.0.iter().copied()).collect();
         let answers = match &self.latents {
