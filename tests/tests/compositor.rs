@@ -250,6 +250,7 @@ fn splitting_within_a_budget_is_exact_when_unbounded_and_respects_the_budget_oth
         brick_size: 8,
         latent_bits: bits,
         max_bytes,
+        out_of_domain: compositor::OutOfDomain::TraceExactly,
     };
     let all = Compositor::with_options(&model, &grid, options(32, Some(usize::MAX / 2))).unwrap();
     assert_eq!(all.stats().split_bricks, all.stats().occupied_bricks);

@@ -63,6 +63,7 @@ pub fn demo_options(grid: &VoxelGrid) -> compositor::Options {
         brick_size: crate::compare_cmds::DEFAULT_BRICK,
         latent_bits: 8,
         max_bytes: Some(grid.sigma_t().len() * 4 / crate::compare_cmds::DEFAULT_COMPRESSION),
+        out_of_domain: compositor::OutOfDomain::TraceExactly,
     }
 }
 

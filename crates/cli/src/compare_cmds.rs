@@ -35,6 +35,10 @@ pub struct CompareArgs {
     /// bytes.
     #[arg(long)]
     max_bytes: Option<usize>,
+    /// Bricks whose σ_t × edge exceeds the model's domain (16): traced exactly, or read by the
+    /// model anyway.
+    #[arg(long, value_enum, default_value = "exact")]
+    out_of_domain: crate::trace_cmds::OutOfDomainArg,
     /// One view: light azimuth, degrees (with --theta).
     #[arg(long, allow_negative_numbers = true, requires = "theta")]
     phi: Option<f64>,
@@ -131,6 +135,7 @@ pub fn run(args: CompareArgs, ui: &Ui) -> Result<()> {
             brick_size: args.brick,
             latent_bits: args.latent_bits,
             max_bytes: args.max_bytes,
+            out_of_domain: args.out_of_domain.policy(),
         },
         &angles,
         (width, height),

@@ -35,6 +35,25 @@ pub struct NeuralArgs {
     /// within this many bytes.
     #[arg(long)]
     pub max_bytes: Option<usize>,
+    /// With --brick: bricks whose σ_t × edge exceeds the model's domain (16) are traced exactly,
+    /// or read by the model anyway (`extrapolate`).
+    #[arg(long, value_enum, default_value = "exact")]
+    pub out_of_domain: OutOfDomainArg,
+}
+
+#[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
+pub enum OutOfDomainArg {
+    Exact,
+    Extrapolate,
+}
+
+impl OutOfDomainArg {
+    pub fn policy(self) -> compositor::OutOfDomain {
+        match self {
+            OutOfDomainArg::Exact => compositor::OutOfDomain::TraceExactly,
+            OutOfDomainArg::Extrapolate => compositor::OutOfDomain::Extrapolate,
+        }
+    }
 }
 
 impl NeuralArgs {
@@ -44,6 +63,7 @@ impl NeuralArgs {
             brick_size: brick,
             latent_bits: self.latent_bits,
             max_bytes: self.max_bytes,
+            out_of_domain: self.out_of_domain.policy(),
         }
     }
 }

@@ -58,7 +58,7 @@ pub struct Stats {
     pub occupied_bricks: usize,
     /// Distinct occupied bricks: latents actually computed and stored.
     pub unique_latents: usize,
-    /// Occupied bricks whose σ_local leaves the model's domain, traced exactly.
+    /// Occupied bricks whose σ_local leaves the model's domain and are traced exactly.
     pub exact_bricks: usize,
     /// Distinct bricks split into eight sub-bricks (within the byte budget).
     pub split_bricks: usize,
@@ -78,6 +78,18 @@ pub struct Options {
     /// Split the most detailed bricks into eight sub-bricks while the representation stays
     /// within this many bytes (`None`: no splitting).
     pub max_bytes: Option<usize>,
+    /// What to do with bricks whose σ_local leaves the model's domain.
+    pub out_of_domain: OutOfDomain,
+}
+
+/// What happens to a brick whose σ_local exceeds the model's domain (see BENCHMARKS.md for the
+/// measured trade-off).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OutOfDomain {
+    /// Trace it exactly (stored densely): no error, the DDA's cost.
+    TraceExactly,
+    /// Encode it anyway and let the model extrapolate.
+    Extrapolate,
 }
 
 impl Options {
@@ -87,6 +99,7 @@ impl Options {
             brick_size,
             latent_bits: 32,
             max_bytes: None,
+            out_of_domain: OutOfDomain::TraceExactly,
         }
     }
 }
@@ -336,7 +349,9 @@ impl<'a> Compositor<'a> {
                 continue;
             }
             occupied += 1;
-            if brick.max_sigma_t as f64 * edge > domain {
+            if brick.max_sigma_t as f64 * edge > domain
+                && options.out_of_domain == OutOfDomain::TraceExactly
+            {
                 exact += 1;
                 slots.push(BrickSlot::Exact);
                 continue;
