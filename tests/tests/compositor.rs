@@ -300,3 +300,34 @@ fn splitting_within_a_budget_is_exact_when_unbounded_and_respects_the_budget_oth
     assert!(moved < 0.01 * total, "{moved} of {total}");
     assert!(Compositor::with_options(&model, &grid, options(16, None)).is_err());
 }
+
+#[test]
+fn out_of_domain_bricks_can_be_split_into_the_domain() {
+    use compositor::{Options, OutOfDomain};
+    let model = chord_model();
+    // σ up to 60 in a unit cube, bricks of 8 of 16 (edge 0.5): σ_local up to 30, halved to 15.
+    let grid = random_grid([16; 3], Bounds::unit(), 0.3, 60.0, 41);
+    let options = Options {
+        brick_size: 8,
+        latent_bits: 32,
+        max_bytes: None,
+        out_of_domain: OutOfDomain::Split,
+    };
+    let comp = Compositor::with_options(&model, &grid, options).unwrap();
+    let stats = comp.stats();
+    assert!(stats.out_of_domain_bricks > 0, "{stats:?}");
+    assert_eq!(stats.exact_bricks, 0);
+    assert_eq!(stats.split_bricks, stats.out_of_domain_bricks);
+    // Sub-bricks of 4³ are exact for the chord model: the composite is the exact answer.
+    let exact = DdaTracer::with_options(&grid, Skipping::None, None).unwrap();
+    let rays = rays(Bounds::unit(), 1000, 43);
+    let (got, queries) = comp.trace_counted(&rays).unwrap();
+    assert!(queries > 0);
+    for (r, g) in rays.iter().zip(&got) {
+        let e = exact.trace_ray(r);
+        assert!(
+            (g.optical_depth - e.optical_depth).abs() <= 1e-4 * (1.0 + e.optical_depth),
+            "{g:?} vs {e:?}"
+        );
+    }
+}

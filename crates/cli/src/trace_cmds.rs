@@ -36,7 +36,8 @@ pub struct NeuralArgs {
     #[arg(long)]
     pub max_bytes: Option<usize>,
     /// With --brick: bricks whose σ_t × edge exceeds the model's domain (16) are traced exactly,
-    /// or read by the model anyway (`extrapolate`).
+    /// split in eight when that brings them into the domain (`split`), or read by the model anyway
+    /// (`extrapolate`).
     #[arg(long, value_enum, default_value = "exact")]
     pub out_of_domain: OutOfDomainArg,
 }
@@ -44,6 +45,7 @@ pub struct NeuralArgs {
 #[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
 pub enum OutOfDomainArg {
     Exact,
+    Split,
     Extrapolate,
 }
 
@@ -51,6 +53,7 @@ impl OutOfDomainArg {
     pub fn policy(self) -> compositor::OutOfDomain {
         match self {
             OutOfDomainArg::Exact => compositor::OutOfDomain::TraceExactly,
+            OutOfDomainArg::Split => compositor::OutOfDomain::Split,
             OutOfDomainArg::Extrapolate => compositor::OutOfDomain::Extrapolate,
         }
     }

@@ -14,8 +14,10 @@
 //!   relative to the brick's box, which leaves optical depths unchanged. Bricks at the far edges
 //!   of a grid whose resolution is not a multiple of the brick size are padded with empty voxels.
 //! - **Out of the model's domain** (σ_local above [`neural_model::dataset::SIGMA_MAX`]) a brick is
-//!   traced exactly instead, segment by segment, and counted in [`Stats::exact_bricks`] — the
-//!   model would only extrapolate there, and the exact walk through one brick is cheap.
+//!   by default traced exactly instead, segment by segment, and counted in
+//!   [`Stats::exact_bricks`]; [`OutOfDomain`] can also split it (σ_local halves) or let the model
+//!   extrapolate. Measured (BENCHMARKS.md): extrapolating is much worse in optically thick bricks,
+//!   splitting and exact tracing both keep the error down.
 //! - **Refinement within a byte budget** ([`Options::max_bytes`]): a brick of S³ voxels is read
 //!   through a 64-number code, which is exact only when its content is uniform over 2×2×2 blocks
 //!   (for the shipped 4³ lattice at S = 8). Bricks with the most detail (Σ|σ − its 2×2×2 block
@@ -58,7 +60,9 @@ pub struct Stats {
     pub occupied_bricks: usize,
     /// Distinct occupied bricks: latents actually computed and stored.
     pub unique_latents: usize,
-    /// Occupied bricks whose σ_local leaves the model's domain and are traced exactly.
+    /// Occupied bricks whose σ_local leaves the model's domain, whatever was done with them.
+    pub out_of_domain_bricks: usize,
+    /// Occupied bricks traced exactly (out of the domain).
     pub exact_bricks: usize,
     /// Distinct bricks split into eight sub-bricks (within the byte budget).
     pub split_bricks: usize,
@@ -88,8 +92,11 @@ pub struct Options {
 pub enum OutOfDomain {
     /// Trace it exactly (stored densely): no error, the DDA's cost.
     TraceExactly,
-    /// Encode it anyway and let the model extrapolate.
+    /// Encode it anyway and let the model extrapolate (counted in [`Stats::out_of_domain_bricks`]).
     Extrapolate,
+    /// Split it into eight sub-bricks of half the edge (σ_local halves) when that brings it into
+    /// the domain, whatever the byte budget; trace it exactly otherwise.
+    Split,
 }
 
 impl Options {
@@ -342,19 +349,37 @@ impl<'a> Compositor<'a> {
         };
         let mut slots = Vec::with_capacity(split.bricks.len());
         let mut bricks = Distinct::default();
-        let (mut occupied, mut exact) = (0, 0);
+        let (mut occupied, mut exact, mut outside) = (0, 0, 0);
+        // Distinct bricks that must be split to come into the domain.
+        let mut forced: Vec<u32> = Vec::new();
         for brick in &split.bricks {
             if brick.is_empty {
                 slots.push(BrickSlot::Empty);
                 continue;
             }
             occupied += 1;
-            if brick.max_sigma_t as f64 * edge > domain
-                && options.out_of_domain == OutOfDomain::TraceExactly
-            {
-                exact += 1;
-                slots.push(BrickSlot::Exact);
-                continue;
+            let local_max = brick.max_sigma_t as f64 * edge;
+            if local_max > domain {
+                outside += 1;
+                let splittable = brick_size >= 2 && local_max / 2.0 <= domain;
+                let exact_here = match options.out_of_domain {
+                    OutOfDomain::TraceExactly => true,
+                    OutOfDomain::Extrapolate => false,
+                    OutOfDomain::Split => !splittable,
+                };
+                if exact_here {
+                    exact += 1;
+                    slots.push(BrickSlot::Exact);
+                    continue;
+                }
+                if options.out_of_domain == OutOfDomain::Split {
+                    let (id, new) = bricks.id(&local(brick));
+                    if new {
+                        forced.push(id);
+                    }
+                    slots.push(BrickSlot::Latent(id));
+                    continue;
+                }
             }
             slots.push(BrickSlot::Latent(bricks.id(&local(brick)).0));
         }
@@ -366,16 +391,23 @@ impl<'a> Compositor<'a> {
         let mut splits: Vec<[BrickSlot; 8]> = Vec::new();
         let mut split_of: HashMap<u32, u32> = HashMap::new();
         let mut bytes = index_bytes + bricks.contents.len() * latent_bytes;
-        if let (Some(budget), true) = (options.max_bytes, brick_size >= 2) {
+        let budget = options.max_bytes.filter(|_| brick_size >= 2);
+        if budget.is_some() || !forced.is_empty() {
             let mut order: Vec<(f64, u32)> = bricks
                 .contents
                 .iter()
                 .enumerate()
                 .map(|(id, c)| (detail(c, brick_size), id as u32))
-                .filter(|(d, _)| *d > 0.0)
+                .filter(|(d, id)| *d > 0.0 && budget.is_some() && !forced.contains(id))
                 .collect();
             order.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
-            for (_, id) in order {
+            // Bricks that must split come first, outside the budget.
+            let order: Vec<(bool, u32)> = forced
+                .iter()
+                .map(|&id| (true, id))
+                .chain(order.into_iter().map(|(_, id)| (false, id)))
+                .collect();
+            for (must, id) in order {
                 let parts: Vec<Vec<f32>> = (0..8)
                     .map(|k| sub_brick(&bricks.contents[id as usize], brick_size, k))
                     .collect();
@@ -390,7 +422,7 @@ impl<'a> Compositor<'a> {
                     })
                     .count();
                 let cost = new * latent_bytes + 8 * 4;
-                if bytes + cost > budget + latent_bytes {
+                if !must && bytes + cost > budget.unwrap_or(0) + latent_bytes {
                     continue;
                 }
                 bytes = bytes + cost - latent_bytes;
@@ -459,6 +491,7 @@ impl<'a> Compositor<'a> {
             bricks: split.bricks.len(),
             occupied_bricks: occupied,
             unique_latents: unique,
+            out_of_domain_bricks: outside,
             exact_bricks: exact,
             split_bricks: splits.len(),
             representation_bytes: unique * latent_bytes + index_bytes + splits.len() * 8 * 4,
