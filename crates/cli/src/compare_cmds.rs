@@ -22,9 +22,9 @@ pub struct CompareArgs {
     /// Bounds of a `.npy` grid (`xmin,ymin,zmin,xmax,ymax,zmax`); the unit cube by default.
     #[arg(long, allow_hyphen_values = true)]
     bounds: Option<String>,
-    /// A model written by `voxtau train`.
+    /// A model written by `voxtau train` (the committed default model when absent).
     #[arg(long)]
-    model: PathBuf,
+    model: Option<PathBuf>,
     /// Brick edge in voxels (a power of two).
     #[arg(long, default_value_t = DEFAULT_BRICK)]
     brick: usize,
@@ -116,7 +116,10 @@ pub fn view_angles(k: usize) -> Vec<(f64, f64)> {
 
 pub fn run(args: CompareArgs, ui: &Ui) -> Result<()> {
     let (width, height) = parse_size(&args.size)?;
-    let model = Model::load(&args.model)?;
+    let model = match &args.model {
+        Some(p) => Model::load(p)?,
+        None => crate::bench_cmds::builtin_model()?,
+    };
     let grid = read_grid(&args.grid, args.bounds.as_deref())?;
     let angles = match (args.phi, args.theta) {
         (Some(p), Some(t)) => vec![(p, t)],
