@@ -6,7 +6,10 @@
 //! - **Empty bricks** are never encoded and cost a ray nothing (τ_b = 1); a ray that misses the
 //!   scene box costs one slab test.
 //! - **Identical bricks** (same content hash and the same σ_t — a solid interior is full of them)
-//!   share one latent: the angle-independent `w_n` is computed once per distinct brick per scene.
+//!   share one latent: the angle-independent `w_n` is computed once per distinct brick per scene,
+//!   and when all rays of a batch share one direction (a directional render) a model with a
+//!   per-direction latent computes `z_τ = g_τ(z_ω, w_n)` once per distinct brick for it
+//!   ([`neural_model::model::Model::directional_latents`]); the chord readout has none to compute.
 //! - **Rays** walk the brick lattice with a DDA whose plane crossings are computed afresh from the
 //!   origin (no drift), and every (ray, brick) pair becomes one query; all queries of a batch go
 //!   to the model together.

@@ -47,7 +47,8 @@ pub const QUERY_BATCH: usize = 32_768;
 
 impl Model {
     /// `(optical depth, occluded)` for each query against `latents` `[B, D]`, in batches of
-    /// [`QUERY_BATCH`].
+    /// [`QUERY_BATCH`]. When every query shares one direction (a directional render) and the
+    /// model has per-direction latents, z_τ is computed once per volume, not per query.
     pub fn query(
         &self,
         latents: &Tensor,
@@ -55,20 +56,37 @@ impl Model {
     ) -> Result<Vec<(f64, bool)>, ModelError> {
         let device = self.device().clone();
         let mut out = Vec::with_capacity(queries.len());
+        // One direction for every query (a directional render): z_τ once per volume.
+        let directional = match queries.first() {
+            Some(first)
+                if queries.iter().all(|q| {
+                    q.phi.to_bits() == first.phi.to_bits()
+                        && q.theta.to_bits() == first.theta.to_bits()
+                }) =>
+            {
+                self.directional_latents(latents, first.phi, first.theta)?
+            }
+            _ => None,
+        };
         for chunk in queries.chunks(QUERY_BATCH) {
             let n = chunk.len();
             let volume = Tensor::from_vec(chunk.iter().map(|q| q.volume).collect(), n, &device)?;
-            let angles = Tensor::from_vec(
-                chunk.iter().flat_map(|q| [q.phi, q.theta]).collect(),
-                (n, 2),
-                &device,
-            )?;
             let entry = Tensor::from_vec(
                 chunk.iter().flat_map(|q| q.entry).collect(),
                 (n, 3),
                 &device,
             )?;
-            let p = self.predict(latents, &volume, &angles, &entry)?;
+            let p = match &directional {
+                Some(z_tau) => self.predict_directional(z_tau, &volume, &entry)?,
+                None => {
+                    let angles = Tensor::from_vec(
+                        chunk.iter().flat_map(|q| [q.phi, q.theta]).collect(),
+                        (n, 2),
+                        &device,
+                    )?;
+                    self.predict(latents, &volume, &angles, &entry)?
+                }
+            };
             let od = p.optical_depth.to_vec1::<f32>()?;
             let logit = p.occlusion_logit.to_vec1::<f32>()?;
             out.extend(od.into_iter().zip(logit).map(|(o, l)| (o as f64, l >= 0.0)));
@@ -160,6 +178,54 @@ impl ThroughputEstimator for NeuralVolume<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn one_direction_reuses_z_tau_and_gives_the_per_query_answers() {
+        let config = ModelConfig {
+            latent: 8,
+            hidden: 16,
+            encoder: Encoder::Mlp,
+            angle_encoding: InputEncoding::Learned,
+            position_encoding: InputEncoding::Fourier,
+            frequencies: 2,
+            readout: Readout::Mlp,
+        };
+        let model = Model::new(config, 2).unwrap();
+        let sigma: Vec<f32> = (0..3 * 64).map(|i| (i % 5) as f32).collect();
+        let latents = model.encode(&sigma, 4).unwrap();
+        let mut rng = SplitMix64::new(6);
+        let queries: Vec<LocalQuery> = (0..500)
+            .map(|i| LocalQuery {
+                volume: (i % 3) as u32,
+                phi: 0.7,
+                theta: 1.1,
+                entry: [rng.next_f64() as f32, rng.next_f64() as f32, 0.0],
+            })
+            .collect();
+        assert!(
+            model
+                .directional_latents(&latents, 0.7, 1.1)
+                .unwrap()
+                .is_some()
+        );
+        let shared = model.query(&latents, &queries).unwrap();
+        // The per-query path, straight through `predict`.
+        let dev = model.device();
+        let n = queries.len();
+        let p = model
+            .predict(
+                &latents,
+                &Tensor::from_vec(queries.iter().map(|q| q.volume).collect(), n, dev).unwrap(),
+                &Tensor::from_vec([0.7f32, 1.1].repeat(n), (n, 2), dev).unwrap(),
+                &Tensor::from_vec(queries.iter().flat_map(|q| q.entry).collect(), (n, 3), dev)
+                    .unwrap(),
+            )
+            .unwrap();
+        let od = p.optical_depth.to_vec1::<f32>().unwrap();
+        for (a, b) in shared.iter().zip(od) {
+            assert!((a.0 - b as f64).abs() <= 1e-6 * (1.0 + a.0), "{a:?} vs {b}");
+        }
+    }
     use crate::model::{Encoder, InputEncoding, ModelConfig, Readout};
     use ground_truth::{DdaTracer, Skipping};
     use voxel_grid::Bounds;

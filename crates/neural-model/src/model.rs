@@ -461,16 +461,8 @@ impl Model {
                     Some(mlp) => mlp.forward(angles)?.relu()?,
                     None => self.fourier(&self.light_direction(angles)?)?,
                 };
-                let z_x = match position_mlp {
-                    Some(mlp) => mlp.forward(entry)?.relu()?,
-                    None => self.fourier(entry)?,
-                };
                 let z_tau = g_tau.forward(&Tensor::cat(&[&w, &z_omega], 1)?)?.relu()?;
-                let out = f_tau.forward(&Tensor::cat(&[&z_tau, &z_x], 1)?)?;
-                Ok(Prediction {
-                    optical_depth: softplus(&out.narrow(1, 0, 1)?.squeeze(1)?)?,
-                    occlusion_logit: out.narrow(1, 1, 1)?.squeeze(1)?,
-                })
+                self.mlp_readout(position_mlp.as_ref(), f_tau, &z_tau, entry)
             }
             Head::Chord { lattice, occlusion } => {
                 // g_τ: the direction enters through the ray's chords ℓ(x, ω), exactly. The
@@ -488,6 +480,72 @@ impl Model {
                 })
             }
         }
+    }
+
+    /// f_τ(z_τ, f_x(entry)) of the MLP readout.
+    fn mlp_readout(
+        &self,
+        position_mlp: Option<&Mlp>,
+        f_tau: &Mlp,
+        z_tau: &Tensor,
+        entry: &Tensor,
+    ) -> Result<Prediction, ModelError> {
+        let z_x = match position_mlp {
+            Some(mlp) => mlp.forward(entry)?.relu()?,
+            None => self.fourier(entry)?,
+        };
+        let out = f_tau.forward(&Tensor::cat(&[z_tau, &z_x], 1)?)?;
+        Ok(Prediction {
+            optical_depth: softplus(&out.narrow(1, 0, 1)?.squeeze(1)?)?,
+            occlusion_logit: out.narrow(1, 1, 1)?.squeeze(1)?,
+        })
+    }
+
+    /// For one illumination direction (a directional render): z_τ = g_τ(w_n, z_ω) of every
+    /// volume of `latents` `[B, D]`, computed once — `None` for the chord readout, whose reading
+    /// has no per-direction latent.
+    pub fn directional_latents(
+        &self,
+        latents: &Tensor,
+        phi: f32,
+        theta: f32,
+    ) -> Result<Option<Tensor>, ModelError> {
+        let Head::Mlp { g_tau, .. } = &self.head else {
+            return Ok(None);
+        };
+        let b = latents.dim(0)?;
+        let angles = Tensor::from_vec([phi, theta].repeat(b), (b, 2), &self.device)?;
+        let z_omega = match &self.angle_mlp {
+            Some(mlp) => mlp.forward(&angles)?.relu()?,
+            None => self.fourier(&self.light_direction(&angles)?)?,
+        };
+        Ok(Some(
+            g_tau
+                .forward(&Tensor::cat(&[latents, &z_omega], 1)?)?
+                .relu()?,
+        ))
+    }
+
+    /// Predictions from [`Model::directional_latents`]: `z_tau` `[B, H]`, `volume` `[Q]`,
+    /// `entry` `[Q, 3]` — the same numbers as [`Model::predict`] with that direction.
+    pub fn predict_directional(
+        &self,
+        z_tau: &Tensor,
+        volume: &Tensor,
+        entry: &Tensor,
+    ) -> Result<Prediction, ModelError> {
+        let Head::Mlp {
+            position_mlp,
+            f_tau,
+            ..
+        } = &self.head
+        else {
+            return Err(ModelError::Config(
+                "the chord readout has no directional latents".to_owned(),
+            ));
+        };
+        let z = z_tau.index_select(volume, 0)?;
+        self.mlp_readout(position_mlp.as_ref(), f_tau, &z, entry)
     }
 
     /// True for the chord readout.
