@@ -59,8 +59,9 @@ enum Command {
     /// Benchmarks; results are printed as a Markdown table.
     #[command(subcommand)]
     Bench(bench_cmds::BenchCommand),
-    /// The main job on a built-in scene: for now, generate a built-in cloud, describe it and render
-    /// its exact throughput.
+    /// The main job on a built-in scene (a procedural cloud, or a voxelised mesh): exact and neural
+    /// renders of three views with error heat maps, the run time against error table and plot, and
+    /// a report beside the paper's figures.
     Demo(grid_cmds::DemoArgs),
 }
 
