@@ -10,7 +10,7 @@
 //! Gaussian affinities, Student-t embedding, early exaggeration, momentum and adaptive gains),
 //! written here for a few thousand points, seeded and deterministic.
 
-use crate::dataset::{Family, GROUP, volume};
+use crate::dataset::{Family, GROUP, entry_point, volume};
 use crate::model::{Model, ModelError};
 use voxel_grid::generate::SplitMix64;
 
@@ -38,7 +38,7 @@ pub fn tau_latents(
                     let mut mean = vec![0.0f64; cells];
                     let samples = 512;
                     for _ in 0..samples {
-                        let entry = entry_for(dir, &mut rng);
+                        let entry = entry_point(dir, &mut rng);
                         crate::lattice::chords(entry, dir, l, &mut ell);
                         for &(c, len) in &ell {
                             mean[c as usize] += len / samples as f64;
@@ -61,23 +61,6 @@ pub fn tau_latents(
             Ok((z, width))
         }
     }
-}
-
-/// A uniform entry point on the cube's cross-section seen by light travelling along `dir`.
-fn entry_for(dir: ground_truth::DVec3, rng: &mut SplitMix64) -> ground_truth::DVec3 {
-    let w = dir.abs();
-    let mut pick = rng.next_f64() * (w.x + w.y + w.z);
-    let mut axis = 2;
-    for a in 0..3 {
-        if pick < w[a] {
-            axis = a;
-            break;
-        }
-        pick -= w[a];
-    }
-    let mut e = ground_truth::DVec3::new(rng.next_f64(), rng.next_f64(), rng.next_f64());
-    e[axis] = if dir[axis] > 0.0 { 0.0 } else { 1.0 };
-    e
 }
 
 /// σ_t of `count` optically equivalent volumes of size `n` (whole groups of [`GROUP`] members

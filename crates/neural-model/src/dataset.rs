@@ -289,7 +289,14 @@ pub fn random_query(r: &mut SplitMix64) -> Query {
     // The travel direction exactly as `Query::ray` computes it, so the face chosen below is one
     // the ray really enters.
     let d = -direction_towards_light(phi, theta);
-    // Faces entered: on axis a, the face at 0 when d_a > 0 and at 1 when d_a < 0; weight |d_a|.
+    let entry = entry_point(d, r);
+    Query { phi, theta, entry }
+}
+
+/// A uniform point on the unit cube's cross-section seen by light travelling along `d`: a face
+/// it enters (on axis a, the face at 0 when d_a > 0 and at 1 when d_a < 0) chosen with weight
+/// |d_a|, then a uniform point on it.
+pub fn entry_point(d: DVec3, r: &mut SplitMix64) -> DVec3 {
     let weights = d.abs();
     let mut pick = r.next_f64() * (weights.x + weights.y + weights.z);
     let mut axis = 2;
@@ -302,7 +309,7 @@ pub fn random_query(r: &mut SplitMix64) -> Query {
     }
     let mut entry = DVec3::new(r.next_f64(), r.next_f64(), r.next_f64());
     entry[axis] = if d[axis] > 0.0 { 0.0 } else { 1.0 };
-    Query { phi, theta, entry }
+    entry
 }
 
 /// The data of one size in one shard.
