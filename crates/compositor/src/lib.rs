@@ -283,18 +283,29 @@ struct Distinct {
 }
 
 impl Distinct {
+    fn hash(content: &[f32]) -> u64 {
+        voxel_grid::bricks::content_hash([content.len(), 1, 1], content)
+    }
+
+    /// The id of `content` if it is already known.
+    fn find(&self, content: &[f32]) -> Option<u32> {
+        self.by_hash
+            .get(&Self::hash(content))?
+            .iter()
+            .copied()
+            .find(|&id| self.contents[id as usize] == content)
+    }
+
     /// The id of `content`, adding it when new; `true` when it was new.
     fn id(&mut self, content: &[f32]) -> (u32, bool) {
-        let h = voxel_grid::bricks::content_hash([content.len(), 1, 1], content);
-        let same = self.by_hash.entry(h).or_default();
-        if let Some(&id) = same
-            .iter()
-            .find(|&&id| self.contents[id as usize] == content)
-        {
+        if let Some(id) = self.find(content) {
             return (id, false);
         }
         let id = self.contents.len() as u32;
-        same.push(id);
+        self.by_hash
+            .entry(Self::hash(content))
+            .or_default()
+            .push(id);
         self.contents.push(content.to_vec());
         (id, true)
     }
@@ -416,13 +427,7 @@ impl<'a> Compositor<'a> {
                     .collect();
                 let new = parts
                     .iter()
-                    .filter(|p| p.iter().any(|&v| v != 0.0))
-                    .filter(|p| {
-                        let h = voxel_grid::bricks::content_hash([p.len(), 1, 1], p);
-                        !subs.by_hash.get(&h).is_some_and(|ids| {
-                            ids.iter().any(|&i| subs.contents[i as usize] == **p)
-                        })
-                    })
+                    .filter(|p| p.iter().any(|&v| v != 0.0) && subs.find(p).is_none())
                     .count();
                 let cost = new * latent_bytes + 8 * 4;
                 if !must && bytes + cost > budget.unwrap_or(0) + latent_bytes {

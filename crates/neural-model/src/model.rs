@@ -117,10 +117,6 @@ impl ModelConfig {
                 "the chord readout needs the linear encoder",
             )?;
             check(
-                self.angle_encoding == InputEncoding::Fourier,
-                "the chord readout needs Fourier angle features",
-            )?;
-            check(
                 self.lattice().is_some(),
                 "the chord readout needs latent = L³ with L = 2 or 4 (8 or 64)",
             )?;
@@ -324,11 +320,12 @@ impl Model {
         };
         let angle_width = config.encoded_width(config.angle_encoding, 3);
         let position_width = config.encoded_width(config.position_encoding, 3);
-        let angle_mlp = match config.angle_encoding {
-            InputEncoding::Learned => {
+        // The chord readout reads the direction through the chords: it has no f_ω.
+        let angle_mlp = match (config.readout, config.angle_encoding) {
+            (Readout::Mlp, InputEncoding::Learned) => {
                 Some(Mlp::new(2, config.hidden, config.hidden, vb.pp("f_omega"))?)
             }
-            InputEncoding::Fourier => None,
+            _ => None,
         };
         let head = match config.readout {
             Readout::Mlp => Head::Mlp {
