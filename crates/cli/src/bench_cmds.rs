@@ -318,12 +318,7 @@ fn bench_inference(args: BenchInferenceArgs, ui: &Ui) -> Result<()> {
         let queries: Vec<LocalQuery> = (0..args.queries)
             .map(|i| {
                 let q = neural_model::dataset::random_query(&mut rng);
-                LocalQuery {
-                    volume: (i % volumes) as u32,
-                    phi: q.phi as f32,
-                    theta: q.theta as f32,
-                    entry: [q.entry.x as f32, q.entry.y as f32, q.entry.z as f32],
-                }
+                LocalQuery::from_query((i % volumes) as u32, &q)
             })
             .collect();
         for threads in [1usize, 2] {

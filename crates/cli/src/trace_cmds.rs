@@ -72,6 +72,14 @@ impl NeuralArgs {
 }
 
 impl NeuralArgs {
+    /// The model when `method` needs one.
+    pub fn load_for(&self, method: MethodArg) -> Result<Option<neural_model::model::Model>> {
+        match method {
+            MethodArg::Neural => Ok(Some(self.load()?)),
+            MethodArg::Dda => Ok(None),
+        }
+    }
+
     /// The model, or an error saying that `--method neural` needs one.
     pub fn load(&self) -> Result<neural_model::model::Model> {
         let path = self
@@ -180,10 +188,7 @@ pub struct TraceArgs {
 pub fn trace(args: TraceArgs, ui: &Ui) -> Result<()> {
     let start = Instant::now();
     rays_io::RaysFormat::from_path(&args.out)?;
-    let model = match args.method {
-        MethodArg::Neural => Some(args.neural.load()?),
-        MethodArg::Dda => None,
-    };
+    let model = args.neural.load_for(args.method)?;
     let (grid, rays) = rayon::join(
         || read_grid(&args.grid, args.bounds.as_deref()),
         || rays_io::read_rays(&args.rays),
@@ -331,10 +336,7 @@ pub fn render(args: RenderArgs, ui: &Ui) -> Result<()> {
     if args.samples == 0 || args.samples > 16 {
         return Err(BadArgument(format!("samples {} must lie in 1..=16", args.samples)).into());
     }
-    let model = match args.method {
-        MethodArg::Neural => Some(args.neural.load()?),
-        MethodArg::Dda => None,
-    };
+    let model = args.neural.load_for(args.method)?;
     let grid = read_grid(&args.grid, args.bounds.as_deref())?;
     let view = OrthoView::new(
         grid.bounds(),

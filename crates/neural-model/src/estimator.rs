@@ -26,6 +26,16 @@ pub struct LocalQuery {
 }
 
 impl LocalQuery {
+    /// A dataset query against volume `volume`.
+    pub fn from_query(volume: u32, q: &crate::dataset::Query) -> Self {
+        LocalQuery {
+            volume,
+            phi: q.phi as f32,
+            theta: q.theta as f32,
+            entry: [q.entry.x as f32, q.entry.y as f32, q.entry.z as f32],
+        }
+    }
+
     /// The query for a ray travelling along the unit vector `dir` from `entry`.
     pub fn from_travel(volume: u32, entry: DVec3, dir: DVec3) -> Self {
         // The light lies along −dir.

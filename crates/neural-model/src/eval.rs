@@ -6,10 +6,10 @@
 //! what the learning adds over simply storing a coarse grid.
 
 use crate::dataset::{Family, SizeBlock};
+use crate::estimator::LocalQuery;
 use crate::lattice;
 use crate::model::Model;
 use crate::train::TrainError;
-use candle_core::Tensor;
 use ground_truth::{DdaTracer, Skipping};
 use serde::Serialize;
 use voxel_grid::lod::Reduction;
@@ -152,7 +152,6 @@ pub fn linear_code_floor(block: &SizeBlock, d: usize) -> Option<Vec<f64>> {
 
 /// Evaluates `model` on every query of `blocks`, per size and per family.
 pub fn evaluate(model: &Model, blocks: &[SizeBlock]) -> Result<Vec<Row>, TrainError> {
-    let device = model.device().clone();
     let mut rows = Vec::new();
     for block in blocks {
         let n = block.size;
@@ -169,36 +168,16 @@ pub fn evaluate(model: &Model, blocks: &[SizeBlock]) -> Result<Vec<Row>, TrainEr
                 })
                 .collect();
             let latents = model.encode(&sigma, n)?;
-            let queries = &block.queries[chunk[0] * q_per..(chunk[chunk.len() - 1] + 1) * q_per];
-            let count = queries.len();
-            let volume = Tensor::from_vec(
-                (0..count as u32)
-                    .map(|i| i / q_per as u32)
-                    .collect::<Vec<_>>(),
-                count,
-                &device,
-            )?;
-            let angles: Vec<f32> = queries
+            let queries: Vec<LocalQuery> = block.queries
+                [chunk[0] * q_per..(chunk[chunk.len() - 1] + 1) * q_per]
                 .iter()
-                .flat_map(|q| [q.phi as f32, q.theta as f32])
+                .enumerate()
+                .map(|(i, q)| LocalQuery::from_query((i / q_per) as u32, q))
                 .collect();
-            let entry: Vec<f32> = queries
-                .iter()
-                .flat_map(|q| [q.entry.x as f32, q.entry.y as f32, q.entry.z as f32])
-                .collect();
-            let p = model.predict(
-                &latents,
-                &volume,
-                &Tensor::from_vec(angles, (count, 2), &device)?,
-                &Tensor::from_vec(entry, (count, 3), &device)?,
-            )?;
-            tau.extend(p.tau()?.to_vec1::<f32>()?.into_iter().map(|t| t as f64));
-            occ.extend(
-                p.occlusion()?
-                    .to_vec1::<f32>()?
-                    .into_iter()
-                    .map(|m| m >= 0.5),
-            );
+            for (od, occluded) in model.query(&latents, &queries)? {
+                tau.push((-od).exp());
+                occ.push(occluded);
+            }
         }
         let (base_tau, base_occ) = baseline(block);
         let floor = linear_code_floor(block, model.config.latent);
