@@ -72,14 +72,6 @@ impl NeuralArgs {
 }
 
 impl NeuralArgs {
-    /// The model when `method` needs one.
-    pub fn load_for(&self, method: MethodArg) -> Result<Option<neural_model::model::Model>> {
-        match method {
-            MethodArg::Neural => Ok(Some(self.load()?)),
-            MethodArg::Dda => Ok(None),
-        }
-    }
-
     /// The model, or an error saying that `--method neural` needs one.
     pub fn load(&self) -> Result<neural_model::model::Model> {
         let path = self
@@ -90,30 +82,50 @@ impl NeuralArgs {
     }
 }
 
-/// The estimator of `method` for `grid`, behind the common interface.
-pub fn estimator<'a>(
-    method: MethodArg,
-    grid: &'a voxel_grid::VoxelGrid,
-    tracer: &TracerArgs,
-    neural: &NeuralArgs,
-    model: Option<&'a neural_model::model::Model>,
-) -> Result<Box<dyn ThroughputEstimator + 'a>> {
-    let bad = |e: &dyn std::fmt::Display| BadArgument(e.to_string());
-    Ok(match (method, neural.brick) {
-        (MethodArg::Dda, _) => Box::new(tracer.tracer(grid)?),
-        (MethodArg::Neural, None) => Box::new(
-            neural_model::estimator::NeuralVolume::new(model.expect("loaded"), grid)
+/// How `trace` and `render` compute throughput: the method and the settings of each.
+#[derive(Args, Clone)]
+pub struct MethodArgs {
+    /// How to compute throughput.
+    #[arg(long, value_enum, default_value = "dda")]
+    pub method: MethodArg,
+    #[command(flatten)]
+    pub neural: NeuralArgs,
+    #[command(flatten)]
+    pub tracer: TracerArgs,
+}
+
+impl MethodArgs {
+    /// The model when the method needs one.
+    pub fn load_model(&self) -> Result<Option<neural_model::model::Model>> {
+        match self.method {
+            MethodArg::Neural => Ok(Some(self.neural.load()?)),
+            MethodArg::Dda => Ok(None),
+        }
+    }
+
+    /// The estimator for `grid`, behind the common interface (`model` from [`Self::load_model`]).
+    pub fn estimator<'a>(
+        &self,
+        grid: &'a voxel_grid::VoxelGrid,
+        model: Option<&'a neural_model::model::Model>,
+    ) -> Result<Box<dyn ThroughputEstimator + 'a>> {
+        let bad = |e: &dyn std::fmt::Display| BadArgument(e.to_string());
+        Ok(match (self.method, self.neural.brick) {
+            (MethodArg::Dda, _) => Box::new(self.tracer.tracer(grid)?),
+            (MethodArg::Neural, None) => Box::new(
+                neural_model::estimator::NeuralVolume::new(model.expect("loaded"), grid)
+                    .map_err(|e| bad(&e))?,
+            ),
+            (MethodArg::Neural, Some(brick)) => Box::new(
+                compositor::Compositor::with_options(
+                    model.expect("loaded"),
+                    grid,
+                    self.neural.options(brick),
+                )
                 .map_err(|e| bad(&e))?,
-        ),
-        (MethodArg::Neural, Some(brick)) => Box::new(
-            compositor::Compositor::with_options(
-                model.expect("loaded"),
-                grid,
-                neural.options(brick),
-            )
-            .map_err(|e| bad(&e))?,
-        ),
-    })
+            ),
+        })
+    }
 }
 
 #[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
@@ -176,32 +188,20 @@ pub struct TraceArgs {
     /// Output: CSV `tau,optical_depth,occluded`, or `.npy` `[n, 3]` float64; one row per ray, in order.
     #[arg(long)]
     out: PathBuf,
-    /// How to compute throughput.
-    #[arg(long, value_enum, default_value = "dda")]
-    method: MethodArg,
     #[command(flatten)]
-    neural: NeuralArgs,
-    #[command(flatten)]
-    tracer: TracerArgs,
+    how: MethodArgs,
 }
 
 pub fn trace(args: TraceArgs, ui: &Ui) -> Result<()> {
     let start = Instant::now();
     rays_io::RaysFormat::from_path(&args.out)?;
-    let model = args.neural.load_for(args.method)?;
+    let model = args.how.load_model()?;
     let (grid, rays) = rayon::join(
         || read_grid(&args.grid, args.bounds.as_deref()),
         || rays_io::read_rays(&args.rays),
     );
     let (grid, rays) = (grid?, rays?);
-    let results = estimator(
-        args.method,
-        &grid,
-        &args.tracer,
-        &args.neural,
-        model.as_ref(),
-    )?
-    .trace(&rays)?;
+    let results = args.how.estimator(&grid, model.as_ref())?.trace(&rays)?;
     rays_io::write_throughputs(&args.out, &results)?;
     ui.say(format!(
         "traced {} rays in {:.3} s, wrote {}",
@@ -238,13 +238,8 @@ pub struct RenderArgs {
     /// Also write the occluded fraction per pixel (`.png` or `.exr`, same mapping).
     #[arg(long)]
     occlusion: Option<PathBuf>,
-    /// How to compute throughput.
-    #[arg(long, value_enum, default_value = "dda")]
-    method: MethodArg,
     #[command(flatten)]
-    neural: NeuralArgs,
-    #[command(flatten)]
-    tracer: TracerArgs,
+    how: MethodArgs,
 }
 
 /// Parses `WIDTHxHEIGHT`.
@@ -336,7 +331,7 @@ pub fn render(args: RenderArgs, ui: &Ui) -> Result<()> {
     if args.samples == 0 || args.samples > 16 {
         return Err(BadArgument(format!("samples {} must lie in 1..=16", args.samples)).into());
     }
-    let model = args.neural.load_for(args.method)?;
+    let model = args.how.load_model()?;
     let grid = read_grid(&args.grid, args.bounds.as_deref())?;
     let view = OrthoView::new(
         grid.bounds(),
@@ -345,13 +340,7 @@ pub fn render(args: RenderArgs, ui: &Ui) -> Result<()> {
         width,
         height,
     );
-    let estimator = estimator(
-        args.method,
-        &grid,
-        &args.tracer,
-        &args.neural,
-        model.as_ref(),
-    )?;
+    let estimator = args.how.estimator(&grid, model.as_ref())?;
     let image = render_image(estimator.as_ref(), &view, args.samples, ui)?;
     write_image(&args.out, width, height, &image.tau)?;
     if let Some(p) = &args.occlusion {
