@@ -287,6 +287,9 @@ pub struct BenchTraceArgs {
     /// Timed runs per configuration (the median is reported).
     #[arg(long, default_value_t = 5)]
     runs: usize,
+    /// Only the scenes whose name contains this text (e.g. "dense random 128", "sparse").
+    #[arg(long)]
+    scene: Option<String>,
 }
 
 pub fn run(command: BenchCommand, ui: &Ui) -> Result<()> {
@@ -429,6 +432,12 @@ fn bench_trace(args: BenchTraceArgs, ui: &Ui) -> Result<()> {
             }
         }
         Err(e) => ui.say(format!("(bunny scenes skipped: {e})")),
+    }
+    if let Some(filter) = &args.scene {
+        scenes.retain(|(name, _)| name.contains(filter.as_str()));
+        if scenes.is_empty() {
+            anyhow::bail!("no benchmark scene matches {filter:?}");
+        }
     }
     print_line(&format!(
         "{} random rays per scene (from a sphere around the box towards uniform points inside it), median of {} runs\n",

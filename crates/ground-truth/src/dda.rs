@@ -6,6 +6,9 @@ use obvhs::{BvhBuildParams, bvh2::Bvh2, ray::Ray as BvhRay};
 use rayon::prelude::*;
 use voxel_grid::VoxelGrid;
 
+#[cfg(target_arch = "x86_64")]
+mod lanes;
+
 /// How a tracer skips empty space.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Skipping {
@@ -342,50 +345,12 @@ impl<'g> DdaTracer<'g> {
         acc: &mut Accumulator,
     ) -> bool {
         let stop = self.stop_optical_depth;
-        // Starting voxel and the plane index of the next crossing on each axis.
-        let mut idx = [0i64; 3];
-        let mut k = [0f64; 3];
-        for a in 0..3 {
-            let x = (f.origin[a] + f.dir[a] * t0 - self.lo[a]) / self.h[a];
-            let i = if f.step[a] < 0 {
-                x.ceil() - 1.0
-            } else {
-                x.floor()
-            };
-            idx[a] = i.max(range[a].0 as f64).min(range[a].1 as f64) as i64;
-            if f.step[a] != 0 {
-                k[a] = (idx[a] + (f.step[a] > 0) as i64) as f64;
-            }
-        }
-        // Along each axis the ray meets planes k₀, k₀ ± 1, … at times b + n·g (n = 0, 1, …), with
-        // b the first crossing and g > 0 the spacing: few live values, one add to step an axis.
-        let base: [f64; 3] = std::array::from_fn(|a| {
-            if f.step[a] == 0 {
-                f64::INFINITY
-            } else {
-                f.c0[a] + k[a] * f.c1[a]
-            }
-        });
-        let gap: [f64; 3] = std::array::from_fn(|a| {
-            if f.step[a] == 0 {
-                0.0
-            } else {
-                f.c1[a] * f.step[a] as f64
-            }
-        });
-        // End the walk at the first plane that leaves `range` — evaluated by the same expression
-        // the loop uses — so the voxel index can never step outside it, whatever the rounding.
-        let mut t_end = t1;
-        for a in 0..3 {
-            let exit_plane = match f.step[a] {
-                1 => range[a].1 + 1,
-                -1 => range[a].0,
-                _ => continue,
-            };
-            let steps = (exit_plane as f64 - k[a]).abs();
-            let t_exit = base[a] + steps * gap[a];
-            t_end = if t_exit < t_end { t_exit } else { t_end };
-        }
+        let VoxelWalk {
+            base,
+            gap,
+            voxel: idx,
+            t_end,
+        } = start_voxel_walk(self, f, t0, t1, range);
         let [bx, by, bz] = base;
         let [gx, gy, gz] = gap;
         let (mut nx, mut ny, mut nz) = (0.0f64, 0.0f64, 0.0f64);
@@ -437,6 +402,79 @@ impl<'g> DdaTracer<'g> {
         acc.occluded = occluded;
         acc.visited = visited;
         keep_going
+    }
+}
+
+/// Where a voxel walk starts: along axis `a` the ray meets its `n`-th plane (n = 0, 1, …) at
+/// `base[a] + n·gap[a]` (first crossing, spacing > 0; +∞ and 0 for axes it does not cross),
+/// it starts in voxel `voxel` and stops at `t_end`, the first plane leaving the range or `t1`.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct VoxelWalk {
+    pub(crate) base: [f64; 3],
+    pub(crate) gap: [f64; 3],
+    pub(crate) voxel: [i64; 3],
+    pub(crate) t_end: f64,
+}
+
+/// Sets up the walk over the voxels of `range` between `t0` and `t1`: the starting voxel and the
+/// plane index of the next crossing on each axis.
+///
+/// Along each axis the ray meets planes k₀, k₀ ± 1, … at times b + n·g (n = 0, 1, …), with b the
+/// first crossing and g > 0 the spacing: few live values, one add to step an axis. The walk ends
+/// at the first plane that leaves `range` — evaluated by the same expression the walk uses — so
+/// the voxel index can never step outside it, whatever the rounding.
+#[inline(always)]
+fn start_voxel_walk(
+    tracer: &DdaTracer<'_>,
+    f: &RayFrame,
+    t0: f64,
+    t1: f64,
+    range: [(i64, i64); 3],
+) -> VoxelWalk {
+    let mut idx = [0i64; 3];
+    let mut k = [0f64; 3];
+    for a in 0..3 {
+        let x = (f.origin[a] + f.dir[a] * t0 - tracer.lo[a]) / tracer.h[a];
+        let i = if f.step[a] < 0 {
+            x.ceil() - 1.0
+        } else {
+            x.floor()
+        };
+        idx[a] = i.max(range[a].0 as f64).min(range[a].1 as f64) as i64;
+        if f.step[a] != 0 {
+            k[a] = (idx[a] + (f.step[a] > 0) as i64) as f64;
+        }
+    }
+    let base: [f64; 3] = std::array::from_fn(|a| {
+        if f.step[a] == 0 {
+            f64::INFINITY
+        } else {
+            f.c0[a] + k[a] * f.c1[a]
+        }
+    });
+    let gap: [f64; 3] = std::array::from_fn(|a| {
+        if f.step[a] == 0 {
+            0.0
+        } else {
+            f.c1[a] * f.step[a] as f64
+        }
+    });
+    let mut t_end = t1;
+    for a in 0..3 {
+        let exit_plane = match f.step[a] {
+            1 => range[a].1 + 1,
+            -1 => range[a].0,
+            _ => continue,
+        };
+        let steps = (exit_plane as f64 - k[a]).abs();
+        let t_exit = base[a] + steps * gap[a];
+        t_end = if t_exit < t_end { t_exit } else { t_end };
+    }
+    VoxelWalk {
+        base,
+        gap,
+        voxel: idx,
+        t_end,
     }
 }
 
@@ -599,6 +637,16 @@ impl ThroughputEstimator for DdaTracer<'_> {
 impl DdaTracer<'_> {
     /// Throughput of each ray, in parallel, in input order (infallible).
     pub fn trace_rays(&self, rays: &[Ray]) -> Vec<Throughput> {
+        #[cfg(target_arch = "x86_64")]
+        if matches!(self.skip, SkipStructure::None) && lanes::available() {
+            let mut out = vec![Throughput::CLEAR; rays.len()];
+            const CHUNK: usize = 2048;
+            rays.par_chunks(CHUNK)
+                .zip(out.par_chunks_mut(CHUNK))
+                // SAFETY: `lanes::available` checked that the CPU has AVX2.
+                .for_each(|(rays, out)| unsafe { lanes::trace_dense(self, rays, out) });
+            return out;
+        }
         rays.par_iter()
             .with_min_len(256)
             .map(|r| self.trace_ray(r))
@@ -705,6 +753,52 @@ mod tests {
         assert!(f.tau >= e.tau && f.tau - e.tau < 1e-3 && f.tau < 1e-3);
         assert!(DdaTracer::with_options(&g, Skipping::None, Some(1.5)).is_err());
         assert!(DdaTracer::with_options(&g, Skipping::BrickDda { brick_size: 0 }, None).is_err());
+    }
+
+    /// The batch path (four lanes at a time where the CPU has AVX2) against the one-ray walk, bit
+    /// for bit, on rays that start inside, on faces and outside, stop early (t_max), miss, or run
+    /// along axes, through a grid with empty and dense voxels.
+    #[test]
+    fn batch_lanes_equal_the_single_ray_walk() {
+        let b = Bounds::new(Vec3::new(-1.0, 0.5, 2.0), Vec3::new(3.0, 1.5, 4.5)).unwrap();
+        let mut rng = voxel_grid::generate::SplitMix64::new(7);
+        let g = VoxelGrid::from_fn([13, 5, 9], b, |_| {
+            if rng.next_f64() < 0.3 {
+                0.0
+            } else {
+                rng.next_f64() as f32 * 4.0
+            }
+        })
+        .unwrap();
+        let mut rays = Vec::new();
+        for i in 0..5000 {
+            let p = |rng: &mut voxel_grid::generate::SplitMix64| {
+                DVec3::new(
+                    -2.0 + 6.0 * rng.next_f64(),
+                    -0.5 + 3.0 * rng.next_f64(),
+                    1.0 + 4.5 * rng.next_f64(),
+                )
+            };
+            let (o, target) = (p(&mut rng), p(&mut rng));
+            let mut d = target - o;
+            if i % 7 == 0 {
+                d = DVec3::ZERO;
+                d[i % 3] = if i % 2 == 0 { 1.0 } else { -1.0 };
+            }
+            let r = if i % 5 == 0 {
+                Ray::with_t_max(o, d, rng.next_f64() * 3.0)
+            } else {
+                Ray::new(o, d)
+            };
+            rays.push(r.unwrap());
+        }
+        for early_exit in [None, Some(0.05)] {
+            let t = DdaTracer::with_options(&g, Skipping::None, early_exit).unwrap();
+            let batch = t.trace_rays(&rays);
+            for (r, got) in rays.iter().zip(&batch) {
+                assert_eq!(*got, t.trace_ray(r), "{r:?}");
+            }
+        }
     }
 
     #[test]
