@@ -644,7 +644,13 @@ impl DdaTracer<'_> {
             rays.par_chunks(CHUNK)
                 .zip(out.par_chunks_mut(CHUNK))
                 // SAFETY: `lanes::available` checked that the CPU has AVX2.
-                .for_each(|(rays, out)| unsafe { lanes::trace_dense(self, rays, out) });
+                .for_each(|(rays, out)| unsafe {
+                    if self.stop_optical_depth.is_finite() {
+                        lanes::trace_dense::<true>(self, rays, out)
+                    } else {
+                        lanes::trace_dense::<false>(self, rays, out)
+                    }
+                });
             return out;
         }
         rays.par_iter()

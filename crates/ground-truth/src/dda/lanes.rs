@@ -57,9 +57,15 @@ impl Spill {
 }
 
 /// Traces `rays` through `tracer`'s grid (walking every voxel, as [`super::Skipping::None`]) and
-/// writes each result to the same index of `out`.
+/// writes each result to the same index of `out`. `EARLY_EXIT` says whether the tracer stops rays
+/// at an optical depth: without it a lane's finish does not wait on its σ_t loads, which the core
+/// then overlaps freely (measured ~20% faster).
 #[target_feature(enable = "avx2")]
-pub(super) fn trace_dense(tracer: &DdaTracer<'_>, rays: &[Ray], out: &mut [Throughput]) {
+pub(super) fn trace_dense<const EARLY_EXIT: bool>(
+    tracer: &DdaTracer<'_>,
+    rays: &[Ray],
+    out: &mut [Throughput],
+) {
     debug_assert_eq!(rays.len(), out.len());
     let res = tracer.res;
     let full = [(0, res[0] - 1), (0, res[1] - 1), (0, res[2] - 1)];
@@ -154,10 +160,10 @@ pub(super) fn trace_dense(tracer: &DdaTracer<'_>, rays: &[Ray], out: &mut [Throu
             // lane's is 0.
             let s = unsafe { _mm256_i64gather_ps::<4>(sigma.as_ptr(), voxel) };
             od = _mm256_add_pd(od, _mm256_mul_pd(_mm256_cvtps_pd(s), _mm256_sub_pd(end, t)));
-            let done = _mm256_or_pd(
-                _mm256_cmp_pd::<_CMP_GE_OQ>(tmin, t_end),
-                _mm256_cmp_pd::<_CMP_GT_OQ>(od, stop_v),
-            );
+            let mut done = _mm256_cmp_pd::<_CMP_GE_OQ>(tmin, t_end);
+            if EARLY_EXIT {
+                done = _mm256_or_pd(done, _mm256_cmp_pd::<_CMP_GT_OQ>(od, stop_v));
+            }
             t = end;
             nx = _mm256_add_pd(nx, _mm256_and_pd(mx, one));
             ny = _mm256_add_pd(ny, _mm256_and_pd(my, one));
