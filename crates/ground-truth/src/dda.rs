@@ -405,6 +405,25 @@ impl<'g> DdaTracer<'g> {
     }
 }
 
+/// The cell holding coordinate `x` (in cells along one axis) for a ray moving with `step` along
+/// it — `⌊x⌋`, or `⌈x⌉ − 1` moving backwards, so a point exactly on a plane belongs to the cell
+/// the ray moves into — clamped to `lo..=hi` (NaN gives `lo`).
+///
+/// Rounded with a truncating cast rather than `floor`/`ceil`, which are library calls on baseline
+/// x86-64 and showed up at ~10% of sparse traces; `x` is clamped to `[lo − 1, hi + 1]` first, so
+/// the cast is exact and the result equals rounding then clamping.
+#[inline(always)]
+fn cell_index(x: f64, step: i64, lo: i64, hi: i64) -> i64 {
+    let x = x.max(lo as f64 - 1.0).min(hi as f64 + 1.0);
+    let truncated = x as i64;
+    let i = if step < 0 {
+        truncated + ((truncated as f64) < x) as i64 - 1
+    } else {
+        truncated - ((truncated as f64) > x) as i64
+    };
+    i.clamp(lo, hi)
+}
+
 /// Where a voxel walk starts: along axis `a` the ray meets its `n`-th plane (n = 0, 1, …) at
 /// `base[a] + n·gap[a]` (first crossing, spacing > 0; +∞ and 0 for axes it does not cross),
 /// it starts in voxel `voxel` and stops at `t_end`, the first plane leaving the range or `t1`.
@@ -435,12 +454,7 @@ fn start_voxel_walk(
     let mut k = [0f64; 3];
     for a in 0..3 {
         let x = (f.origin[a] + f.dir[a] * t0 - tracer.lo[a]) / tracer.h[a];
-        let i = if f.step[a] < 0 {
-            x.ceil() - 1.0
-        } else {
-            x.floor()
-        };
-        idx[a] = i.max(range[a].0 as f64).min(range[a].1 as f64) as i64;
+        idx[a] = cell_index(x, f.step[a], range[a].0, range[a].1);
         if f.step[a] != 0 {
             k[a] = (idx[a] + (f.step[a] > 0) as i64) as f64;
         }
@@ -504,13 +518,7 @@ fn walk(
     let mut t_next = [f64::INFINITY; 3];
     for a in 0..3 {
         let x = (f.origin[a] + f.dir[a] * t0 - tracer.lo[a]) / (h[a] * cell as f64);
-        let i = if f.step[a] < 0 {
-            x.ceil() - 1.0
-        } else {
-            x.floor()
-        };
-        // Clamp in f64 first: `as i64` saturates, and the clamp keeps the cell in range.
-        idx[a] = (i.max(range[a].0 as f64).min(range[a].1 as f64)) as i64;
+        idx[a] = cell_index(x, f.step[a], range[a].0, range[a].1);
         t_next[a] = match f.step[a] {
             1 => plane_t(a, idx[a] + 1),
             -1 => plane_t(a, idx[a]),
