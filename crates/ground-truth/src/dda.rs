@@ -2,7 +2,7 @@
 
 use crate::{Ray, Throughput, ThroughputEstimator, TraceError, clip_to_box, grid_box};
 use glam::{DVec3, Vec3A};
-use obvhs::{BvhBuildParams, bvh2::Bvh2, ray::Ray as BvhRay};
+use obvhs::{BvhBuildParams, cwbvh::CwBvh, ray::Ray as BvhRay};
 use rayon::prelude::*;
 use voxel_grid::VoxelGrid;
 
@@ -22,7 +22,9 @@ pub enum Skipping {
     /// Walk coarse cells of (4·`brick_size`)³ voxels, then bricks of `brick_size`³, and descend
     /// only where some σ_t > 0, walking each run of consecutive occupied bricks in one voxel walk.
     BrickDda { brick_size: usize },
-    /// Find the non-empty bricks a ray meets with an obvhs BVH over their boxes, then walk each.
+    /// Find where a ray enters the first and leaves the last non-empty brick it meets, with an
+    /// obvhs wide BVH over their boxes, and walk the voxels of that span (one walk per ray, so
+    /// batches run in SIMD lanes; empty bricks inside the span cost their voxel steps).
     BrickBvh { brick_size: usize },
 }
 
@@ -74,10 +76,10 @@ impl BrickOccupancy {
     }
 }
 
-/// The BVH over non-empty bricks.
+/// The obvhs compressed wide BVH (CWBVH) over non-empty bricks.
 struct BrickBvh {
     size: i64,
-    bvh: Bvh2,
+    bvh: CwBvh,
     /// Brick index `[bx, by, bz]` of each BVH primitive.
     bricks: Vec<[i64; 3]>,
 }
@@ -284,27 +286,8 @@ impl<'g> DdaTracer<'g> {
                 }
             }
             SkipStructure::Bvh(bricks) => {
-                let mut hits: Vec<(f64, f64, [i64; 3])> = Vec::new();
-                let bvh_ray = BvhRay::new(
-                    Vec3A::from(ray.origin().as_vec3()),
-                    Vec3A::from(ray.direction().as_vec3()),
-                    0.0,
-                    (t1 * (1.0 + 1e-6) + 1e-6) as f32,
-                );
-                bricks.bvh.ray_traverse_anyhit(bvh_ray, |_, id| {
-                    let b = bricks.bricks[bricks.bvh.primitive_indices[id] as usize];
-                    let (blo, bhi) = self.brick_box(b, bricks.size);
-                    if let Some((s0, s1)) = clip_to_box(ray, blo, bhi) {
-                        hits.push((s0.max(t0), s1.min(t1), b));
-                    }
-                });
-                hits.sort_by(|x, y| x.0.total_cmp(&y.0));
-                for (s0, s1, b) in hits {
-                    if s0 <= s1
-                        && !self.walk_voxels(&f, s0, s1, self.brick_range(b, bricks.size), &mut acc)
-                    {
-                        break;
-                    }
+                if let Some((s0, s1)) = self.bvh_span(ray, t0, t1, bricks) {
+                    self.walk_voxels(&f, s0, s1, full, &mut acc);
                 }
             }
         }
@@ -316,9 +299,33 @@ impl<'g> DdaTracer<'g> {
         }
     }
 
-    /// Voxel index range of brick `b`.
-    fn brick_range(&self, b: [i64; 3], size: i64) -> [(i64, i64); 3] {
-        std::array::from_fn(|a| (b[a] * size, ((b[a] + 1) * size).min(self.res[a]) - 1))
+    /// The part of `[t0, t1]` from where the ray enters the first occupied brick it meets to where
+    /// it leaves the last, or `None` when it meets none. The obvhs BVH (f32) proposes bricks; each
+    /// is confirmed with the exact f64 slab test. The BVH works in box-local coordinates from the
+    /// ray's entry point, with boxes grown by 1e-5 of the box diagonal, so f32 rounding (~6e-8 of
+    /// the diagonal) can add candidates but never lose one.
+    fn bvh_span(&self, ray: &Ray, t0: f64, t1: f64, bricks: &BrickBvh) -> Option<(f64, f64)> {
+        if bricks.bricks.is_empty() {
+            return None;
+        }
+        let entry = ray.at(t0) - self.lo;
+        let slack = (self.hi - self.lo).length() * 1e-5;
+        let bvh_ray = BvhRay::new(
+            Vec3A::from(entry.as_vec3()),
+            Vec3A::from(ray.direction().as_vec3()),
+            0.0,
+            ((t1 - t0) + 2.0 * slack) as f32,
+        );
+        let (mut first, mut last) = (f64::INFINITY, f64::NEG_INFINITY);
+        bricks.bvh.ray_traverse_anyhit(bvh_ray, |_, id| {
+            let b = bricks.bricks[bricks.bvh.primitive_indices[id] as usize];
+            let (blo, bhi) = self.brick_box(b, bricks.size);
+            if let Some((s0, s1)) = clip_to_box(ray, blo, bhi) {
+                first = first.min(s0.max(t0));
+                last = last.max(s1.min(t1));
+            }
+        });
+        (first <= last).then_some((first, last))
     }
 
     /// World box of brick `b`, from the same plane formula as the walk.
@@ -595,6 +602,7 @@ fn build_brick_bvh(grid: &VoxelGrid, size: usize) -> BrickBvh {
     let occ = BrickOccupancy::new(grid, size);
     let (lo, hi) = grid_box(grid);
     let h = (hi - lo) / grid.resolution_vec().as_dvec3();
+    let slack = (hi - lo).length() * 1e-5;
     let res = grid.resolution().map(|n| n as i64);
     let mut bricks = Vec::new();
     let mut boxes = Vec::new();
@@ -609,21 +617,20 @@ fn build_brick_bvh(grid: &VoxelGrid, size: usize) -> BrickBvh {
                 let plane = |a: usize, k: i64| lo[a] + (k * occ.size).min(res[a]) as f64 * h[a];
                 let bmin = DVec3::from_array(std::array::from_fn(|a| plane(a, b[a])));
                 let bmax = DVec3::from_array(std::array::from_fn(|a| plane(a, b[a] + 1)));
-                // Grow the f32 box a little so f32 rounding never loses a brick; the exact f64
-                // clip decides what is walked.
-                let pad = (bmax - bmin) * 1e-5;
+                // Box-local, grown so f32 rounding never loses a brick (see `bvh_span`); the
+                // exact f64 clip decides what is walked.
                 boxes.push(obvhs::aabb::Aabb::new(
-                    Vec3A::from((bmin - pad).as_vec3()),
-                    Vec3A::from((bmax + pad).as_vec3()),
+                    Vec3A::from((bmin - lo - DVec3::splat(slack)).as_vec3()),
+                    Vec3A::from((bmax - lo + DVec3::splat(slack)).as_vec3()),
                 ));
                 bricks.push(b);
             }
         }
     }
     let bvh = if boxes.is_empty() {
-        Bvh2::default()
+        CwBvh::default()
     } else {
-        obvhs::bvh2::builder::build_bvh2(
+        obvhs::cwbvh::builder::build_cwbvh(
             &boxes,
             BvhBuildParams::fast_build(),
             &mut Default::default(),
@@ -646,20 +653,32 @@ impl DdaTracer<'_> {
     /// Throughput of each ray, in parallel, in input order (infallible).
     pub fn trace_rays(&self, rays: &[Ray]) -> Vec<Throughput> {
         #[cfg(target_arch = "x86_64")]
-        if matches!(self.skip, SkipStructure::None) && lanes::available() {
-            let mut out = vec![Throughput::CLEAR; rays.len()];
-            const CHUNK: usize = 2048;
-            rays.par_chunks(CHUNK)
-                .zip(out.par_chunks_mut(CHUNK))
-                // SAFETY: `lanes::available` checked that the CPU has AVX2.
-                .for_each(|(rays, out)| unsafe {
-                    if self.stop_optical_depth.is_finite() {
-                        lanes::trace_dense::<true>(self, rays, out)
-                    } else {
-                        lanes::trace_dense::<false>(self, rays, out)
-                    }
-                });
-            return out;
+        if lanes::available() {
+            // The lanes walk one span per ray: the whole box, or (BVH) from the first to the last
+            // occupied brick — exactly what `trace_ray` walks for these two structures.
+            let span = |r: &Ray| {
+                let (t0, t1) = clip_to_box(r, self.lo, self.hi)?;
+                match &self.skip {
+                    SkipStructure::None => Some((t0, t1)),
+                    SkipStructure::Bvh(bricks) => self.bvh_span(r, t0, t1, bricks),
+                    SkipStructure::Dda(_) => unreachable!("filtered below"),
+                }
+            };
+            if !matches!(self.skip, SkipStructure::Dda(_)) {
+                let mut out = vec![Throughput::CLEAR; rays.len()];
+                const CHUNK: usize = 2048;
+                rays.par_chunks(CHUNK)
+                    .zip(out.par_chunks_mut(CHUNK))
+                    // SAFETY: `lanes::available` checked that the CPU has AVX2.
+                    .for_each(|(rays, out)| unsafe {
+                        if self.stop_optical_depth.is_finite() {
+                            lanes::trace_spans::<true>(self, rays, out, span)
+                        } else {
+                            lanes::trace_spans::<false>(self, rays, out, span)
+                        }
+                    });
+                return out;
+            }
         }
         rays.par_iter()
             .with_min_len(256)
@@ -770,7 +789,7 @@ mod tests {
     }
 
     /// The batch path (four lanes at a time where the CPU has AVX2) against the one-ray walk, bit
-    /// for bit, on rays that start inside, on faces and outside, stop early (t_max), miss, or run
+    /// for bit, with and without the BVH span, on rays that start inside, on faces and outside, stop early (t_max), miss, or run
     /// along axes, through a grid with empty and dense voxels.
     #[test]
     fn batch_lanes_equal_the_single_ray_walk() {
@@ -806,13 +825,22 @@ mod tests {
             };
             rays.push(r.unwrap());
         }
-        for early_exit in [None, Some(0.05)] {
-            let t = DdaTracer::with_options(&g, Skipping::None, early_exit).unwrap();
-            let batch = t.trace_rays(&rays);
-            for (r, got) in rays.iter().zip(&batch) {
-                assert_eq!(*got, t.trace_ray(r), "{r:?}");
+        let empty = VoxelGrid::filled([13, 5, 9], b, 0.0).unwrap();
+        for grid in [&g, &empty] {
+            for skipping in [Skipping::None, Skipping::BrickBvh { brick_size: 2 }] {
+                for early_exit in [None, Some(0.05)] {
+                    let t = DdaTracer::with_options(grid, skipping, early_exit).unwrap();
+                    let batch = t.trace_rays(&rays);
+                    for (r, got) in rays.iter().zip(&batch) {
+                        assert_eq!(*got, t.trace_ray(r), "{skipping:?} {r:?}");
+                    }
+                }
             }
         }
+        // The BVH span through an empty grid is nothing at all.
+        let t =
+            DdaTracer::with_options(&empty, Skipping::BrickBvh { brick_size: 4 }, None).unwrap();
+        assert!(t.trace_rays(&rays).iter().all(|r| *r == Throughput::CLEAR));
     }
 
     #[test]

@@ -12,10 +12,10 @@
 //! stops at the first plane that leaves the grid, so its voxel index never leaves it.
 
 use super::{DdaTracer, RayFrame, VoxelWalk, start_voxel_walk};
-use crate::{Ray, Throughput, clip_to_box};
+use crate::{Ray, Throughput};
 use std::arch::x86_64::*;
 
-/// Whether this CPU can run [`trace_dense`].
+/// Whether this CPU can run [`trace_spans`].
 pub(super) fn available() -> bool {
     is_x86_feature_detected!("avx2")
 }
@@ -56,15 +56,17 @@ impl Spill {
     }
 }
 
-/// Traces `rays` through `tracer`'s grid (walking every voxel, as [`super::Skipping::None`]) and
-/// writes each result to the same index of `out`. `EARLY_EXIT` says whether the tracer stops rays
+/// Traces `rays` through `tracer`'s grid, walking every voxel over the part of each ray that
+/// `span` gives (`None`: the ray meets nothing), and writes each result to the same index of
+/// `out`. `EARLY_EXIT` says whether the tracer stops rays
 /// at an optical depth: without it a lane's finish does not wait on its σ_t loads, which the core
 /// then overlaps freely (measured ~20% faster).
 #[target_feature(enable = "avx2")]
-pub(super) fn trace_dense<const EARLY_EXIT: bool>(
+pub(super) fn trace_spans<const EARLY_EXIT: bool>(
     tracer: &DdaTracer<'_>,
     rays: &[Ray],
     out: &mut [Throughput],
+    span: impl Fn(&Ray) -> Option<(f64, f64)>,
 ) {
     debug_assert_eq!(rays.len(), out.len());
     let res = tracer.res;
@@ -93,7 +95,7 @@ pub(super) fn trace_dense<const EARLY_EXIT: bool>(
             let id = next;
             next += 1;
             let ray = &rays[id];
-            let Some((t0, t1)) = clip_to_box(ray, tracer.lo, tracer.hi) else {
+            let Some((t0, t1)) = span(ray) else {
                 out[id] = Throughput::CLEAR;
                 continue;
             };
