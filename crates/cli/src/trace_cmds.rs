@@ -130,11 +130,11 @@ impl MethodArgs {
 
 #[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
 pub enum SkippingArg {
-    /// By brick occupancy: none over 50%, the brick BVH under 5%, the brick walk between (default).
+    /// By brick occupancy: none over 50% of 8³ bricks occupied, the brick BVH otherwise (default).
     Auto,
     /// Walk coarse cells and bricks, descend into non-empty ones.
     BrickDda,
-    /// Find non-empty bricks with a BVH over their boxes.
+    /// Find the span from the first to the last non-empty brick with a BVH, walk its voxels.
     BrickBvh,
     /// Walk every voxel.
     None,

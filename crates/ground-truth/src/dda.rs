@@ -13,9 +13,8 @@ mod lanes;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Skipping {
     /// Chosen from the fraction of 8³ bricks that hold medium, as the benchmarks found best
-    /// (see `BENCHMARKS.md`): over a half, [`Skipping::None`] (nothing to skip; the brick walk only
-    /// costs); under 5%, [`Skipping::BrickBvh`] (most rays meet no brick at all); in between,
-    /// [`Skipping::BrickDda`].
+    /// (see `BENCHMARKS.md`): over a half, [`Skipping::None`] (nothing to skip; finding the span
+    /// only costs); otherwise [`Skipping::BrickBvh`], which beat the brick walk on every scene.
     Auto,
     /// Walk every voxel between entry and exit.
     None,
@@ -165,13 +164,8 @@ impl<'g> DdaTracer<'g> {
                 let fraction = occupied as f64 / fine.occupied.len() as f64;
                 if fraction > 0.5 {
                     SkipStructure::None
-                } else if fraction < 0.05 {
-                    SkipStructure::Bvh(build_brick_bvh(grid, 8))
                 } else {
-                    SkipStructure::Dda(BrickLevels {
-                        fine,
-                        coarse: BrickOccupancy::new(grid, 32),
-                    })
+                    SkipStructure::Bvh(build_brick_bvh(grid, 8))
                 }
             }
             Skipping::BrickDda { brick_size } | Skipping::BrickBvh { brick_size }
