@@ -87,8 +87,20 @@ proptest! {
         let Some(scaled_ray) = world_ray(&scaled, r) else { return Ok(()) };
         let a = DdaTracer::new(&g).trace_ray(&ray);
         let s = DdaTracer::new(&scaled).trace_ray(&scaled_ray);
-        let tolerance = if fine == 1.0 { 1e-12 } else { 1e-4 };
-        prop_assert!(close(a.optical_depth, s.optical_depth, tolerance), "{} vs {}", a.optical_depth, s.optical_depth);
+        // Inexact factors change the problem itself: the scaled f32 planes move by an ulp or so,
+        // so each crossing shifts by ~1e-7 of the box and the answers may differ by the densest
+        // σ_t times such a length (seen: 1.4e-4 relative with σ_t 710 beside 1.0, both answers
+        // equal to the plane-crossing integrator's for their own grid).
+        let (tolerance, slack) = if fine == 1.0 {
+            (1e-12, 0.0)
+        } else {
+            (1e-4, g.sigma_range().1 as f64 * b.extent().length() as f64 * 1e-6)
+        };
+        prop_assert!(
+            (a.optical_depth - s.optical_depth).abs()
+                <= tolerance * a.optical_depth.max(s.optical_depth) + slack,
+            "{} vs {}", a.optical_depth, s.optical_depth
+        );
     }
 
     #[test]
