@@ -646,34 +646,44 @@ impl ThroughputEstimator for DdaTracer<'_> {
 impl DdaTracer<'_> {
     /// Throughput of each ray, in parallel, in input order (infallible).
     pub fn trace_rays(&self, rays: &[Ray]) -> Vec<Throughput> {
+        // The lanes walk one span per ray: the whole box, or (BVH) from the first to the last
+        // occupied brick — exactly what `trace_ray` walks for these two structures. The brick
+        // walk visits several runs per ray and stays scalar.
+        let bvh = match &self.skip {
+            SkipStructure::None => None,
+            SkipStructure::Bvh(bricks) => Some(bricks),
+            SkipStructure::Dda(_) => return self.trace_each(rays),
+        };
         #[cfg(target_arch = "x86_64")]
         if lanes::available() {
-            // The lanes walk one span per ray: the whole box, or (BVH) from the first to the last
-            // occupied brick — exactly what `trace_ray` walks for these two structures.
             let span = |r: &Ray| {
                 let (t0, t1) = clip_to_box(r, self.lo, self.hi)?;
-                match &self.skip {
-                    SkipStructure::None => Some((t0, t1)),
-                    SkipStructure::Bvh(bricks) => self.bvh_span(r, t0, t1, bricks),
-                    SkipStructure::Dda(_) => unreachable!("filtered below"),
+                match bvh {
+                    None => Some((t0, t1)),
+                    Some(bricks) => self.bvh_span(r, t0, t1, bricks),
                 }
             };
-            if !matches!(self.skip, SkipStructure::Dda(_)) {
-                let mut out = vec![Throughput::CLEAR; rays.len()];
-                const CHUNK: usize = 2048;
-                rays.par_chunks(CHUNK)
-                    .zip(out.par_chunks_mut(CHUNK))
-                    // SAFETY: `lanes::available` checked that the CPU has AVX2.
-                    .for_each(|(rays, out)| unsafe {
-                        if self.stop_optical_depth.is_finite() {
-                            lanes::trace_spans::<true>(self, rays, out, span)
-                        } else {
-                            lanes::trace_spans::<false>(self, rays, out, span)
-                        }
-                    });
-                return out;
-            }
+            let mut out = vec![Throughput::CLEAR; rays.len()];
+            const CHUNK: usize = 2048;
+            rays.par_chunks(CHUNK)
+                .zip(out.par_chunks_mut(CHUNK))
+                // SAFETY: `lanes::available` checked that the CPU has AVX2.
+                .for_each(|(rays, out)| unsafe {
+                    if self.stop_optical_depth.is_finite() {
+                        lanes::trace_spans::<true>(self, rays, out, span)
+                    } else {
+                        lanes::trace_spans::<false>(self, rays, out, span)
+                    }
+                });
+            return out;
         }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = bvh;
+        self.trace_each(rays)
+    }
+
+    /// One scalar walk per ray, in parallel, in input order.
+    fn trace_each(&self, rays: &[Ray]) -> Vec<Throughput> {
         rays.par_iter()
             .with_min_len(256)
             .map(|r| self.trace_ray(r))
