@@ -429,11 +429,11 @@ fn cell_index(x: f64, step: i64, lo: i64, hi: i64) -> i64 {
 /// `base[a] + n·gap[a]` (first crossing, spacing > 0; +∞ and 0 for axes it does not cross),
 /// it starts in voxel `voxel` and stops at `t_end`, the first plane leaving the range or `t1`.
 #[derive(Debug, Clone, Copy)]
-pub(crate) struct VoxelWalk {
-    pub(crate) base: [f64; 3],
-    pub(crate) gap: [f64; 3],
-    pub(crate) voxel: [i64; 3],
-    pub(crate) t_end: f64,
+struct VoxelWalk {
+    base: [f64; 3],
+    gap: [f64; 3],
+    voxel: [i64; 3],
+    t_end: f64,
 }
 
 /// Sets up the walk over the voxels of `range` between `t0` and `t1`: the starting voxel and the

@@ -1,4 +1,5 @@
-//! The dense voxel walk four rays at a time (x86-64 with AVX2).
+//! The voxel walk four rays at a time (x86-64 with AVX2), each ray over one span: the whole box,
+//! or the BVH's first-to-last occupied brick.
 //!
 //! One ray's walk is a chain of dependent steps (next plane time → smallest → step that axis), so a
 //! scalar core spends most of each step waiting on that chain and on σ_t loads that miss the cache.
@@ -58,9 +59,9 @@ impl Spill {
 
 /// Traces `rays` through `tracer`'s grid, walking every voxel over the part of each ray that
 /// `span` gives (`None`: the ray meets nothing), and writes each result to the same index of
-/// `out`. `EARLY_EXIT` says whether the tracer stops rays
-/// at an optical depth: without it a lane's finish does not wait on its σ_t loads, which the core
-/// then overlaps freely (measured ~20% faster).
+/// `out`. `EARLY_EXIT` says whether the tracer stops rays at an optical depth: without it a lane's
+/// finish does not wait on its σ_t loads, which the core then overlaps freely (measured ~20%
+/// faster).
 #[target_feature(enable = "avx2")]
 pub(super) fn trace_spans<const EARLY_EXIT: bool>(
     tracer: &DdaTracer<'_>,
