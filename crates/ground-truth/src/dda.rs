@@ -2,12 +2,13 @@
 
 use crate::{Ray, Throughput, ThroughputEstimator, TraceError, clip_to_box, grid_box};
 use glam::{DVec3, Vec3A};
-use obvhs::{BvhBuildParams, cwbvh::CwBvh, ray::Ray as BvhRay};
 use rayon::prelude::*;
 use voxel_grid::VoxelGrid;
+use wide_bvh::{WideBvh, WideRay};
 
 #[cfg(target_arch = "x86_64")]
 mod lanes;
+mod wide_bvh;
 
 /// How a tracer skips empty space.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -22,8 +23,9 @@ pub enum Skipping {
     /// only where some σ_t > 0, walking each run of consecutive occupied bricks in one voxel walk.
     BrickDda { brick_size: usize },
     /// Find where a ray enters the first and leaves the last non-empty brick it meets, with an
-    /// obvhs wide BVH over their boxes, and walk the voxels of that span (one walk per ray, so
-    /// batches run in SIMD lanes; empty bricks inside the span cost their voxel steps).
+    /// eight-wide BVH (built by obvhs) over boxes of them, and walk the voxels of that span (one
+    /// walk per ray, so batches run in SIMD lanes; empty bricks inside the span cost their voxel
+    /// steps).
     BrickBvh { brick_size: usize },
 }
 
@@ -75,13 +77,17 @@ impl BrickOccupancy {
     }
 }
 
-/// The obvhs compressed wide BVH (CWBVH) over non-empty bricks.
+/// An eight-wide BVH (built by obvhs, see [`wide_bvh`]) over boxes of non-empty bricks.
 struct BrickBvh {
-    size: i64,
-    bvh: CwBvh,
-    /// Brick index `[bx, by, bz]` of each BVH primitive.
-    bricks: Vec<[i64; 3]>,
+    bvh: WideBvh,
+    /// World box (exact, f64) of each BVH primitive: a block of whole occupied bricks.
+    boxes: Vec<(DVec3, DVec3)>,
+    /// BVH coordinates are `(world − grid min) · to_local`: one over the grid's diagonal.
+    to_local: f64,
 }
+
+/// How much the BVH's boxes are grown on each side, in its units (the grid's diagonal).
+const BVH_BOX_GROWTH: f64 = 1e-5;
 
 /// Bricks and the coarse cells (4×4×4 bricks) above them.
 struct BrickLevels {
@@ -294,41 +300,49 @@ impl<'g> DdaTracer<'g> {
     }
 
     /// The part of `[t0, t1]` from where the ray enters the first occupied brick it meets to where
-    /// it leaves the last, or `None` when it meets none. The obvhs BVH (f32) proposes bricks; each
-    /// is confirmed with the exact f64 slab test. The BVH works in box-local coordinates from the
-    /// ray's entry point, with boxes grown by 1e-5 of the box diagonal, so f32 rounding (~6e-8 of
-    /// the diagonal) can add candidates but never lose one.
+    /// it leaves the last, or `None` when it meets none. The f32 BVH proposes boxes of bricks;
+    /// each is confirmed with the exact f64 slab test.
+    ///
+    /// The BVH lives in box-local coordinates scaled to a unit diagonal, with the BVH ray starting
+    /// at the entry point, so its f32 rounding (~6e-8) is relative to the grid — whatever its size
+    /// or position — and far below the [`BVH_BOX_GROWTH`] its boxes are grown by: rounding can add
+    /// candidates but never lose one.
+    #[inline(always)]
     fn bvh_span(&self, ray: &Ray, t0: f64, t1: f64, bricks: &BrickBvh) -> Option<(f64, f64)> {
-        if bricks.bricks.is_empty() {
+        if bricks.boxes.is_empty() {
             return None;
         }
-        let entry = ray.at(t0) - self.lo;
-        let slack = (self.hi - self.lo).length() * 1e-5;
-        let bvh_ray = BvhRay::new(
-            Vec3A::from(entry.as_vec3()),
-            Vec3A::from(ray.direction().as_vec3()),
-            0.0,
-            ((t1 - t0) + 2.0 * slack) as f32,
+        let entry = (ray.at(t0) - self.lo) * bricks.to_local;
+        let bvh_ray = WideRay::new(
+            entry.as_vec3().to_array(),
+            ray.direction().as_vec3().to_array(),
+            ((t1 - t0) * bricks.to_local + 2.0 * BVH_BOX_GROWTH) as f32,
         );
+        // `clip_to_box` with the reciprocals hoisted out of the loop over candidates: the same
+        // products, so the same times. An axis the ray does not move along has a reciprocal of
+        // ±∞: its times are ±∞ (inside or outside the slab) or NaN when the ray lies in a face,
+        // which `max`/`min` ignore — inside, as `clip_to_box` counts it.
+        let o = ray.origin();
+        let inv = ray.direction().recip();
         let (mut first, mut last) = (f64::INFINITY, f64::NEG_INFINITY);
-        bricks.bvh.ray_traverse_anyhit(bvh_ray, |_, id| {
-            let b = bricks.bricks[bricks.bvh.primitive_indices[id] as usize];
-            let (blo, bhi) = self.brick_box(b, bricks.size);
-            if let Some((s0, s1)) = clip_to_box(ray, blo, bhi) {
-                first = first.min(s0.max(t0));
-                last = last.max(s1.min(t1));
+        bricks.bvh.for_each_hit(&bvh_ray, |id| {
+            let (blo, bhi) = bricks.boxes[id];
+            let (mut s0, mut s1) = (t0, t1);
+            for a in 0..3 {
+                let (near, far) = if inv[a] < 0.0 {
+                    ((bhi[a] - o[a]) * inv[a], (blo[a] - o[a]) * inv[a])
+                } else {
+                    ((blo[a] - o[a]) * inv[a], (bhi[a] - o[a]) * inv[a])
+                };
+                s0 = s0.max(near);
+                s1 = s1.min(far);
+            }
+            if s0 <= s1 {
+                first = first.min(s0);
+                last = last.max(s1);
             }
         });
         (first <= last).then_some((first, last))
-    }
-
-    /// World box of brick `b`, from the same plane formula as the walk.
-    fn brick_box(&self, b: [i64; 3], size: i64) -> (DVec3, DVec3) {
-        let plane = |a: usize, k: i64| self.lo[a] + (k.min(self.res[a])) as f64 * self.h[a];
-        (
-            DVec3::from_array(std::array::from_fn(|a| plane(a, b[a] * size))),
-            DVec3::from_array(std::array::from_fn(|a| plane(a, (b[a] + 1) * size))),
-        )
     }
 
     /// Walks the voxels of `range` between `t0` and `t1`, adding to `acc`. Returns false once the
@@ -592,48 +606,80 @@ fn tile(grid: &VoxelGrid) -> (Vec<f32>, [Vec<u32>; 3]) {
     (tiled, offsets)
 }
 
+/// Covers the occupied bricks with few disjoint boxes of whole bricks (inclusive brick index
+/// ranges): greedily, each box grows from its first brick along x, then y, then z while the
+/// whole new row or slab is occupied and not yet covered. A ball of bricks becomes tens of boxes
+/// instead of hundreds of bricks, so the BVH over them is shallower and a ray meets fewer leaves.
+fn merge_bricks(occ: &BrickOccupancy) -> Vec<([i64; 3], [i64; 3])> {
+    let [nx, ny, nz] = occ.per_axis;
+    let index = |x: i64, y: i64, z: i64| ((z * ny + y) * nx + x) as usize;
+    let mut free: Vec<bool> = occ.occupied.clone();
+    let mut blocks = Vec::new();
+    for z in 0..nz {
+        for y in 0..ny {
+            for x in 0..nx {
+                if !free[index(x, y, z)] {
+                    continue;
+                }
+                let mut x1 = x;
+                while x1 + 1 < nx && free[index(x1 + 1, y, z)] {
+                    x1 += 1;
+                }
+                let mut y1 = y;
+                while y1 + 1 < ny && (x..=x1).all(|i| free[index(i, y1 + 1, z)]) {
+                    y1 += 1;
+                }
+                let mut z1 = z;
+                while z1 + 1 < nz && (y..=y1).all(|j| (x..=x1).all(|i| free[index(i, j, z1 + 1)])) {
+                    z1 += 1;
+                }
+                for k in z..=z1 {
+                    for j in y..=y1 {
+                        for i in x..=x1 {
+                            free[index(i, j, k)] = false;
+                        }
+                    }
+                }
+                blocks.push(([x, y, z], [x1, y1, z1]));
+            }
+        }
+    }
+    blocks
+}
+
 fn build_brick_bvh(grid: &VoxelGrid, size: usize) -> BrickBvh {
     let occ = BrickOccupancy::new(grid, size);
     let (lo, hi) = grid_box(grid);
     let h = (hi - lo) / grid.resolution_vec().as_dvec3();
-    let slack = (hi - lo).length() * 1e-5;
+    let to_local = 1.0 / (hi - lo).length();
     let res = grid.resolution().map(|n| n as i64);
-    let mut bricks = Vec::new();
-    let mut boxes = Vec::new();
-    for bz in 0..occ.per_axis[2] {
-        for by in 0..occ.per_axis[1] {
-            for bx in 0..occ.per_axis[0] {
-                let i = ((bz * occ.per_axis[1] + by) * occ.per_axis[0] + bx) as usize;
-                if !occ.occupied[i] {
-                    continue;
-                }
-                let b = [bx, by, bz];
-                let plane = |a: usize, k: i64| lo[a] + (k * occ.size).min(res[a]) as f64 * h[a];
-                let bmin = DVec3::from_array(std::array::from_fn(|a| plane(a, b[a])));
-                let bmax = DVec3::from_array(std::array::from_fn(|a| plane(a, b[a] + 1)));
-                // Box-local, grown so f32 rounding never loses a brick (see `bvh_span`); the
-                // exact f64 clip decides what is walked.
-                boxes.push(obvhs::aabb::Aabb::new(
-                    Vec3A::from((bmin - lo - DVec3::splat(slack)).as_vec3()),
-                    Vec3A::from((bmax - lo + DVec3::splat(slack)).as_vec3()),
-                ));
-                bricks.push(b);
-            }
-        }
-    }
-    let bvh = if boxes.is_empty() {
-        CwBvh::default()
-    } else {
-        obvhs::cwbvh::builder::build_cwbvh(
-            &boxes,
-            BvhBuildParams::fast_build(),
-            &mut Default::default(),
-        )
-    };
+    // Plane of brick boundary `k` on axis `a`, from the same formula as the walk's planes.
+    let plane = |a: usize, k: i64| lo[a] + (k * occ.size).min(res[a]) as f64 * h[a];
+    let boxes: Vec<(DVec3, DVec3)> = merge_bricks(&occ)
+        .into_iter()
+        .map(|(first, last)| {
+            (
+                DVec3::from_array(std::array::from_fn(|a| plane(a, first[a]))),
+                DVec3::from_array(std::array::from_fn(|a| plane(a, last[a] + 1))),
+            )
+        })
+        .collect();
+    // Box-local and scaled, grown so f32 rounding never loses a box (see `bvh_span`); the exact
+    // f64 clip decides what is walked.
+    let bvh_boxes: Vec<obvhs::aabb::Aabb> = boxes
+        .iter()
+        .map(|&(bmin, bmax)| {
+            obvhs::aabb::Aabb::new(
+                Vec3A::from(((bmin - lo) * to_local - BVH_BOX_GROWTH).as_vec3()),
+                Vec3A::from(((bmax - lo) * to_local + BVH_BOX_GROWTH).as_vec3()),
+            )
+        })
+        .collect();
+    let bvh = WideBvh::build(&bvh_boxes);
     BrickBvh {
-        size: occ.size,
         bvh,
-        bricks,
+        boxes,
+        to_local,
     }
 }
 
@@ -845,6 +891,51 @@ mod tests {
         let t =
             DdaTracer::with_options(&empty, Skipping::BrickBvh { brick_size: 4 }, None).unwrap();
         assert!(t.trace_rays(&rays).iter().all(|r| *r == Throughput::CLEAR));
+    }
+
+    #[test]
+    fn skipping_keeps_short_crossings_and_tiny_boxes() {
+        // obvhs ignores hits closer than 1e-4 (its units) along a BVH ray: a ray that cuts the
+        // corner of an occupied brick just after entering, or a whole box smaller than that, must
+        // still see its medium. Each case has the exact answer σ·length from the geometry.
+        for (lo, edge) in [(0.0f32, 1.0f32), (5.0, 1e-3), (-2.0, 1e-6), (1e3, 4e3)] {
+            let b = Bounds::new(Vec3::splat(lo), Vec3::splat(lo + edge)).unwrap();
+            let g = VoxelGrid::from_fn([4, 4, 4], b, |v| if v == [0, 0, 0] { 7.0 } else { 0.0 })
+                .unwrap();
+            let (glo, ghi) = grid_box(&g);
+            let h = (ghi.x - glo.x) / 4.0;
+            // Along +x at height and depth inside voxel (0, 0, 0): crosses it over length h.
+            let along = ray(
+                [glo.x - 1.0, glo.y + 0.5 * h, glo.z + 0.5 * h],
+                [1.0, 0.0, 0.0],
+            );
+            // Cuts the grid's corner edge through voxel (0, 0, 0) diagonally in x–y: in at
+            // (x₀, y₀ + d), out at (x₀ + d, y₀), a length of d·√2.
+            let d = 1e-5 * h;
+            let corner = ray(
+                [glo.x - 1.0, glo.y + d + 1.0, glo.z + 0.5 * h],
+                [1.0, -1.0, 0.0],
+            );
+            for skipping in [
+                Skipping::BrickBvh { brick_size: 1 },
+                Skipping::BrickBvh { brick_size: 2 },
+                Skipping::BrickDda { brick_size: 1 },
+            ] {
+                let t = DdaTracer::with_options(&g, skipping, None).unwrap();
+                for (r, length) in [(&along, h), (&corner, d * 2f64.sqrt())] {
+                    // f64 rounding of the crossing times, relative to the coordinates' size.
+                    let want = 7.0 * length;
+                    let tolerance = 7.0 * 1e-14 * (lo.abs() + edge + 1.0) as f64;
+                    for got in [t.trace_ray(r), t.trace_rays(std::slice::from_ref(r))[0]] {
+                        assert!(
+                            (got.optical_depth - want).abs() <= tolerance,
+                            "{skipping:?} box {lo}+{edge}: {} vs {want}",
+                            got.optical_depth
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]
