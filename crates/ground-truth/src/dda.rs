@@ -1,6 +1,6 @@
 //! The Amanatides–Woo voxel walk, in f64 with plane times computed afresh, at two levels.
 
-use crate::{Ray, Throughput, ThroughputEstimator, TraceError, clip_to_box, grid_box};
+use crate::{Ray, Throughput, ThroughputEstimator, TraceError, clip_with_reciprocal, grid_box};
 use glam::{DVec3, Vec3A};
 use rayon::prelude::*;
 use voxel_grid::VoxelGrid;
@@ -230,7 +230,8 @@ impl<'g> DdaTracer<'g> {
 
     /// Traces one ray.
     pub fn trace_ray(&self, ray: &Ray) -> Throughput {
-        let Some((t0, t1)) = clip_to_box(ray, self.lo, self.hi) else {
+        let inv = ray.direction().recip();
+        let Some((t0, t1)) = clip_with_reciprocal(ray, inv, self.lo, self.hi) else {
             return Throughput::CLEAR;
         };
         let f = self.frame(ray);
@@ -286,7 +287,7 @@ impl<'g> DdaTracer<'g> {
                 }
             }
             SkipStructure::Bvh(bricks) => {
-                if let Some((s0, s1)) = self.bvh_span(ray, t0, t1, bricks) {
+                if let Some((s0, s1)) = self.bvh_span(ray, inv, t0, t1, bricks) {
                     self.walk_voxels(&f, s0, s1, full, &mut acc);
                 }
             }
@@ -307,39 +308,31 @@ impl<'g> DdaTracer<'g> {
     /// at the entry point, so its f32 rounding (~6e-8) is relative to the grid — whatever its size
     /// or position — and far below the [`BVH_BOX_GROWTH`] its boxes are grown by: rounding can add
     /// candidates but never lose one.
+    /// `inv` is the reciprocal of the ray's direction.
     #[inline(always)]
-    fn bvh_span(&self, ray: &Ray, t0: f64, t1: f64, bricks: &BrickBvh) -> Option<(f64, f64)> {
+    fn bvh_span(
+        &self,
+        ray: &Ray,
+        inv: DVec3,
+        t0: f64,
+        t1: f64,
+        bricks: &BrickBvh,
+    ) -> Option<(f64, f64)> {
         if bricks.boxes.is_empty() {
             return None;
         }
         let entry = (ray.at(t0) - self.lo) * bricks.to_local;
         let bvh_ray = WideRay::new(
             entry.as_vec3().to_array(),
-            ray.direction().as_vec3().to_array(),
+            inv.as_vec3().to_array(),
             ((t1 - t0) * bricks.to_local + 2.0 * BVH_BOX_GROWTH) as f32,
         );
-        // `clip_to_box` with the reciprocals hoisted out of the loop over candidates: the same
-        // products, so the same times. An axis the ray does not move along has a reciprocal of
-        // ±∞: its times are ±∞ (inside or outside the slab) or NaN when the ray lies in a face,
-        // which `max`/`min` ignore — inside, as `clip_to_box` counts it.
-        let o = ray.origin();
-        let inv = ray.direction().recip();
         let (mut first, mut last) = (f64::INFINITY, f64::NEG_INFINITY);
         bricks.bvh.for_each_hit(&bvh_ray, |id| {
             let (blo, bhi) = bricks.boxes[id];
-            let (mut s0, mut s1) = (t0, t1);
-            for a in 0..3 {
-                let (near, far) = if inv[a] < 0.0 {
-                    ((bhi[a] - o[a]) * inv[a], (blo[a] - o[a]) * inv[a])
-                } else {
-                    ((blo[a] - o[a]) * inv[a], (bhi[a] - o[a]) * inv[a])
-                };
-                s0 = s0.max(near);
-                s1 = s1.min(far);
-            }
-            if s0 <= s1 {
-                first = first.min(s0);
-                last = last.max(s1);
+            if let Some((s0, s1)) = clip_with_reciprocal(ray, inv, blo, bhi) {
+                first = first.min(s0.max(t0));
+                last = last.max(s1.min(t1));
             }
         });
         (first <= last).then_some((first, last))
@@ -703,10 +696,11 @@ impl DdaTracer<'_> {
         #[cfg(target_arch = "x86_64")]
         if lanes::available() {
             let span = |r: &Ray| {
-                let (t0, t1) = clip_to_box(r, self.lo, self.hi)?;
+                let inv = r.direction().recip();
+                let (t0, t1) = clip_with_reciprocal(r, inv, self.lo, self.hi)?;
                 match bvh {
                     None => Some((t0, t1)),
-                    Some(bricks) => self.bvh_span(r, t0, t1, bricks),
+                    Some(bricks) => self.bvh_span(r, inv, t0, t1, bricks),
                 }
             };
             let mut out = vec![Throughput::CLEAR; rays.len()];

@@ -160,22 +160,27 @@ pub trait ThroughputEstimator: Sync {
 /// inside the closed box `[lo, hi]`, or `None` when it misses. Zero direction components use the
 /// origin's position alone, so rays parallel to a face are inside exactly when the origin is.
 pub fn clip_to_box(ray: &Ray, lo: DVec3, hi: DVec3) -> Option<(f64, f64)> {
+    clip_with_reciprocal(ray, ray.direction.recip(), lo, hi)
+}
+
+/// [`clip_to_box`] given the direction's reciprocal `inv`, for clipping one ray against many
+/// boxes. A zero component has a reciprocal of ±∞: its times are ±∞ (the origin inside or
+/// outside the slab) or NaN (the origin on a face), which `f64::max`/`min` ignore — so the slab
+/// constrains nothing exactly when the origin lies in it, closed faces included.
+pub(crate) fn clip_with_reciprocal(
+    ray: &Ray,
+    inv: DVec3,
+    lo: DVec3,
+    hi: DVec3,
+) -> Option<(f64, f64)> {
     let mut t0 = 0.0f64;
     let mut t1 = ray.t_max;
     for a in 0..3 {
         let o = ray.origin[a];
-        let d = ray.direction[a];
-        if d == 0.0 {
-            if o < lo[a] || o > hi[a] {
-                return None;
-            }
-            continue;
-        }
-        let inv = 1.0 / d;
-        let (near, far) = if d > 0.0 {
-            ((lo[a] - o) * inv, (hi[a] - o) * inv)
+        let (near, far) = if inv[a] < 0.0 {
+            ((hi[a] - o) * inv[a], (lo[a] - o) * inv[a])
         } else {
-            ((hi[a] - o) * inv, (lo[a] - o) * inv)
+            ((lo[a] - o) * inv[a], (hi[a] - o) * inv[a])
         };
         t0 = t0.max(near);
         t1 = t1.min(far);

@@ -39,8 +39,8 @@ pub(super) struct WideBvh {
     primitives: Vec<u32>,
 }
 
-/// A ray in the BVH's coordinates: origin, per-axis reciprocal of the direction (see the module
-/// docs) and the largest parameter of interest.
+/// A ray in the BVH's coordinates: origin, per-axis reciprocal of the direction (clamped, see
+/// the module docs) and the largest parameter of interest.
 pub(super) struct WideRay {
     origin: [f32; 3],
     inverse: [f32; 3],
@@ -48,9 +48,9 @@ pub(super) struct WideRay {
 }
 
 impl WideRay {
-    pub(super) fn new(origin: [f32; 3], direction: [f32; 3], t_max: f32) -> Self {
-        let inverse = direction.map(|d| {
-            let r = 1.0 / d;
+    /// From the direction's reciprocal (±∞ for zero components).
+    pub(super) fn new(origin: [f32; 3], reciprocal: [f32; 3], t_max: f32) -> Self {
+        let inverse = reciprocal.map(|r| {
             if r.abs() > HUGE_RECIPROCAL {
                 HUGE_RECIPROCAL.copysign(r)
             } else {
@@ -306,7 +306,7 @@ mod tests {
                 if r % 5 == 0 {
                     direction[r % 3] = if r % 2 == 0 { 0.0 } else { -0.0 };
                 }
-                let ray = WideRay::new(origin, direction, f() * 4.0);
+                let ray = WideRay::new(origin, direction.map(|d| 1.0 / d), f() * 4.0);
                 let mut got = Vec::new();
                 bvh.for_each_hit(&ray, |i| got.push(i));
                 got.sort_unstable();
@@ -320,7 +320,7 @@ mod tests {
         let boxes = [Aabb::new(Vec3A::ZERO, Vec3A::ONE)];
         let bvh = WideBvh::build(&boxes);
         // Lies in the face x = 0, moving along y.
-        let ray = WideRay::new([0.0, -1.0, 0.5], [0.0, 1.0, 0.0], 10.0);
+        let ray = WideRay::new([0.0, -1.0, 0.5], [f32::INFINITY, 1.0, f32::INFINITY], 10.0);
         let mut got = Vec::new();
         bvh.for_each_hit(&ray, |i| got.push(i));
         assert_eq!(got, [0]);
