@@ -80,6 +80,9 @@ impl BrickOccupancy {
 /// An eight-wide BVH (built by obvhs, see [`wide_bvh`]) over boxes of non-empty bricks.
 struct BrickBvh {
     bvh: WideBvh,
+    /// Gaps between boxes shorter than this (one brick's longest edge, world units) are walked
+    /// rather than skipped.
+    merge_gap: f64,
     /// World box (exact, f64) of each BVH primitive: a block of whole occupied bricks.
     boxes: Vec<(DVec3, DVec3)>,
     /// BVH coordinates are `(world − grid min) · to_local`: one over the grid's diagonal.
@@ -130,6 +133,44 @@ struct RayFrame {
     step: [i64; 3],
     origin: [f64; 3],
     dir: [f64; 3],
+}
+
+/// The most spans a ray is walked in; beyond, the last span reaches to the last occupied box.
+const MAX_SPANS: usize = 8;
+
+/// The parts of a ray worth walking, in ray order and disjoint: outside them it meets no medium.
+#[derive(Clone, Copy)]
+struct Spans {
+    list: [(f64, f64); MAX_SPANS],
+    len: usize,
+}
+
+impl Spans {
+    fn new() -> Self {
+        Self {
+            list: [(0.0, 0.0); MAX_SPANS],
+            len: 0,
+        }
+    }
+
+    fn as_slice(&self) -> &[(f64, f64)] {
+        &self.list[..self.len]
+    }
+
+    /// Appends `[s0, s1]` (which starts no earlier than the last span), joining it to the last
+    /// span when it starts within `gap` of its end — walking a short gap costs less than starting
+    /// a new walk — or when the list is full.
+    fn push(&mut self, s0: f64, s1: f64, gap: f64) {
+        if self.len > 0 {
+            let last = &mut self.list[self.len - 1];
+            if s0 <= last.1 + gap || self.len == MAX_SPANS {
+                last.1 = last.1.max(s1);
+                return;
+            }
+        }
+        self.list[self.len] = (s0, s1);
+        self.len += 1;
+    }
 }
 
 /// Running sums along a ray.
@@ -287,8 +328,16 @@ impl<'g> DdaTracer<'g> {
                 }
             }
             SkipStructure::Bvh(bricks) => {
-                if let Some((s0, s1)) = self.bvh_span(ray, inv, t0, t1, bricks) {
-                    self.walk_voxels(&f, s0, s1, full, &mut acc);
+                let mut spans = Spans::new();
+                self.bvh_spans(ray, inv, t0, t1, bricks, &mut spans);
+                // Past the early-exit depth no further span is started, even when the last
+                // step of a span crossed it (as the lanes do).
+                for &(s0, s1) in spans.as_slice() {
+                    if !self.walk_voxels(&f, s0, s1, full, &mut acc)
+                        || acc.optical_depth > self.stop_optical_depth
+                    {
+                        break;
+                    }
                 }
             }
         }
@@ -300,26 +349,26 @@ impl<'g> DdaTracer<'g> {
         }
     }
 
-    /// The part of `[t0, t1]` from where the ray enters the first occupied brick it meets to where
-    /// it leaves the last, or `None` when it meets none. The f32 BVH proposes boxes of bricks;
-    /// each is confirmed with the exact f64 slab test.
+    /// The parts of `[t0, t1]` where the ray crosses boxes of occupied bricks, as [`Spans`]
+    /// (none when it meets none). The f32 BVH proposes boxes; each is confirmed and clipped with
+    /// the exact f64 slab test.
     ///
     /// The BVH lives in box-local coordinates scaled to a unit diagonal, with the BVH ray starting
     /// at the entry point, so its f32 rounding (~6e-8) is relative to the grid — whatever its size
     /// or position — and far below the [`BVH_BOX_GROWTH`] its boxes are grown by: rounding can add
-    /// candidates but never lose one.
-    /// `inv` is the reciprocal of the ray's direction.
+    /// candidates but never lose one. `inv` is the reciprocal of the ray's direction.
     #[inline(always)]
-    fn bvh_span(
+    fn bvh_spans(
         &self,
         ray: &Ray,
         inv: DVec3,
         t0: f64,
         t1: f64,
         bricks: &BrickBvh,
-    ) -> Option<(f64, f64)> {
+        spans: &mut Spans,
+    ) {
         if bricks.boxes.is_empty() {
-            return None;
+            return;
         }
         let entry = (ray.at(t0) - self.lo) * bricks.to_local;
         let bvh_ray = WideRay::new(
@@ -327,15 +376,56 @@ impl<'g> DdaTracer<'g> {
             inv.as_vec3().to_array(),
             ((t1 - t0) * bricks.to_local + 2.0 * BVH_BOX_GROWTH) as f32,
         );
+        // The pieces, and their envelope for a ray that crosses more boxes than are kept.
+        let mut pieces = [(0.0f64, 0.0f64); 32];
+        let mut count = 0;
         let (mut first, mut last) = (f64::INFINITY, f64::NEG_INFINITY);
         bricks.bvh.for_each_hit(&bvh_ray, |id| {
             let (blo, bhi) = bricks.boxes[id];
             if let Some((s0, s1)) = clip_with_reciprocal(ray, inv, blo, bhi) {
-                first = first.min(s0.max(t0));
-                last = last.max(s1.min(t1));
+                let (s0, s1) = (s0.max(t0), s1.min(t1));
+                if s0 <= s1 {
+                    first = first.min(s0);
+                    last = last.max(s1);
+                    if count < pieces.len() {
+                        pieces[count] = (s0, s1);
+                    }
+                    count += 1;
+                }
             }
         });
-        (first <= last).then_some((first, last))
+        if count > pieces.len() {
+            spans.push(first, last, 0.0);
+            return;
+        }
+        let pieces = &mut pieces[..count];
+        // Insertion sort by start: a handful of pieces, finite times.
+        for i in 1..pieces.len() {
+            let mut j = i;
+            while j > 0 && pieces[j - 1].0 > pieces[j].0 {
+                pieces.swap(j - 1, j);
+                j -= 1;
+            }
+        }
+        for &(s0, s1) in pieces.iter() {
+            spans.push(s0, s1, bricks.merge_gap);
+        }
+    }
+
+    /// The spans of `ray` to walk: the whole box, or where it crosses occupied bricks (BVH).
+    /// `false` when there is nothing to walk.
+    #[inline(always)]
+    fn spans(&self, ray: &Ray, spans: &mut Spans) -> bool {
+        spans.len = 0;
+        let inv = ray.direction().recip();
+        let Some((t0, t1)) = clip_with_reciprocal(ray, inv, self.lo, self.hi) else {
+            return false;
+        };
+        match &self.skip {
+            SkipStructure::Bvh(bricks) => self.bvh_spans(ray, inv, t0, t1, bricks, spans),
+            _ => spans.push(t0, t1, 0.0),
+        }
+        spans.len > 0
     }
 
     /// Walks the voxels of `range` between `t0` and `t1`, adding to `acc`. Returns false once the
@@ -671,6 +761,7 @@ fn build_brick_bvh(grid: &VoxelGrid, size: usize) -> BrickBvh {
     let bvh = WideBvh::build(&bvh_boxes);
     BrickBvh {
         bvh,
+        merge_gap: occ.size as f64 * h.max_element(),
         boxes,
         to_local,
     }
@@ -685,24 +776,13 @@ impl ThroughputEstimator for DdaTracer<'_> {
 impl DdaTracer<'_> {
     /// Throughput of each ray, in parallel, in input order (infallible).
     pub fn trace_rays(&self, rays: &[Ray]) -> Vec<Throughput> {
-        // The lanes walk one span per ray: the whole box, or (BVH) from the first to the last
-        // occupied brick — exactly what `trace_ray` walks for these two structures. The brick
-        // walk visits several runs per ray and stays scalar.
-        let bvh = match &self.skip {
-            SkipStructure::None => None,
-            SkipStructure::Bvh(bricks) => Some(bricks),
-            SkipStructure::Dda(_) => return self.trace_each(rays),
-        };
+        // The lanes walk each ray's spans (`DdaTracer::spans`) — exactly what `trace_ray` walks
+        // for these two structures. The brick walk finds its runs as it goes and stays scalar.
+        if let SkipStructure::Dda(_) = self.skip {
+            return self.trace_each(rays);
+        }
         #[cfg(target_arch = "x86_64")]
         if lanes::available() {
-            let span = |r: &Ray| {
-                let inv = r.direction().recip();
-                let (t0, t1) = clip_with_reciprocal(r, inv, self.lo, self.hi)?;
-                match bvh {
-                    None => Some((t0, t1)),
-                    Some(bricks) => self.bvh_span(r, inv, t0, t1, bricks),
-                }
-            };
             let mut out = vec![Throughput::CLEAR; rays.len()];
             const CHUNK: usize = 2048;
             rays.par_chunks(CHUNK)
@@ -710,15 +790,13 @@ impl DdaTracer<'_> {
                 // SAFETY: `lanes::available` checked that the CPU has AVX2.
                 .for_each(|(rays, out)| unsafe {
                     if self.stop_optical_depth.is_finite() {
-                        lanes::trace_spans::<true>(self, rays, out, span)
+                        lanes::trace_spans::<true>(self, rays, out)
                     } else {
-                        lanes::trace_spans::<false>(self, rays, out, span)
+                        lanes::trace_spans::<false>(self, rays, out)
                     }
                 });
             return out;
         }
-        #[cfg(not(target_arch = "x86_64"))]
-        let _ = bvh;
         self.trace_each(rays)
     }
 
@@ -870,13 +948,43 @@ mod tests {
             rays.push(r.unwrap());
         }
         let empty = VoxelGrid::filled([13, 5, 9], b, 0.0).unwrap();
-        for grid in [&g, &empty] {
-            for skipping in [Skipping::None, Skipping::BrickBvh { brick_size: 2 }] {
+        // Thin slabs across x, five voxels apart: with one-voxel bricks a ray along x crosses
+        // more boxes than a ray keeps spans (60 voxels) or than the BVH query keeps pieces (200).
+        let stripes = |nx: usize| {
+            VoxelGrid::from_fn(
+                [nx, 5, 9],
+                b,
+                |[x, y, _]| {
+                    if x % 6 == 0 { 1.0 + y as f32 } else { 0.0 }
+                },
+            )
+            .unwrap()
+        };
+        let (stripes_60, stripes_200) = (stripes(60), stripes(200));
+        for grid in [&g, &empty, &stripes_60, &stripes_200] {
+            let plain = DdaTracer::with_options(grid, Skipping::None, None).unwrap();
+            let reference = plain.trace_rays(&rays);
+            for skipping in [
+                Skipping::None,
+                Skipping::BrickBvh { brick_size: 2 },
+                Skipping::BrickBvh { brick_size: 1 },
+            ] {
                 for early_exit in [None, Some(0.05)] {
                     let t = DdaTracer::with_options(grid, skipping, early_exit).unwrap();
                     let batch = t.trace_rays(&rays);
-                    for (r, got) in rays.iter().zip(&batch) {
+                    for ((r, got), want) in rays.iter().zip(&batch).zip(&reference) {
                         assert_eq!(*got, t.trace_ray(r), "{skipping:?} {r:?}");
+                        // Skipping empty space changes nothing but rounding.
+                        if early_exit.is_none() {
+                            let tolerance = 1e-12 * want.optical_depth.max(1.0);
+                            assert!(
+                                (got.optical_depth - want.optical_depth).abs() <= tolerance,
+                                "{skipping:?} {r:?}: {} vs {}",
+                                got.optical_depth,
+                                want.optical_depth
+                            );
+                            assert_eq!(got.occluded, want.occluded);
+                        }
                     }
                 }
             }

@@ -1,18 +1,19 @@
-//! The voxel walk four rays at a time (x86-64 with AVX2), each ray over one span: the whole box,
-//! or the BVH's first-to-last occupied brick.
+//! The voxel walk four rays at a time (x86-64 with AVX2), each ray over its spans: the whole box,
+//! or the stretches where it crosses boxes of occupied bricks (BVH).
 //!
 //! One ray's walk is a chain of dependent steps (next plane time → smallest → step that axis), so a
 //! scalar core spends most of each step waiting on that chain and on σ_t loads that miss the cache.
 //! Four independent rays in the lanes of one vector do four steps for the price of one chain and
-//! keep four loads in flight. A lane that finishes is refilled with the next ray at once, so lanes
-//! never idle while rays remain, and the results go to each ray's own slot (input order).
+//! keep four loads in flight. A lane that finishes a span goes on with its ray's next span, or is
+//! refilled with the next ray at once, so lanes never idle while rays remain, and the results go
+//! to each ray's own slot (input order).
 //!
 //! Every lane computes exactly what the scalar walk computes — the same plane times `b + n·g`
 //! (a multiply and an add, not fused), the same comparisons, minima and order of sums — so the two
 //! paths agree bit for bit (tested), and the index bound of the scalar walk holds here too: a lane
 //! stops at the first plane that leaves the grid, so its voxel index never leaves it.
 
-use super::{DdaTracer, RayFrame, VoxelWalk, start_voxel_walk};
+use super::{DdaTracer, RayFrame, Spans, VoxelWalk, start_voxel_walk};
 use crate::{Ray, Throughput};
 use std::arch::x86_64::*;
 
@@ -37,6 +38,8 @@ struct Spill {
     voxel: [i64; LANES],
     stride: [[i64; LANES]; 3],
     ray: [usize; LANES],
+    /// Voxels visited in the lane's finished spans of its ray.
+    visited: [u32; LANES],
 }
 
 impl Spill {
@@ -55,24 +58,41 @@ impl Spill {
         self.voxel[l] = 0;
         self.ray[l] = NO_RAY;
     }
+
+    /// Starts lane `l` on span `[t0, t1]` of the ray with frame `f`, keeping its optical depth.
+    fn start_span(&mut self, tracer: &DdaTracer<'_>, l: usize, f: &RayFrame, (t0, t1): (f64, f64)) {
+        let res = tracer.res;
+        let full = [(0, res[0] - 1), (0, res[1] - 1), (0, res[2] - 1)];
+        let axis_stride = [1, res[0], res[0] * res[1]];
+        let VoxelWalk {
+            base,
+            gap,
+            voxel,
+            t_end,
+        } = start_voxel_walk(tracer, f, t0, t1, full);
+        for a in 0..3 {
+            self.base[a][l] = base[a];
+            self.gap[a][l] = gap[a];
+            self.n[a][l] = 0.0;
+            self.stride[a][l] = f.step[a] * axis_stride[a];
+        }
+        self.t[l] = t0;
+        self.t_end[l] = t_end;
+        self.voxel[l] = voxel[0] + voxel[1] * axis_stride[1] + voxel[2] * axis_stride[2];
+    }
 }
 
-/// Traces `rays` through `tracer`'s grid, walking every voxel over the part of each ray that
-/// `span` gives (`None`: the ray meets nothing), and writes each result to the same index of
-/// `out`. `EARLY_EXIT` says whether the tracer stops rays at an optical depth: without it a lane's
-/// finish does not wait on its σ_t loads, which the core then overlaps freely (measured ~20%
-/// faster).
+/// Traces `rays` through `tracer`'s grid, walking every voxel of each ray's spans
+/// ([`DdaTracer::spans`]), and writes each result to the same index of `out`. `EARLY_EXIT` says
+/// whether the tracer stops rays at an optical depth: without it a lane's finish does not wait on
+/// its σ_t loads, which the core then overlaps freely (measured ~20% faster).
 #[target_feature(enable = "avx2")]
 pub(super) fn trace_spans<const EARLY_EXIT: bool>(
     tracer: &DdaTracer<'_>,
     rays: &[Ray],
     out: &mut [Throughput],
-    span: impl Fn(&Ray) -> Option<(f64, f64)>,
 ) {
     debug_assert_eq!(rays.len(), out.len());
-    let res = tracer.res;
-    let full = [(0, res[0] - 1), (0, res[1] - 1), (0, res[2] - 1)];
-    let axis_stride = [1, res[0], res[0] * res[1]];
     let sigma = tracer.grid.sigma_t();
     let stop = tracer.stop_optical_depth;
 
@@ -86,37 +106,36 @@ pub(super) fn trace_spans<const EARLY_EXIT: bool>(
         voxel: [0; LANES],
         stride: [[0; LANES]; 3],
         ray: [NO_RAY; LANES],
+        visited: [0; LANES],
     };
+    // Each lane's ray: its frame, its spans and the next span to walk.
+    let mut frames: [Option<RayFrame>; LANES] = [None, None, None, None];
+    let mut spans = [Spans::new(); LANES];
+    let mut next_span = [0usize; LANES];
     let mut next = 0usize;
     let mut live = 0usize;
-    // Loads the next ray that meets the box into lane `l` (misses are answered on the spot), or
-    // clears the lane when none is left.
-    let mut refill = |spill: &mut Spill, l: usize, live: &mut usize, out: &mut [Throughput]| {
+    // Loads the next ray with something to walk into lane `l` (the others are answered on the
+    // spot), or clears the lane when none is left.
+    let mut refill = |spill: &mut Spill,
+                      frames: &mut [Option<RayFrame>; LANES],
+                      spans: &mut [Spans; LANES],
+                      next_span: &mut [usize; LANES],
+                      l: usize,
+                      live: &mut usize,
+                      out: &mut [Throughput]| {
         while next < rays.len() {
             let id = next;
             next += 1;
             let ray = &rays[id];
-            let Some((t0, t1)) = span(ray) else {
+            if !tracer.spans(ray, &mut spans[l]) {
                 out[id] = Throughput::CLEAR;
                 continue;
-            };
-            let f: RayFrame = tracer.frame(ray);
-            let VoxelWalk {
-                base,
-                gap,
-                voxel,
-                t_end,
-            } = start_voxel_walk(tracer, &f, t0, t1, full);
-            for a in 0..3 {
-                spill.base[a][l] = base[a];
-                spill.gap[a][l] = gap[a];
-                spill.n[a][l] = 0.0;
-                spill.stride[a][l] = f.step[a] * axis_stride[a];
             }
-            spill.t[l] = t0;
-            spill.t_end[l] = t_end;
+            let f = frames[l].insert(tracer.frame(ray));
+            spill.start_span(tracer, l, f, spans[l].list[0]);
+            next_span[l] = 1;
             spill.od[l] = 0.0;
-            spill.voxel[l] = voxel[0] + voxel[1] * axis_stride[1] + voxel[2] * axis_stride[2];
+            spill.visited[l] = 0;
             spill.ray[l] = id;
             *live += 1;
             return;
@@ -124,7 +143,15 @@ pub(super) fn trace_spans<const EARLY_EXIT: bool>(
         spill.clear_lane(l);
     };
     for l in 0..LANES {
-        refill(&mut spill, l, &mut live, out);
+        refill(
+            &mut spill,
+            &mut frames,
+            &mut spans,
+            &mut next_span,
+            l,
+            &mut live,
+            out,
+        );
     }
     if live == 0 {
         return;
@@ -199,15 +226,32 @@ pub(super) fn trace_spans<const EARLY_EXIT: bool>(
             }
             // Every step but the last advanced exactly one axis, and the last one too (its
             // advance is discarded), so the voxels visited are the sum of the counts.
+            spill.visited[l] += (spill.n[0][l] + spill.n[1][l] + spill.n[2][l]) as u32;
             let od = spill.od[l];
+            if od <= stop
+                && next_span[l] < spans[l].len
+                && let Some(f) = &frames[l]
+            {
+                spill.start_span(tracer, l, f, spans[l].list[next_span[l]]);
+                next_span[l] += 1;
+                continue;
+            }
             out[spill.ray[l]] = Throughput {
                 tau: (-od).exp(),
                 optical_depth: od,
                 occluded: od > 0.0,
-                voxels_visited: (spill.n[0][l] + spill.n[1][l] + spill.n[2][l]) as u32,
+                voxels_visited: spill.visited[l],
             };
             live -= 1;
-            refill(&mut spill, l, &mut live, out);
+            refill(
+                &mut spill,
+                &mut frames,
+                &mut spans,
+                &mut next_span,
+                l,
+                &mut live,
+                out,
+            );
         }
         if live == 0 {
             break 'walk;
