@@ -136,10 +136,8 @@ fn adversarial_rays_are_finite_bounded_and_exact() {
                 );
                 assert!(!(t.tau == 1.0 && t.optical_depth > 1e-15), "{ray:?} {t:?}");
             }
-            if skipping != Skipping::None {
-                continue;
-            }
-            // Against the independent integrator, on every ray. Where the
+            // Against the independent integrator, on every ray and for every skipping mode
+            // (skipping must change nothing but rounding). Where the
             // ray passes within rounding of a voxel edge or corner, a one-ulp sliver may land in
             // either neighbour, so there the answers may differ by the densest σ_t times a few
             // ulps of the ray's length, and the occlusion flag is not compared.

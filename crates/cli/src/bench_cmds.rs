@@ -445,12 +445,13 @@ fn bench_trace(args: BenchTraceArgs, ui: &Ui) -> Result<()> {
     ));
     print_line("| scene | skipping | threads | median time | rays/s | voxel steps/s | steps/ray |");
     print_line("| --- | --- | --- | --- | --- | --- | --- |");
-    let bar = ui.bar((scenes.len() * 6) as u64, "benchmarking");
+    let bar = ui.bar((scenes.len() * 8) as u64, "benchmarking");
     for (name, grid) in &scenes {
         let rays = random_rays(grid, args.rays, 42);
         for skipping in [
             Skipping::None,
             Skipping::BrickDda { brick_size: 8 },
+            Skipping::BrickBvh { brick_size: 4 },
             Skipping::BrickBvh { brick_size: 8 },
         ] {
             let tracer = DdaTracer::with_options(grid, skipping, None)?;
