@@ -447,10 +447,10 @@ impl<'a> Compositor<'a> {
         }
         // Bricks that were split point at their table; the others keep their latent.
         for slot in &mut slots {
-            if let BrickSlot::Latent(id) = *slot {
-                if let Some(&t) = split_of.get(&id) {
-                    *slot = BrickSlot::Split(t);
-                }
+            if let BrickSlot::Latent(id) = *slot
+                && let Some(&t) = split_of.get(&id)
+            {
+                *slot = BrickSlot::Split(t);
             }
         }
         // Encode: whole bricks first (only those still used), then the sub-bricks.

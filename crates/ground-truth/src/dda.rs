@@ -972,6 +972,20 @@ mod tests {
                 for early_exit in [None, Some(0.05)] {
                     let t = DdaTracer::with_options(grid, skipping, early_exit).unwrap();
                     let batch = t.trace_rays(&rays);
+                    // The four-lane kernel too, where the CPU would pick eight.
+                    #[cfg(target_arch = "x86_64")]
+                    if lanes::available() {
+                        let mut four = vec![Throughput::CLEAR; rays.len()];
+                        // SAFETY: AVX2 checked.
+                        unsafe {
+                            if early_exit.is_some() {
+                                lanes::trace_spans_4::<true>(&t, &rays, &mut four)
+                            } else {
+                                lanes::trace_spans_4::<false>(&t, &rays, &mut four)
+                            }
+                        }
+                        assert_eq!(four, batch, "{skipping:?}: four lanes");
+                    }
                     for ((r, got), want) in rays.iter().zip(&batch).zip(&reference) {
                         assert_eq!(*got, t.trace_ray(r), "{skipping:?} {r:?}");
                         // Skipping empty space changes nothing but rounding.

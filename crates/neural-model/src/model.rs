@@ -398,7 +398,7 @@ impl Model {
             return Err(ModelError::InvalidSize { size: n });
         }
         let voxels = n * n * n;
-        if sigma.is_empty() || sigma.len() % voxels != 0 {
+        if sigma.is_empty() || !sigma.len().is_multiple_of(voxels) {
             return Err(ModelError::Config(format!(
                 "{} σ values are not whole {n}³ volumes",
                 sigma.len()

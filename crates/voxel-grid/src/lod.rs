@@ -27,7 +27,7 @@ impl VoxelGrid {
         let h = self.voxel_size();
         let min = self.bounds().min();
         let max = Vec3::from_array(std::array::from_fn(|a| {
-            if res[a] % 2 == 0 {
+            if res[a].is_multiple_of(2) {
                 self.bounds().max()[a]
             } else {
                 min[a] + (2 * coarse[a]) as f32 * h[a]

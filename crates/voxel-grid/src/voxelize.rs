@@ -282,10 +282,10 @@ pub fn voxelize(
     sigma_t: SigmaT<'_>,
 ) -> Result<VoxelGrid, MeshError> {
     let (resolution, bounds) = placement.resolve(mesh)?;
-    if let SigmaT::Constant(value) = sigma_t {
-        if !(value.is_finite() && value >= 0.0) {
-            return Err(GridError::InvalidSigmaValue { value }.into());
-        }
+    if let SigmaT::Constant(value) = sigma_t
+        && !(value.is_finite() && value >= 0.0)
+    {
+        return Err(GridError::InvalidSigmaValue { value }.into());
     }
     let occupied = occupancy(mesh, resolution, bounds, mode)?;
     let g = GridGeometry::new(resolution, bounds);
@@ -690,7 +690,7 @@ fn column_votes(hits: &mut [(f64, i8)], centres: &[f64], mut emit: impl FnMut(us
     hits.sort_by(|x, y| x.0.total_cmp(&y.0));
     let total: i32 = hits.iter().map(|h| h.1 as i32).sum();
     let by_winding = total == 0;
-    let by_parity = !by_winding && hits.len() % 2 == 0;
+    let by_parity = !by_winding && hits.len().is_multiple_of(2);
     if !(by_winding || by_parity) {
         return;
     }
