@@ -3,6 +3,7 @@
 use crate::{Ray, Throughput, ThroughputEstimator, TraceError, clip_with_reciprocal, grid_box};
 use glam::{DVec3, Vec3A};
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 use voxel_grid::VoxelGrid;
 use wide_bvh::{WideBvh, WideRay};
 
@@ -249,6 +250,7 @@ impl<'g> DdaTracer<'g> {
         self.grid
     }
 
+    #[inline(always)]
     fn frame(&self, ray: &Ray) -> RayFrame {
         let o = ray.origin();
         let u = ray.direction();
@@ -376,8 +378,9 @@ impl<'g> DdaTracer<'g> {
             inv.as_vec3().to_array(),
             ((t1 - t0) * bricks.to_local + 2.0 * BVH_BOX_GROWTH) as f32,
         );
-        // The pieces, and their envelope for a ray that crosses more boxes than are kept.
-        let mut pieces = [(0.0f64, 0.0f64); 32];
+        // The pieces, and their envelope for a ray that crosses more boxes than are kept. Left
+        // uninitialised: most rays find none, and zeroing the array cost more than their query.
+        let mut pieces = [const { MaybeUninit::<(f64, f64)>::uninit() }; 32];
         let mut count = 0;
         let (mut first, mut last) = (f64::INFINITY, f64::NEG_INFINITY);
         bricks.bvh.for_each_hit(&bvh_ray, |id| {
@@ -388,7 +391,7 @@ impl<'g> DdaTracer<'g> {
                     first = first.min(s0);
                     last = last.max(s1);
                     if count < pieces.len() {
-                        pieces[count] = (s0, s1);
+                        pieces[count] = MaybeUninit::new((s0, s1));
                     }
                     count += 1;
                 }
@@ -398,7 +401,10 @@ impl<'g> DdaTracer<'g> {
             spans.push(first, last, 0.0);
             return;
         }
-        let pieces = &mut pieces[..count];
+        // SAFETY: the first `count` entries were written above.
+        let pieces: &mut [(f64, f64)] = unsafe {
+            &mut *(&mut pieces[..count] as *mut [MaybeUninit<(f64, f64)>] as *mut [(f64, f64)])
+        };
         // Insertion sort by start: a handful of pieces, finite times.
         for i in 1..pieces.len() {
             let mut j = i;

@@ -77,6 +77,7 @@ impl<const L: usize> Spill<L> {
     }
 
     /// Starts lane `l` on span `[t0, t1]` of the ray with frame `f`, keeping its optical depth.
+    #[inline(always)]
     fn start_span(&mut self, tracer: &DdaTracer<'_>, l: usize, f: &RayFrame, (t0, t1): (f64, f64)) {
         let res = tracer.res;
         let full = [(0, res[0] - 1), (0, res[1] - 1), (0, res[2] - 1)];
@@ -158,7 +159,8 @@ fn trace_8<const EARLY_EXIT: bool>(tracer: &DdaTracer<'_>, rays: &[Ray], out: &m
 }
 
 /// Feeds `L` lanes with rays and spans, runs `walk` (the vector loop: it returns the mask of lanes
-/// that finished their span) and writes results, until every ray is done.
+/// that finished their span) and writes results, until every ray is done. Inlined, with its
+/// helpers, into each width's entry point, so all of it is compiled for that width's features.
 #[inline(always)]
 fn drive<const L: usize>(
     tracer: &DdaTracer<'_>,
@@ -166,69 +168,36 @@ fn drive<const L: usize>(
     out: &mut [Throughput],
     mut walk: impl FnMut(&mut Spill<L>) -> u32,
 ) {
-    let stop = tracer.stop_optical_depth;
-    let mut spill = Spill::<L>::new();
-    // Each lane's ray: its frame, its spans and the next span to walk.
-    let mut frames: [Option<RayFrame>; L] = std::array::from_fn(|_| None);
-    let mut spans = [Spans::new(); L];
-    let mut next_span = [0usize; L];
-    let mut next = 0usize;
-    let mut live = 0usize;
-    // Loads the next ray with something to walk into lane `l` (the others are answered on the
-    // spot), or clears the lane when none is left.
-    let mut refill = |spill: &mut Spill<L>,
-                      frames: &mut [Option<RayFrame>; L],
-                      spans: &mut [Spans; L],
-                      next_span: &mut [usize; L],
-                      l: usize,
-                      live: &mut usize,
-                      out: &mut [Throughput]| {
-        while next < rays.len() {
-            let id = next;
-            next += 1;
-            let ray = &rays[id];
-            if !tracer.spans(ray, &mut spans[l]) {
-                out[id] = Throughput::CLEAR;
-                continue;
-            }
-            let f = frames[l].insert(tracer.frame(ray));
-            spill.start_span(tracer, l, f, spans[l].list[0]);
-            next_span[l] = 1;
-            spill.od[l] = 0.0;
-            spill.visited[l] = 0;
-            spill.ray[l] = id;
-            *live += 1;
-            return;
-        }
-        spill.clear_lane(l);
+    let mut lanes = Lanes::<L> {
+        spill: Spill::new(),
+        frames: std::array::from_fn(|_| None),
+        spans: [Spans::new(); L],
+        next_span: [0; L],
+        next_ray: 0,
+        live: 0,
     };
     for l in 0..L {
-        refill(
-            &mut spill,
-            &mut frames,
-            &mut spans,
-            &mut next_span,
-            l,
-            &mut live,
-            out,
-        );
+        lanes.refill(tracer, rays, out, l);
     }
-    while live > 0 {
-        let done = walk(&mut spill);
+    let stop = tracer.stop_optical_depth;
+    while lanes.live > 0 {
+        let done = walk(&mut lanes.spill);
         for l in 0..L {
             if done & (1 << l) == 0 {
                 continue;
             }
+            let spill = &mut lanes.spill;
             // Every step but the last advanced exactly one axis, and the last one too (its
             // advance is discarded), so the voxels visited are the sum of the counts.
             spill.visited[l] += (spill.n[0][l] + spill.n[1][l] + spill.n[2][l]) as u32;
             let od = spill.od[l];
+            let next = lanes.next_span[l];
             if od <= stop
-                && next_span[l] < spans[l].len
-                && let Some(f) = &frames[l]
+                && next < lanes.spans[l].len
+                && let Some(f) = &lanes.frames[l]
             {
-                spill.start_span(tracer, l, f, spans[l].list[next_span[l]]);
-                next_span[l] += 1;
+                spill.start_span(tracer, l, f, lanes.spans[l].list[next]);
+                lanes.next_span[l] += 1;
                 continue;
             }
             out[spill.ray[l]] = Throughput {
@@ -237,17 +206,47 @@ fn drive<const L: usize>(
                 occluded: od > 0.0,
                 voxels_visited: spill.visited[l],
             };
-            live -= 1;
-            refill(
-                &mut spill,
-                &mut frames,
-                &mut spans,
-                &mut next_span,
-                l,
-                &mut live,
-                out,
-            );
+            lanes.live -= 1;
+            lanes.refill(tracer, rays, out, l);
         }
+    }
+}
+
+/// The lanes and, per lane, its ray's frame, spans and next span to walk.
+struct Lanes<const L: usize> {
+    spill: Spill<L>,
+    frames: [Option<RayFrame>; L],
+    spans: [Spans; L],
+    next_span: [usize; L],
+    /// The next ray of the batch to load.
+    next_ray: usize,
+    /// Lanes holding a ray.
+    live: usize,
+}
+
+impl<const L: usize> Lanes<L> {
+    /// Loads the next ray with something to walk into lane `l` (the others are answered on the
+    /// spot), or clears the lane when none is left.
+    #[inline(always)]
+    fn refill(&mut self, tracer: &DdaTracer<'_>, rays: &[Ray], out: &mut [Throughput], l: usize) {
+        while self.next_ray < rays.len() {
+            let id = self.next_ray;
+            self.next_ray += 1;
+            let ray = &rays[id];
+            if !tracer.spans(ray, &mut self.spans[l]) {
+                out[id] = Throughput::CLEAR;
+                continue;
+            }
+            let f = self.frames[l].insert(tracer.frame(ray));
+            self.spill.start_span(tracer, l, f, self.spans[l].list[0]);
+            self.next_span[l] = 1;
+            self.spill.od[l] = 0.0;
+            self.spill.visited[l] = 0;
+            self.spill.ray[l] = id;
+            self.live += 1;
+            return;
+        }
+        self.spill.clear_lane(l);
     }
 }
 
