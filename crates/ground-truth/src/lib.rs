@@ -18,12 +18,13 @@
 //!   rays that graze or miss are all handled by one inclusive slab test. σ_t from 1e-30 to 1e30
 //!   gives finite optical depths and τ that underflows cleanly to 0; nothing returns NaN.
 //! - **Skip what a scene does not need.** A ray that misses the box costs one slab test. Empty space
-//!   is skipped with a BVH over occupied bricks or a brick walk ([`Skipping`]); see
+//!   is skipped with a BVH over boxes of occupied bricks or a brick walk ([`Skipping`]); see
 //!   `BENCHMARKS.md` for which structure won.
-//! - **Rays side by side.** A batch ([`DdaTracer::trace_rays`]) walks four rays per AVX2 vector
-//!   where the CPU has it (one chain of dependent steps serves four rays, four σ_t loads are in
-//!   flight), computing bit for bit what the one-ray walk computes; empty-space skipping hands
-//!   each ray one span to walk, so skipping and lanes combine.
+//! - **Rays side by side.** A batch ([`DdaTracer::trace_rays`]) walks eight rays per AVX-512
+//!   vector, or four per AVX2 vector, where the CPU has them (one chain of dependent steps serves
+//!   all lanes, and as many σ_t loads are in flight), computing bit for bit what the one-ray walk
+//!   computes; empty-space skipping hands each ray a few spans to walk, so skipping and lanes
+//!   combine.
 //! - **One interface.** [`ThroughputEstimator`] is what the neural model and the compositor
 //!   implement too, so benchmarks and metrics compare any two methods on the same rays.
 //!
