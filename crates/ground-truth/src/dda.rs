@@ -285,8 +285,19 @@ impl<'g> DdaTracer<'g> {
             (0, self.res[2] - 1),
         ];
         match &self.skip {
-            SkipStructure::None => {
-                self.walk_voxels(&f, t0, t1, full, &mut acc);
+            SkipStructure::None | SkipStructure::Bvh(_) => {
+                // The spans the lanes walk, in the same order.
+                let mut spans = Spans::new();
+                self.spans_within(ray, inv, t0, t1, &mut spans);
+                // Past the early-exit depth no further span is started, even when the last
+                // step of a span crossed it (as the lanes do).
+                for &(s0, s1) in spans.as_slice() {
+                    if !self.walk_voxels(&f, s0, s1, full, &mut acc)
+                        || acc.optical_depth > self.stop_optical_depth
+                    {
+                        break;
+                    }
+                }
             }
             SkipStructure::Dda(levels) => {
                 // Walk coarse cells, then the bricks of occupied coarse cells, and walk voxels
@@ -327,19 +338,6 @@ impl<'g> DdaTracer<'g> {
                 );
                 if going && let Some(start) = run {
                     self.walk_voxels(&f, start, t1, full, &mut acc);
-                }
-            }
-            SkipStructure::Bvh(bricks) => {
-                let mut spans = Spans::new();
-                self.bvh_spans(ray, inv, t0, t1, bricks, &mut spans);
-                // Past the early-exit depth no further span is started, even when the last
-                // step of a span crossed it (as the lanes do).
-                for &(s0, s1) in spans.as_slice() {
-                    if !self.walk_voxels(&f, s0, s1, full, &mut acc)
-                        || acc.optical_depth > self.stop_optical_depth
-                    {
-                        break;
-                    }
                 }
             }
         }
@@ -418,8 +416,8 @@ impl<'g> DdaTracer<'g> {
         }
     }
 
-    /// The spans of `ray` to walk: the whole box, or where it crosses occupied bricks (BVH).
-    /// `false` when there is nothing to walk.
+    /// The spans of `ray` to walk (see [`DdaTracer::spans_within`]); `false` when there is
+    /// nothing to walk.
     #[inline(always)]
     fn spans(&self, ray: &Ray, spans: &mut Spans) -> bool {
         spans.len = 0;
@@ -427,11 +425,18 @@ impl<'g> DdaTracer<'g> {
         let Some((t0, t1)) = clip_with_reciprocal(ray, inv, self.lo, self.hi) else {
             return false;
         };
+        self.spans_within(ray, inv, t0, t1, spans);
+        spans.len > 0
+    }
+
+    /// The spans to walk of the part `[t0, t1]` of `ray` inside the box: all of it, or (BVH)
+    /// where it crosses occupied bricks. The brick walk finds its runs as it goes and has none.
+    #[inline(always)]
+    fn spans_within(&self, ray: &Ray, inv: DVec3, t0: f64, t1: f64, spans: &mut Spans) {
         match &self.skip {
             SkipStructure::Bvh(bricks) => self.bvh_spans(ray, inv, t0, t1, bricks, spans),
             _ => spans.push(t0, t1, 0.0),
         }
-        spans.len > 0
     }
 
     /// Walks the voxels of `range` between `t0` and `t1`, adding to `acc`. Returns false once the
