@@ -134,7 +134,7 @@ pub enum SkippingArg {
     Auto,
     /// Walk coarse cells and bricks, descend into non-empty ones.
     BrickDda,
-    /// Find the span from the first to the last non-empty brick with a BVH, walk its voxels.
+    /// Find where each ray crosses boxes of non-empty bricks with a BVH, walk those stretches.
     BrickBvh,
     /// Walk every voxel.
     None,

@@ -19,7 +19,6 @@ const WIDTH: usize = 8;
 const HUGE_RECIPROCAL: f32 = 1e30;
 
 /// Eight child boxes, structure of arrays.
-#[derive(Clone)]
 #[repr(C, align(32))]
 struct Node {
     lo: [[f32; WIDTH]; 3],
@@ -66,6 +65,15 @@ impl WideRay {
 }
 
 impl Node {
+    /// No children.
+    const EMPTY: Node = Node {
+        lo: [[0.0; WIDTH]; 3],
+        hi: [[0.0; WIDTH]; 3],
+        child: [0; WIDTH],
+        count: [0; WIDTH],
+        used: 0,
+    };
+
     /// Bit `i` set when the ray's parameter range `[0, t_max]` overlaps child `i`'s box: the
     /// slab test, four children per SSE vector (baseline on x86-64; LLVM left the plain loop
     /// scalar, at three times the instructions).
@@ -175,15 +183,10 @@ impl WideBvh {
             slots[k] = left;
             slots.push(left + 1);
         }
+        // Reserve this node's index before its children take theirs (depth first).
         let me = self.nodes.len();
-        self.nodes.push(Node {
-            lo: [[0.0; WIDTH]; 3],
-            hi: [[0.0; WIDTH]; 3],
-            child: [0; WIDTH],
-            count: [0; WIDTH],
-            used: 0,
-        });
-        let mut filled = self.nodes[me].clone();
+        self.nodes.push(Node::EMPTY);
+        let mut filled = Node::EMPTY;
         for (k, &s) in slots.iter().enumerate() {
             let child = &binary.nodes[s];
             let aabb = child.aabb();
