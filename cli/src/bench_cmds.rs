@@ -69,7 +69,7 @@ pub fn demo_options(grid: &VoxelGrid) -> compositor::Options {
 
 /// The committed default model, built into the binary so the demo works anywhere.
 pub fn builtin_model() -> Result<neural_model::model::Model> {
-    const BYTES: &[u8] = include_bytes!("../../../models/default.safetensors");
+    const BYTES: &[u8] = include_bytes!("../../models/default.safetensors");
     Ok(neural_model::model::Model::from_bytes(
         BYTES,
         std::path::Path::new("<built-in models/default.safetensors>"),

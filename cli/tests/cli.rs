@@ -228,7 +228,7 @@ fn trace_csv_gives_beer_lambert_per_row_in_order() {
 /// The committed model of the shipped default config.
 fn committed_model() -> String {
     Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../models/default.safetensors")
+        .join("../models/default.safetensors")
         .to_str()
         .unwrap()
         .to_owned()
@@ -602,7 +602,7 @@ fn tsne_and_tradeoff_write_their_tables_and_plots() {
     let d = scratch("tsne");
     let out = d.join("tsne");
     let model = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../models/paper.safetensors")
+        .join("../models/paper.safetensors")
         .to_str()
         .unwrap()
         .to_owned();
