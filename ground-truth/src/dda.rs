@@ -1,14 +1,21 @@
-//! The Amanatides–Woo voxel walk, in f64 with plane times computed afresh, at two levels.
+//! The exact tracer: a ray's entry into the grid, the choice of empty-space skipping, and the
+//! dispatch between the one-ray walk and the SIMD lanes.
+//!
+//! The pieces live in submodules, one job each: [`walk`] (the voxel and brick walks and their
+//! numerics), [`skip`] (brick occupancy, the BVH's spans), [`wide_bvh`] (the BVH itself) and
+//! `lanes` (the same voxel walk, several rays per vector).
 
 use crate::{Ray, Throughput, ThroughputEstimator, TraceError, clip_with_reciprocal, grid_box};
-use glam::{DVec3, Vec3A};
+use glam::DVec3;
 use rayon::prelude::*;
-use std::mem::MaybeUninit;
+use skip::{BrickBvh, BrickLevels, BrickOccupancy, Spans};
 use voxel_grid::VoxelGrid;
-use wide_bvh::{WideBvh, WideRay};
+use walk::{Accumulator, RayFrame, walk_cells, walk_voxels};
 
 #[cfg(target_arch = "x86_64")]
 mod lanes;
+mod skip;
+mod walk;
 mod wide_bvh;
 
 /// How a tracer skips empty space.
@@ -23,10 +30,9 @@ pub enum Skipping {
     /// Walk coarse cells of (4·`brick_size`)³ voxels, then bricks of `brick_size`³, and descend
     /// only where some σ_t > 0, walking each run of consecutive occupied bricks in one voxel walk.
     BrickDda { brick_size: usize },
-    /// Find where a ray enters the first and leaves the last non-empty brick it meets, with an
-    /// eight-wide BVH (built by obvhs) over boxes of them, and walk the voxels of that span (one
-    /// walk per ray, so batches run in SIMD lanes; empty bricks inside the span cost their voxel
-    /// steps).
+    /// Find where a ray crosses boxes of non-empty bricks (`brick_size`³ voxels) with an
+    /// eight-wide BVH (built by obvhs), and walk the voxels of those stretches (up to eight per
+    /// ray, gaps shorter than a brick walked through; in SIMD lanes for batches).
     BrickBvh { brick_size: usize },
 }
 
@@ -37,73 +43,15 @@ impl Default for Skipping {
     }
 }
 
-/// Which bricks hold medium.
-struct BrickOccupancy {
-    size: i64,
-    per_axis: [i64; 3],
-    occupied: Vec<bool>,
-}
-
-impl BrickOccupancy {
-    /// The inclusive brick index range.
-    fn range(&self) -> [(i64, i64); 3] {
-        self.per_axis.map(|n| (0, n - 1))
-    }
-
-    fn is_occupied(&self, b: [i64; 3]) -> bool {
-        self.occupied[((b[2] * self.per_axis[1] + b[1]) * self.per_axis[0] + b[0]) as usize]
-    }
-
-    fn new(grid: &VoxelGrid, size: usize) -> Self {
-        let res = grid.resolution();
-        let per_axis = res.map(|n| n.div_ceil(size));
-        let mut occupied = vec![false; per_axis.iter().product()];
-        let sigma = grid.sigma_t();
-        for z in 0..res[2] {
-            for y in 0..res[1] {
-                let row = &sigma[(z * res[1] + y) * res[0]..][..res[0]];
-                let base = ((z / size) * per_axis[1] + y / size) * per_axis[0];
-                for (bx, piece) in row.chunks(size).enumerate() {
-                    if piece.iter().any(|&s| s > 0.0) {
-                        occupied[base + bx] = true;
-                    }
-                }
-            }
-        }
-        Self {
-            size: size as i64,
-            per_axis: per_axis.map(|n| n as i64),
-            occupied,
-        }
-    }
-}
-
-/// An eight-wide BVH (built by obvhs, see [`wide_bvh`]) over boxes of non-empty bricks.
-struct BrickBvh {
-    bvh: WideBvh,
-    /// Gaps between boxes shorter than this (one brick's longest edge, world units) are walked
-    /// rather than skipped.
-    merge_gap: f64,
-    /// World box (exact, f64) of each BVH primitive: a block of whole occupied bricks.
-    boxes: Vec<(DVec3, DVec3)>,
-    /// BVH coordinates are `(world − grid min) · to_local`: one over the grid's diagonal.
-    to_local: f64,
-}
-
-/// How much the BVH's boxes are grown on each side, in its units (the grid's diagonal).
-const BVH_BOX_GROWTH: f64 = 1e-5;
-
-/// Bricks and the coarse cells (4×4×4 bricks) above them.
-struct BrickLevels {
-    fine: BrickOccupancy,
-    coarse: BrickOccupancy,
-}
-
 enum SkipStructure {
     None,
     Dda(BrickLevels),
     Bvh(BrickBvh),
 }
+
+/// A ray whose origin is further than this many grid diagonals from where it enters the grid is
+/// walked from its entry point instead (see [`DdaTracer::enter`]).
+const REBASE_DIAGONALS: f64 = 4.0;
 
 /// The exact tracer over one grid. Cheap to build (one pass over the grid for the brick flags);
 /// borrow the grid for as long as you trace.
@@ -111,81 +59,36 @@ pub struct DdaTracer<'g> {
     grid: &'g VoxelGrid,
     lo: DVec3,
     hi: DVec3,
-    /// Voxel size, world units.
+    /// Voxel size, world units, and its reciprocal.
     h: DVec3,
+    inv_h: DVec3,
     res: [i64; 3],
-    /// σ_t (1/world units) in tiles of 4³ voxels, so a ray's next voxel is usually in a cache line
-    /// it has just touched: voxel (x, y, z) is at `tile_offset[0][x] + tile_offset[1][y] +
-    /// tile_offset[2][z]`.
-    tiled_sigma: Vec<f32>,
-    tile_offset: [Vec<u32>; 3],
     skip: SkipStructure,
     /// Stop once the optical depth exceeds this (infinite: never).
     stop_optical_depth: f64,
+    /// Origins further than this from the entry point (world units) are moved to it.
+    rebase_distance: f64,
 }
 
-/// Per-ray constants of the walk. Voxel plane `k` of axis `a` is met at `c0[a] + k·c1[a]`.
-struct RayFrame {
-    /// `(min_a − o_a) / u_a`.
-    c0: [f64; 3],
-    /// `h_a / u_a`.
-    c1: [f64; 3],
-    /// `+1`, `−1` or `0` per axis.
-    step: [i64; 3],
-    origin: [f64; 3],
-    dir: [f64; 3],
-}
-
-/// The most spans a ray is walked in; beyond, the last span reaches to the last occupied box.
-const MAX_SPANS: usize = 8;
-
-/// The parts of a ray worth walking, in ray order and disjoint: outside them it meets no medium.
-#[derive(Clone, Copy)]
-struct Spans {
-    list: [(f64, f64); MAX_SPANS],
-    len: usize,
-}
-
-impl Spans {
-    fn new() -> Self {
-        Self {
-            list: [(0.0, 0.0); MAX_SPANS],
-            len: 0,
-        }
-    }
-
-    fn as_slice(&self) -> &[(f64, f64)] {
-        &self.list[..self.len]
-    }
-
-    /// Appends `[s0, s1]` (which starts no earlier than the last span), joining it to the last
-    /// span when it starts within `gap` of its end — walking a short gap costs less than starting
-    /// a new walk — or when the list is full.
-    fn push(&mut self, s0: f64, s1: f64, gap: f64) {
-        if self.len > 0 {
-            let last = &mut self.list[self.len - 1];
-            if s0 <= last.1 + gap || self.len == MAX_SPANS {
-                last.1 = last.1.max(s1);
-                return;
-            }
-        }
-        self.list[self.len] = (s0, s1);
-        self.len += 1;
-    }
-}
-
-/// Running sums along a ray.
-#[derive(Default)]
-struct Accumulator {
-    optical_depth: f64,
-    occluded: bool,
-    visited: u32,
+/// A ray as it is walked: possibly moved to its entry point, with the reciprocal of its direction
+/// and the part `[t0, t1]` inside the grid's box.
+struct Entry {
+    ray: Ray,
+    inv: DVec3,
+    t0: f64,
+    t1: f64,
 }
 
 impl<'g> DdaTracer<'g> {
     /// An exact tracer with the default skipping ([`Skipping::default`]) and no early exit.
+    ///
+    /// # Panics
+    /// Only if the automatic brick BVH would not fit the memory budget, which 8³ bricks of a grid
+    /// within [`voxel_grid::MAX_VOXELS`] never exceed at the default budget; use
+    /// [`DdaTracer::with_options`] to get the error instead.
     pub fn new(grid: &'g VoxelGrid) -> Self {
-        Self::with_options(grid, Skipping::default(), None).expect("default options are valid")
+        Self::with_options(grid, Skipping::default(), None)
+            .expect("default options are valid and 8³ bricks fit the budget")
     }
 
     /// An exact tracer with the given skipping structure and optional early exit once τ < ε.
@@ -194,6 +97,10 @@ impl<'g> DdaTracer<'g> {
     /// sums: the reported τ is then below ε, and the true τ lies in `[0, reported τ]`, so the
     /// absolute error of τ is less than ε (the optical depth is a lower bound; `occluded` is exact,
     /// since an exit needs medium first).
+    ///
+    /// Errors: a brick size of 0, an ε outside (0, 1), or a brick BVH that could need more memory
+    /// than [`voxel_grid::budget`] allows (one-voxel bricks of a huge, fragmented grid). Brick
+    /// sizes beyond the grid's largest resolution are that resolution (one brick holds it all).
     pub fn with_options(
         grid: &'g VoxelGrid,
         skipping: Skipping,
@@ -204,16 +111,15 @@ impl<'g> DdaTracer<'g> {
             Some(epsilon) if epsilon > 0.0 && epsilon < 1.0 => -epsilon.ln(),
             Some(epsilon) => return Err(TraceError::InvalidEpsilon { epsilon }),
         };
+        let largest = grid.resolution().into_iter().max().unwrap_or(1);
         let skip = match skipping {
             Skipping::None => SkipStructure::None,
             Skipping::Auto => {
-                let fine = BrickOccupancy::new(grid, 8);
-                let occupied = fine.occupied.iter().filter(|&&o| o).count();
-                let fraction = occupied as f64 / fine.occupied.len() as f64;
-                if fraction > 0.5 {
+                let size = 8.min(largest);
+                if BrickOccupancy::new(grid, size).occupied_fraction() > 0.5 {
                     SkipStructure::None
                 } else {
-                    SkipStructure::Bvh(build_brick_bvh(grid, 8))
+                    SkipStructure::Bvh(BrickBvh::build(grid, size)?)
                 }
             }
             Skipping::BrickDda { brick_size } | Skipping::BrickBvh { brick_size }
@@ -221,27 +127,31 @@ impl<'g> DdaTracer<'g> {
             {
                 return Err(TraceError::InvalidBrickSize { brick_size });
             }
-            Skipping::BrickDda { brick_size } => SkipStructure::Dda(BrickLevels {
-                fine: BrickOccupancy::new(grid, brick_size),
-                coarse: BrickOccupancy::new(grid, brick_size.saturating_mul(4)),
-            }),
+            Skipping::BrickDda { brick_size } => {
+                let size = brick_size.min(largest);
+                SkipStructure::Dda(BrickLevels {
+                    fine: BrickOccupancy::new(grid, size),
+                    // Four bricks per coarse cell, fewer where the grid is smaller than that.
+                    coarse: BrickOccupancy::new(grid, size * 4.min(largest.div_ceil(size))),
+                })
+            }
             Skipping::BrickBvh { brick_size } => {
-                SkipStructure::Bvh(build_brick_bvh(grid, brick_size))
+                SkipStructure::Bvh(BrickBvh::build(grid, brick_size.min(largest))?)
             }
         };
         let (lo, hi) = grid_box(grid);
         let res = grid.resolution().map(|n| n as i64);
-        let (tiled_sigma, tile_offset) = tile(grid);
+        let h = (hi - lo) / DVec3::new(res[0] as f64, res[1] as f64, res[2] as f64);
         Ok(Self {
             grid,
             lo,
             hi,
-            h: (hi - lo) / DVec3::new(res[0] as f64, res[1] as f64, res[2] as f64),
+            h,
+            inv_h: h.recip(),
             res,
-            tiled_sigma,
-            tile_offset,
             skip,
             stop_optical_depth,
+            rebase_distance: REBASE_DIAGONALS * (hi - lo).length(),
         })
     }
 
@@ -250,51 +160,79 @@ impl<'g> DdaTracer<'g> {
         self.grid
     }
 
+    /// Flat-index strides of the three axes (x fastest).
     #[inline(always)]
-    fn frame(&self, ray: &Ray) -> RayFrame {
-        let o = ray.origin();
-        let u = ray.direction();
-        RayFrame {
-            c0: std::array::from_fn(|a| (self.lo[a] - o[a]) / u[a]),
-            c1: std::array::from_fn(|a| self.h[a] / u[a]),
-            step: std::array::from_fn(|a| {
-                if u[a] > 0.0 {
-                    1
-                } else if u[a] < 0.0 {
-                    -1
-                } else {
-                    0
-                }
-            }),
-            origin: o.to_array(),
-            dir: u.to_array(),
+    fn strides(&self) -> [i64; 3] {
+        [1, self.res[0], self.res[0] * self.res[1]]
+    }
+
+    /// The whole voxel range.
+    #[inline(always)]
+    fn full_range(&self) -> [(i64, i64); 3] {
+        self.res.map(|n| (0, n - 1))
+    }
+
+    /// Where `ray` crosses the grid's box, or `None` when it misses.
+    ///
+    /// A far origin makes every time along the ray large, and lengths are then differences of
+    /// large numbers (an origin 1e16 box sizes away would leave nothing of a voxel). Such rays are
+    /// moved to where they enter the box: the coordinate of the face they enter through is set
+    /// exactly, the others are the f64 entry point clamped to the box, so a ray along an axis
+    /// keeps its exact answer however far its origin, and a slanted one is displaced only by the
+    /// rounding its direction already carries. Only the optical depth and occlusion are reported,
+    /// which do not depend on where the ray starts before the box.
+    #[inline(always)]
+    fn enter(&self, ray: &Ray) -> Option<Entry> {
+        let inv = ray.direction().recip();
+        let (t0, t1) = clip_with_reciprocal(ray, inv, self.lo, self.hi)?;
+        if t0 <= self.rebase_distance {
+            return Some(Entry {
+                ray: *ray,
+                inv,
+                t0,
+                t1,
+            });
         }
+        let mut entry_axis = 0;
+        let mut latest = f64::NEG_INFINITY;
+        for a in 0..3 {
+            let (near, _) = crate::slab_times(ray, inv, self.lo, self.hi, a);
+            if near > latest {
+                (entry_axis, latest) = (a, near);
+            }
+        }
+        let u = ray.direction();
+        let mut origin = ray.at(t0).clamp(self.lo, self.hi);
+        origin[entry_axis] = if u[entry_axis] > 0.0 {
+            self.lo[entry_axis]
+        } else {
+            self.hi[entry_axis]
+        };
+        let moved = Ray::from_parts(origin, u, ray.t_max() - t0);
+        let (t0, t1) = clip_with_reciprocal(&moved, inv, self.lo, self.hi)?;
+        Some(Entry {
+            ray: moved,
+            inv,
+            t0,
+            t1,
+        })
     }
 
     /// Traces one ray.
     pub fn trace_ray(&self, ray: &Ray) -> Throughput {
-        let inv = ray.direction().recip();
-        let Some((t0, t1)) = clip_with_reciprocal(ray, inv, self.lo, self.hi) else {
+        let Some(Entry { ray, inv, t0, t1 }) = self.enter(ray) else {
             return Throughput::CLEAR;
         };
-        let f = self.frame(ray);
+        let f = RayFrame::new(self, &ray);
         let mut acc = Accumulator::default();
-        let full = [
-            (0, self.res[0] - 1),
-            (0, self.res[1] - 1),
-            (0, self.res[2] - 1),
-        ];
+        let full = self.full_range();
         match &self.skip {
             SkipStructure::None | SkipStructure::Bvh(_) => {
                 // The spans the lanes walk, in the same order.
                 let mut spans = Spans::new();
-                self.spans_within(ray, inv, t0, t1, &mut spans);
-                // Past the early-exit depth no further span is started, even when the last
-                // step of a span crossed it (as the lanes do).
+                self.spans_within(&ray, inv, t0, t1, &mut spans);
                 for &(s0, s1) in spans.as_slice() {
-                    if !self.walk_voxels(&f, s0, s1, full, &mut acc)
-                        || acc.optical_depth > self.stop_optical_depth
-                    {
+                    if !walk_voxels(self, &f, s0, s1, full, &mut acc) {
                         break;
                     }
                 }
@@ -306,7 +244,7 @@ impl<'g> DdaTracer<'g> {
                 let ratio = coarse.size / fine.size;
                 let mut run: Option<f64> = None;
                 let mut going = true;
-                walk(
+                walk_cells(
                     self,
                     &f,
                     coarse.size,
@@ -316,7 +254,7 @@ impl<'g> DdaTracer<'g> {
                     |cb, c_in, c_out| {
                         if !coarse.is_occupied(cb) {
                             if let Some(start) = run.take() {
-                                going = self.walk_voxels(&f, start, c_in, full, &mut acc);
+                                going = walk_voxels(self, &f, start, c_in, full, &mut acc);
                             }
                             return going;
                         }
@@ -326,107 +264,39 @@ impl<'g> DdaTracer<'g> {
                                 ((cb[a] + 1) * ratio).min(fine.per_axis[a]) - 1,
                             )
                         });
-                        walk(self, &f, fine.size, range, c_in, c_out, |b, b_in, _| {
+                        walk_cells(self, &f, fine.size, range, c_in, c_out, |b, b_in, _| {
                             if fine.is_occupied(b) {
                                 run.get_or_insert(b_in);
                             } else if let Some(start) = run.take() {
-                                going = self.walk_voxels(&f, start, b_in, full, &mut acc);
+                                going = walk_voxels(self, &f, start, b_in, full, &mut acc);
                             }
                             going
                         })
                     },
                 );
                 if going && let Some(start) = run {
-                    self.walk_voxels(&f, start, t1, full, &mut acc);
+                    walk_voxels(self, &f, start, t1, full, &mut acc);
                 }
             }
         }
         Throughput {
             tau: (-acc.optical_depth).exp(),
             optical_depth: acc.optical_depth,
-            occluded: acc.occluded,
+            // σ_t ≥ 0 and lengths ≥ 0, so the ray met medium over a positive length exactly
+            // when some term was positive, i.e. when the optical depth is.
+            occluded: acc.optical_depth > 0.0,
             voxels_visited: acc.visited,
         }
     }
 
-    /// The parts of `[t0, t1]` where the ray crosses boxes of occupied bricks, as [`Spans`]
-    /// (none when it meets none). The f32 BVH proposes boxes; each is confirmed and clipped with
-    /// the exact f64 slab test.
-    ///
-    /// The BVH lives in box-local coordinates scaled to a unit diagonal, with the BVH ray starting
-    /// at the entry point, so its f32 rounding (~6e-8) is relative to the grid — whatever its size
-    /// or position — and far below the [`BVH_BOX_GROWTH`] its boxes are grown by: rounding can add
-    /// candidates but never lose one. `inv` is the reciprocal of the ray's direction.
-    #[inline(always)]
-    fn bvh_spans(
-        &self,
-        ray: &Ray,
-        inv: DVec3,
-        t0: f64,
-        t1: f64,
-        bricks: &BrickBvh,
-        spans: &mut Spans,
-    ) {
-        if bricks.boxes.is_empty() {
-            return;
-        }
-        let entry = (ray.at(t0) - self.lo) * bricks.to_local;
-        let bvh_ray = WideRay::new(
-            entry.as_vec3().to_array(),
-            inv.as_vec3().to_array(),
-            ((t1 - t0) * bricks.to_local + 2.0 * BVH_BOX_GROWTH) as f32,
-        );
-        // The pieces, and their envelope for a ray that crosses more boxes than are kept. Left
-        // uninitialised: most rays find none, and zeroing the array cost more than their query.
-        let mut pieces = [const { MaybeUninit::<(f64, f64)>::uninit() }; 32];
-        let mut count = 0;
-        let (mut first, mut last) = (f64::INFINITY, f64::NEG_INFINITY);
-        bricks.bvh.for_each_hit(&bvh_ray, |id| {
-            let (blo, bhi) = bricks.boxes[id];
-            if let Some((s0, s1)) = clip_with_reciprocal(ray, inv, blo, bhi) {
-                let (s0, s1) = (s0.max(t0), s1.min(t1));
-                if s0 <= s1 {
-                    first = first.min(s0);
-                    last = last.max(s1);
-                    if count < pieces.len() {
-                        pieces[count] = MaybeUninit::new((s0, s1));
-                    }
-                    count += 1;
-                }
-            }
-        });
-        if count > pieces.len() {
-            spans.push(first, last, 0.0);
-            return;
-        }
-        // SAFETY: the first `count` entries were written above.
-        let pieces: &mut [(f64, f64)] = unsafe {
-            &mut *(&mut pieces[..count] as *mut [MaybeUninit<(f64, f64)>] as *mut [(f64, f64)])
-        };
-        // Insertion sort by start: a handful of pieces, finite times.
-        for i in 1..pieces.len() {
-            let mut j = i;
-            while j > 0 && pieces[j - 1].0 > pieces[j].0 {
-                pieces.swap(j - 1, j);
-                j -= 1;
-            }
-        }
-        for &(s0, s1) in pieces.iter() {
-            spans.push(s0, s1, bricks.merge_gap);
-        }
-    }
-
-    /// The spans of `ray` to walk (see [`DdaTracer::spans_within`]); `false` when there is
+    /// The ray as walked and its spans (see [`DdaTracer::spans_within`]); `None` when there is
     /// nothing to walk.
     #[inline(always)]
-    fn spans(&self, ray: &Ray, spans: &mut Spans) -> bool {
+    fn spans(&self, ray: &Ray, spans: &mut Spans) -> Option<Ray> {
         spans.len = 0;
-        let inv = ray.direction().recip();
-        let Some((t0, t1)) = clip_with_reciprocal(ray, inv, self.lo, self.hi) else {
-            return false;
-        };
-        self.spans_within(ray, inv, t0, t1, spans);
-        spans.len > 0
+        let Entry { ray, inv, t0, t1 } = self.enter(ray)?;
+        self.spans_within(&ray, inv, t0, t1, spans);
+        (spans.len > 0).then_some(ray)
     }
 
     /// The spans to walk of the part `[t0, t1]` of `ray` inside the box: all of it, or (BVH)
@@ -434,347 +304,9 @@ impl<'g> DdaTracer<'g> {
     #[inline(always)]
     fn spans_within(&self, ray: &Ray, inv: DVec3, t0: f64, t1: f64, spans: &mut Spans) {
         match &self.skip {
-            SkipStructure::Bvh(bricks) => self.bvh_spans(ray, inv, t0, t1, bricks, spans),
+            SkipStructure::Bvh(bricks) => bricks.spans(ray, inv, t0, t1, spans),
             _ => spans.push(t0, t1, 0.0),
         }
-    }
-
-    /// Walks the voxels of `range` between `t0` and `t1`, adding to `acc`. Returns false once the
-    /// early-exit depth is reached.
-    ///
-    /// The hot loop of every trace, written out rather than through [`walk`]: the three axes' next
-    /// plane times live in registers, the axis to step is chosen without branches, and the voxel's
-    /// flat index is updated by one stride per step.
-    fn walk_voxels(
-        &self,
-        f: &RayFrame,
-        t0: f64,
-        t1: f64,
-        range: [(i64, i64); 3],
-        acc: &mut Accumulator,
-    ) -> bool {
-        let stop = self.stop_optical_depth;
-        let VoxelWalk {
-            base,
-            gap,
-            voxel: idx,
-            t_end,
-        } = start_voxel_walk(self, f, t0, t1, range);
-        let [bx, by, bz] = base;
-        let [gx, gy, gz] = gap;
-        let (mut nx, mut ny, mut nz) = (0.0f64, 0.0f64, 0.0f64);
-        let [mut ix, mut iy, mut iz] = idx.map(|i| i as usize);
-        let [sx, sy, sz] = f.step.map(|s| s as usize);
-        let [ox, oy, oz] = [
-            &self.tile_offset[0],
-            &self.tile_offset[1],
-            &self.tile_offset[2],
-        ];
-        let sigma = &self.tiled_sigma;
-        let mut t = t0;
-        let mut od = acc.optical_depth;
-        let mut visited = acc.visited;
-        let keep_going = loop {
-            let tx = bx + nx * gx;
-            let ty = by + ny * gy;
-            let tz = bz + nz * gz;
-            let (le_xy, le_xz, le_yz) = (tx <= ty, tx <= tz, ty <= tz);
-            let mx = le_xy & le_xz;
-            let my = !le_xy & le_yz;
-            let mz = !(mx | my);
-            // `a < b ? a : b` (one minsd each; no NaN reaches here) rather than a branchy select.
-            let min = |a: f64, b: f64| if a < b { a } else { b };
-            let tmin = min(min(tx, ty), tz);
-            let end = min(tmin, t_end);
-            let end = if end > t { end } else { t };
-            let voxel = (ox[ix] + oy[iy] + oz[iz]) as usize;
-            od += sigma[voxel] as f64 * (end - t);
-            visited += 1;
-            if tmin >= t_end {
-                break true;
-            }
-            if od > stop {
-                break false;
-            }
-            t = end;
-            nx += (mx as u8) as f64;
-            ny += (my as u8) as f64;
-            nz += (mz as u8) as f64;
-            ix = ix.wrapping_add(if mx { sx } else { 0 });
-            iy = iy.wrapping_add(if my { sy } else { 0 });
-            iz = iz.wrapping_add(if mz { sz } else { 0 });
-        };
-        // σ_t ≥ 0 and lengths ≥ 0, so the ray met medium over a positive length exactly when some
-        // term was positive, i.e. when the optical depth is.
-        let occluded = acc.occluded | (od > 0.0);
-        acc.optical_depth = od;
-        acc.occluded = occluded;
-        acc.visited = visited;
-        keep_going
-    }
-}
-
-/// The cell holding coordinate `x` (in cells along one axis) for a ray moving with `step` along
-/// it — `⌊x⌋`, or `⌈x⌉ − 1` moving backwards, so a point exactly on a plane belongs to the cell
-/// the ray moves into — clamped to `lo..=hi` (NaN gives `lo`).
-///
-/// Rounded with a truncating cast rather than `floor`/`ceil`, which are library calls on baseline
-/// x86-64 and showed up at ~10% of sparse traces; `x` is clamped to `[lo − 1, hi + 1]` first, so
-/// the cast is exact and the result equals rounding then clamping.
-#[inline(always)]
-fn cell_index(x: f64, step: i64, lo: i64, hi: i64) -> i64 {
-    let x = x.max(lo as f64 - 1.0).min(hi as f64 + 1.0);
-    let truncated = x as i64;
-    let i = if step < 0 {
-        truncated + ((truncated as f64) < x) as i64 - 1
-    } else {
-        truncated - ((truncated as f64) > x) as i64
-    };
-    i.clamp(lo, hi)
-}
-
-/// Where a voxel walk starts: along axis `a` the ray meets its `n`-th plane (n = 0, 1, …) at
-/// `base[a] + n·gap[a]` (first crossing, spacing > 0; +∞ and 0 for axes it does not cross),
-/// it starts in voxel `voxel` and stops at `t_end`, the first plane leaving the range or `t1`.
-#[derive(Debug, Clone, Copy)]
-struct VoxelWalk {
-    base: [f64; 3],
-    gap: [f64; 3],
-    voxel: [i64; 3],
-    t_end: f64,
-}
-
-/// Sets up the walk over the voxels of `range` between `t0` and `t1`: the starting voxel and the
-/// plane index of the next crossing on each axis.
-///
-/// Along each axis the ray meets planes k₀, k₀ ± 1, … at times b + n·g (n = 0, 1, …), with b the
-/// first crossing and g > 0 the spacing: few live values, one add to step an axis. The walk ends
-/// at the first plane that leaves `range` — evaluated by the same expression the walk uses — so
-/// the voxel index can never step outside it, whatever the rounding.
-#[inline(always)]
-fn start_voxel_walk(
-    tracer: &DdaTracer<'_>,
-    f: &RayFrame,
-    t0: f64,
-    t1: f64,
-    range: [(i64, i64); 3],
-) -> VoxelWalk {
-    let mut idx = [0i64; 3];
-    let mut k = [0f64; 3];
-    for a in 0..3 {
-        let x = (f.origin[a] + f.dir[a] * t0 - tracer.lo[a]) / tracer.h[a];
-        idx[a] = cell_index(x, f.step[a], range[a].0, range[a].1);
-        if f.step[a] != 0 {
-            k[a] = (idx[a] + (f.step[a] > 0) as i64) as f64;
-        }
-    }
-    let base: [f64; 3] = std::array::from_fn(|a| {
-        if f.step[a] == 0 {
-            f64::INFINITY
-        } else {
-            f.c0[a] + k[a] * f.c1[a]
-        }
-    });
-    let gap: [f64; 3] = std::array::from_fn(|a| {
-        if f.step[a] == 0 {
-            0.0
-        } else {
-            f.c1[a] * f.step[a] as f64
-        }
-    });
-    let mut t_end = t1;
-    for a in 0..3 {
-        let exit_plane = match f.step[a] {
-            1 => range[a].1 + 1,
-            -1 => range[a].0,
-            _ => continue,
-        };
-        let steps = (exit_plane as f64 - k[a]).abs();
-        let t_exit = base[a] + steps * gap[a];
-        t_end = if t_exit < t_end { t_exit } else { t_end };
-    }
-    VoxelWalk {
-        base,
-        gap,
-        voxel: idx,
-        t_end,
-    }
-}
-
-/// Walks the cells of size `cell` voxels (bricks and coarse cells) that the ray crosses between `t0`
-/// and `t1`, within the inclusive cell `range`, calling `visit(cell index, t_in, t_out)` in ray
-/// order with `t0 ≤ t_in ≤ t_out ≤ t1`; the pieces tile `[t0, t1]`. Stops early when `visit`
-/// returns false, and returns false then.
-///
-/// Plane `k` (in voxel units, capped at the grid's far face) of axis `a` is met at
-/// `c0_a + k·c1_a`, computed afresh each time, so no error builds up.
-#[inline(always)]
-fn walk(
-    tracer: &DdaTracer<'_>,
-    f: &RayFrame,
-    cell: i64,
-    range: [(i64, i64); 3],
-    t0: f64,
-    t1: f64,
-    mut visit: impl FnMut([i64; 3], f64, f64) -> bool,
-) -> bool {
-    let res = tracer.res;
-    let h = tracer.h;
-    let plane_t = |a: usize, k: i64| f.c0[a] + (k * cell).min(res[a]) as f64 * f.c1[a];
-    // The starting cell: where the ray is at t0, rounded in the direction of travel so a point
-    // exactly on a plane belongs to the cell the ray moves into.
-    let mut idx = [0i64; 3];
-    let mut t_next = [f64::INFINITY; 3];
-    for a in 0..3 {
-        let x = (f.origin[a] + f.dir[a] * t0 - tracer.lo[a]) / (h[a] * cell as f64);
-        idx[a] = cell_index(x, f.step[a], range[a].0, range[a].1);
-        t_next[a] = match f.step[a] {
-            1 => plane_t(a, idx[a] + 1),
-            -1 => plane_t(a, idx[a]),
-            _ => f64::INFINITY,
-        };
-    }
-    let mut t = t0;
-    loop {
-        let axis = if t_next[0] < t_next[1] {
-            if t_next[0] < t_next[2] { 0 } else { 2 }
-        } else if t_next[1] < t_next[2] {
-            1
-        } else {
-            2
-        };
-        let tn = t_next[axis];
-        let end = tn.min(t1).max(t);
-        if !visit(idx, t, end) {
-            return false;
-        }
-        if tn >= t1 {
-            return true;
-        }
-        t = end;
-        idx[axis] += f.step[axis];
-        if idx[axis] < range[axis].0 || idx[axis] > range[axis].1 {
-            return true;
-        }
-        t_next[axis] = if f.step[axis] > 0 {
-            plane_t(axis, idx[axis] + 1)
-        } else {
-            plane_t(axis, idx[axis])
-        };
-    }
-}
-
-/// Edge of the cache tiles of [`DdaTracer`]'s σ_t copy, voxels.
-const TILE: usize = 4;
-
-/// σ_t rearranged in tiles of `TILE`³ voxels, and per-axis offset tables into it.
-fn tile(grid: &VoxelGrid) -> (Vec<f32>, [Vec<u32>; 3]) {
-    let res = grid.resolution();
-    let tiles = res.map(|n| n.div_ceil(TILE));
-    let tile_volume = TILE * TILE * TILE;
-    // Offsets: tile part plus the position inside the tile, x fastest within a tile.
-    let mut offsets: [Vec<u32>; 3] = Default::default();
-    let tile_strides = [
-        tile_volume,
-        tile_volume * tiles[0],
-        tile_volume * tiles[0] * tiles[1],
-    ];
-    let inner = [1, TILE, TILE * TILE];
-    for a in 0..3 {
-        offsets[a] = (0..res[a])
-            .map(|i| ((i / TILE) * tile_strides[a] + (i % TILE) * inner[a]) as u32)
-            .collect();
-    }
-    let total = tiles.iter().product::<usize>() * tile_volume;
-    let mut tiled = vec![0.0f32; total];
-    let sigma = grid.sigma_t();
-    for z in 0..res[2] {
-        for y in 0..res[1] {
-            let row = &sigma[(z * res[1] + y) * res[0]..][..res[0]];
-            let base = offsets[1][y] + offsets[2][z];
-            for (x, &s) in row.iter().enumerate() {
-                tiled[(offsets[0][x] + base) as usize] = s;
-            }
-        }
-    }
-    (tiled, offsets)
-}
-
-/// Covers the occupied bricks with few disjoint boxes of whole bricks (inclusive brick index
-/// ranges): greedily, each box grows from its first brick along x, then y, then z while the
-/// whole new row or slab is occupied and not yet covered. A ball of bricks becomes tens of boxes
-/// instead of hundreds of bricks, so the BVH over them is shallower and a ray meets fewer leaves.
-fn merge_bricks(occ: &BrickOccupancy) -> Vec<([i64; 3], [i64; 3])> {
-    let [nx, ny, nz] = occ.per_axis;
-    let index = |x: i64, y: i64, z: i64| ((z * ny + y) * nx + x) as usize;
-    let mut free: Vec<bool> = occ.occupied.clone();
-    let mut blocks = Vec::new();
-    for z in 0..nz {
-        for y in 0..ny {
-            for x in 0..nx {
-                if !free[index(x, y, z)] {
-                    continue;
-                }
-                let mut x1 = x;
-                while x1 + 1 < nx && free[index(x1 + 1, y, z)] {
-                    x1 += 1;
-                }
-                let mut y1 = y;
-                while y1 + 1 < ny && (x..=x1).all(|i| free[index(i, y1 + 1, z)]) {
-                    y1 += 1;
-                }
-                let mut z1 = z;
-                while z1 + 1 < nz && (y..=y1).all(|j| (x..=x1).all(|i| free[index(i, j, z1 + 1)])) {
-                    z1 += 1;
-                }
-                for k in z..=z1 {
-                    for j in y..=y1 {
-                        for i in x..=x1 {
-                            free[index(i, j, k)] = false;
-                        }
-                    }
-                }
-                blocks.push(([x, y, z], [x1, y1, z1]));
-            }
-        }
-    }
-    blocks
-}
-
-fn build_brick_bvh(grid: &VoxelGrid, size: usize) -> BrickBvh {
-    let occ = BrickOccupancy::new(grid, size);
-    let (lo, hi) = grid_box(grid);
-    let h = (hi - lo) / grid.resolution_vec().as_dvec3();
-    let to_local = 1.0 / (hi - lo).length();
-    let res = grid.resolution().map(|n| n as i64);
-    // Plane of brick boundary `k` on axis `a`, from the same formula as the walk's planes.
-    let plane = |a: usize, k: i64| lo[a] + (k * occ.size).min(res[a]) as f64 * h[a];
-    let boxes: Vec<(DVec3, DVec3)> = merge_bricks(&occ)
-        .into_iter()
-        .map(|(first, last)| {
-            (
-                DVec3::from_array(std::array::from_fn(|a| plane(a, first[a]))),
-                DVec3::from_array(std::array::from_fn(|a| plane(a, last[a] + 1))),
-            )
-        })
-        .collect();
-    // Box-local and scaled, grown so f32 rounding never loses a box (see `bvh_span`); the exact
-    // f64 clip decides what is walked.
-    let bvh_boxes: Vec<obvhs::aabb::Aabb> = boxes
-        .iter()
-        .map(|&(bmin, bmax)| {
-            obvhs::aabb::Aabb::new(
-                Vec3A::from(((bmin - lo) * to_local - BVH_BOX_GROWTH).as_vec3()),
-                Vec3A::from(((bmax - lo) * to_local + BVH_BOX_GROWTH).as_vec3()),
-            )
-        })
-        .collect();
-    let bvh = WideBvh::build(&bvh_boxes);
-    BrickBvh {
-        bvh,
-        merge_gap: occ.size as f64 * h.max_element(),
-        boxes,
-        to_local,
     }
 }
 
@@ -1084,5 +616,177 @@ mod tests {
                 a.voxels_visited
             );
         }
+    }
+
+    /// The reproducers of issue 11: a subnormal direction component crashed the SIMD walk
+    /// (NaN plane times let the index run out of the grid), panicked the brick walk, and gave
+    /// whole-voxel errors; a component of 1e-300 did the same with voxels 2.5e8 wide.
+    #[test]
+    fn subnormal_and_tiny_direction_components_are_exact() {
+        fn all(grid: &VoxelGrid) -> Vec<DdaTracer<'_>> {
+            [
+                Skipping::None,
+                Skipping::Auto,
+                Skipping::BrickBvh { brick_size: 8 },
+                Skipping::BrickBvh { brick_size: 1 },
+                Skipping::BrickDda { brick_size: 8 },
+                Skipping::BrickDda { brick_size: 1 },
+            ]
+            .into_iter()
+            .map(|s| DdaTracer::with_options(grid, s, None).unwrap())
+            .collect()
+        }
+        let ones = VoxelGrid::filled([4, 4, 4], Bounds::unit(), 1.0).unwrap();
+        for dz in [5e-324, -5e-324, 1e-310, -1e-310, 1e-300] {
+            let r = ray([0.3, -0.5, 0.3], [0.0, 1.0, dz]);
+            for t in all(&ones) {
+                for got in [t.trace_ray(&r), t.trace_rays(&[r])[0]] {
+                    assert!((got.optical_depth - 1.0).abs() < 1e-15, "dz {dz}: {got:?}");
+                }
+            }
+        }
+        // σ = 1 only in voxel (x, 1, 1): a ray along x at y = z = 0.3 crosses it over 0.25.
+        for x in [0, 2] {
+            let g = VoxelGrid::from_fn([4, 4, 4], Bounds::unit(), |v| {
+                if v == [x, 1, 1] { 1.0 } else { 0.0 }
+            })
+            .unwrap();
+            for dy in [5e-324, -5e-324, 0.0, 1e-300] {
+                let r = ray([-0.5, 0.3, 0.3], [1.0, dy, 0.0]);
+                for t in all(&g) {
+                    for got in [t.trace_ray(&r), t.trace_rays(&[r])[0]] {
+                        assert!((got.optical_depth - 0.25).abs() < 1e-15, "dy {dy}: {got:?}");
+                        assert!(got.occluded);
+                    }
+                }
+            }
+        }
+        // Voxels 2.5e8 wide: h/|u| overflows, the spacing is capped, nothing is NaN.
+        let b = Bounds::new(Vec3::ZERO, Vec3::splat(1e9)).unwrap();
+        let wide = VoxelGrid::filled([4, 4, 4], b, 1.0).unwrap();
+        let r = ray([3e8, -5e8, 3e8], [0.0, 1.0, 1e-300]);
+        for t in all(&wide) {
+            for got in [t.trace_ray(&r), t.trace_rays(&[r])[0]] {
+                assert!((got.optical_depth / 1e9 - 1.0).abs() < 1e-15, "{got:?}");
+            }
+        }
+    }
+
+    /// Rays through voxel edges and in voxel planes of a grid with σ_t = 3e38 where occupied:
+    /// a sliver of 1e-17 in the wrong voxel would block all light, so every mode and every brick
+    /// size must find the same voxels — here, those a ray along the edge direction really crosses
+    /// (checked against the unskipped walk and against a hand count).
+    #[test]
+    fn edge_rays_agree_across_modes_and_brick_sizes() {
+        for offset in [0.0f32, 1e7] {
+            let b = Bounds::new(
+                Vec3::new(offset, 0.0, 0.0),
+                Vec3::new(offset + 1.0, 1.0, 1.0),
+            )
+            .unwrap();
+            let mut rng = voxel_grid::generate::SplitMix64::new(3);
+            let g = VoxelGrid::from_fn(
+                [16; 3],
+                b,
+                |_| {
+                    if rng.next_f64() < 0.3 { 3e38 } else { 0.0 }
+                },
+            )
+            .unwrap();
+            let modes: Vec<Skipping> = [1, 2, 3, 5, 8]
+                .into_iter()
+                .flat_map(|s| {
+                    [
+                        Skipping::BrickBvh { brick_size: s },
+                        Skipping::BrickDda { brick_size: s },
+                    ]
+                })
+                .chain([Skipping::Auto])
+                .collect();
+            let plain = DdaTracer::with_options(&g, Skipping::None, None).unwrap();
+            let mut rng = voxel_grid::generate::SplitMix64::new(9);
+            let mut rays = Vec::new();
+            for _ in 0..4000 {
+                // On voxel planes and half planes; along an axis plus ±1, ±0.5 or 0 on another.
+                let c = |rng: &mut voxel_grid::generate::SplitMix64| rng.below(33) as f64 / 32.0;
+                let mut o = [c(&mut rng), c(&mut rng), c(&mut rng)];
+                let a = rng.below(3) as usize;
+                o[a] = -0.5;
+                let mut d = [0.0; 3];
+                d[a] = 1.0;
+                d[(a + 1 + rng.below(2) as usize) % 3] =
+                    [1.0, -1.0, 0.5, 0.0][rng.below(4) as usize];
+                o[0] += offset as f64;
+                rays.push(ray(o, d));
+            }
+            let want = plain.trace_rays(&rays);
+            for mode in modes {
+                let t = DdaTracer::with_options(&g, mode, None).unwrap();
+                for (got, (want, r)) in t.trace_rays(&rays).iter().zip(want.iter().zip(&rays)) {
+                    assert_eq!(got.occluded, want.occluded, "{mode:?} {r:?}");
+                    let tolerance = 1e-12 * want.optical_depth;
+                    assert!(
+                        (got.optical_depth - want.optical_depth).abs() <= tolerance,
+                        "{mode:?} {r:?}: {} vs {}",
+                        got.optical_depth,
+                        want.optical_depth
+                    );
+                }
+            }
+        }
+        // By hand: the ray of issue 11, in the plane x = 7/16 and through y–z edges, in a grid
+        // occupied only where it passes diagonally next to its path.
+        let g = VoxelGrid::from_fn([16; 3], Bounds::unit(), |[x, y, z]| {
+            // The ray visits voxels (7, k, 13 + k); occupy their diagonal neighbours (7, k, 12 + k)
+            // and (7, k + 1, 13 + k), which it only touches along edges.
+            let on_path = x == 7 && z >= 13 && z == y + 13;
+            let touched = x == 7 && (z + 1 == y + 13 || z == y + 12);
+            if touched && !on_path { 3e38 } else { 0.0 }
+        })
+        .unwrap();
+        let r = ray([0.4375, -0.5, 0.3125], [0.0, 1.0, 1.0]);
+        for mode in [
+            Skipping::None,
+            Skipping::BrickBvh { brick_size: 1 },
+            Skipping::BrickDda { brick_size: 1 },
+            Skipping::Auto,
+        ] {
+            let t = DdaTracer::with_options(&g, mode, None).unwrap();
+            for got in [t.trace_ray(&r), t.trace_rays(&[r])[0]] {
+                assert_eq!((got.tau, got.occluded), (1.0, false), "{mode:?}: {got:?}");
+            }
+        }
+    }
+
+    /// A far origin is walked from its entry point: along an axis the answer stays exact however
+    /// far away the ray starts (before, lengths were differences of times near 1e300).
+    #[test]
+    fn far_origins_keep_their_answer() {
+        let b = Bounds::new(Vec3::new(-1.0, 2.0, 0.5), Vec3::new(3.0, 2.5, 0.75)).unwrap();
+        let g =
+            VoxelGrid::from_fn([4, 5, 3], b, |[x, y, z]| (x + 2 * y + 3 * z) as f32 * 0.5).unwrap();
+        let near = ray([-2.0, 2.3, 0.6], [1.0, 0.0, 0.0]);
+        for mode in [Skipping::None, Skipping::BrickBvh { brick_size: 1 }] {
+            let t = DdaTracer::with_options(&g, mode, None).unwrap();
+            let want = t.trace_ray(&near);
+            assert!(want.optical_depth > 1.0);
+            for distance in [1e3, 1e10, 1e20, 1e299] {
+                let far = ray([-distance, 2.3, 0.6], [1.0, 0.0, 0.0]);
+                let back = ray([distance, 2.3, 0.6], [-1.0, 0.0, 0.0]);
+                for r in [far, back] {
+                    for got in [t.trace_ray(&r), t.trace_rays(&[r])[0]] {
+                        assert!(
+                            (got.optical_depth - want.optical_depth).abs()
+                                <= 1e-14 * want.optical_depth,
+                            "{distance}: {got:?} vs {want:?}"
+                        );
+                    }
+                }
+            }
+        }
+        assert!(matches!(
+            Ray::new(DVec3::new(-1e301, 0.0, 0.0), DVec3::X),
+            Err(TraceError::OriginOutOfRange { .. })
+        ));
     }
 }

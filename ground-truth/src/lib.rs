@@ -46,6 +46,10 @@ use voxel_grid::VoxelGrid;
 pub enum TraceError {
     #[error("ray origin {origin:?} has a non-finite component")]
     NonFiniteOrigin { origin: [f64; 3] },
+    #[error(
+        "ray origin {origin:?} lies beyond ±{MAX_ORIGIN:e} world units, where distances along the ray overflow"
+    )]
+    OriginOutOfRange { origin: [f64; 3] },
     #[error("ray direction {direction:?} has a non-finite component")]
     NonFiniteDirection { direction: [f64; 3] },
     #[error("ray direction is zero; a ray needs a direction")]
@@ -56,10 +60,18 @@ pub enum TraceError {
     InvalidBrickSize { brick_size: usize },
     #[error("early-exit threshold {epsilon} is invalid: it must lie in (0, 1)")]
     InvalidEpsilon { epsilon: f64 },
+    /// A skipping structure would need more memory than the budget allows.
+    #[error(transparent)]
+    Memory(#[from] voxel_grid::budget::MemoryError),
     /// An estimator other than the exact tracer failed (for example a neural model's tensors).
     #[error("{0}")]
     Estimator(String),
 }
+
+/// The largest origin coordinate a [`Ray`] accepts, world units. Beyond it the distance from the
+/// origin to a grid (at most 3.4e38 from zero, f32 bounds) could overflow f64 along a slanted ray;
+/// within it every entry and exit distance of a box is finite.
+pub const MAX_ORIGIN: f64 = 1e300;
 
 /// A validated ray: `origin + t·direction` with `direction` of unit length, `0 ≤ t ≤ t_max`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -80,6 +92,11 @@ impl Ray {
     pub fn with_t_max(origin: DVec3, direction: DVec3, t_max: f64) -> Result<Self, TraceError> {
         if !origin.is_finite() {
             return Err(TraceError::NonFiniteOrigin {
+                origin: origin.to_array(),
+            });
+        }
+        if origin.abs().max_element() > MAX_ORIGIN {
+            return Err(TraceError::OriginOutOfRange {
                 origin: origin.to_array(),
             });
         }
@@ -104,6 +121,18 @@ impl Ray {
             direction: unit,
             t_max,
         })
+    }
+
+    /// A ray from parts already validated: a finite origin within [`MAX_ORIGIN`], a unit
+    /// direction without negative zeros, `t_max ≥ 0`.
+    pub(crate) fn from_parts(origin: DVec3, direction: DVec3, t_max: f64) -> Self {
+        debug_assert!(origin.is_finite() && origin.abs().max_element() <= MAX_ORIGIN);
+        debug_assert!((direction.length() - 1.0).abs() < 1e-12 && t_max >= 0.0);
+        Self {
+            origin,
+            direction,
+            t_max,
+        }
     }
 
     /// The origin, world units.
@@ -136,7 +165,8 @@ pub struct Throughput {
     pub optical_depth: f64,
     /// The ray crossed a voxel with σ_t > 0 over a positive length.
     pub occluded: bool,
-    /// Voxels the ray visited (including empty ones it was not able to skip).
+    /// Steps of the exact walk: voxel planes crossed (a crossing through an edge or corner counts
+    /// once per axis), including those of empty voxels it was not able to skip; 0 for estimates.
     pub voxels_visited: u32,
 }
 
@@ -167,7 +197,11 @@ pub fn clip_to_box(ray: &Ray, lo: DVec3, hi: DVec3) -> Option<(f64, f64)> {
 /// [`clip_to_box`] given the direction's reciprocal `inv`, for clipping one ray against many
 /// boxes. A zero component has a reciprocal of ±∞: its times are ±∞ (the origin inside or
 /// outside the slab) or NaN (the origin on a face), which `f64::max`/`min` ignore — so the slab
-/// constrains nothing exactly when the origin lies in it, closed faces included.
+/// constrains nothing exactly when the origin lies in it, closed faces included. A subnormal
+/// component also has an infinite reciprocal but does cross its slab's faces, possibly at a finite
+/// distance (an origin a few subnormals from a face): its times are divided out instead, which is
+/// exact where the product would give ∞ or NaN.
+#[inline(always)]
 pub(crate) fn clip_with_reciprocal(
     ray: &Ray,
     inv: DVec3,
@@ -177,16 +211,28 @@ pub(crate) fn clip_with_reciprocal(
     let mut t0 = 0.0f64;
     let mut t1 = ray.t_max;
     for a in 0..3 {
-        let o = ray.origin[a];
-        let (near, far) = if inv[a] < 0.0 {
-            ((hi[a] - o) * inv[a], (lo[a] - o) * inv[a])
-        } else {
-            ((lo[a] - o) * inv[a], (hi[a] - o) * inv[a])
-        };
+        let (near, far) = slab_times(ray, inv, lo, hi, a);
         t0 = t0.max(near);
         t1 = t1.min(far);
     }
     (t0 <= t1).then_some((t0, t1))
+}
+
+/// Where the ray enters and leaves the slab `lo[a]..=hi[a]` (see [`clip_with_reciprocal`]).
+#[inline(always)]
+pub(crate) fn slab_times(ray: &Ray, inv: DVec3, lo: DVec3, hi: DVec3, a: usize) -> (f64, f64) {
+    let o = ray.origin[a];
+    let (first, second) = if inv[a] < 0.0 {
+        (hi[a], lo[a])
+    } else {
+        (lo[a], hi[a])
+    };
+    if inv[a].is_finite() {
+        ((first - o) * inv[a], (second - o) * inv[a])
+    } else {
+        let u = ray.direction[a];
+        ((first - o) / u, (second - o) / u)
+    }
 }
 
 /// The unit vector towards a light at polar angle `theta` (from +z) and azimuth `phi` (from +x

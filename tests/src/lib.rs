@@ -157,3 +157,83 @@ pub fn plane_crossing_optical_depth(
     }
     (od, occluded, shortest)
 }
+
+/// Checks the tracer's answers for `traced` (one per skipping mode) against the plane-crossing
+/// integrator on `reference`, the same line (with its origin near the box when `far`: the
+/// traced ray then starts far away and the integrator, which works in the ray's own parameter,
+/// would be no more accurate than that distance allows).
+///
+/// A well-conditioned ray — no sliver (see [`plane_crossing_optical_depth`]) and the same answer
+/// for rays displaced by its rounding — must match to 1e-9 relative, occlusion included: `Ok(true)`.
+/// Otherwise every answer must lie within the answers of the displaced rays (the origin moved by
+/// a billionth of a voxel, or by 64 ulps of a far origin, along each axis), give or take the
+/// densest σ_t times 1e-13 of the ray's reach: `Ok(false)`. `Err` says what disagreed.
+pub fn tracer_agrees(
+    grid: &voxel_grid::VoxelGrid,
+    reference: &ground_truth::Ray,
+    traced: &ground_truth::Ray,
+    far: bool,
+    answers: &[ground_truth::Throughput],
+) -> Result<bool, String> {
+    let direction = reference.direction();
+    let t_max = reference.t_max();
+    let (od, occluded, shortest) =
+        plane_crossing_optical_depth(grid, reference.origin(), direction, t_max);
+    // Along an axis a far origin is moved to the box exactly (see `DdaTracer`): no displacement.
+    let along_axis = direction.to_array().iter().filter(|&&c| c != 0.0).count() == 1;
+    let voxel = grid.voxel_size().min_element() as f64;
+    let nudge = if far && !along_axis {
+        (64.0 * f64::EPSILON * traced.origin().abs().max_element()).max(1e-9 * voxel)
+    } else {
+        1e-9 * voxel
+    };
+    let densest = grid.sigma_range().1 as f64;
+    let diagonal = grid.bounds().extent().as_dvec3().length();
+    if nudge * 2.0 >= diagonal {
+        // So far away that its rounding alone moves the line by more than the box: any chord.
+        for t in answers {
+            if t.optical_depth > densest * diagonal * (1.0 + 1e-9) {
+                return Err(format!(
+                    "{traced:?}: {} beyond the densest σ_t times the diagonal",
+                    t.optical_depth
+                ));
+            }
+        }
+        return Ok(false);
+    }
+    let displaced: Vec<f64> = (0..6)
+        .map(|k| {
+            let mut o = reference.origin();
+            o[k / 2] += if k % 2 == 0 { nudge } else { -nudge };
+            plane_crossing_optical_depth(grid, o, direction, t_max).0
+        })
+        .collect();
+    let conditioned = shortest >= 1e-6 && displaced.iter().all(|&p| (p - od).abs() <= 1e-9 * od);
+    if conditioned {
+        for t in answers {
+            if (t.optical_depth - od).abs() > 1e-9 * od || t.occluded != occluded {
+                return Err(format!(
+                    "{traced:?}: {} (occluded {}) vs {od} (occluded {occluded})",
+                    t.optical_depth, t.occluded
+                ));
+            }
+            if (t.tau - (-od).exp()).abs() > 1e-12 {
+                return Err(format!("{traced:?}: tau {} vs exp(-{od})", t.tau));
+            }
+        }
+        return Ok(true);
+    }
+    let lo = displaced.iter().fold(od, |m, &p| m.min(p));
+    let hi = displaced.iter().fold(od, |m, &p| m.max(p));
+    let reach = diagonal + reference.origin().length();
+    let tolerance = 1e-9 * hi + densest * 1e-13 * reach;
+    for t in answers {
+        if t.optical_depth < lo - tolerance || t.optical_depth > hi + tolerance {
+            return Err(format!(
+                "{traced:?}: {} outside [{lo}, {hi}] ± {tolerance} (undisplaced {od})",
+                t.optical_depth
+            ));
+        }
+    }
+    Ok(false)
+}

@@ -4,7 +4,7 @@
 use ground_truth::{DVec3, DdaTracer, Ray, Skipping};
 use proptest::prelude::*;
 use voxel_grid::{Bounds, Vec3, VoxelGrid};
-use voxtau_tests::plane_crossing_optical_depth;
+use voxtau_tests::tracer_agrees;
 
 /// Small random grids over random boxes, σ_t log-uniform over six decades or zero.
 fn grids() -> impl Strategy<Value = VoxelGrid> {
@@ -54,23 +54,81 @@ fn world_ray(grid: &VoxelGrid, rel: ([f64; 3], [f64; 3])) -> Option<Ray> {
     Ray::new(a, b - a).ok()
 }
 
+/// Every skipping structure at brick sizes 1 to 8.
+fn modes() -> Vec<Skipping> {
+    let mut modes = vec![Skipping::None, Skipping::Auto];
+    for brick_size in [1, 2, 3, 8] {
+        modes.push(Skipping::BrickDda { brick_size });
+        modes.push(Skipping::BrickBvh { brick_size });
+    }
+    modes
+}
+
+/// What makes a ray adversarial: a direction component replaced by zero, a subnormal, a tiny or
+/// a huge value, and the origin moved onto a voxel plane along one axis.
+#[derive(Debug, Clone)]
+struct Tweak {
+    component: Option<(usize, f64)>,
+    on_plane: Option<(usize, u32)>,
+}
+
+fn adversarial_tweaks() -> impl Strategy<Value = Tweak> {
+    let value = prop_oneof![
+        Just(0.0),
+        Just(5e-324),
+        Just(-5e-324),
+        Just(1e-310),
+        Just(-1e-300),
+        Just(1e-30),
+        Just(1e30),
+        Just(-1e300),
+    ];
+    (
+        proptest::option::of((0usize..3, value)),
+        proptest::option::of((0usize..3, 0u32..8)),
+    )
+        .prop_map(|(component, on_plane)| Tweak {
+            component,
+            on_plane,
+        })
+}
+
+impl Tweak {
+    fn apply(&self, grid: &VoxelGrid, ray: Ray) -> Ray {
+        let mut origin = ray.origin();
+        let mut direction = ray.direction();
+        if let Some((a, k)) = self.on_plane {
+            let res = grid.resolution()[a];
+            let lo = grid.bounds().min()[a] as f64;
+            let h = grid.voxel_size()[a] as f64;
+            origin[a] = lo + (k as usize % (res + 1)) as f64 * h;
+        }
+        if let Some((a, v)) = self.component {
+            direction[a] = v;
+        }
+        Ray::new(origin, direction).unwrap_or(ray)
+    }
+}
+
 fn close(a: f64, b: f64, rel: f64) -> bool {
     (a - b).abs() <= rel * a.abs().max(b.abs()) + 1e-300
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(256))]
+    #![proptest_config(ProptestConfig::with_cases(2048))]
 
     #[test]
-    fn agrees_with_the_plane_crossing_integrator(g in grids(), r in relative_rays()) {
+    fn agrees_with_the_plane_crossing_integrator(g in grids(), r in relative_rays(), tweak in adversarial_tweaks()) {
         let Some(ray) = world_ray(&g, r) else { return Ok(()) };
-        let (od, occ, shortest) = plane_crossing_optical_depth(&g, ray.origin(), ray.direction(), f64::INFINITY);
-        for skipping in [Skipping::None, Skipping::BrickDda { brick_size: 2 }, Skipping::BrickBvh { brick_size: 2 }] {
-            let t = DdaTracer::with_options(&g, skipping, None).unwrap().trace_ray(&ray);
-            prop_assert!(close(t.optical_depth, od, 1e-10), "{:?}: {} vs {}", skipping, t.optical_depth, od);
-            if shortest > 1e-6 {
-                prop_assert_eq!(t.occluded, occ);
-            }
+        let ray = tweak.apply(&g, ray);
+        let answers: Vec<_> = modes()
+            .into_iter()
+            .map(|m| DdaTracer::with_options(&g, m, None).unwrap().trace_ray(&ray))
+            .collect();
+        if let Err(message) = tracer_agrees(&g, &ray, &ray, false, &answers) {
+            return Err(TestCaseError::fail(message));
+        }
+        for t in answers {
             prop_assert!((0.0..=1.0).contains(&t.tau));
         }
     }

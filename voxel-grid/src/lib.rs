@@ -14,6 +14,7 @@
 //!
 //! The modules are the ways in and the derived views:
 //! - [`io`]: Mitsuba `.vol` and NumPy `.npy`, strict readers and atomic writers;
+//! - [`budget`]: the memory budget every input-sized allocation is checked against;
 //! - [`voxelize`]: OBJ meshes (tobj) to grids, surface or solid, with an obvhs BVH;
 //! - [`generate`]: seeded procedural shapes that need no files;
 //! - [`bricks`]: sub-volumes with content hashes, for sharing identical bricks;
@@ -21,6 +22,7 @@
 //! - [`lod`]: downsampling by two for levels of detail.
 
 pub mod bricks;
+pub mod budget;
 pub mod generate;
 pub mod io;
 pub mod lod;

@@ -13,9 +13,12 @@
 //! Every lane computes exactly what the scalar walk computes — the same plane times `b + n·g`
 //! (a multiply and an add, not fused), the same comparisons, minima and order of sums — so the
 //! paths agree bit for bit (tested), and the index bound of the scalar walk holds here too: a lane
-//! stops at the first plane that leaves the grid, so its voxel index never leaves it.
+//! stops at the first plane that leaves the grid, so its voxel index never leaves it (the argument
+//! is at `walk::start_voxel_walk`; debug builds, which the tests use, check every gather's index).
 
-use super::{DdaTracer, RayFrame, Spans, VoxelWalk, start_voxel_walk};
+use super::DdaTracer;
+use super::skip::Spans;
+use super::walk::{RayFrame, VoxelWalk, start_voxel_walk};
 use crate::{Ray, Throughput};
 use std::arch::x86_64::*;
 
@@ -36,6 +39,7 @@ struct Spill<const L: usize> {
     n: [[f64; L]; 3],
     t: [f64; L],
     t_end: [f64; L],
+    sliver: [f64; L],
     od: [f64; L],
     voxel: [i64; L],
     stride: [[i64; L]; 3],
@@ -52,6 +56,7 @@ impl<const L: usize> Spill<L> {
             n: [[0.0; L]; 3],
             t: [0.0; L],
             t_end: [0.0; L],
+            sliver: [0.0; L],
             od: [0.0; L],
             voxel: [0; L],
             stride: [[0; L]; 3],
@@ -71,6 +76,7 @@ impl<const L: usize> Spill<L> {
         }
         self.t[l] = 0.0;
         self.t_end[l] = f64::NAN;
+        self.sliver[l] = 0.0;
         self.od[l] = 0.0;
         self.voxel[l] = 0;
         self.ray[l] = NO_RAY;
@@ -79,15 +85,14 @@ impl<const L: usize> Spill<L> {
     /// Starts lane `l` on span `[t0, t1]` of the ray with frame `f`, keeping its optical depth.
     #[inline(always)]
     fn start_span(&mut self, tracer: &DdaTracer<'_>, l: usize, f: &RayFrame, (t0, t1): (f64, f64)) {
-        let res = tracer.res;
-        let full = [(0, res[0] - 1), (0, res[1] - 1), (0, res[2] - 1)];
-        let axis_stride = [1, res[0], res[0] * res[1]];
+        let axis_stride = tracer.strides();
         let VoxelWalk {
             base,
             gap,
             voxel,
             t_end,
-        } = start_voxel_walk(tracer, f, t0, t1, full);
+            sliver,
+        } = start_voxel_walk(tracer, f, t0, t1, tracer.full_range());
         for a in 0..3 {
             self.base[a][l] = base[a];
             self.gap[a][l] = gap[a];
@@ -96,6 +101,7 @@ impl<const L: usize> Spill<L> {
         }
         self.t[l] = t0;
         self.t_end[l] = t_end;
+        self.sliver[l] = sliver;
         self.voxel[l] = voxel[0] + voxel[1] * axis_stride[1] + voxel[2] * axis_stride[2];
     }
 }
@@ -232,12 +238,11 @@ impl<const L: usize> Lanes<L> {
         while self.next_ray < rays.len() {
             let id = self.next_ray;
             self.next_ray += 1;
-            let ray = &rays[id];
-            if !tracer.spans(ray, &mut self.spans[l]) {
+            let Some(ray) = tracer.spans(&rays[id], &mut self.spans[l]) else {
                 out[id] = Throughput::CLEAR;
                 continue;
-            }
-            let f = self.frames[l].insert(tracer.frame(ray));
+            };
+            let f = self.frames[l].insert(RayFrame::new(tracer, &ray));
             self.spill.start_span(tracer, l, f, self.spans[l].list[0]);
             self.next_span[l] = 1;
             self.spill.od[l] = 0.0;
@@ -266,6 +271,7 @@ fn walk_4<const EARLY_EXIT: bool>(spill: &mut Spill<4>, sigma: &[f32], stop: f64
     let [sx, sy, sz] = spill.stride.each_ref().map(load_i);
     let mut t = load(&spill.t);
     let t_end = load(&spill.t_end);
+    let sliver = load(&spill.sliver);
     let mut od = load(&spill.od);
     let mut voxel = load_i(&spill.voxel);
     let done = loop {
@@ -281,10 +287,17 @@ fn walk_4<const EARLY_EXIT: bool>(spill: &mut Spill<4>, sigma: &[f32], stop: f64
         // `_mm256_min_pd(a, b)` is `a < b ? a : b`, as the scalar walk's select.
         let tmin = _mm256_min_pd(_mm256_min_pd(tx, ty), tz);
         let end = _mm256_max_pd(_mm256_min_pd(tmin, t_end), t);
-        // SAFETY: every live lane's index lies in the grid (see the module docs); an inert
-        // lane's is 0.
+        if cfg!(debug_assertions) {
+            check_gather_index(voxel_lanes_4(voxel), sigma.len());
+        }
+        // SAFETY: every live lane's index lies in the grid (`start_voxel_walk` spells out why);
+        // an inert lane's is 0.
         let s = unsafe { _mm256_i64gather_ps::<4>(sigma.as_ptr(), voxel) };
-        od = _mm256_add_pd(od, _mm256_mul_pd(_mm256_cvtps_pd(s), _mm256_sub_pd(end, t)));
+        // Pieces shorter than a sliver count nothing (see `walk.rs`).
+        let length = _mm256_sub_pd(end, t);
+        let kept = _mm256_cmp_pd::<_CMP_GT_OQ>(length, sliver);
+        let term = _mm256_mul_pd(_mm256_cvtps_pd(s), length);
+        od = _mm256_add_pd(od, _mm256_and_pd(term, kept));
         let mut done = _mm256_cmp_pd::<_CMP_GE_OQ>(tmin, t_end);
         if EARLY_EXIT {
             done = _mm256_or_pd(done, _mm256_cmp_pd::<_CMP_GT_OQ>(od, stop_v));
@@ -332,6 +345,7 @@ fn walk_8<const EARLY_EXIT: bool>(spill: &mut Spill<8>, sigma: &[f32], stop: f64
     let [sx, sy, sz] = spill.stride.each_ref().map(load_i);
     let mut t = load(&spill.t);
     let t_end = load(&spill.t_end);
+    let sliver = load(&spill.sliver);
     let mut od = load(&spill.od);
     let mut voxel = load_i(&spill.voxel);
     let done = loop {
@@ -347,10 +361,17 @@ fn walk_8<const EARLY_EXIT: bool>(spill: &mut Spill<8>, sigma: &[f32], stop: f64
         // `_mm512_min_pd(a, b)` is `a < b ? a : b`, as the scalar walk's select.
         let tmin = _mm512_min_pd(_mm512_min_pd(tx, ty), tz);
         let end = _mm512_max_pd(_mm512_min_pd(tmin, t_end), t);
-        // SAFETY: every live lane's index lies in the grid (see the module docs); an inert
-        // lane's is 0.
+        if cfg!(debug_assertions) {
+            check_gather_index(voxel_lanes_8(voxel), sigma.len());
+        }
+        // SAFETY: every live lane's index lies in the grid (`start_voxel_walk` spells out why);
+        // an inert lane's is 0.
         let s = unsafe { _mm512_i64gather_ps::<4>(voxel, sigma.as_ptr()) };
-        od = _mm512_add_pd(od, _mm512_mul_pd(_mm512_cvtps_pd(s), _mm512_sub_pd(end, t)));
+        // Pieces shorter than a sliver count nothing (see `walk.rs`).
+        let length = _mm512_sub_pd(end, t);
+        let kept = _mm512_cmp_pd_mask::<_CMP_GT_OQ>(length, sliver);
+        let term = _mm512_mul_pd(_mm512_cvtps_pd(s), length);
+        od = _mm512_mask_add_pd(od, kept, od, term);
         let mut done = _mm512_cmp_pd_mask::<_CMP_GE_OQ>(tmin, t_end);
         if EARLY_EXIT {
             done |= _mm512_cmp_pd_mask::<_CMP_GT_OQ>(od, stop_v);
@@ -376,4 +397,33 @@ fn walk_8<const EARLY_EXIT: bool>(spill: &mut Spill<8>, sigma: &[f32], stop: f64
         _mm512_store_epi64(spill.voxel.as_mut_ptr(), voxel);
     }
     done
+}
+
+/// The four lanes of an index vector.
+#[target_feature(enable = "avx2")]
+fn voxel_lanes_4(v: __m256i) -> [i64; 4] {
+    let mut lanes = [0i64; 4];
+    // SAFETY: an unaligned store of 32 bytes into a 32-byte array.
+    unsafe { _mm256_storeu_si256(lanes.as_mut_ptr().cast(), v) };
+    lanes
+}
+
+/// The eight lanes of an index vector.
+#[target_feature(enable = "avx512f")]
+fn voxel_lanes_8(v: __m512i) -> [i64; 8] {
+    let mut lanes = [0i64; 8];
+    // SAFETY: an unaligned store of 64 bytes into a 64-byte array.
+    unsafe { _mm512_storeu_epi64(lanes.as_mut_ptr(), v) };
+    lanes
+}
+
+/// The gathers' invariant, checked in debug builds (the tests): every lane's index lies in the
+/// grid.
+fn check_gather_index<const L: usize>(lanes: [i64; L], len: usize) {
+    for (l, &i) in lanes.iter().enumerate() {
+        assert!(
+            i >= 0 && (i as u64) < len as u64,
+            "lane {l} would gather voxel {i} of {len}"
+        );
+    }
 }

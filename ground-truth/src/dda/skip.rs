@@ -1,0 +1,263 @@
+//! Empty-space skipping: which bricks hold medium, and the parts of a ray worth walking.
+//!
+//! Two structures answer that (`BENCHMARKS.md` has the measurements behind both and behind
+//! [`super::Skipping::Auto`]): a two-level brick walk (coarse cells of 4×4×4 bricks, then bricks),
+//! which finds runs of occupied bricks as it goes, and an eight-wide BVH over boxes of occupied
+//! bricks ([`super::wide_bvh`]), which hands each ray a few spans to walk in the SIMD lanes.
+
+use super::wide_bvh::{WideBvh, WideRay};
+use crate::{Ray, TraceError, clip_with_reciprocal, grid_box};
+use arrayvec::ArrayVec;
+use glam::{DVec3, Vec3A};
+use voxel_grid::VoxelGrid;
+
+/// Which bricks hold medium.
+pub(super) struct BrickOccupancy {
+    /// Brick edge, voxels.
+    pub(super) size: i64,
+    pub(super) per_axis: [i64; 3],
+    pub(super) occupied: Vec<bool>,
+}
+
+impl BrickOccupancy {
+    /// The inclusive brick index range.
+    pub(super) fn range(&self) -> [(i64, i64); 3] {
+        self.per_axis.map(|n| (0, n - 1))
+    }
+
+    pub(super) fn is_occupied(&self, b: [i64; 3]) -> bool {
+        self.occupied[((b[2] * self.per_axis[1] + b[1]) * self.per_axis[0] + b[0]) as usize]
+    }
+
+    /// The occupancy of bricks of `size` voxels (1 ..= the grid's largest resolution).
+    pub(super) fn new(grid: &VoxelGrid, size: usize) -> Self {
+        let res = grid.resolution();
+        let per_axis = res.map(|n| n.div_ceil(size));
+        let mut occupied = vec![false; per_axis.iter().product()];
+        let sigma = grid.sigma_t();
+        for z in 0..res[2] {
+            for y in 0..res[1] {
+                let row = &sigma[(z * res[1] + y) * res[0]..][..res[0]];
+                let base = ((z / size) * per_axis[1] + y / size) * per_axis[0];
+                for (bx, piece) in row.chunks(size).enumerate() {
+                    if piece.iter().any(|&s| s > 0.0) {
+                        occupied[base + bx] = true;
+                    }
+                }
+            }
+        }
+        Self {
+            size: size as i64,
+            per_axis: per_axis.map(|n| n as i64),
+            occupied,
+        }
+    }
+
+    /// The fraction of bricks that hold medium.
+    pub(super) fn occupied_fraction(&self) -> f64 {
+        self.occupied.iter().filter(|&&o| o).count() as f64 / self.occupied.len() as f64
+    }
+}
+
+/// Bricks and the coarse cells (4×4×4 bricks) above them.
+pub(super) struct BrickLevels {
+    pub(super) fine: BrickOccupancy,
+    pub(super) coarse: BrickOccupancy,
+}
+
+/// An eight-wide BVH (built by obvhs, see [`super::wide_bvh`]) over boxes of non-empty bricks.
+pub(super) struct BrickBvh {
+    bvh: WideBvh,
+    /// Gaps between boxes shorter than this (one brick's longest edge, world units) are walked
+    /// rather than skipped.
+    merge_gap: f64,
+    /// World box (exact, f64) of each BVH primitive: a block of whole occupied bricks.
+    boxes: Vec<(DVec3, DVec3)>,
+    /// The grid's lower corner, world units.
+    lo: DVec3,
+    /// BVH coordinates are `(world − grid min) · to_local`: one over the grid's diagonal.
+    to_local: f64,
+}
+
+/// How much the BVH's boxes are grown on each side, in its units (the grid's diagonal).
+const BVH_BOX_GROWTH: f64 = 1e-5;
+
+/// Bytes the BVH build takes per box at its peak (boxes, obvhs's build, the wide nodes), measured
+/// on a checkerboard (376 MB for 1M boxes), rounded up.
+const BVH_BYTES_PER_BOX: u128 = 512;
+
+/// The most spans a ray is walked in; beyond, the last span reaches to the last occupied box.
+pub(super) const MAX_SPANS: usize = 8;
+
+/// The parts of a ray worth walking, in ray order and disjoint: outside them it meets no medium.
+#[derive(Clone, Copy)]
+pub(super) struct Spans {
+    pub(super) list: [(f64, f64); MAX_SPANS],
+    pub(super) len: usize,
+}
+
+impl Spans {
+    pub(super) fn new() -> Self {
+        Self {
+            list: [(0.0, 0.0); MAX_SPANS],
+            len: 0,
+        }
+    }
+
+    pub(super) fn as_slice(&self) -> &[(f64, f64)] {
+        &self.list[..self.len]
+    }
+
+    /// Appends `[s0, s1]` (which starts no earlier than the last span), joining it to the last
+    /// span when it starts within `gap` of its end — walking a short gap costs less than starting
+    /// a new walk — or when the list is full.
+    pub(super) fn push(&mut self, s0: f64, s1: f64, gap: f64) {
+        if self.len > 0 {
+            let last = &mut self.list[self.len - 1];
+            if s0 <= last.1 + gap || self.len == MAX_SPANS {
+                last.1 = last.1.max(s1);
+                return;
+            }
+        }
+        self.list[self.len] = (s0, s1);
+        self.len += 1;
+    }
+}
+
+/// Covers the occupied bricks with few disjoint boxes of whole bricks (inclusive brick index
+/// ranges): greedily, each box grows from its first brick along x, then y, then z while the
+/// whole new row or slab is occupied and not yet covered. A ball of bricks becomes tens of boxes
+/// instead of hundreds of bricks, so the BVH over them is shallower and a ray meets fewer leaves.
+fn merge_bricks(occ: &BrickOccupancy) -> Vec<([i64; 3], [i64; 3])> {
+    let [nx, ny, nz] = occ.per_axis;
+    let index = |x: i64, y: i64, z: i64| ((z * ny + y) * nx + x) as usize;
+    let mut free: Vec<bool> = occ.occupied.clone();
+    let mut blocks = Vec::new();
+    for z in 0..nz {
+        for y in 0..ny {
+            for x in 0..nx {
+                if !free[index(x, y, z)] {
+                    continue;
+                }
+                let mut x1 = x;
+                while x1 + 1 < nx && free[index(x1 + 1, y, z)] {
+                    x1 += 1;
+                }
+                let mut y1 = y;
+                while y1 + 1 < ny && (x..=x1).all(|i| free[index(i, y1 + 1, z)]) {
+                    y1 += 1;
+                }
+                let mut z1 = z;
+                while z1 + 1 < nz && (y..=y1).all(|j| (x..=x1).all(|i| free[index(i, j, z1 + 1)])) {
+                    z1 += 1;
+                }
+                for k in z..=z1 {
+                    for j in y..=y1 {
+                        for i in x..=x1 {
+                            free[index(i, j, k)] = false;
+                        }
+                    }
+                }
+                blocks.push(([x, y, z], [x1, y1, z1]));
+            }
+        }
+    }
+    blocks
+}
+
+impl BrickBvh {
+    /// The BVH over boxes of occupied bricks of `size` voxels, or an error when, at the worst
+    /// (no two bricks merge), it could need more memory than the budget allows.
+    pub(super) fn build(grid: &VoxelGrid, size: usize) -> Result<Self, TraceError> {
+        let occ = BrickOccupancy::new(grid, size);
+        let occupied = occ.occupied.iter().filter(|&&o| o).count() as u128;
+        voxel_grid::budget::check("the brick BVH", occupied * BVH_BYTES_PER_BOX)?;
+        let (lo, hi) = grid_box(grid);
+        let h = (hi - lo) / grid.resolution_vec().as_dvec3();
+        let to_local = 1.0 / (hi - lo).length();
+        let res = grid.resolution().map(|n| n as i64);
+        // Plane of brick boundary `k` on axis `a`, from the same formula as the walk's planes.
+        let plane = |a: usize, k: i64| lo[a] + (k * occ.size).min(res[a]) as f64 * h[a];
+        let boxes: Vec<(DVec3, DVec3)> = merge_bricks(&occ)
+            .into_iter()
+            .map(|(first, last)| {
+                (
+                    DVec3::from_array(std::array::from_fn(|a| plane(a, first[a]))),
+                    DVec3::from_array(std::array::from_fn(|a| plane(a, last[a] + 1))),
+                )
+            })
+            .collect();
+        // Box-local and scaled, grown so f32 rounding never loses a box (see `spans`); the exact
+        // f64 clip decides what is walked.
+        let bvh_boxes: Vec<obvhs::aabb::Aabb> = boxes
+            .iter()
+            .map(|&(bmin, bmax)| {
+                obvhs::aabb::Aabb::new(
+                    Vec3A::from(((bmin - lo) * to_local - BVH_BOX_GROWTH).as_vec3()),
+                    Vec3A::from(((bmax - lo) * to_local + BVH_BOX_GROWTH).as_vec3()),
+                )
+            })
+            .collect();
+        let bvh = WideBvh::build(&bvh_boxes);
+        Ok(BrickBvh {
+            bvh,
+            merge_gap: occ.size as f64 * h.max_element(),
+            boxes,
+            lo,
+            to_local,
+        })
+    }
+
+    /// The parts of `[t0, t1]` where the ray crosses boxes of occupied bricks, as [`Spans`]
+    /// (none when it meets none). The f32 BVH proposes boxes; each is confirmed and clipped with
+    /// the exact f64 slab test.
+    ///
+    /// The BVH lives in box-local coordinates scaled to a unit diagonal, with the BVH ray starting
+    /// at the entry point, so its f32 rounding (~6e-8) is relative to the grid — whatever its size
+    /// or position — and far below the [`BVH_BOX_GROWTH`] its boxes are grown by: rounding can add
+    /// candidates but never lose one. `inv` is the reciprocal of the ray's direction.
+    #[inline(always)]
+    pub(super) fn spans(&self, ray: &Ray, inv: DVec3, t0: f64, t1: f64, spans: &mut Spans) {
+        if self.boxes.is_empty() {
+            return;
+        }
+        let entry = (ray.at(t0) - self.lo) * self.to_local;
+        let bvh_ray = WideRay::new(
+            entry.as_vec3().to_array(),
+            inv.as_vec3().to_array(),
+            ((t1 - t0) * self.to_local + 2.0 * BVH_BOX_GROWTH) as f32,
+        );
+        // The pieces, and their envelope for a ray that crosses more boxes than are kept. An
+        // `ArrayVec` is not zeroed: most rays find none, and zeroing an array cost more than
+        // their query.
+        let mut pieces = ArrayVec::<(f64, f64), 32>::new();
+        let mut overflow = false;
+        let (mut first, mut last) = (f64::INFINITY, f64::NEG_INFINITY);
+        self.bvh.for_each_hit(&bvh_ray, |id| {
+            let (blo, bhi) = self.boxes[id];
+            if let Some((s0, s1)) = clip_with_reciprocal(ray, inv, blo, bhi) {
+                let (s0, s1) = (s0.max(t0), s1.min(t1));
+                if s0 <= s1 {
+                    first = first.min(s0);
+                    last = last.max(s1);
+                    overflow |= pieces.try_push((s0, s1)).is_err();
+                }
+            }
+        });
+        if overflow {
+            spans.push(first, last, 0.0);
+            return;
+        }
+        // Insertion sort by start: a handful of pieces, finite times.
+        for i in 1..pieces.len() {
+            let mut j = i;
+            while j > 0 && pieces[j - 1].0 > pieces[j].0 {
+                pieces.swap(j - 1, j);
+                j -= 1;
+            }
+        }
+        for &(s0, s1) in pieces.iter() {
+            spans.push(s0, s1, self.merge_gap);
+        }
+    }
+}
