@@ -1,7 +1,10 @@
 //! `voxtau bench …`: reproducible benchmarks that print Markdown tables for `BENCHMARKS.md`.
 
-use crate::progress::{Ui, print_line};
-use anyhow::Result;
+use crate::shared::failure::Result;
+use crate::shared::load::{model_or_builtin, read_grid};
+use crate::shared::paths::check_distinct;
+use crate::shared::progress::{Ui, print_line};
+use crate::shared::reports::{TRADEOFF_FILES, median, tradeoff, tradeoff_markdown, write_tradeoff};
 use clap::{Args, Subcommand};
 use ground_truth::{DVec3, DdaTracer, Ray, Skipping};
 use std::path::PathBuf;
@@ -36,225 +39,20 @@ pub struct BenchTradeoffArgs {
     /// Output folder for `tradeoff.md` and `tradeoff.json`.
     #[arg(long)]
     out: PathBuf,
-    /// Timed runs per method (the median is reported).
-    #[arg(long, default_value_t = 3)]
-    runs: usize,
-}
-
-/// One method's row of the trade-off table.
-#[derive(Debug, Clone, serde::Serialize)]
-pub struct TradeoffRow {
-    pub method: String,
-    pub parameters: String,
-    pub median_seconds: f64,
-    pub rays_per_second: f64,
-    pub wmape: Option<f64>,
-    pub concordance: Option<f64>,
-    pub max_abs_error: Option<f64>,
-    /// Bytes of what the method reads (grid or latents plus brick index).
-    pub bytes: usize,
-}
-
-/// The demo's operating point: bricks of [`crate::compare_cmds::DEFAULT_BRICK`], 8-bit latents,
-/// the most detailed bricks split while the representation stays
-/// [`crate::compare_cmds::DEFAULT_COMPRESSION`]× smaller than the dense grid.
-pub fn demo_options(grid: &VoxelGrid) -> compositor::Options {
-    compositor::Options {
-        brick_size: crate::compare_cmds::DEFAULT_BRICK,
-        latent_bits: 8,
-        max_bytes: Some(grid.sigma_t().len() * 4 / crate::compare_cmds::DEFAULT_COMPRESSION),
-        out_of_domain: compositor::OutOfDomain::TraceExactly,
-    }
-}
-
-/// The committed default model, built into the binary so the demo works anywhere.
-pub fn builtin_model() -> Result<neural_model::model::Model> {
-    const BYTES: &[u8] = include_bytes!("../../models/default.safetensors");
-    Ok(neural_model::model::Model::from_bytes(
-        BYTES,
-        std::path::Path::new("<built-in models/default.safetensors>"),
-    )?
-    .0)
-}
-
-/// Times every method on the rays of a 512×512 view at (φ, θ) = (30°, 60°); errors are against
-/// the exact DDA on the same rays, over the rays whose exact M = 1.
-pub fn tradeoff(
-    grid: &VoxelGrid,
-    model: &neural_model::model::Model,
-    bricks: &[usize],
-    runs: usize,
-    ui: &Ui,
-) -> Result<Vec<TradeoffRow>> {
-    use ground_truth::ThroughputEstimator;
-    let view = ground_truth::render::OrthoView::new(
-        grid.bounds(),
-        30f64.to_radians(),
-        60f64.to_radians(),
-        512,
-        512,
-    );
-    let rays = ground_truth::render::view_rays(&view, 1);
-    let reference = DdaTracer::with_options(grid, Skipping::None, None)?.trace_rays(&rays);
-    let covered: Vec<usize> = (0..rays.len()).filter(|&i| reference[i].occluded).collect();
-    let actual: Vec<f64> = covered.iter().map(|&i| reference[i].tau).collect();
-    let mut rows = Vec::new();
-    let mut measure = |method: &str,
-                       parameters: String,
-                       bytes: usize,
-                       estimator: &dyn ThroughputEstimator|
-     -> Result<()> {
-        let mut times = Vec::new();
-        let mut out = Vec::new();
-        for _ in 0..runs.max(1) {
-            let t = Instant::now();
-            out = estimator.trace(&rays)?;
-            times.push(t.elapsed().as_secs_f64());
-        }
-        let forecast: Vec<f64> = covered.iter().map(|&i| out[i].tau).collect();
-        let seconds = median(times);
-        rows.push(TradeoffRow {
-            method: method.to_owned(),
-            parameters,
-            median_seconds: seconds,
-            rays_per_second: rays.len() as f64 / seconds,
-            wmape: metrics::wmape(&actual, &forecast).ok(),
-            concordance: metrics::concordance(&actual, &forecast).ok(),
-            max_abs_error: metrics::max_abs_error(&actual, &forecast).ok(),
-            bytes,
-        });
-        ui.say(format!(
-            "{method} {} done",
-            rows.last().map_or("", |r| r.parameters.as_str())
-        ));
-        Ok(())
-    };
-    let dense = grid.sigma_t().len() * 4;
-    for (name, skipping) in [("auto", Skipping::Auto), ("none", Skipping::None)] {
-        let t = DdaTracer::with_options(grid, skipping, None)?;
-        measure("exact DDA", format!("skipping {name}"), dense, &t)?;
-    }
-    let mut coarse = grid.clone();
-    for factor in [2, 4] {
-        coarse = coarse.downsample2(voxel_grid::lod::Reduction::Mean);
-        let t = DdaTracer::with_options(&coarse, Skipping::Auto, None)?;
-        measure(
-            "DDA, downsampled grid",
-            format!("{factor}× (block mean)"),
-            coarse.sigma_t().len() * 4,
-            &t,
-        )?;
-    }
-    for eps in [1e-3, 1e-2] {
-        let t = DdaTracer::with_options(grid, Skipping::Auto, Some(eps))?;
-        measure("DDA, early exit", format!("τ < {eps}"), dense, &t)?;
-    }
-    let mut configs: Vec<(compositor::Options, String)> = bricks
-        .iter()
-        .map(|&b| (compositor::Options::new(b), format!("brick {b}")))
-        .collect();
-    configs.push((
-        demo_options(grid),
-        format!(
-            "brick {}, 8-bit latents, split within dense/{}",
-            crate::compare_cmds::DEFAULT_BRICK,
-            crate::compare_cmds::DEFAULT_COMPRESSION
-        ),
-    ));
-    for (options, name) in configs {
-        let t = Instant::now();
-        let comp = compositor::Compositor::with_options(model, grid, options)
-            .map_err(|e| crate::grid_cmds::BadArgument(e.to_string()))?;
-        let encode = t.elapsed().as_secs_f64();
-        let stats = comp.stats();
-        measure(
-            "neural compositor",
-            format!(
-                "{name} ({} latents, encoded in {:.0} ms)",
-                stats.unique_latents,
-                1e3 * encode
-            ),
-            stats.representation_bytes,
-            &comp,
-        )?;
-    }
-    Ok(rows)
-}
-
-/// The trade-off table as Markdown.
-pub fn tradeoff_markdown(rows: &[TradeoffRow]) -> String {
-    let f = |x: Option<f64>| x.map_or("—".to_owned(), |v| format!("{v:.4}"));
-    let mut s = String::from(
-        "| method | parameters | median time (s) | rays/s | wMAPE | ρ_c | max error | bytes |\n| --- | --- | --- | --- | --- | --- | --- | --- |\n",
-    );
-    for r in rows {
-        s.push_str(&format!(
-            "| {} | {} | {:.4} | {:.2} M | {} | {} | {} | {} |\n",
-            r.method,
-            r.parameters,
-            r.median_seconds,
-            r.rays_per_second / 1e6,
-            f(r.wmape),
-            f(r.concordance),
-            f(r.max_abs_error),
-            r.bytes
-        ));
-    }
-    s
-}
-
-/// Writes `tradeoff.md`, `tradeoff.json` and the plot `tradeoff.{png,svg}` into `out`.
-pub fn write_tradeoff(out: &std::path::Path, rows: &[TradeoffRow]) -> Result<()> {
-    use voxel_grid::io::write_atomically;
-    std::fs::create_dir_all(out)?;
-    let md = tradeoff_markdown(rows);
-    write_atomically(&out.join("tradeoff.md"), |w| {
-        std::io::Write::write_all(w, md.as_bytes())
-    })?;
-    let json = serde_json::to_string_pretty(rows)?;
-    write_atomically(&out.join("tradeoff.json"), |w| {
-        std::io::Write::write_all(w, json.as_bytes())
-    })?;
-    // Exact methods have wMAPE 0, which a log axis cannot show: they sit on a floor of 1e-6.
-    let methods: Vec<&str> = rows.iter().fold(Vec::new(), |mut m, r| {
-        if !m.contains(&r.method.as_str()) {
-            m.push(r.method.as_str());
-        }
-        m
-    });
-    let points: Vec<crate::plots::LabelledPoint> = rows
-        .iter()
-        .map(|r| crate::plots::LabelledPoint {
-            x: r.median_seconds,
-            y: r.wmape.unwrap_or(0.0).max(1e-6),
-            label: if r.wmape.unwrap_or(0.0) > 1e-6 || r.method.starts_with("neural") {
-                format!("  {}", r.parameters.split(" (").next().unwrap_or(""))
-            } else {
-                String::new()
-            },
-            series: methods.iter().position(|m| *m == r.method).unwrap_or(0),
-        })
-        .collect();
-    let series: Vec<String> = methods.iter().map(|m| m.to_string()).collect();
-    crate::plots::loglog_scatter(
-        &out.join("tradeoff.png"),
-        &out.join("tradeoff.svg"),
-        "Run time against error on the same rays",
-        "median time (s)",
-        "wMAPE over occluded rays (exact: 1e-6)",
-        &series,
-        &points,
-    )?;
-    Ok(())
+    /// Timed runs per method (the median is reported), 1 to 100.
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..=100))]
+    runs: u32,
 }
 
 fn bench_tradeoff(args: BenchTradeoffArgs, ui: &Ui) -> Result<()> {
-    let grid = crate::grid_cmds::read_grid(&args.grid, None)?;
-    let model = match &args.model {
-        Some(p) => neural_model::model::Model::load(p)?,
-        None => builtin_model()?,
-    };
-    let rows = tradeoff(&grid, &model, &args.bricks, args.runs, ui)?;
+    let written: Vec<PathBuf> = TRADEOFF_FILES.iter().map(|f| args.out.join(f)).collect();
+    let mut inputs = vec![("--grid", args.grid.as_path())];
+    inputs.extend(args.model.as_deref().map(|m| ("--model", m)));
+    let outputs: Vec<_> = written.iter().map(|p| ("--out", p.as_path())).collect();
+    check_distinct(&inputs, &outputs)?;
+    let grid = read_grid(&args.grid, None)?;
+    let model = model_or_builtin(args.model.as_deref())?;
+    let rows = tradeoff(&grid, &model, &args.bricks, args.runs as usize, ui)?;
     write_tradeoff(&args.out, &rows)?;
     print_line(&tradeoff_markdown(&rows));
     Ok(())
@@ -271,9 +69,9 @@ pub struct BenchInferenceArgs {
     /// Cube sizes of the volumes.
     #[arg(long, value_delimiter = ',', default_value = "4,16")]
     sizes: Vec<usize>,
-    /// Timed runs per configuration (the median is reported).
-    #[arg(long, default_value_t = 5)]
-    runs: usize,
+    /// Timed runs per configuration (the median is reported), 1 to 100.
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..=100))]
+    runs: u32,
 }
 
 #[derive(Args)]
@@ -284,9 +82,9 @@ pub struct BenchTraceArgs {
     /// Rays per scene.
     #[arg(long, default_value_t = 1_000_000)]
     rays: usize,
-    /// Timed runs per configuration (the median is reported).
-    #[arg(long, default_value_t = 5)]
-    runs: usize,
+    /// Timed runs per configuration (the median is reported), 1 to 100.
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..=100))]
+    runs: u32,
     /// Only the scenes whose name contains this text (e.g. "dense random 128", "sparse").
     #[arg(long)]
     scene: Option<String>,
@@ -303,11 +101,23 @@ pub fn run(command: BenchCommand, ui: &Ui) -> Result<()> {
 fn bench_inference(args: BenchInferenceArgs, ui: &Ui) -> Result<()> {
     use neural_model::estimator::LocalQuery;
     let model = neural_model::model::Model::load(&args.model)?;
+    voxel_grid::budget::check_items::<[u8; 48]>(
+        format!("{} queries (--queries)", args.queries),
+        args.queries as u128,
+    )?;
     let mut table = String::from(
         "| model | size | threads | encode 64 volumes (ms) | queries/s (median) |\n| --- | --- | --- | --- | --- |\n",
     );
     let volumes = 64;
     for &n in &args.sizes {
+        if !n.is_power_of_two() || n > 1024 {
+            return Err(neural_model::model::ModelError::InvalidSize { size: n }.into());
+        }
+        // The σ_t of 64 volumes and g_w's first level of `latent` features per voxel, twice.
+        voxel_grid::budget::check(
+            format!("{volumes} volumes of {n}³ (--sizes {n})"),
+            volumes as u128 * (n as u128).pow(3) * (1 + model.config.latent as u128) * 8,
+        )?;
         let mut rng = SplitMix64::new(n as u64);
         let sigma: Vec<f32> = (0..volumes * n * n * n)
             .map(|_| {
@@ -329,7 +139,7 @@ fn bench_inference(args: BenchInferenceArgs, ui: &Ui) -> Result<()> {
                 .num_threads(threads)
                 .build()?;
             let (mut encode, mut query) = (Vec::new(), Vec::new());
-            for _ in 0..args.runs.max(1) {
+            for _ in 0..args.runs {
                 let t = Instant::now();
                 let latents = pool.install(|| model.encode(&sigma, n))?;
                 encode.push(t.elapsed().as_secs_f64());
@@ -397,16 +207,6 @@ pub fn random_rays(grid: &VoxelGrid, count: usize, seed: u64) -> Vec<Ray> {
         .collect()
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    }
-}
-
 fn bench_trace(args: BenchTraceArgs, ui: &Ui) -> Result<()> {
     let mut scenes: Vec<(String, VoxelGrid)> = Vec::new();
     for res in [64, 128, 256] {
@@ -436,9 +236,15 @@ fn bench_trace(args: BenchTraceArgs, ui: &Ui) -> Result<()> {
     if let Some(filter) = &args.scene {
         scenes.retain(|(name, _)| name.contains(filter.as_str()));
         if scenes.is_empty() {
-            anyhow::bail!("no benchmark scene matches {filter:?}");
+            return Err(crate::shared::failure::bad_argument(format!(
+                "no benchmark scene matches {filter:?}"
+            )));
         }
     }
+    voxel_grid::budget::check_items::<[u8; 96]>(
+        format!("{} rays per scene (--rays)", args.rays),
+        args.rays as u128,
+    )?;
     print_line(&format!(
         "{} random rays per scene (from a sphere around the box towards uniform points inside it), median of {} runs\n",
         args.rays, args.runs
@@ -461,7 +267,7 @@ fn bench_trace(args: BenchTraceArgs, ui: &Ui) -> Result<()> {
                     .build()?;
                 let mut times = Vec::new();
                 let mut steps = 0u64;
-                for _ in 0..args.runs.max(1) {
+                for _ in 0..args.runs {
                     let start = Instant::now();
                     let out = pool.install(|| tracer.trace_rays(&rays));
                     times.push(start.elapsed().as_secs_f64());

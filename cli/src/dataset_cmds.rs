@@ -1,8 +1,7 @@
 //! `dataset`: generate one shard of labelled volumes (see `neural_model::dataset`).
 
-use crate::grid_cmds::BadArgument;
-use crate::progress::Ui;
-use anyhow::Result;
+use crate::shared::failure::{Result, bad_argument};
+use crate::shared::progress::Ui;
 use clap::Args;
 use neural_model::dataset::{DatasetSpec, generate_shard, write_shard};
 use std::path::PathBuf;
@@ -34,11 +33,11 @@ fn parse_list(text: &str) -> Result<Vec<usize>> {
     text.split(',')
         .map(|s| s.trim().parse::<usize>())
         .collect::<Result<_, _>>()
-        .map_err(|_| BadArgument(format!("sizes '{text}' are not comma-separated integers")).into())
+        .map_err(|_| bad_argument(format!("sizes '{text}' are not comma-separated integers")))
 }
 
 fn parse_shard(text: &str) -> Result<(usize, usize)> {
-    let bad = || BadArgument(format!("shard '{text}' is not i/n"));
+    let bad = || bad_argument(format!("shard '{text}' is not i/n"));
     let (i, n) = text.split_once('/').ok_or_else(bad)?;
     Ok((
         i.trim().parse().map_err(|_| bad())?,

@@ -1,13 +1,14 @@
 //! `eval`: score a model on a dataset (see `neural_model::eval`).
 
-use crate::progress::{Ui, print_line};
-use anyhow::Result;
+use crate::shared::failure::Result;
+use crate::shared::paths::check_distinct;
+use crate::shared::progress::{Ui, print_line};
 use clap::Args;
 use neural_model::eval::{evaluate, markdown};
 use neural_model::model::Model;
-use neural_model::train::load_dataset;
+use neural_model::train::{dataset_files, load_dataset};
 use std::path::PathBuf;
-use voxel_grid::io::write_atomically;
+use voxel_grid::files::write_atomically;
 
 #[derive(Args)]
 pub struct EvalArgs {
@@ -23,6 +24,12 @@ pub struct EvalArgs {
 }
 
 pub fn run(args: EvalArgs, ui: &Ui) -> Result<()> {
+    if let Some(json) = &args.json {
+        let data_files = dataset_files(&args.data)?;
+        let mut inputs = vec![("--model", args.model.as_path())];
+        inputs.extend(data_files.iter().map(|f| ("--data", f.as_path())));
+        check_distinct(&inputs, &[("--json", json)])?;
+    }
     let model = Model::load(&args.model)?;
     let data = load_dataset(&args.data)?;
     let spinner = ui.spinner("evaluating");

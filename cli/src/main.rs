@@ -1,17 +1,20 @@
 //! `voxtau`: the command-line face of the voxtau libraries.
 //!
 //! This binary only parses arguments, reads and writes files, shows progress and reports errors;
-//! every computation lives in a library crate so it can be used and tested without the CLI.
-//! Errors print as one line, the cause chain joined by `: `, and exit with status 2 when the input
-//! was at fault (a malformed file, an invalid value) and 1 otherwise.
+//! every computation lives in a library crate so it can be used and tested without the CLI. The
+//! command files import `shared` and the libraries, never each other. Errors print as one line,
+//! the cause chain joined by `: `, and exit with status 2 when the input was at fault — as each
+//! library error says of itself (`shared::failure`) — and 1 otherwise.
+
+#![forbid(unsafe_code)]
 
 mod bench_cmds;
 mod compare_cmds;
 mod dataset_cmds;
+mod demo;
 mod eval_cmds;
 mod grid_cmds;
-mod plots;
-mod progress;
+mod shared;
 mod trace_cmds;
 mod train_cmds;
 mod tsne_cmds;
@@ -62,65 +65,12 @@ enum Command {
     /// The main job on a built-in scene (a procedural cloud, or a voxelised mesh): exact and neural
     /// renders of three views with error heat maps, the run time against error table and plot, and
     /// a report beside the paper's figures.
-    Demo(grid_cmds::DemoArgs),
-}
-
-/// Whether an error was caused by the user's input (exit 2) rather than by the environment.
-fn is_bad_input(err: &anyhow::Error) -> bool {
-    use voxel_grid::io::IoError;
-    err.chain().any(|cause| {
-        if let Some(e) = cause.downcast_ref::<IoError>() {
-            return !matches!(e, IoError::Write { .. });
-        }
-        if let Some(e) = cause.downcast_ref::<ground_truth::rays_io::RaysFileError>() {
-            return !matches!(
-                e,
-                ground_truth::rays_io::RaysFileError::Io(IoError::Write { .. })
-            );
-        }
-        cause.is::<voxel_grid::GridError>()
-            || cause.is::<voxel_grid::voxelize::MeshError>()
-            || cause.is::<ground_truth::TraceError>()
-            || matches!(
-                cause.downcast_ref::<neural_model::train::TrainError>(),
-                Some(
-                    neural_model::train::TrainError::Config { .. }
-                        | neural_model::train::TrainError::NoData { .. }
-                        | neural_model::train::TrainError::EmptySplit { .. }
-                )
-            )
-            || matches!(
-                cause.downcast_ref::<neural_model::model::ModelError>(),
-                Some(neural_model::model::ModelError::BadModelFile { .. })
-            )
-            || matches!(
-                cause.downcast_ref::<neural_model::dataset::DatasetError>(),
-                Some(e) if !matches!(e, neural_model::dataset::DatasetError::Io(IoError::Write { .. }))
-            )
-            || cause.is::<grid_cmds::BadArgument>()
-    })
-}
-
-/// The cause chain on one line, joined by `: `. Library errors already quote their source in their
-/// own message, so a cause that the line so far ends with is not repeated.
-fn one_line(err: &anyhow::Error) -> String {
-    let mut line = String::new();
-    for cause in err.chain() {
-        let text = cause.to_string().replace('\n', " ");
-        if line.ends_with(&text) {
-            continue;
-        }
-        if !line.is_empty() {
-            line.push_str(": ");
-        }
-        line.push_str(&text);
-    }
-    line
+    Demo(demo::DemoArgs),
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let ui = progress::Ui::new(cli.quiet);
+    let ui = shared::progress::Ui::new(cli.quiet);
     let result = match cli.command {
         Command::Voxelize(args) => grid_cmds::voxelize(args, &ui),
         Command::Info(args) => grid_cmds::info(args, &ui),
@@ -131,15 +81,15 @@ fn main() -> ExitCode {
         Command::Train(args) => train_cmds::run(args, &ui),
         Command::Eval(args) => eval_cmds::run(args, &ui),
         Command::Bench(command) => bench_cmds::run(command, &ui),
-        Command::Demo(args) => grid_cmds::demo(args, &ui),
+        Command::Demo(args) => demo::run(args, &ui),
         Command::Compare(args) => compare_cmds::run(args, &ui),
         Command::Tsne(args) => tsne_cmds::run(args, &ui),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
-        Err(err) => {
-            eprintln!("voxtau: error: {}", one_line(&err));
-            ExitCode::from(if is_bad_input(&err) { 2 } else { 1 })
+        Err(failure) => {
+            eprintln!("voxtau: error: {}", failure.one_line());
+            ExitCode::from(if failure.is_bad_input() { 2 } else { 1 })
         }
     }
 }

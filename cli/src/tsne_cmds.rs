@@ -1,14 +1,15 @@
 //! `tsne`: the angle-conditioned latent of optically equivalent structures, embedded and scored.
 
-use crate::plots::{Panel, panels_png};
-use crate::progress::{Ui, print_line};
-use anyhow::Result;
+use crate::shared::failure::{Result, create_dir};
+use crate::shared::load::model_or_builtin;
+use crate::shared::paths::check_distinct;
+use crate::shared::plots::{Panel, panels_png};
+use crate::shared::progress::{Ui, print_line};
 use clap::Args;
 use neural_model::analysis::{equivalent_volumes, knn_accuracy, tau_latents, tsne};
-use neural_model::model::Model;
 use serde::Serialize;
 use std::path::PathBuf;
-use voxel_grid::io::write_atomically;
+use voxel_grid::files::write_atomically;
 
 #[derive(Args)]
 pub struct TsneArgs {
@@ -18,9 +19,9 @@ pub struct TsneArgs {
     /// Cube sizes (1, 2, 4 are trained; 8 and 16 are not).
     #[arg(long, value_delimiter = ',', default_value = "1,2,4,8,16")]
     sizes: Vec<usize>,
-    /// Optically equivalent volumes per size (whole groups of 4).
-    #[arg(long, default_value_t = 32)]
-    volumes: usize,
+    /// Optically equivalent volumes per size (whole groups of 4), 4 to 1024.
+    #[arg(long, default_value_t = 32, value_parser = clap::value_parser!(u32).range(4..=1024))]
+    volumes: u32,
     /// Seed of the structures (use one never used for training).
     #[arg(long, default_value_t = 7)]
     seed: u64,
@@ -56,16 +57,34 @@ struct SizeScore {
 }
 
 pub fn run(args: TsneArgs, ui: &Ui) -> Result<()> {
-    let model = match &args.model {
-        Some(p) => Model::load(p)?,
-        None => crate::bench_cmds::builtin_model()?,
-    };
-    std::fs::create_dir_all(&args.out)?;
+    let written: Vec<PathBuf> = ["tsne.png", "tsne.json", "tsne.md"]
+        .iter()
+        .map(|f| args.out.join(f))
+        .collect();
+    let inputs: Vec<_> = args
+        .model
+        .iter()
+        .map(|m| ("--model", m.as_path()))
+        .collect();
+    let outputs: Vec<_> = written.iter().map(|p| ("--out", p.as_path())).collect();
+    check_distinct(&inputs, &outputs)?;
+    let model = model_or_builtin(args.model.as_deref())?;
+    let volumes = args.volumes as usize;
+    for &n in &args.sizes {
+        if !n.is_power_of_two() || n > 1024 {
+            return Err(neural_model::model::ModelError::InvalidSize { size: n }.into());
+        }
+        // σ_t of the volumes and g_w's first level of latent features per voxel, twice.
+        voxel_grid::budget::check(
+            format!("{volumes} volumes of {n}³ (--sizes {n})"),
+            volumes as u128 * (n as u128).pow(3) * (1 + model.config.latent as u128) * 8,
+        )?;
+    }
+    create_dir(&args.out)?;
     let angles: Vec<(f64, f64)> = ANGLES
         .iter()
         .map(|(p, t)| (p.to_radians(), t.to_radians()))
         .collect();
-    let volumes = args.volumes.max(4);
     let (mut panels, mut scores) = (Vec::new(), Vec::new());
     let bar = ui.bar(args.sizes.len() as u64, "t-SNE per size");
     for &n in &args.sizes {

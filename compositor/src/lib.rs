@@ -52,6 +52,20 @@ pub enum CompositorError {
     InvalidLatentBits { bits: u8 },
     #[error(transparent)]
     Model(#[from] ModelError),
+    #[error(transparent)]
+    Trace(#[from] TraceError),
+}
+
+impl CompositorError {
+    /// Whether the input (options, the grid, the model file) is at fault rather than the
+    /// computation.
+    pub fn is_bad_input(&self) -> bool {
+        match self {
+            CompositorError::Model(e) => e.is_bad_input(),
+            CompositorError::Trace(e) => e.is_bad_input(),
+            _ => true,
+        }
+    }
 }
 
 /// What a compositor holds and how it was built.
@@ -629,6 +643,6 @@ impl ThroughputEstimator for Compositor<'_> {
     fn trace(&self, rays: &[Ray]) -> Result<Vec<Throughput>, TraceError> {
         self.trace_counted(rays)
             .map(|r| r.0)
-            .map_err(|e| TraceError::Estimator(e.to_string()))
+            .map_err(|e| TraceError::estimator(e.is_bad_input(), e))
     }
 }

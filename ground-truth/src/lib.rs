@@ -42,7 +42,7 @@ pub use glam::DVec3;
 use voxel_grid::VoxelGrid;
 
 /// Errors from building rays and tracers. Each carries the offending value.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[derive(Debug, Clone, thiserror::Error)]
 pub enum TraceError {
     #[error("ray origin {origin:?} has a non-finite component")]
     NonFiniteOrigin { origin: [f64; 3] },
@@ -63,9 +63,35 @@ pub enum TraceError {
     /// A skipping structure would need more memory than the budget allows.
     #[error(transparent)]
     Memory(#[from] voxel_grid::budget::MemoryError),
-    /// An estimator other than the exact tracer failed (for example a neural model's tensors).
-    #[error("{0}")]
-    Estimator(String),
+    /// An estimator other than the exact tracer failed (a neural model's tensors, say): the
+    /// cause, and whether it was the input's fault.
+    #[error("{source}")]
+    Estimator {
+        #[source]
+        source: std::sync::Arc<dyn std::error::Error + Send + Sync>,
+        bad_input: bool,
+    },
+}
+
+impl TraceError {
+    /// An estimator's failure, classified by the estimator.
+    pub fn estimator(
+        bad_input: bool,
+        source: impl std::error::Error + Send + Sync + 'static,
+    ) -> Self {
+        TraceError::Estimator {
+            source: std::sync::Arc::new(source),
+            bad_input,
+        }
+    }
+
+    /// Whether the input (a ray, an option, a grid too large for a structure) is at fault.
+    pub fn is_bad_input(&self) -> bool {
+        match self {
+            TraceError::Estimator { bad_input, .. } => *bad_input,
+            _ => true,
+        }
+    }
 }
 
 /// The largest origin coordinate a [`Ray`] accepts, world units. Beyond it the distance from the
@@ -269,10 +295,10 @@ mod tests {
         let tiny = Ray::new(DVec3::ZERO, DVec3::new(1e-300, -0.0, 0.0)).unwrap();
         assert_eq!(tiny.direction(), DVec3::X);
         assert_eq!(tiny.direction().y.to_bits(), 0, "-0.0 normalised to +0.0");
-        assert_eq!(
+        assert!(matches!(
             Ray::new(DVec3::ZERO, DVec3::ZERO),
             Err(TraceError::ZeroDirection)
-        );
+        ));
         assert!(matches!(
             Ray::new(DVec3::new(f64::NAN, 0.0, 0.0), DVec3::X),
             Err(TraceError::NonFiniteOrigin { .. })

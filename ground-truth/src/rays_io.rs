@@ -13,9 +13,8 @@ use crate::{DVec3, Ray, Throughput, TraceError};
 use rayon::prelude::*;
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use voxel_grid::io::{
-    IoError, lowercase_extension, read_npy_matrix, write_atomically, write_npy_matrix_f64,
-};
+use voxel_grid::files::write_atomically;
+use voxel_grid::io::{IoError, lowercase_extension, read_npy_matrix, write_npy_matrix_f64};
 
 /// Errors from ray and throughput files.
 #[derive(Debug, thiserror::Error)]
@@ -39,6 +38,20 @@ pub enum RaysFileError {
     #[error("'{path}' is not a ray file this tool knows: use a .csv or .npy extension")]
     UnknownExtension { path: PathBuf },
 }
+
+impl RaysFileError {
+    /// Whether the file (or the output path) is at fault rather than the machine.
+    pub fn is_bad_input(&self) -> bool {
+        match self {
+            RaysFileError::Io(e) => e.is_bad_input(),
+            _ => true,
+        }
+    }
+}
+
+/// Bytes of memory per byte of a rays CSV while it is read: the text, and at the densest
+/// (`0,0,0,1,0,0` lines of 12 bytes) 56-byte rays.
+const CSV_MEMORY_PER_BYTE: u128 = 6;
 
 /// The ray file formats.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -64,10 +77,18 @@ impl RaysFormat {
 pub fn read_rays(path: &Path) -> Result<Vec<Ray>, RaysFileError> {
     match RaysFormat::from_path(path)? {
         RaysFormat::Csv => {
-            let bytes = std::fs::read(path).map_err(|source| IoError::Read {
+            let read_error = |source| IoError::Read {
                 path: path.to_owned(),
                 source,
-            })?;
+            };
+            let len = std::fs::metadata(path).map_err(read_error)?.len();
+            voxel_grid::budget::check("the rays", len as u128 * CSV_MEMORY_PER_BYTE).map_err(
+                |source| IoError::Memory {
+                    path: path.to_owned(),
+                    source,
+                },
+            )?;
+            let bytes = std::fs::read(path).map_err(read_error)?;
             parse_rays_csv(&bytes, path)
         }
         RaysFormat::Npy => {
@@ -213,7 +234,7 @@ pub fn write_throughputs(path: &Path, results: &[Throughput]) -> Result<(), Rays
     match RaysFormat::from_path(path)? {
         RaysFormat::Csv => {
             let text = throughput_csv(results);
-            write_atomically(path, |w| w.write_all(&text))?;
+            write_atomically(path, |w| w.write_all(&text)).map_err(IoError::from)?;
         }
         RaysFormat::Npy => {
             let values: Vec<f64> = results

@@ -10,6 +10,7 @@
 //! with supersampling `s`.
 
 use crate::{DVec3, Ray, Throughput, ThroughputEstimator, TraceError, light_travel_direction};
+use std::ops::Range;
 use voxel_grid::Bounds;
 
 /// The camera of a directional render: where each pixel's ray starts and where it goes.
@@ -83,9 +84,14 @@ pub struct ThroughputImage {
 
 /// All rays of a render, `samples²` per pixel, pixel by pixel.
 pub fn view_rays(view: &OrthoView, samples: usize) -> Vec<Ray> {
+    view_rays_of_rows(view, samples, 0..view.height)
+}
+
+/// The rays of the pixels of rows `rows`, `samples²` per pixel, pixel by pixel.
+pub fn view_rays_of_rows(view: &OrthoView, samples: usize, rows: Range<usize>) -> Vec<Ray> {
     let s = samples.max(1);
-    let mut rays = Vec::with_capacity(view.width * view.height * s * s);
-    for y in 0..view.height {
+    let mut rays = Vec::with_capacity(view.width * rows.len() * s * s);
+    for y in rows {
         for x in 0..view.width {
             for sy in 0..s {
                 for sx in 0..s {
@@ -125,8 +131,46 @@ pub fn render(
     view: &OrthoView,
     samples: usize,
 ) -> Result<ThroughputImage, TraceError> {
-    let rays = view_rays(view, samples);
-    Ok(resolve(view, samples, &estimator.trace(&rays)?))
+    render_with_progress(estimator, view, samples, |_| {})
+}
+
+/// Rays traced at a time by [`render_with_progress`]: about 60 MiB of rays and results.
+const RAYS_PER_BAND: usize = 1 << 20;
+
+/// [`render`] in bands of rows of about a million rays, calling `progress(rows)` after each band:
+/// memory is the image (checked against the budget first) and one band, whatever the size and the
+/// supersampling.
+pub fn render_with_progress(
+    estimator: &dyn ThroughputEstimator,
+    view: &OrthoView,
+    samples: usize,
+    mut progress: impl FnMut(usize),
+) -> Result<ThroughputImage, TraceError> {
+    let per_pixel = samples.max(1).pow(2);
+    let pixels = view.width as u128 * view.height as u128;
+    voxel_grid::budget::check(
+        format!("a {}x{} image", view.width, view.height),
+        pixels * 8 + (RAYS_PER_BAND as u128) * 96,
+    )?;
+    let per_row = (view.width * per_pixel).max(1);
+    let band = (RAYS_PER_BAND / per_row).max(1);
+    let mut image = ThroughputImage {
+        width: view.width,
+        height: view.height,
+        tau: Vec::with_capacity(pixels as usize),
+        occlusion: Vec::with_capacity(pixels as usize),
+    };
+    let mut y = 0;
+    while y < view.height {
+        let rows = y..(y + band).min(view.height);
+        let rays = view_rays_of_rows(view, samples, rows.clone());
+        let part = resolve(view, samples, &estimator.trace(&rays)?);
+        image.tau.extend(part.tau);
+        image.occlusion.extend(part.occlusion);
+        progress(rows.len());
+        y = rows.end;
+    }
+    Ok(image)
 }
 
 #[cfg(test)]

@@ -41,8 +41,9 @@ use ground_truth::{DVec3, DdaTracer, Ray, Skipping, direction_towards_light};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
+use voxel_grid::files::write_atomically;
 use voxel_grid::generate::{SplitMix64, fractal_noise, mix64};
-use voxel_grid::io::{IoError, read_npy_matrix, write_atomically, write_npy_matrix_f32};
+use voxel_grid::io::{IoError, read_npy_matrix, write_npy_matrix_f32};
 use voxel_grid::morphology::{MorphOp, Neighbourhood};
 use voxel_grid::{Bounds, VoxelGrid};
 
@@ -76,6 +77,32 @@ pub enum DatasetError {
     Io(#[from] IoError),
     #[error("'{path}' is not a finished dataset shard: {reason}")]
     BadShard { path: PathBuf, reason: String },
+    #[error("'{path}' row {row}: {what} is {value}, {requirement}")]
+    BadValue {
+        path: PathBuf,
+        row: usize,
+        what: &'static str,
+        value: f64,
+        requirement: &'static str,
+    },
+    #[error(transparent)]
+    Memory(#[from] voxel_grid::budget::MemoryError),
+}
+
+impl DatasetError {
+    /// Whether the input (the arguments, the files) is at fault rather than the machine.
+    pub fn is_bad_input(&self) -> bool {
+        match self {
+            DatasetError::Io(e) => e.is_bad_input(),
+            _ => true,
+        }
+    }
+}
+
+impl From<voxel_grid::files::WriteError> for DatasetError {
+    fn from(e: voxel_grid::files::WriteError) -> Self {
+        DatasetError::Io(e.into())
+    }
 }
 
 /// The structure families; the discriminant is the code stored in `meta`.
@@ -172,6 +199,15 @@ impl DatasetSpec {
         if count == 0 || index >= count {
             return Err(DatasetError::InvalidShard { index, count });
         }
+        // In memory per volume of a shard: σ_t (f32), and per query a Query (40 bytes) and a label
+        // (8 bytes) — twice over while the shard is written.
+        let in_shard = self.volumes.saturating_sub(index).div_ceil(count) as u128;
+        let per_volume: u128 = self
+            .sizes
+            .iter()
+            .map(|&n| 4 * (n as u128).pow(3) + 48 * self.queries_per_volume as u128)
+            .sum();
+        voxel_grid::budget::check("the dataset shard", 2 * in_shard * per_volume)?;
         Ok(())
     }
 }
@@ -477,7 +513,78 @@ pub fn write_shard(
     Ok(dir)
 }
 
-/// Reads a finished shard: its manifest and, per size, the volumes, meta, queries and labels.
+/// Checks every number of a size's files against what the generator writes, so that nothing
+/// downstream (the tracer, the model, the metrics) meets a NaN, a negative σ_t or a direction that
+/// is not one: σ_t finite and ≥ 0; meta whole numbers (family 0–3); angles finite with θ in
+/// [0, π]; entry points in the unit cube; τ in [0, 1]; occlusion 0 or 1.
+fn check_values(
+    dir: &Path,
+    size: usize,
+    volumes: &[f64],
+    meta: &[f64],
+    queries: &[f64],
+    labels: &[f64],
+) -> Result<(), DatasetError> {
+    let file = |name: &str| dir.join(format!("size{size}_{name}.npy"));
+    let first_bad = |values: &[f64], columns: usize, ok: &dyn Fn(usize, f64) -> bool| {
+        values
+            .iter()
+            .enumerate()
+            .find(|&(i, &v)| !ok(i % columns, v))
+            .map(|(i, &v)| (i / columns, i % columns, v))
+    };
+    let n3 = size.pow(3);
+    if let Some((row, _, value)) = first_bad(volumes, n3, &|_, v| v.is_finite() && v >= 0.0) {
+        return Err(DatasetError::BadValue {
+            path: file("volumes"),
+            row,
+            what: "a σ_t value",
+            value,
+            requirement: "it must be finite and >= 0",
+        });
+    }
+    let whole = |v: f64| v.is_finite() && v >= 0.0 && v.fract() == 0.0;
+    if let Some((row, column, value)) = first_bad(meta, 3, &|c, v| {
+        whole(v) && (c != 1 || v < Family::ALL.len() as f64)
+    }) {
+        return Err(DatasetError::BadValue {
+            path: file("meta"),
+            row,
+            what: ["the volume index", "the family code", "the group index"][column],
+            value,
+            requirement: "it must be a whole number (family 0 to 3)",
+        });
+    }
+    if let Some((row, column, value)) = first_bad(queries, 5, &|c, v| match c {
+        0 => v.is_finite(),
+        1 => (0.0..=std::f64::consts::PI).contains(&v),
+        _ => (0.0..=1.0).contains(&v),
+    }) {
+        return Err(DatasetError::BadValue {
+            path: file("queries"),
+            row,
+            what: ["phi", "theta", "the entry x", "the entry y", "the entry z"][column],
+            value,
+            requirement: "phi must be finite, theta in [0, π], the entry point in [0, 1]³",
+        });
+    }
+    if let Some((row, column, value)) = first_bad(labels, 2, &|c, v| match c {
+        0 => (0.0..=1.0).contains(&v),
+        _ => v == 0.0 || v == 1.0,
+    }) {
+        return Err(DatasetError::BadValue {
+            path: file("labels"),
+            row,
+            what: ["tau", "occluded"][column],
+            value,
+            requirement: "tau must lie in [0, 1] and occluded be 0 or 1",
+        });
+    }
+    Ok(())
+}
+
+/// Reads a finished shard: its manifest and, per size, the volumes, meta, queries and labels,
+/// every value checked ([`check_values`]).
 pub fn read_shard(dir: &Path) -> Result<(Manifest, Vec<SizeBlock>), DatasetError> {
     let bad = |reason: String| DatasetError::BadShard {
         path: dir.to_owned(),
@@ -497,6 +604,10 @@ pub fn read_shard(dir: &Path) -> Result<(Manifest, Vec<SizeBlock>), DatasetError
             manifest.format, manifest.generator_version
         )));
     }
+    manifest
+        .spec
+        .validate((manifest.shard_index, manifest.shard_count))
+        .map_err(|e| bad(format!("its manifest describes an invalid dataset: {e}")))?;
     let q = manifest.spec.queries_per_volume;
     let mut blocks = Vec::new();
     for &s in &manifest.spec.sizes {
@@ -510,6 +621,7 @@ pub fn read_shard(dir: &Path) -> Result<(Manifest, Vec<SizeBlock>), DatasetError
                 "size {s}: {v} volumes, {vm} meta rows, {nq} queries, {nl} labels disagree with the manifest"
             )));
         }
+        check_values(dir, s, &volumes, &meta, &queries, &labels)?;
         let family = |code: f64| {
             Family::ALL
                 .get(code as usize)

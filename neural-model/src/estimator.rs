@@ -118,19 +118,15 @@ impl<'m> NeuralVolume<'m> {
     /// Encodes `grid` once. It must be an `N³` grid with `N` a power of two and a cubic box.
     pub fn new(model: &'m Model, grid: &VoxelGrid) -> Result<Self, ModelError> {
         let [nx, ny, nz] = grid.resolution();
-        if nx != ny || ny != nz || !nx.is_power_of_two() {
-            return Err(ModelError::Config(format!(
-                "the model reads N³ grids with N a power of two; this grid is {nx}×{ny}×{nz}"
-            )));
-        }
         let (lo, hi) = ground_truth::grid_box(grid);
         let size = hi - lo;
         let edge = size.x;
-        if (size.y - edge).abs() > 1e-6 * edge || (size.z - edge).abs() > 1e-6 * edge {
-            return Err(ModelError::Config(format!(
-                "the model reads cubic volumes; this grid's box is {}×{}×{} world units",
-                size.x, size.y, size.z
-            )));
+        let cubic = (size.y - edge).abs() <= 1e-6 * edge && (size.z - edge).abs() <= 1e-6 * edge;
+        if nx != ny || ny != nz || !nx.is_power_of_two() || !cubic {
+            return Err(ModelError::UnsupportedGrid {
+                resolution: grid.resolution(),
+                extent: size.to_array(),
+            });
         }
         let local: Vec<f32> = grid
             .sigma_t()
@@ -181,7 +177,7 @@ impl<'m> NeuralVolume<'m> {
 impl ThroughputEstimator for NeuralVolume<'_> {
     fn trace(&self, rays: &[Ray]) -> Result<Vec<Throughput>, TraceError> {
         self.trace_rays(rays)
-            .map_err(|e| TraceError::Estimator(e.to_string()))
+            .map_err(|e| TraceError::estimator(e.is_bad_input(), e))
     }
 }
 

@@ -27,16 +27,67 @@ use std::path::{Path, PathBuf};
 /// Errors from building, running, saving and loading models.
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {
-    #[error("model configuration is invalid: {0}")]
-    Config(String),
+    #[error("model configuration: {field} = {value} is invalid: {requirement}")]
+    InvalidConfig {
+        field: &'static str,
+        value: String,
+        requirement: &'static str,
+    },
     #[error("cube size {size} is not a power of two from 1 to 1024")]
     InvalidSize { size: usize },
+    #[error("{values} σ_t values are not whole {size}³ volumes")]
+    NotWholeVolumes { values: usize, size: usize },
+    #[error(
+        "the model reads one N³ grid (N a power of two) in a cubic box; this grid is {}×{}×{} voxels over {:.6}×{:.6}×{:.6} world units",
+        resolution[0], resolution[1], resolution[2], extent[0], extent[1], extent[2]
+    )]
+    UnsupportedGrid {
+        resolution: [usize; 3],
+        extent: [f64; 3],
+    },
+    #[error("a query names volume {volume}, but only {latents} latents were given")]
+    VolumeOutOfRange { volume: u32, latents: usize },
+    #[error("the {readout} readout has no {what}")]
+    NotInThisReadout {
+        readout: &'static str,
+        what: &'static str,
+    },
     #[error("'{path}' is not a voxtau model: {reason}")]
     BadModelFile { path: PathBuf, reason: String },
     #[error(transparent)]
+    Memory(#[from] voxel_grid::budget::MemoryError),
+    #[error(transparent)]
     Io(#[from] voxel_grid::io::IoError),
+    #[error("the model's configuration cannot be serialised: {0}")]
+    Serialise(#[from] toml::ser::Error),
     #[error("tensor computation failed: {0}")]
     Candle(#[from] candle_core::Error),
+}
+
+impl ModelError {
+    /// Whether the input is at fault (a config, a model file, a grid, a size, a path) rather than
+    /// the computation (a tensor operation, a caller's inconsistent arguments).
+    pub fn is_bad_input(&self) -> bool {
+        match self {
+            ModelError::InvalidConfig { .. }
+            | ModelError::InvalidSize { .. }
+            | ModelError::NotWholeVolumes { .. }
+            | ModelError::UnsupportedGrid { .. }
+            | ModelError::NotInThisReadout { .. }
+            | ModelError::BadModelFile { .. }
+            | ModelError::Memory(_) => true,
+            ModelError::Io(e) => e.is_bad_input(),
+            ModelError::VolumeOutOfRange { .. }
+            | ModelError::Serialise(_)
+            | ModelError::Candle(_) => false,
+        }
+    }
+}
+
+impl From<voxel_grid::files::WriteError> for ModelError {
+    fn from(e: voxel_grid::files::WriteError) -> Self {
+        ModelError::Io(e.into())
+    }
 }
 
 /// How f_σ and g_w encode the grid.
@@ -94,30 +145,48 @@ pub struct ModelConfig {
 }
 
 impl ModelConfig {
+    /// Checks every field's range and the combinations the readouts need.
     pub fn validate(&self) -> Result<(), ModelError> {
-        let check = |ok: bool, what: &str| {
+        let check = |ok: bool, field: &'static str, value: String, requirement: &'static str| {
             if ok {
                 Ok(())
             } else {
-                Err(ModelError::Config(what.to_owned()))
+                Err(ModelError::InvalidConfig {
+                    field,
+                    value,
+                    requirement,
+                })
             }
         };
         check(
             (1..=1024).contains(&self.latent),
-            "latent must lie in 1..=1024",
+            "latent",
+            self.latent.to_string(),
+            "it must lie in 1..=1024",
         )?;
         check(
             (1..=4096).contains(&self.hidden),
-            "hidden must lie in 1..=4096",
+            "hidden",
+            self.hidden.to_string(),
+            "it must lie in 1..=4096",
         )?;
-        check(self.frequencies <= 16, "frequencies must be at most 16")?;
+        check(
+            self.frequencies <= 16,
+            "frequencies",
+            self.frequencies.to_string(),
+            "it must be at most 16",
+        )?;
         if self.readout == Readout::Chord {
             check(
                 self.encoder == Encoder::Linear,
+                "encoder",
+                format!("{:?}", self.encoder).to_lowercase(),
                 "the chord readout needs the linear encoder",
             )?;
             check(
                 self.lattice().is_some(),
+                "latent",
+                self.latent.to_string(),
                 "the chord readout needs latent = L³ with L = 2 or 4 (8 or 64)",
             )?;
         }
@@ -399,10 +468,10 @@ impl Model {
         }
         let voxels = n * n * n;
         if sigma.is_empty() || !sigma.len().is_multiple_of(voxels) {
-            return Err(ModelError::Config(format!(
-                "{} σ values are not whole {n}³ volumes",
-                sigma.len()
-            )));
+            return Err(ModelError::NotWholeVolumes {
+                values: sigma.len(),
+                size: n,
+            });
         }
         let b = sigma.len() / voxels;
         let x = Tensor::from_slice(sigma, (b, n, n, n, 1), &self.device)?;
@@ -537,9 +606,10 @@ impl Model {
             ..
         } = &self.head
         else {
-            return Err(ModelError::Config(
-                "the chord readout has no directional latents".to_owned(),
-            ));
+            return Err(ModelError::NotInThisReadout {
+                readout: "chord",
+                what: "directional latents",
+            });
         };
         let z = z_tau.index_select(volume, 0)?;
         self.mlp_readout(position_mlp.as_ref(), f_tau, &z, entry)
@@ -559,9 +629,10 @@ impl Model {
         angles: &[(f64, f64)],
     ) -> Result<Vec<f64>, ModelError> {
         let Head::Mlp { g_tau, .. } = &self.head else {
-            return Err(ModelError::Config(
-                "the chord readout has no g_τ latent".to_owned(),
-            ));
+            return Err(ModelError::NotInThisReadout {
+                readout: "chord",
+                what: "angle-conditioned latent z_τ = g_τ(z_ω, w_n)",
+            });
         };
         let (b, a) = (latents.dim(0)?, angles.len());
         let volume: Vec<u32> = (0..b * a).map(|i| (i / a) as u32).collect();
@@ -626,9 +697,10 @@ impl Model {
         let q = volume.len();
         let b = codes.len() / cells;
         if let Some(&bad) = volume.iter().find(|&&v| v as usize >= b) {
-            return Err(ModelError::Config(format!(
-                "query names volume {bad}, but only {b} latents were given"
-            )));
+            return Err(ModelError::VolumeOutOfRange {
+                volume: bad,
+                latents: b,
+            });
         }
         // A cell counts as occupied above 1e-4 of its volume's largest code value: g_w's f32
         // sums leave rounding residue of about 1e-7 relative in cells that are empty.
@@ -686,8 +758,7 @@ impl Model {
             .iter()
             .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
             .collect();
-        let config =
-            toml::to_string(&self.config).map_err(|e| ModelError::Config(e.to_string()))?;
+        let config = toml::to_string(&self.config)?;
         let mut metadata = HashMap::from([
             ("voxtau_model".to_owned(), config),
             ("format".to_owned(), "voxtau-model-1".to_owned()),
@@ -698,7 +769,7 @@ impl Model {
         let bytes =
             safetensors::serialize(tensors.iter().map(|(k, t)| (k.as_str(), t)), Some(metadata))
                 .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
-        voxel_grid::io::write_atomically(path, |w| std::io::Write::write_all(w, &bytes))?;
+        voxel_grid::files::write_atomically(path, |w| std::io::Write::write_all(w, &bytes))?;
         Ok(())
     }
 
@@ -753,7 +824,14 @@ impl Model {
                     var.dims()
                 )));
             }
-            var.set(&tensor.to_dtype(DType::F32)?)?;
+            let tensor = tensor.to_dtype(DType::F32)?;
+            let values = tensor.flatten_all()?.to_vec1::<f32>()?;
+            if let Some((i, v)) = values.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+                return Err(bad(format!(
+                    "tensor '{name}' holds {v} at element {i}; every weight must be finite"
+                )));
+            }
+            var.set(&tensor)?;
         }
         if stored.len() != model.sorted_vars().len() {
             return Err(bad(format!(
@@ -902,11 +980,20 @@ mod tests {
         let mut c = chord_config(27);
         assert!(matches!(
             Model::new(c.clone(), 1),
-            Err(ModelError::Config(_))
+            Err(ModelError::InvalidConfig {
+                field: "latent",
+                ..
+            })
         ));
         c.latent = 8;
         c.encoder = Encoder::Mlp;
-        assert!(matches!(Model::new(c, 1), Err(ModelError::Config(_))));
+        assert!(matches!(
+            Model::new(c, 1),
+            Err(ModelError::InvalidConfig {
+                field: "encoder",
+                ..
+            })
+        ));
     }
 
     #[test]

@@ -26,8 +26,38 @@ use voxel_grid::generate::{SplitMix64, mix64};
 /// Errors from training.
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
-    #[error("cannot read config '{path}': {reason}")]
-    Config { path: PathBuf, reason: String },
+    #[error("cannot read config '{path}': {source}")]
+    ConfigRead {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("config '{path}' is not a valid config file: {source}")]
+    ConfigSyntax {
+        path: PathBuf,
+        #[source]
+        source: Box<toml::de::Error>,
+    },
+    #[error("config '{path}': [training] {field} = {value} is invalid: {requirement}")]
+    ConfigValue {
+        path: PathBuf,
+        field: &'static str,
+        value: String,
+        requirement: &'static str,
+    },
+    #[error("config '{path}': {source}")]
+    ConfigModel {
+        path: PathBuf,
+        #[source]
+        source: Box<ModelError>,
+    },
+    #[error(
+        "checkpoint '{checkpoint}' was made with another [{table}] table than the config's; resume with the config it was made with, or start afresh without --resume"
+    )]
+    ResumeMismatch {
+        checkpoint: PathBuf,
+        table: &'static str,
+    },
     #[error("'{path}' holds no finished dataset shard (folders with a manifest.json)")]
     NoData { path: PathBuf },
     #[error("the dataset has no {what} volumes; change validation_percent or generate more")]
@@ -42,6 +72,19 @@ pub enum TrainError {
     Dataset(#[from] DatasetError),
     #[error(transparent)]
     Model(#[from] ModelError),
+}
+
+impl TrainError {
+    /// Whether the input (a config, a dataset, a checkpoint) is at fault. A run that diverges
+    /// from valid input is not.
+    pub fn is_bad_input(&self) -> bool {
+        match self {
+            TrainError::Diverged { .. } => false,
+            TrainError::Dataset(e) => e.is_bad_input(),
+            TrainError::Model(e) => e.is_bad_input(),
+            _ => true,
+        }
+    }
 }
 
 impl From<candle_core::Error> for TrainError {
@@ -76,38 +119,118 @@ pub struct ConfigFile {
     pub training: TrainingConfig,
 }
 
-/// Reads and checks a TOML config file.
+/// Reads and checks a TOML config file: the `[model]` table ([`ModelConfig::validate`]) and every
+/// `[training]` value against its range.
 pub fn read_config(path: &Path) -> Result<ConfigFile, TrainError> {
-    let bad = |reason: String| TrainError::Config {
+    let text = std::fs::read_to_string(path).map_err(|source| TrainError::ConfigRead {
         path: path.to_owned(),
-        reason,
-    };
-    let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
-    let config: ConfigFile = toml::from_str(&text).map_err(|e| bad(e.to_string()))?;
-    config.model.validate().map_err(|e| bad(e.to_string()))?;
-    let t = &config.training;
-    if t.batch_volumes == 0 || t.queries_per_volume == 0 || t.checkpoint_every == 0 {
-        return Err(bad(
-            "batch_volumes, queries_per_volume and checkpoint_every must be at least 1".into(),
-        ));
-    }
-    let rates_ok = t.learning_rate > 0.0
-        && t.learning_rate.is_finite()
-        && t.weight_decay >= 0.0
-        && t.clip_norm > 0.0;
-    if !rates_ok {
-        return Err(bad(
-            "learning_rate and clip_norm must be > 0 and weight_decay >= 0".into(),
-        ));
-    }
-    if t.validation_percent >= 100 {
-        return Err(bad("validation_percent must be below 100".into()));
-    }
+        source,
+    })?;
+    let config: ConfigFile = toml::from_str(&text).map_err(|source| TrainError::ConfigSyntax {
+        path: path.to_owned(),
+        source: Box::new(source),
+    })?;
+    config
+        .model
+        .validate()
+        .map_err(|source| TrainError::ConfigModel {
+            path: path.to_owned(),
+            source: Box::new(source),
+        })?;
+    config.training.validate(path)?;
     Ok(config)
 }
 
-/// All finished shards under a folder, merged by cube size.
-pub fn load_dataset(root: &Path) -> Result<Vec<SizeBlock>, TrainError> {
+impl TrainingConfig {
+    /// Checks every value against its range; `path` names the config in errors.
+    pub fn validate(&self, path: &Path) -> Result<(), TrainError> {
+        let check = |ok: bool, field: &'static str, value: String, requirement: &'static str| {
+            if ok {
+                Ok(())
+            } else {
+                Err(TrainError::ConfigValue {
+                    path: path.to_owned(),
+                    field,
+                    value,
+                    requirement,
+                })
+            }
+        };
+        check(
+            (1..=1_000_000_000).contains(&self.steps),
+            "steps",
+            self.steps.to_string(),
+            "it must lie in 1..=1e9",
+        )?;
+        check(
+            self.learning_rate > 0.0 && self.learning_rate <= 1.0,
+            "learning_rate",
+            self.learning_rate.to_string(),
+            "it must lie in (0, 1]",
+        )?;
+        check(
+            (0.0..=1.0).contains(&self.weight_decay),
+            "weight_decay",
+            self.weight_decay.to_string(),
+            "it must lie in [0, 1]",
+        )?;
+        check(
+            (1..=MAX_BATCH_VOLUMES).contains(&self.batch_volumes),
+            "batch_volumes",
+            self.batch_volumes.to_string(),
+            "it must lie in 1..=4096",
+        )?;
+        check(
+            (1..=65_536).contains(&self.queries_per_volume),
+            "queries_per_volume",
+            self.queries_per_volume.to_string(),
+            "it must lie in 1..=65536",
+        )?;
+        check(
+            self.validation_percent < 100,
+            "validation_percent",
+            self.validation_percent.to_string(),
+            "it must be below 100",
+        )?;
+        check(
+            self.clip_norm > 0.0 && self.clip_norm <= 1e6,
+            "clip_norm",
+            self.clip_norm.to_string(),
+            "it must lie in (0, 1e6]",
+        )?;
+        check(
+            (0.0..=1000.0).contains(&self.occlusion_weight),
+            "occlusion_weight",
+            self.occlusion_weight.to_string(),
+            "it must lie in [0, 1000]",
+        )?;
+        check(
+            self.checkpoint_every >= 1,
+            "checkpoint_every",
+            self.checkpoint_every.to_string(),
+            "it must be at least 1",
+        )?;
+        Ok(())
+    }
+}
+
+/// The most volumes in one training batch.
+pub const MAX_BATCH_VOLUMES: usize = 4096;
+
+/// The files a dataset folder's finished shards consist of (what [`load_dataset`] reads), so a
+/// caller can make sure it writes none of them.
+pub fn dataset_files(root: &Path) -> Result<Vec<PathBuf>, TrainError> {
+    let mut files = Vec::new();
+    for dir in shard_dirs(root)? {
+        if let Ok(entries) = std::fs::read_dir(&dir) {
+            files.extend(entries.flatten().map(|e| e.path()).filter(|p| p.is_file()));
+        }
+    }
+    Ok(files)
+}
+
+/// The finished shard folders of a dataset folder (or the folder itself, if it is one), sorted.
+fn shard_dirs(root: &Path) -> Result<Vec<PathBuf>, TrainError> {
     let mut dirs: Vec<PathBuf> = std::fs::read_dir(root)
         .map_err(|_| TrainError::NoData {
             path: root.to_owned(),
@@ -124,8 +247,13 @@ pub fn load_dataset(root: &Path) -> Result<Vec<SizeBlock>, TrainError> {
             path: root.to_owned(),
         });
     }
+    Ok(dirs)
+}
+
+/// All finished shards under a folder, merged by cube size.
+pub fn load_dataset(root: &Path) -> Result<Vec<SizeBlock>, TrainError> {
     let mut merged: Vec<SizeBlock> = Vec::new();
-    for dir in dirs {
+    for dir in shard_dirs(root)? {
         let (_, blocks) = read_shard(&dir)?;
         for b in blocks {
             match merged.iter_mut().find(|m| m.size == b.size) {
@@ -277,6 +405,13 @@ pub fn train(
             .collect()
     };
     let (train_sets, val_sets) = (split(false), split(true));
+    // A batch's σ_t and its activations through g_w, with gradients, per level: ~16 copies.
+    let largest = data.iter().map(|b| b.size.pow(3)).max().unwrap_or(1) as u128;
+    voxel_grid::budget::check(
+        format!("a training batch of {} volumes", config.batch_volumes),
+        config.batch_volumes as u128 * largest * model.config.latent as u128 * 4 * 16,
+    )
+    .map_err(ModelError::from)?;
     let usable: Vec<usize> = (0..data.len())
         .filter(|&i| !train_sets[i].is_empty())
         .collect();
@@ -468,7 +603,46 @@ mod tests {
                 .replace("latent = 8", "latent = 0"),
         )
         .unwrap();
-        assert!(matches!(read_config(&bad), Err(TrainError::Config { .. })));
+        assert!(matches!(
+            read_config(&bad),
+            Err(TrainError::ConfigModel { source, .. })
+                if matches!(*source, ModelError::InvalidConfig { field: "latent", .. })
+        ));
+        // Every [training] value has a range: the hostile values of issue 11 among them.
+        for (from, to, field) in [
+            (
+                "occlusion_weight = 0.1",
+                "occlusion_weight = -1.0",
+                "occlusion_weight",
+            ),
+            (
+                "learning_rate = 0.003",
+                "learning_rate = 1e30",
+                "learning_rate",
+            ),
+            (
+                "learning_rate = 0.003",
+                "learning_rate = nan",
+                "learning_rate",
+            ),
+            (
+                "batch_volumes = 8",
+                "batch_volumes = 1000000",
+                "batch_volumes",
+            ),
+            ("clip_norm = 1.0", "clip_norm = inf", "clip_norm"),
+            ("steps = 150", "steps = 0", "steps"),
+            ("weight_decay = 0.0", "weight_decay = -0.5", "weight_decay"),
+        ] {
+            let text = toml::to_string(&tiny()).unwrap();
+            assert!(text.contains(from), "{from} in {text}");
+            let p = dir.join(format!("{field}.toml"));
+            std::fs::write(&p, text.replace(from, to)).unwrap();
+            match read_config(&p) {
+                Err(TrainError::ConfigValue { field: f, .. }) => assert_eq!(f, field, "{to}"),
+                other => panic!("{to}: {other:?}"),
+            }
+        }
         let unknown = dir.join("unknown.toml");
         std::fs::write(
             &unknown,
@@ -477,7 +651,7 @@ mod tests {
         .unwrap();
         assert!(matches!(
             read_config(&unknown),
-            Err(TrainError::Config { .. })
+            Err(TrainError::ConfigSyntax { .. })
         ));
     }
 }

@@ -18,14 +18,14 @@ use std::sync::atomic::{AtomicU64, Ordering};
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error(
     "{what} would need {} of memory, more than the limit of {} (set VOXTAU_MEMORY_LIMIT to change it)",
-    human_bytes(*bytes),
+    human_bytes(*bytes as u128),
     human_bytes(*limit as u128)
 )]
 pub struct MemoryError {
     /// What the memory was for, e.g. "the rays of a 4096x4096 render at 16x16 samples".
     pub what: String,
-    /// Bytes it would need.
-    pub bytes: u128,
+    /// Bytes it would need (saturated at `u64::MAX`).
+    pub bytes: u64,
     /// The limit it exceeds, bytes.
     pub limit: u64,
 }
@@ -53,7 +53,7 @@ pub fn check(what: impl Into<String>, bytes: u128) -> Result<(), MemoryError> {
     if bytes > limit as u128 {
         return Err(MemoryError {
             what: what.into(),
-            bytes,
+            bytes: bytes.min(u64::MAX as u128) as u64,
             limit,
         });
     }
@@ -137,7 +137,7 @@ mod tests {
         let limit = limit();
         assert!(check("x", limit as u128).is_ok());
         let e = check("the rays", limit as u128 + 1).unwrap_err();
-        assert_eq!((e.bytes, e.limit), (limit as u128 + 1, limit));
+        assert_eq!((e.bytes, e.limit), (limit + 1, limit));
         assert!(e.to_string().starts_with("the rays would need"), "{e}");
         assert!(check_items::<f64>("x", u128::MAX).is_err());
     }

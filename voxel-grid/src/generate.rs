@@ -93,21 +93,78 @@ fn validate_sigma(sigma_t: f32) -> Result<(), GridError> {
 /// A grid of `shape` at `res`³ voxels over the unit cube. `sigma_t` (1/world units) is the constant
 /// σ_t of solid shapes and the largest σ_t of `Cloud` and `Random`; `seed` drives the random ones.
 pub fn generate(shape: Shape, res: usize, sigma_t: f32, seed: u64) -> Result<VoxelGrid, GridError> {
-    match shape {
-        Shape::Sphere => sphere(res, sigma_t),
-        Shape::Torus => torus(res, sigma_t),
-        Shape::Menger => menger(res, sigma_t),
-        Shape::Cloud => cloud(res, sigma_t, seed),
-        Shape::Random => random_occupancy(res, 0.3, sigma_t, seed),
+    match voxel_function(shape, res, sigma_t, seed)? {
+        Some(f) => VoxelGrid::from_fn([res; 3], Bounds::unit(), f),
+        None => random_occupancy(res, 0.3, sigma_t, seed),
     }
 }
 
-/// A grid over the unit cube with σ_t = `sigma_t` where `inside(voxel centre)`.
-fn solid(res: usize, sigma_t: f32, inside: impl Fn(Vec3) -> bool) -> Result<VoxelGrid, GridError> {
+/// Writes `generate(shape, res, sigma_t, seed)` to `path` (`.vol` or `.npy`), returning its
+/// summary. Every shape but `Random` is a function of the voxel alone and is written a z-slice at
+/// a time, so a 1024³ grid needs a few MiB; `Random` draws a permutation of all voxels and is
+/// built in memory, within the budget.
+pub fn write_generated(
+    path: &std::path::Path,
+    shape: Shape,
+    res: usize,
+    sigma_t: f32,
+    seed: u64,
+) -> Result<crate::GridSummary, crate::io::IoError> {
+    let grid_error = |source| crate::io::IoError::Grid {
+        path: path.to_owned(),
+        source,
+    };
+    match voxel_function(shape, res, sigma_t, seed).map_err(grid_error)? {
+        Some(f) => crate::io::write_grid_slices(path, [res; 3], Bounds::unit(), |z, out| {
+            for (i, v) in out.iter_mut().enumerate() {
+                *v = f([i % res, i / res, z]);
+            }
+        }),
+        None => {
+            crate::budget::check_items::<[f32; 2]>("the random grid", (res as u128).pow(3))
+                .map_err(|source| crate::io::IoError::Memory {
+                    path: path.to_owned(),
+                    source,
+                })?;
+            let grid = random_occupancy(res, 0.3, sigma_t, seed).map_err(grid_error)?;
+            crate::io::write_grid(path, &grid)?;
+            Ok(crate::GridSummary::of(&grid))
+        }
+    }
+}
+
+/// σ_t as a function of the voxel for the shapes that are one (all but `Random`), after checking
+/// the resolution and σ_t.
+#[allow(clippy::type_complexity)]
+fn voxel_function(
+    shape: Shape,
+    res: usize,
+    sigma_t: f32,
+    seed: u64,
+) -> Result<Option<Box<dyn Fn([usize; 3]) -> f32 + Sync>>, GridError> {
     checked_voxel_count([res; 3])?;
     validate_sigma(sigma_t)?;
+    Ok(match shape {
+        Shape::Sphere => Some(solid(res, sigma_t, |p| (p - 0.5).length_squared() <= 0.16)),
+        Shape::Torus => Some(solid(res, sigma_t, |p| {
+            let q = p - 0.5;
+            let ring = (q.x * q.x + q.y * q.y).sqrt() - 0.3;
+            ring * ring + q.z * q.z <= 0.12 * 0.12
+        })),
+        Shape::Menger => Some(solid(res, sigma_t, menger_inside(res))),
+        Shape::Cloud => Some(cloud_function(res, sigma_t, seed)),
+        Shape::Random => None,
+    })
+}
+
+/// σ_t = `sigma_t` where `inside(voxel centre)` over the unit cube at `res`³.
+fn solid(
+    res: usize,
+    sigma_t: f32,
+    inside: impl Fn(Vec3) -> bool + Sync + 'static,
+) -> Box<dyn Fn([usize; 3]) -> f32 + Sync> {
     let inv = 1.0 / res as f32;
-    VoxelGrid::from_fn([res; 3], Bounds::unit(), |[x, y, z]| {
+    Box::new(move |[x, y, z]| {
         let p = (Vec3::new(x as f32, y as f32, z as f32) + 0.5) * inv;
         if inside(p) { sigma_t } else { 0.0 }
     })
@@ -115,26 +172,27 @@ fn solid(res: usize, sigma_t: f32, inside: impl Fn(Vec3) -> bool) -> Result<Voxe
 
 /// A ball of radius 0.4 centred in the unit cube.
 pub fn sphere(res: usize, sigma_t: f32) -> Result<VoxelGrid, GridError> {
-    solid(res, sigma_t, |p| (p - 0.5).length_squared() <= 0.16)
+    generate(Shape::Sphere, res, sigma_t, 0)
 }
 
 /// A torus around the z axis through the centre: major radius 0.3, minor radius 0.12.
 pub fn torus(res: usize, sigma_t: f32) -> Result<VoxelGrid, GridError> {
-    solid(res, sigma_t, |p| {
-        let q = p - 0.5;
-        let ring = (q.x * q.x + q.y * q.y).sqrt() - 0.3;
-        ring * ring + q.z * q.z <= 0.12 * 0.12
-    })
+    generate(Shape::Torus, res, sigma_t, 0)
 }
 
 /// The Menger sponge: a point is removed when, at some level, two or more of its base-3 digits are 1.
 pub fn menger(res: usize, sigma_t: f32) -> Result<VoxelGrid, GridError> {
+    generate(Shape::Menger, res, sigma_t, 0)
+}
+
+/// Whether a point of the unit cube is in the Menger sponge resolved at `res` voxels.
+fn menger_inside(res: usize) -> impl Fn(Vec3) -> bool + Sync + 'static {
     // Enough levels that the finest hole is about one voxel.
     let mut levels = 1;
     while 3usize.pow(levels) < res && levels < 12 {
         levels += 1;
     }
-    solid(res, sigma_t, |p| {
+    move |p| {
         let mut q = p.to_array().map(|c| c as f64);
         for _ in 0..levels {
             let mut ones = 0;
@@ -151,7 +209,7 @@ pub fn menger(res: usize, sigma_t: f32) -> Result<VoxelGrid, GridError> {
             }
         }
         true
-    })
+    }
 }
 
 /// Value noise in [0, 1] at lattice point `(x, y, z)` for `seed`.
@@ -200,10 +258,17 @@ pub fn fractal_noise(p: [f64; 3], seed: u64) -> f64 {
 /// A smooth cloud: fractal noise shaped by a soft ball, σ_t in `[0, max_sigma_t]`, zero near the
 /// faces of the cube.
 pub fn cloud(res: usize, max_sigma_t: f32, seed: u64) -> Result<VoxelGrid, GridError> {
-    checked_voxel_count([res; 3])?;
-    validate_sigma(max_sigma_t)?;
+    generate(Shape::Cloud, res, max_sigma_t, seed)
+}
+
+/// The cloud's σ_t as a function of the voxel.
+fn cloud_function(
+    res: usize,
+    max_sigma_t: f32,
+    seed: u64,
+) -> Box<dyn Fn([usize; 3]) -> f32 + Sync> {
     let inv = 1.0 / res as f64;
-    VoxelGrid::from_fn([res; 3], Bounds::unit(), |[x, y, z]| {
+    Box::new(move |[x, y, z]| {
         let p = [x, y, z].map(|i| (i as f64 + 0.5) * inv);
         let r = ((p[0] - 0.5).powi(2) + (p[1] - 0.5).powi(2) + (p[2] - 0.5).powi(2)).sqrt();
         let ball = (1.0 - r / 0.45).max(0.0);
@@ -301,5 +366,19 @@ mod tests {
         ));
         assert!(cloud(4, f32::NAN, 0).is_err());
         assert!(random_occupancy(4, 0.5, -1.0, 0).is_err());
+    }
+
+    #[test]
+    fn written_shapes_are_the_generated_ones() {
+        let d = std::env::temp_dir().join(format!("voxtau-generate-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        for shape in Shape::ALL {
+            let p = d.join(format!("{}.vol", shape.name()));
+            let summary = write_generated(&p, shape, 9, 3.0, 5).unwrap();
+            let want = generate(shape, 9, 3.0, 5).unwrap();
+            assert_eq!(crate::io::read_vol(&p).unwrap(), want, "{shape:?}");
+            assert_eq!(summary, crate::GridSummary::of(&want));
+        }
+        assert!(write_generated(&d.join("x.vol"), Shape::Cloud, 0, 1.0, 0).is_err());
     }
 }

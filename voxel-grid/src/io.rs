@@ -3,9 +3,11 @@
 //! Readers are strict because every number downstream trusts the grid: the header is checked, the
 //! file length is compared with what the header promises *before* any voxel buffer is allocated,
 //! trailing bytes are an error as well as missing ones, and σ_t goes through [`VoxelGrid::new`]'s
-//! validation. Every error names the file. Writers go through [`write_atomically`]: a temporary
-//! file in the same directory, renamed into place only once complete, so an interrupted run never
-//! leaves a half-written grid that looks finished.
+//! validation. Every error names the file, and says whether it is the input's fault
+//! ([`IoError::is_bad_input`]). Voxels are read straight into the grid's buffer (no second copy of
+//! the file in memory), after checking the memory budget ([`crate::budget`]). Writers stream through
+//! [`write_atomically`](crate::files::write_atomically): an interrupted run never leaves a
+//! half-written grid that looks finished, nor a temporary file.
 //!
 //! `.vol` (little endian): `b"VOL"`, version byte 3, `i32` encoding (1 = float32), `i32` xres, yres,
 //! zres, `i32` channels (1), six `f32` bounds `xmin ymin zmin xmax ymax zmax`, then `f32` data at
@@ -15,7 +17,9 @@
 //! 3.0 are read too). The format has no bounds: readers take them as an argument (the unit cube by
 //! default, see [`read_grid`]).
 
-use crate::{Bounds, GridError, VoxelGrid, checked_voxel_count};
+use crate::budget::MemoryError;
+use crate::files::{WriteError, write_atomically};
+use crate::{Bounds, GridError, GridSummary, VoxelGrid, checked_voxel_count};
 use glam::Vec3;
 use std::fs::File;
 use std::io::{BufWriter, Read, Write};
@@ -82,6 +86,33 @@ pub enum IoError {
     NpyHeader { path: PathBuf, reason: String },
     #[error("'{path}' holds an invalid grid: {source}")]
     Grid { path: PathBuf, source: GridError },
+    #[error("'{path}': {source}")]
+    Memory { path: PathBuf, source: MemoryError },
+}
+
+impl IoError {
+    /// Whether the file (or the path the user named) is at fault, rather than the machine: every
+    /// read error is the input's; a write error is when the path is (see
+    /// [`WriteError::is_bad_input`]).
+    pub fn is_bad_input(&self) -> bool {
+        match self {
+            IoError::Write { path, source } => WriteError {
+                path: path.clone(),
+                source: std::io::Error::from(source.kind()),
+            }
+            .is_bad_input(),
+            _ => true,
+        }
+    }
+}
+
+impl From<WriteError> for IoError {
+    fn from(e: WriteError) -> Self {
+        IoError::Write {
+            path: e.path,
+            source: e.source,
+        }
+    }
 }
 
 /// Mitsuba's names for the `.vol` encodings, for error messages.
@@ -183,14 +214,27 @@ fn check_length(path: &Path, what: &'static str, expected: u64, found: u64) -> R
     Ok(())
 }
 
-/// Reads `count` little-endian `f32` values from the file's current position.
+/// Reads `count` little-endian `f32` values from the file's current position, straight into the
+/// returned buffer (in pieces of 1 MiB), after checking the memory budget.
 fn read_f32s(file: &mut File, count: usize, path: &Path) -> Result<Vec<f32>, IoError> {
-    let mut bytes = vec![0u8; count * 4];
-    read_exact(file, &mut bytes, path)?;
-    Ok(bytes
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect())
+    crate::budget::check_items::<f32>("the voxels", count as u128).map_err(|source| {
+        IoError::Memory {
+            path: path.to_owned(),
+            source,
+        }
+    })?;
+    let mut values = Vec::with_capacity(count);
+    let mut bytes = vec![0u8; (1 << 20).min(4 * count)];
+    while values.len() < count {
+        let n = (count - values.len()).min(bytes.len() / 4);
+        read_exact(file, &mut bytes[..4 * n], path)?;
+        values.extend(
+            bytes[..4 * n]
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])),
+        );
+    }
+    Ok(values)
 }
 
 fn grid_err(path: &Path) -> impl FnOnce(GridError) -> IoError + '_ {
@@ -202,6 +246,13 @@ fn grid_err(path: &Path) -> impl FnOnce(GridError) -> IoError + '_ {
 
 /// Reads a Mitsuba 3 `.vol` grid (float32, one channel), bounds from the header.
 pub fn read_vol(path: &Path) -> Result<VoxelGrid, IoError> {
+    let (mut file, resolution, bounds) = open_vol(path)?;
+    let sigma_t = read_f32s(&mut file, resolution.iter().product(), path)?;
+    VoxelGrid::new(resolution, bounds, sigma_t).map_err(grid_err(path))
+}
+
+/// Opens a `.vol` file, checks its header and length, and leaves it at the first voxel.
+fn open_vol(path: &Path) -> Result<(File, [usize; 3], Bounds), IoError> {
     let (mut file, len) = open_with_len(path)?;
     if len < VOL_HEADER_BYTES {
         // Name the magic first if even that is wrong: a short file of another kind.
@@ -275,34 +326,57 @@ pub fn read_vol(path: &Path) -> Result<VoxelGrid, IoError> {
     let min = Vec3::new(f32_at(24), f32_at(28), f32_at(32));
     let max = Vec3::new(f32_at(36), f32_at(40), f32_at(44));
     let bounds = Bounds::new(min, max).map_err(grid_err(path))?;
-    let sigma_t = read_f32s(&mut file, count, path)?;
-    VoxelGrid::new(resolution, bounds, sigma_t).map_err(grid_err(path))
+    Ok((file, resolution, bounds))
 }
 
-/// The `.vol` bytes of a grid.
-pub fn vol_bytes(grid: &VoxelGrid) -> Vec<u8> {
-    let mut out = Vec::with_capacity(VOL_HEADER_BYTES as usize + 4 * grid.voxel_count());
+/// The 48-byte `.vol` header of a grid of `resolution` over `bounds`.
+pub fn vol_header(resolution: [usize; 3], bounds: Bounds) -> Vec<u8> {
+    let mut out = Vec::with_capacity(VOL_HEADER_BYTES as usize);
     out.extend_from_slice(b"VOL");
     out.push(3);
     out.extend_from_slice(&1i32.to_le_bytes());
-    for n in grid.resolution() {
+    // Resolutions above i32::MAX cannot occur: MAX_VOXELS bounds every axis.
+    for n in resolution {
         out.extend_from_slice(&(n as i32).to_le_bytes());
     }
     out.extend_from_slice(&1i32.to_le_bytes());
-    let b = grid.bounds();
-    for v in b.min().to_array().into_iter().chain(b.max().to_array()) {
+    for v in bounds
+        .min()
+        .to_array()
+        .into_iter()
+        .chain(bounds.max().to_array())
+    {
         out.extend_from_slice(&v.to_le_bytes());
     }
+    out
+}
+
+/// The `.vol` bytes of a grid (for tests and small grids; [`write_vol`] streams).
+pub fn vol_bytes(grid: &VoxelGrid) -> Vec<u8> {
+    let mut out = vol_header(grid.resolution(), grid.bounds());
     for s in grid.sigma_t() {
         out.extend_from_slice(&s.to_le_bytes());
     }
     out
 }
 
-/// Writes a Mitsuba 3 `.vol` grid (float32, one channel), atomically.
+/// Writes σ_t values as little-endian f32, through the writer's buffer.
+fn write_f32s(w: &mut impl Write, values: &[f32]) -> std::io::Result<()> {
+    let mut bytes = Vec::with_capacity(4 * values.len().min(1 << 18));
+    for chunk in values.chunks(1 << 18) {
+        bytes.clear();
+        bytes.extend(chunk.iter().flat_map(|s| s.to_le_bytes()));
+        w.write_all(&bytes)?;
+    }
+    Ok(())
+}
+
+/// Writes a Mitsuba 3 `.vol` grid (float32, one channel), atomically, streaming the voxels.
 pub fn write_vol(path: &Path, grid: &VoxelGrid) -> Result<(), IoError> {
-    // Resolutions above i32::MAX cannot occur: MAX_VOXELS bounds every axis.
-    write_atomically(path, |w| w.write_all(&vol_bytes(grid)))
+    Ok(write_atomically(path, |w| {
+        w.write_all(&vol_header(grid.resolution(), grid.bounds()))?;
+        write_f32s(w, grid.sigma_t())
+    })?)
 }
 
 /// The parsed preamble and header of a `.npy` file, positioned at the start of the data.
@@ -394,7 +468,14 @@ fn open_npy(path: &Path) -> Result<NpyHeader, IoError> {
 
 /// Reads a NumPy `.npy` grid: little-endian `f32`, C order, shape `[z, y, x]`, over `bounds`.
 pub fn read_npy(path: &Path, bounds: Bounds) -> Result<VoxelGrid, IoError> {
-    let mut npy = open_npy(path)?;
+    let (mut file, resolution) = open_npy_grid(path)?;
+    let sigma_t = read_f32s(&mut file, resolution.iter().product(), path)?;
+    VoxelGrid::new(resolution, bounds, sigma_t).map_err(grid_err(path))
+}
+
+/// Opens a `.npy` grid, checks its header and length, and leaves it at the first voxel.
+fn open_npy_grid(path: &Path) -> Result<(File, [usize; 3]), IoError> {
+    let npy = open_npy(path)?;
     let header_err = |reason: String| IoError::NpyHeader {
         path: path.to_owned(),
         reason,
@@ -421,8 +502,98 @@ pub fn read_npy(path: &Path, bounds: Bounds) -> Result<VoxelGrid, IoError> {
         npy.data_start + 4 * count as u64,
         npy.len,
     )?;
-    let sigma_t = read_f32s(&mut npy.file, count, path)?;
-    VoxelGrid::new(resolution, bounds, sigma_t).map_err(grid_err(path))
+    Ok((npy.file, resolution))
+}
+
+/// The [`GridSummary`] of a `.vol` or `.npy` grid file (`.npy` over `npy_bounds`, the unit cube
+/// when `None`), read in pieces: it validates every voxel as [`read_grid`] does but never holds
+/// more than a MiB of them, so it describes grids of any size the format allows.
+pub fn summarise(path: &Path, npy_bounds: Option<Bounds>) -> Result<GridSummary, IoError> {
+    let (mut file, resolution, bounds) = match GridFormat::from_path(path)? {
+        GridFormat::Vol => open_vol(path)?,
+        GridFormat::Npy => {
+            let (file, resolution) = open_npy_grid(path)?;
+            (file, resolution, npy_bounds.unwrap_or_else(Bounds::unit))
+        }
+    };
+    let count: usize = resolution.iter().product();
+    let mut summary = GridSummary::start(resolution, bounds);
+    let mut bytes = vec![0u8; (1 << 20).min(4 * count)];
+    let mut values = Vec::with_capacity(bytes.len() / 4);
+    let mut done = 0;
+    while done < count {
+        let n = (count - done).min(bytes.len() / 4);
+        read_exact(&mut file, &mut bytes[..4 * n], path)?;
+        values.clear();
+        values.extend(
+            bytes[..4 * n]
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])),
+        );
+        if let Some(i) = values
+            .iter()
+            .position(|s| !(*s >= 0.0 && *s < f32::INFINITY))
+        {
+            return Err(IoError::Grid {
+                path: path.to_owned(),
+                source: GridError::InvalidSigma {
+                    voxel: crate::unflatten(done + i, resolution),
+                    value: values[i],
+                },
+            });
+        }
+        summary.add(&values);
+        done += n;
+    }
+    Ok(summary)
+}
+
+/// Writes a grid of `resolution` over `bounds` (`.vol` or `.npy` by extension, atomically) whose
+/// voxels `slice` produces one z-slice at a time (`slice(z, out)` fills `out`, `nx·ny` values, x
+/// fastest), without ever holding the whole grid; returns its summary. Every value must be finite
+/// and ≥ 0 (checked).
+pub fn write_grid_slices(
+    path: &Path,
+    resolution: [usize; 3],
+    bounds: Bounds,
+    mut slice: impl FnMut(usize, &mut [f32]),
+) -> Result<GridSummary, IoError> {
+    let format = GridFormat::from_path(path)?;
+    checked_voxel_count(resolution).map_err(grid_err(path))?;
+    let [nx, ny, nz] = resolution;
+    let mut summary = GridSummary::start(resolution, bounds);
+    let mut invalid = None;
+    write_atomically(path, |w| {
+        match format {
+            GridFormat::Vol => w.write_all(&vol_header(resolution, bounds))?,
+            GridFormat::Npy => w.write_all(&npy_header_of("<f4", &[nz, ny, nx]))?,
+        }
+        let mut values = vec![0.0f32; nx * ny];
+        for z in 0..nz {
+            slice(z, &mut values);
+            if let Some(i) = values
+                .iter()
+                .position(|s| !(*s >= 0.0 && *s < f32::INFINITY))
+            {
+                invalid = Some((crate::unflatten(z * nx * ny + i, resolution), values[i]));
+                return Err(std::io::Error::other("an invalid σ_t value"));
+            }
+            for s in &mut values {
+                *s += 0.0;
+            }
+            summary.add(&values);
+            write_f32s(w, &values)?;
+        }
+        Ok(())
+    })
+    .map_err(|e| match invalid {
+        Some((voxel, value)) => IoError::Grid {
+            path: path.to_owned(),
+            source: GridError::InvalidSigma { voxel, value },
+        },
+        None => e.into(),
+    })?;
+    Ok(summary)
 }
 
 /// The most values [`read_npy_matrix`] accepts (2³⁰, 8 GiB as f64).
@@ -469,19 +640,34 @@ pub fn read_npy_matrix(path: &Path, columns: usize) -> Result<(usize, Vec<f64>),
         npy.data_start + width * count,
         npy.len,
     )?;
-    let mut bytes = vec![0u8; (width * count) as usize];
-    read_exact(&mut npy.file, &mut bytes, path)?;
-    let values = if width == 4 {
-        bytes
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64)
-            .collect()
-    } else {
-        bytes
-            .chunks_exact(8)
-            .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
-            .collect()
-    };
+    crate::budget::check_items::<f64>("the array", count as u128).map_err(|source| {
+        IoError::Memory {
+            path: path.to_owned(),
+            source,
+        }
+    })?;
+    let count = count as usize;
+    let width = width as usize;
+    let mut values = Vec::with_capacity(count);
+    let mut bytes = vec![0u8; (1 << 20).min(width * count)];
+    while values.len() < count {
+        let n = (count - values.len()).min(bytes.len() / width);
+        read_exact(&mut npy.file, &mut bytes[..width * n], path)?;
+        let piece = &bytes[..width * n];
+        if width == 4 {
+            values.extend(
+                piece
+                    .chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f64),
+            );
+        } else {
+            values.extend(
+                piece
+                    .chunks_exact(8)
+                    .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]])),
+            );
+        }
+    }
     Ok((rows as usize, values))
 }
 
@@ -492,10 +678,10 @@ fn write_npy_with(
     shape: &[usize],
     values: impl FnOnce(&mut BufWriter<File>) -> std::io::Result<()>,
 ) -> Result<(), IoError> {
-    write_atomically(path, |w| {
+    Ok(write_atomically(path, |w| {
         w.write_all(&npy_header_of(descr, shape))?;
         values(w)
-    })
+    })?)
 }
 
 /// Writes a 2D `.npy` array of little-endian `f32` (`'<f4'`), `rows × columns`, atomically.
@@ -510,11 +696,7 @@ pub fn write_npy_matrix_f32(
         rows * columns,
         "a matrix of {rows} × {columns} values"
     );
-    write_npy_with(path, "<f4", &[rows, columns], |w| {
-        values
-            .iter()
-            .try_for_each(|v| w.write_all(&v.to_le_bytes()))
-    })
+    write_npy_with(path, "<f4", &[rows, columns], |w| write_f32s(w, values))
 }
 
 /// Writes a 2D `.npy` array of little-endian `f64` (`'<f8'`), `rows × columns`, atomically.
@@ -536,54 +718,170 @@ pub fn write_npy_matrix_f64(
     })
 }
 
-/// Parses the Python-literal header dict: `{'descr': '<f4', 'fortran_order': False, 'shape': (z, y, x), }`.
+/// Parses the Python-literal header dict: `{'descr': '<f4', 'fortran_order': False, 'shape': (z, y, x), }`,
+/// as NumPy's reader does (`ast.literal_eval`, then exactly the keys `descr`, `fortran_order` and
+/// `shape`): any spacing and a trailing comma, single or double quotes, a tuple of non-negative
+/// integers (`(n,)`, `()`, `_` separators, Python 2's `L` suffix), `True`/`False`; later duplicate
+/// keys win. Anything else — another key, a missing one, a list for a shape, a NUL byte — is an
+/// error, as it is for NumPy.
 fn parse_npy_header(header: &str) -> Result<(String, bool, Vec<u64>), String> {
-    let body = header.trim_end_matches(['\n', ' ', '\0']).trim();
-    let body = body
-        .strip_prefix('{')
-        .and_then(|b| b.strip_suffix('}'))
-        .ok_or_else(|| format!("expected a {{...}} dict, found {body:?}"))?;
-    let value_of = |key: &str| -> Result<&str, String> {
-        let pat = format!("'{key}'");
-        let at = body
-            .find(&pat)
-            .ok_or_else(|| format!("the key '{key}' is missing"))?;
-        let rest = body[at + pat.len()..].trim_start();
-        rest.strip_prefix(':')
-            .map(str::trim_start)
-            .ok_or_else(|| format!("the key '{key}' has no value"))
-    };
-    let descr_v = value_of("descr")?;
-    let descr = descr_v
-        .strip_prefix('\'')
-        .and_then(|r| r.split('\'').next())
-        .ok_or_else(|| format!("descr is not a string: {descr_v:?}"))?
-        .to_owned();
-    let fortran_v = value_of("fortran_order")?;
-    let fortran = if fortran_v.starts_with("False") {
-        false
-    } else if fortran_v.starts_with("True") {
-        true
-    } else {
-        return Err(format!(
-            "fortran_order is neither True nor False: {fortran_v:?}"
-        ));
-    };
-    let shape_v = value_of("shape")?;
-    let inner = shape_v
-        .strip_prefix('(')
-        .and_then(|r| r.split(')').next())
-        .ok_or_else(|| format!("shape is not a tuple: {shape_v:?}"))?;
-    let shape = inner
-        .split(',')
-        .map(str::trim)
-        .filter(|s| !s.is_empty())
-        .map(|s| {
-            s.trim_end_matches('L')
+    #[derive(Debug, Clone, PartialEq)]
+    enum Value {
+        Str(String),
+        Bool(bool),
+        Tuple(Vec<u64>),
+    }
+    struct Parser<'a> {
+        rest: &'a str,
+    }
+    impl<'a> Parser<'a> {
+        fn skip_space(&mut self) {
+            self.rest = self
+                .rest
+                .trim_start_matches([' ', '\t', '\n', '\r', '\x0c']);
+        }
+        fn eat(&mut self, c: char) -> bool {
+            self.skip_space();
+            match self.rest.strip_prefix(c) {
+                Some(r) => {
+                    self.rest = r;
+                    true
+                }
+                None => false,
+            }
+        }
+        fn expect(&mut self, c: char) -> Result<(), String> {
+            if self.eat(c) {
+                Ok(())
+            } else {
+                Err(format!("expected '{c}' at {:?}", self.snippet()))
+            }
+        }
+        fn snippet(&self) -> String {
+            self.rest.chars().take(24).collect()
+        }
+        fn string(&mut self) -> Result<String, String> {
+            self.skip_space();
+            let quote = match self.rest.chars().next() {
+                Some(q @ ('\'' | '"')) => q,
+                _ => return Err(format!("expected a quoted string at {:?}", self.snippet())),
+            };
+            let body = &self.rest[1..];
+            let end = body
+                .find(quote)
+                .ok_or_else(|| "a string is not closed".to_owned())?;
+            let text = &body[..end];
+            if text.contains(['\\', '\n']) {
+                return Err(format!("string {text:?} has an escape or a line break"));
+            }
+            self.rest = &body[end + 1..];
+            Ok(text.to_owned())
+        }
+        fn integer(&mut self) -> Result<u64, String> {
+            self.skip_space();
+            let digits: &str = {
+                let end = self
+                    .rest
+                    .find(|c: char| !(c.is_ascii_digit() || c == '_'))
+                    .unwrap_or(self.rest.len());
+                &self.rest[..end]
+            };
+            // Python's integer literal: digits with single `_` between them, no leading zeros
+            // (but for zero itself).
+            let malformed = digits.is_empty()
+                || digits.starts_with('_')
+                || digits.ends_with('_')
+                || digits.contains("__");
+            let leading_zero = digits.len() > 1
+                && digits.starts_with('0')
+                && !digits.trim_matches(['0', '_']).is_empty();
+            let valid = !malformed && !leading_zero;
+            if !valid {
+                return Err(format!(
+                    "shape entry {:?} is not a non-negative integer",
+                    self.snippet()
+                ));
+            }
+            self.rest = &self.rest[digits.len()..];
+            if let Some(r) = self.rest.strip_prefix(['L', 'l']) {
+                self.rest = r;
+            }
+            digits
+                .replace('_', "")
                 .parse::<u64>()
-                .map_err(|_| format!("shape entry {s:?} is not a non-negative integer"))
-        })
-        .collect::<Result<Vec<_>, _>>()?;
+                .map_err(|_| format!("shape entry {digits} is too large"))
+        }
+        fn value(&mut self) -> Result<Value, String> {
+            self.skip_space();
+            if self.rest.starts_with(['\'', '"']) {
+                return Ok(Value::Str(self.string()?));
+            }
+            for (word, b) in [("True", true), ("False", false)] {
+                if let Some(r) = self.rest.strip_prefix(word)
+                    && !r.starts_with(|c: char| c.is_alphanumeric() || c == '_')
+                {
+                    self.rest = r;
+                    return Ok(Value::Bool(b));
+                }
+            }
+            if self.eat('(') {
+                let mut items = Vec::new();
+                let mut trailing_comma = false;
+                while !self.eat(')') {
+                    items.push(self.integer()?);
+                    trailing_comma = self.eat(',');
+                    if !trailing_comma {
+                        self.expect(')')?;
+                        break;
+                    }
+                }
+                // `(n)` is the integer n, not a tuple: NumPy rejects it as a shape.
+                if items.len() == 1 && !trailing_comma {
+                    return Err("shape (n) is not a tuple; a one-axis shape is (n,)".to_owned());
+                }
+                return Ok(Value::Tuple(items));
+            }
+            Err(format!("unexpected value at {:?}", self.snippet()))
+        }
+    }
+    if header.contains('\0') {
+        return Err("the header contains a NUL byte".to_owned());
+    }
+    let mut p = Parser { rest: header };
+    p.expect('{')?;
+    let mut entries: Vec<(String, Value)> = Vec::new();
+    while !p.eat('}') {
+        let key = p.string()?;
+        p.expect(':')?;
+        let value = p.value()?;
+        entries.retain(|(k, _)| *k != key);
+        entries.push((key, value));
+        if !p.eat(',') {
+            p.expect('}')?;
+            break;
+        }
+    }
+    p.skip_space();
+    if !p.rest.is_empty() {
+        return Err(format!("unexpected text after the dict: {:?}", p.snippet()));
+    }
+    let mut keys: Vec<&str> = entries.iter().map(|(k, _)| k.as_str()).collect();
+    keys.sort_unstable();
+    if keys != ["descr", "fortran_order", "shape"] {
+        return Err(format!(
+            "the keys are {keys:?}; a .npy header has exactly 'descr', 'fortran_order' and 'shape'"
+        ));
+    }
+    let get = |key: &str| &entries.iter().find(|(k, _)| k == key).expect("checked").1;
+    let Value::Str(descr) = get("descr").clone() else {
+        return Err("descr is not a string".to_owned());
+    };
+    let Value::Bool(fortran) = *get("fortran_order") else {
+        return Err("fortran_order is neither True nor False".to_owned());
+    };
+    let Value::Tuple(shape) = get("shape").clone() else {
+        return Err("shape is not a tuple of integers".to_owned());
+    };
     Ok((descr, fortran, shape))
 }
 
@@ -620,44 +918,8 @@ fn npy_header_of(descr: &str, shape: &[usize]) -> Vec<u8> {
 pub fn write_npy(path: &Path, grid: &VoxelGrid) -> Result<(), IoError> {
     let [nx, ny, nz] = grid.resolution();
     write_npy_with(path, "<f4", &[nz, ny, nx], |w| {
-        grid.sigma_t()
-            .iter()
-            .try_for_each(|s| w.write_all(&s.to_le_bytes()))
+        write_f32s(w, grid.sigma_t())
     })
-}
-
-/// Writes a file through a temporary sibling and renames it into place once `write` succeeded and
-/// the data reached the disk, so readers see either the old file or the complete new one.
-pub fn write_atomically(
-    path: &Path,
-    write: impl FnOnce(&mut BufWriter<File>) -> std::io::Result<()>,
-) -> Result<(), IoError> {
-    let write_err = |source| IoError::Write {
-        path: path.to_owned(),
-        source,
-    };
-    let file_name = path.file_name().ok_or_else(|| {
-        write_err(std::io::Error::new(
-            std::io::ErrorKind::InvalidInput,
-            "the path has no file name",
-        ))
-    })?;
-    let mut tmp_name = std::ffi::OsString::from(".");
-    tmp_name.push(file_name);
-    tmp_name.push(format!(".tmp-{}", std::process::id()));
-    let tmp = path.with_file_name(tmp_name);
-    let result = (|| {
-        let mut w = BufWriter::new(File::create(&tmp)?);
-        write(&mut w)?;
-        let file = w.into_inner().map_err(|e| e.into_error())?;
-        file.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if let Err(source) = result {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(write_err(source));
-    }
-    Ok(())
 }
 
 #[cfg(test)]
@@ -920,5 +1182,158 @@ mod tests {
                 ..
             })
         ));
+    }
+
+    /// Header texts and whether NumPy 2.4 accepts them (`np.load` of each, run once by hand): the
+    /// parser must agree, in both directions.
+    #[test]
+    fn npy_headers_are_accepted_exactly_where_numpy_accepts_them() {
+        let cases = [
+            (
+                "{'descr': '<f4', 'fortran_order': False, 'shape': (2, 3, 4), }",
+                true,
+            ),
+            (
+                "{\"descr\": \"<f4\", \"fortran_order\": False, \"shape\": (2, 3, 4)}",
+                true,
+            ),
+            (
+                "{'descr':'<f4','fortran_order':False,'shape':(2,3,4)}",
+                true,
+            ),
+            (
+                "{'descr': '<f4',\n 'fortran_order': False,\n 'shape': (2, 3, 4)}",
+                true,
+            ),
+            (
+                "{'descr': '>f4', 'fortran_order': False, 'shape': (2, 3, 4), 'descr': '<f4'}",
+                true,
+            ),
+            (
+                "{'descr': '<f4', 'fortran_order': False, 'shape': (2L, 3, 4)}",
+                true,
+            ),
+            (
+                "{'descr': '<f4', 'fortran_order': False, 'shape': (2, 3, 4), 'x': 1}",
+                false,
+            ),
+            ("{'descr': '<f4', 'shape': (2, 3, 4)}", false),
+            (
+                "{'descr': '<f4', 'fortran_order': False, 'shape': [2, 3, 4]}",
+                false,
+            ),
+            (
+                "{'descr': '<f4', 'fortran_order': False, 'shape': (24)}",
+                false,
+            ),
+            (
+                "{'descr': '<f4', 'fortran_order': False, 'shape': (-2, 3, 4)}",
+                false,
+            ),
+            (
+                "{'descr': '<f4', 'fortran_order': False, 'shape': (2.0, 3, 4)}",
+                false,
+            ),
+            (
+                "{'descr': '<f4', 'fortran_order': 0, 'shape': (2, 3, 4)}",
+                false,
+            ),
+            (
+                "{'descr': '<f4', 'fortran_order': False, 'shape': (2, 3, 4)}\0",
+                false,
+            ),
+            (
+                "{'descr': '<f4', 'fortran_order': False, 'shape': (2, 3, 4)} xx",
+                false,
+            ),
+            (
+                "{'descr': '<f4', 'fortran_order': False, 'shape': (02, 3, 4)}",
+                false,
+            ),
+            (
+                "{'descr': '<f4', 'fortran_order': False, 'shape': (True, 3, 4)}",
+                false,
+            ),
+            (
+                "{'descr': '<f4', 'fortran_order': False, 'shape': (2, 3, 4), 'shapex': (1,)}",
+                false,
+            ),
+        ];
+        for (header, numpy_accepts) in cases {
+            let parsed = parse_npy_header(header);
+            assert_eq!(parsed.is_ok(), numpy_accepts, "{header:?}: {parsed:?}");
+            if let Ok((descr, fortran, shape)) = parsed {
+                assert_eq!(
+                    (descr.as_str(), fortran, shape),
+                    ("<f4", false, vec![2, 3, 4])
+                );
+            }
+        }
+        // One-axis and empty shapes, and `_` separators, as Python writes them.
+        let one = parse_npy_header("{'descr': '<f8', 'fortran_order': True, 'shape': (1_000,)}");
+        assert_eq!(one.unwrap(), ("<f8".to_owned(), true, vec![1000]));
+        let scalar = parse_npy_header("{'descr': '<f4', 'fortran_order': False, 'shape': ()}");
+        assert_eq!(scalar.unwrap().2, Vec::<u64>::new());
+    }
+
+    #[test]
+    fn summaries_stream_what_reading_finds_and_refuse_what_reading_refuses() {
+        let d = tmp_dir("summary");
+        let g = sample_grid();
+        for name in ["s.vol", "s.npy"] {
+            let p = d.join(name);
+            write_grid(&p, &g).unwrap();
+            let bounds = (name == "s.npy").then_some(g.bounds());
+            assert_eq!(summarise(&p, bounds).unwrap(), GridSummary::of(&g));
+        }
+        let mut bad = vol_bytes(&g);
+        bad[48 + 8..48 + 12].copy_from_slice(&f32::NAN.to_le_bytes());
+        let p = write_bytes(&d, "nan.vol", &bad);
+        let (a, b) = (read_vol(&p).unwrap_err(), summarise(&p, None).unwrap_err());
+        assert_eq!(a.to_string(), b.to_string());
+        let p = write_bytes(&d, "short.vol", &vol_bytes(&g)[..60]);
+        assert!(matches!(
+            summarise(&p, None),
+            Err(IoError::Truncated { .. })
+        ));
+    }
+
+    #[test]
+    fn slices_write_the_grid_that_from_fn_builds() {
+        let d = tmp_dir("slices");
+        let b = Bounds::new(Vec3::new(-1.0, 0.0, 2.0), Vec3::new(2.0, 1.0, 4.0)).unwrap();
+        let f = |[x, y, z]: [usize; 3]| (x * 100 + y * 10 + z) as f32;
+        let want = VoxelGrid::from_fn([3, 4, 5], b, f).unwrap();
+        for name in ["w.vol", "w.npy"] {
+            let p = d.join(name);
+            let summary = write_grid_slices(&p, [3, 4, 5], b, |z, out| {
+                for (i, v) in out.iter_mut().enumerate() {
+                    *v = f([i % 3, i / 3, z]);
+                }
+            })
+            .unwrap();
+            assert_eq!(summary, GridSummary::of(&want));
+            assert_eq!(read_grid(&p, Some(b)).unwrap(), want);
+        }
+        // An invalid value is an error naming the voxel, and nothing is left behind.
+        let p = d.join("bad.vol");
+        let e = write_grid_slices(&p, [2, 2, 2], b, |z, out| {
+            out.fill(if z == 1 { -1.0 } else { 0.0 })
+        })
+        .unwrap_err();
+        assert!(
+            matches!(
+                e,
+                IoError::Grid {
+                    source: GridError::InvalidSigma {
+                        voxel: [0, 0, 1],
+                        ..
+                    },
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        assert!(!p.exists());
     }
 }

@@ -23,6 +23,7 @@
 
 pub mod bricks;
 pub mod budget;
+pub mod files;
 pub mod generate;
 pub mod io;
 pub mod lod;
@@ -47,13 +48,18 @@ pub enum GridError {
     )]
     TooManyVoxels {
         resolution: [usize; 3],
-        count: u128,
+        /// Saturated at `u64::MAX`.
+        count: u64,
         limit: u64,
     },
     #[error(
         "bounds min {min:?} max {max:?} are invalid: they must be finite with max > min on every axis"
     )]
     InvalidBounds { min: [f32; 3], max: [f32; 3] },
+    #[error(
+        "bounds min {min:?} max {max:?} span more than an f32 can hold: max − min overflows on some axis"
+    )]
+    BoundsTooLarge { min: [f32; 3], max: [f32; 3] },
     #[error("sigma_t at voxel {voxel:?} is {value}; it must be finite and >= 0 (1/world units)")]
     InvalidSigma { voxel: [usize; 3], value: f32 },
     #[error("sigma_t {value} is invalid: it must be finite and >= 0 (1/world units)")]
@@ -68,6 +74,13 @@ pub enum GridError {
     InvalidBrickSize { brick_size: usize },
 }
 
+impl GridError {
+    /// Every grid error is the input's: a resolution, bounds or σ_t someone gave.
+    pub fn is_bad_input(&self) -> bool {
+        true
+    }
+}
+
 /// An axis-aligned box in world units, finite with `max > min` on every axis.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Bounds {
@@ -79,9 +92,15 @@ impl Bounds {
     /// A validated box: finite corners with `max > min` on every axis.
     pub fn new(min: Vec3, max: Vec3) -> Result<Self, GridError> {
         let ok = min.is_finite() && max.is_finite() && max.cmpgt(min).all();
-        // `max - min` must also be finite, or voxel sizes would be infinite.
-        if !ok || !(max - min).is_finite() {
+        if !ok {
             return Err(GridError::InvalidBounds {
+                min: min.to_array(),
+                max: max.to_array(),
+            });
+        }
+        // `max - min` must also be finite, or voxel sizes would be infinite.
+        if !(max - min).is_finite() {
+            return Err(GridError::BoundsTooLarge {
                 min: min.to_array(),
                 max: max.to_array(),
             });
@@ -127,11 +146,67 @@ pub fn checked_voxel_count(resolution: [usize; 3]) -> Result<usize, GridError> {
     if count > MAX_VOXELS as u128 {
         return Err(GridError::TooManyVoxels {
             resolution,
-            count,
+            count: count.min(u64::MAX as u128) as u64,
             limit: MAX_VOXELS,
         });
     }
     Ok(count as usize)
+}
+
+/// What a grid holds, in numbers: its shape, its box and the range of its σ_t. Computed from a
+/// [`VoxelGrid`] or, without holding the voxels, while streaming a file ([`io::summarise`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GridSummary {
+    pub resolution: [usize; 3],
+    pub bounds: Bounds,
+    /// Voxels with σ_t > 0.
+    pub occupied: usize,
+    /// Smallest and largest σ_t over all voxels, 1/world units.
+    pub sigma_range: (f32, f32),
+    /// The same over the occupied voxels, `None` when there are none.
+    pub occupied_range: Option<(f32, f32)>,
+}
+
+impl GridSummary {
+    /// An empty summary of a grid of `resolution` over `bounds`, to [`GridSummary::add`] to.
+    pub fn start(resolution: [usize; 3], bounds: Bounds) -> Self {
+        Self {
+            resolution,
+            bounds,
+            occupied: 0,
+            sigma_range: (f32::INFINITY, f32::NEG_INFINITY),
+            occupied_range: None,
+        }
+    }
+
+    /// Adds valid σ_t values (finite, ≥ 0) to the summary.
+    pub fn add(&mut self, values: &[f32]) {
+        for &s in values {
+            self.sigma_range = (self.sigma_range.0.min(s), self.sigma_range.1.max(s));
+            if s > 0.0 {
+                self.occupied += 1;
+                let (lo, hi) = self.occupied_range.unwrap_or((s, s));
+                self.occupied_range = Some((lo.min(s), hi.max(s)));
+            }
+        }
+    }
+
+    /// The summary of a grid.
+    pub fn of(grid: &VoxelGrid) -> Self {
+        let mut s = Self::start(grid.resolution(), grid.bounds());
+        s.add(grid.sigma_t());
+        s
+    }
+
+    /// Number of voxels.
+    pub fn voxel_count(&self) -> usize {
+        self.resolution.iter().product()
+    }
+
+    /// Bytes the voxels take in memory as f32.
+    pub fn memory_bytes(&self) -> usize {
+        self.voxel_count() * std::mem::size_of::<f32>()
+    }
 }
 
 /// A dense grid of extinction coefficients σ_t (1/world units) over a box (world units).
@@ -382,13 +457,16 @@ mod tests {
             (Vec3::ZERO, Vec3::new(1.0, 0.0, 1.0)),
             (Vec3::ONE, Vec3::ZERO),
             (Vec3::ZERO, Vec3::new(f32::NAN, 1.0, 1.0)),
-            (Vec3::splat(-f32::MAX), Vec3::splat(f32::MAX)),
         ] {
             assert!(matches!(
                 Bounds::new(min, max),
                 Err(GridError::InvalidBounds { .. })
             ));
         }
+        // Finite and ordered, but the extent overflows: its own message, not "must be finite".
+        let e = Bounds::new(Vec3::splat(-3e38), Vec3::splat(3e38)).unwrap_err();
+        assert!(matches!(e, GridError::BoundsTooLarge { .. }), "{e}");
+        assert!(e.to_string().contains("overflows"), "{e}");
     }
 
     #[test]

@@ -79,6 +79,15 @@ pub enum MeshError {
     InvalidSigma { voxel: [usize; 3], value: f32 },
     #[error(transparent)]
     Grid(#[from] GridError),
+    #[error(transparent)]
+    Memory(#[from] crate::budget::MemoryError),
+}
+
+impl MeshError {
+    /// Every mesh error is the input's: the file, the mesh or the requested grid.
+    pub fn is_bad_input(&self) -> bool {
+        true
+    }
 }
 
 /// A triangle mesh: positions (world units) and index triples.
@@ -330,6 +339,11 @@ pub fn occupancy(
     mode: Mode,
 ) -> Result<Vec<bool>, MeshError> {
     let count = checked_voxel_count(resolution)?;
+    // Votes, interior and occupancy flags (a byte each), surface bits, then σ_t (4 bytes).
+    crate::budget::check(
+        format!("voxelising a {resolution:?} grid"),
+        count as u128 * 8,
+    )?;
     let geometry = GridGeometry::new(resolution, bounds);
     // The surface test and the BVH-driven interior vote are independent: run them side by side.
     let (surface, interior) = rayon::join(

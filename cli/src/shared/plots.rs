@@ -4,9 +4,9 @@
 use anyhow::{Result, anyhow};
 use plotters::prelude::*;
 use std::path::Path;
-use voxel_grid::io::write_atomically;
+use voxel_grid::files::write_atomically;
 
-const FONT: &[u8] = include_bytes!("../assets/fonts/DejaVuSans.ttf");
+const FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
 
 fn register_font() {
     static ONCE: std::sync::Once = std::sync::Once::new();

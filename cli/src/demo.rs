@@ -1,0 +1,102 @@
+//! `demo`: the main job on a built-in scene — exact and neural renders of three views with error
+//! heat maps, the run time against error table and plot, and a report beside the paper's figures.
+
+use crate::shared::args::{TracerArgs, demo_options};
+use crate::shared::describe::describe;
+use crate::shared::failure::{Result, create_dir};
+use crate::shared::load::builtin_model;
+use crate::shared::paths::check_distinct;
+use crate::shared::progress::{Ui, print_line};
+use crate::shared::reports::{
+    TRADEOFF_FILES, compare, compare_files, markdown, tradeoff, tradeoff_markdown, view_angles,
+    write_tradeoff,
+};
+use clap::Args;
+use std::path::PathBuf;
+use voxel_grid::GridSummary;
+use voxel_grid::files::write_atomically;
+use voxel_grid::voxelize::{Mode, Placement, SigmaT};
+
+#[derive(Args)]
+pub struct DemoArgs {
+    /// Voxelise this OBJ mesh (64 voxels along its longest axis) instead of the built-in cloud.
+    #[arg(long)]
+    mesh: Option<PathBuf>,
+    /// Where to write the demo's files.
+    #[arg(long, default_value = "voxtau-demo")]
+    out: PathBuf,
+}
+
+pub fn run(args: DemoArgs, ui: &Ui) -> Result<()> {
+    let grid_name = if args.mesh.is_some() {
+        "mesh.vol"
+    } else {
+        "cloud.vol"
+    };
+    let angles = view_angles(3);
+    let mut written: Vec<PathBuf> = compare_files(&angles)
+        .iter()
+        .map(String::as_str)
+        .chain(TRADEOFF_FILES)
+        .chain([grid_name, "report.md"])
+        .map(|f| args.out.join(f))
+        .collect();
+    written.sort();
+    let inputs: Vec<_> = args.mesh.iter().map(|m| ("--mesh", m.as_path())).collect();
+    let outputs: Vec<_> = written.iter().map(|p| ("--out", p.as_path())).collect();
+    check_distinct(&inputs, &outputs)?;
+    create_dir(&args.out)?;
+    let grid = match &args.mesh {
+        Some(mesh_path) => {
+            let spinner = ui.spinner("voxelising mesh");
+            let mesh = voxel_grid::voxelize::load_obj(mesh_path)?;
+            let grid = voxel_grid::voxelize::voxelize(
+                &mesh,
+                Placement::Fit { resolution: 64 },
+                Mode::Solid,
+                SigmaT::Constant(30.0),
+            )?;
+            spinner.finish_and_clear();
+            grid
+        }
+        None => voxel_grid::generate::cloud(64, 4.0, 1)?,
+    };
+    let path = args.out.join(grid_name);
+    voxel_grid::io::write_grid(&path, &grid)?;
+    let description = describe(&GridSummary::of(&grid));
+    print_line(&format!("wrote {}", path.display()));
+    print_line(&description);
+    // Exact and neural renders of three views with the built-in model, and the trade-off table.
+    let model = builtin_model()?;
+    let report = compare(
+        &grid,
+        &model,
+        demo_options(&grid),
+        &angles,
+        (512, 512),
+        &TracerArgs::automatic(),
+        &args.out,
+        ui,
+    )?;
+    let rows = tradeoff(&grid, &model, &[4, 8, 16], 3, ui)?;
+    write_tradeoff(&args.out, &rows)?;
+    let text = format!(
+        "# voxtau demo\n\nScene: {} ({}).\n\n{}\n## Run time against error\n\nOn the 262,144 rays of a 512×512 view at (φ, θ) = (30°, 60°); errors against the exact DDA over the rays it finds occluded.\n\n{}\nFiles: `view_*.png` (exact | neural | |error| heat map with its colour bar), `view_*_{{exact,neural,error}}.exr` (linear f32), `summary.json`, `tradeoff.json`, the grid itself.\n",
+        path.display(),
+        description.lines().next().unwrap_or(""),
+        markdown(&report),
+        tradeoff_markdown(&rows),
+    );
+    let report_path = args.out.join("report.md");
+    write_atomically(&report_path, |w| {
+        std::io::Write::write_all(w, text.as_bytes())
+    })?;
+    print_line(&format!(
+        "over the covered pixels of {} views: rho_c {:.4}, wMAPE {:.4} (paper: 0.961 / 0.049 at size 4, 0.920 / 0.093 at size 8)",
+        report.views.len(),
+        report.concordance.unwrap_or(f64::NAN),
+        report.wmape.unwrap_or(f64::NAN)
+    ));
+    print_line(&format!("report: {}", report_path.display()));
+    Ok(())
+}

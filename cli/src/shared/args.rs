@@ -1,0 +1,232 @@
+//! Arguments several commands share: how to compute throughput (the method, the tracer, the
+//! neural compositor), bounds and image sizes, and the defaults behind them.
+
+use super::failure::{Result, bad_argument};
+use clap::{Args, ValueEnum};
+use ground_truth::{DdaTracer, Skipping, ThroughputEstimator};
+use neural_model::model::Model;
+use std::path::PathBuf;
+use voxel_grid::{Bounds, Vec3, VoxelGrid};
+
+/// The brick edge the compositor uses unless told otherwise (see BENCHMARKS.md).
+pub const DEFAULT_BRICK: usize = 8;
+
+/// How many times smaller than the dense grid the demo's representation is (see BENCHMARKS.md).
+pub const DEFAULT_COMPRESSION: usize = 25;
+
+/// The demo's operating point: bricks of [`DEFAULT_BRICK`], 8-bit latents, the most detailed
+/// bricks split while the representation stays [`DEFAULT_COMPRESSION`]× smaller than the dense
+/// grid.
+pub fn demo_options(grid: &VoxelGrid) -> compositor::Options {
+    compositor::Options {
+        brick_size: DEFAULT_BRICK,
+        latent_bits: 8,
+        max_bytes: Some(grid.sigma_t().len() * 4 / DEFAULT_COMPRESSION),
+        out_of_domain: compositor::OutOfDomain::TraceExactly,
+    }
+}
+
+/// Parses `x0,y0,z0,x1,y1,z1` into bounds.
+pub fn parse_bounds(text: &str) -> Result<Bounds> {
+    let values: Vec<f32> = text
+        .split(',')
+        .map(|v| v.trim().parse::<f32>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| {
+            bad_argument(format!(
+                "bounds '{text}' are not six comma-separated numbers"
+            ))
+        })?;
+    let [x0, y0, z0, x1, y1, z1] = values[..] else {
+        return Err(bad_argument(format!(
+            "bounds '{text}' need six numbers: xmin,ymin,zmin,xmax,ymax,zmax"
+        )));
+    };
+    Ok(Bounds::new(Vec3::new(x0, y0, z0), Vec3::new(x1, y1, z1))?)
+}
+
+/// The largest image edge, pixels.
+pub const MAX_IMAGE_EDGE: usize = 16384;
+
+/// Parses `WIDTHxHEIGHT`.
+pub fn parse_size(text: &str) -> Result<(usize, usize)> {
+    let bad = || {
+        bad_argument(format!(
+            "image size '{text}' is not WIDTHxHEIGHT with both in 1..={MAX_IMAGE_EDGE}"
+        ))
+    };
+    let (w, h) = text.split_once(['x', 'X']).ok_or_else(bad)?;
+    let (w, h): (usize, usize) = (
+        w.trim().parse().map_err(|_| bad())?,
+        h.trim().parse().map_err(|_| bad())?,
+    );
+    if !(1..=MAX_IMAGE_EDGE).contains(&w) || !(1..=MAX_IMAGE_EDGE).contains(&h) {
+        return Err(bad());
+    }
+    Ok((w, h))
+}
+
+#[derive(Clone, Copy, ValueEnum, PartialEq, Eq)]
+pub enum MethodArg {
+    /// The exact voxel walk.
+    Dda,
+    /// A trained model (`--model`): the whole grid as one volume, or bricks with `--brick`.
+    Neural,
+}
+
+/// The neural compositor's settings, shared by every command that uses it.
+#[derive(Args, Clone)]
+pub struct NeuralArgs {
+    /// A model written by `voxtau train` (`--method neural` needs one; `compare` uses the
+    /// built-in model without it).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Split the grid into bricks of this many voxels per axis (a power of two) and composite
+    /// them; without it the whole grid is one volume (an N³ grid, N a power of two).
+    #[arg(long)]
+    pub brick: Option<usize>,
+    /// Bits per stored latent number, 32 or 8 (8: one f32 scale per latent). Needs --brick.
+    #[arg(long, default_value_t = 32, requires = "brick")]
+    pub latent_bits: u8,
+    /// Split the most detailed bricks in eight while the representation stays within this many
+    /// bytes. Needs --brick.
+    #[arg(long, requires = "brick")]
+    pub max_bytes: Option<usize>,
+    /// Bricks whose σ_t × edge exceeds the model's domain (16) are traced exactly (`exact`), split
+    /// in eight when that brings them into the domain (`split`), or read by the model anyway
+    /// (`extrapolate`). Needs --brick.
+    #[arg(long, value_enum, default_value = "exact", requires = "brick")]
+    pub out_of_domain: OutOfDomainArg,
+}
+
+#[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
+pub enum OutOfDomainArg {
+    Exact,
+    Split,
+    Extrapolate,
+}
+
+impl OutOfDomainArg {
+    pub fn policy(self) -> compositor::OutOfDomain {
+        match self {
+            OutOfDomainArg::Exact => compositor::OutOfDomain::TraceExactly,
+            OutOfDomainArg::Split => compositor::OutOfDomain::Split,
+            OutOfDomainArg::Extrapolate => compositor::OutOfDomain::Extrapolate,
+        }
+    }
+}
+
+impl NeuralArgs {
+    /// The compositor options for `brick`.
+    pub fn options(&self, brick: usize) -> compositor::Options {
+        compositor::Options {
+            brick_size: brick,
+            latent_bits: self.latent_bits,
+            max_bytes: self.max_bytes,
+            out_of_domain: self.out_of_domain.policy(),
+        }
+    }
+}
+
+/// How `trace` and `render` compute throughput: the method and the settings of each.
+#[derive(Args, Clone)]
+pub struct MethodArgs {
+    /// How to compute throughput.
+    #[arg(long, value_enum, default_value = "dda")]
+    pub method: MethodArg,
+    #[command(flatten)]
+    pub neural: NeuralArgs,
+    #[command(flatten)]
+    pub tracer: TracerArgs,
+}
+
+impl MethodArgs {
+    /// The model when the method needs one.
+    pub fn load_model(&self) -> Result<Option<Model>> {
+        match self.method {
+            MethodArg::Neural => {
+                let path =
+                    self.neural.model.as_ref().ok_or_else(|| {
+                        bad_argument("--method neural needs --model M.safetensors")
+                    })?;
+                Ok(Some(Model::load(path)?))
+            }
+            MethodArg::Dda => Ok(None),
+        }
+    }
+
+    /// The estimator for `grid`, behind the common interface (`model` from [`Self::load_model`]).
+    pub fn estimator<'a>(
+        &self,
+        grid: &'a VoxelGrid,
+        model: Option<&'a Model>,
+    ) -> Result<Box<dyn ThroughputEstimator + 'a>> {
+        Ok(match (self.method, self.neural.brick, model) {
+            (MethodArg::Neural, None, Some(model)) => {
+                Box::new(neural_model::estimator::NeuralVolume::new(model, grid)?)
+            }
+            (MethodArg::Neural, Some(brick), Some(model)) => Box::new(
+                compositor::Compositor::with_options(model, grid, self.neural.options(brick))?,
+            ),
+            (MethodArg::Neural, _, None) => {
+                return Err(bad_argument("--method neural needs --model M.safetensors"));
+            }
+            (MethodArg::Dda, _, _) => Box::new(self.tracer.tracer(grid)?),
+        })
+    }
+}
+
+#[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
+pub enum SkippingArg {
+    /// By brick occupancy: none over 50% of 8³ bricks occupied, the brick BVH otherwise (default).
+    Auto,
+    /// Walk coarse cells and bricks, descend into non-empty ones.
+    BrickDda,
+    /// Find where each ray crosses boxes of non-empty bricks with a BVH, walk those stretches.
+    BrickBvh,
+    /// Walk every voxel.
+    None,
+}
+
+/// How the exact tracer is set up, shared by the commands that trace.
+#[derive(Args, Clone)]
+pub struct TracerArgs {
+    /// Empty-space skipping structure.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub skipping: SkippingArg,
+    /// Brick edge (voxels) of --skipping brick-dda and brick-bvh.
+    #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u32).range(1..=1 << 30))]
+    pub brick_size: u32,
+    /// Stop a ray once τ falls below this (the absolute error of τ is then below it); off by default.
+    #[arg(long)]
+    pub early_exit: Option<f64>,
+}
+
+impl TracerArgs {
+    /// The defaults: automatic skipping, no early exit.
+    pub fn automatic() -> Self {
+        Self {
+            skipping: SkippingArg::Auto,
+            brick_size: DEFAULT_BRICK as u32,
+            early_exit: None,
+        }
+    }
+
+    pub fn skipping(&self) -> Skipping {
+        let brick_size = self.brick_size as usize;
+        match self.skipping {
+            SkippingArg::Auto => Skipping::Auto,
+            SkippingArg::None => Skipping::None,
+            SkippingArg::BrickDda => Skipping::BrickDda { brick_size },
+            SkippingArg::BrickBvh => Skipping::BrickBvh { brick_size },
+        }
+    }
+
+    pub fn tracer<'g>(&self, grid: &'g VoxelGrid) -> Result<DdaTracer<'g>> {
+        Ok(DdaTracer::with_options(
+            grid,
+            self.skipping(),
+            self.early_exit,
+        )?)
+    }
+}

@@ -1,0 +1,146 @@
+//! Images out: throughput as PNG or EXR, renders with a progress bar, and the side-by-side
+//! comparison with its error heat map.
+
+use super::failure::{Failure, Result, bad_argument};
+use super::progress::Ui;
+use ground_truth::ThroughputEstimator;
+use ground_truth::render::{OrthoView, ThroughputImage};
+use std::path::Path;
+use voxel_grid::files::write_atomically;
+
+/// The absolute error that maps to the top of the heat map's colour bar.
+pub const HEAT_SCALE: f32 = 0.1;
+
+/// The image kinds commands write: true for PNG, false for EXR, an error otherwise.
+pub fn image_is_png(path: &Path) -> Result<bool> {
+    match voxel_grid::io::lowercase_extension(path).as_deref() {
+        Some("png") => Ok(true),
+        Some("exr") => Ok(false),
+        _ => Err(bad_argument(format!(
+            "'{}' must end in .png or .exr",
+            path.display()
+        ))),
+    }
+}
+
+/// Encodes an image into memory, naming `path` if the encoder fails.
+fn encode(
+    path: &Path,
+    write: impl FnOnce(&mut std::io::Cursor<Vec<u8>>) -> image::ImageResult<()>,
+) -> Result<Vec<u8>> {
+    let mut bytes = std::io::Cursor::new(Vec::new());
+    write(&mut bytes).map_err(|e| {
+        Failure::internal(anyhow::anyhow!("cannot encode '{}': {e}", path.display()))
+    })?;
+    Ok(bytes.into_inner())
+}
+
+/// Writes one channel of values in [0, 1] as PNG (8-bit, linear) or EXR (float32 RGB), atomically.
+pub fn write_image(path: &Path, width: usize, height: usize, values: &[f32]) -> Result<()> {
+    let is_png = image_is_png(path)?;
+    let (w, h) = (width as u32, height as u32);
+    voxel_grid::budget::check(
+        format!("encoding a {width}x{height} image"),
+        width as u128 * height as u128 * if is_png { 2 } else { 24 },
+    )?;
+    let bytes = if is_png {
+        let pixels: Vec<u8> = values
+            .iter()
+            .map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
+            .collect();
+        let img = image::GrayImage::from_raw(w, h, pixels).expect("one value per pixel");
+        encode(path, |b| img.write_to(b, image::ImageFormat::Png))?
+    } else {
+        let pixels: Vec<f32> = values.iter().flat_map(|&v| [v, v, v]).collect();
+        let img = image::Rgb32FImage::from_raw(w, h, pixels).expect("one value per pixel");
+        encode(path, |b| img.write_to(b, image::ImageFormat::OpenExr))?
+    };
+    write_atomically(path, |f| std::io::Write::write_all(f, &bytes))?;
+    Ok(())
+}
+
+/// Renders `view` with `estimator` in bands of rows, with a progress bar.
+pub fn render_image(
+    estimator: &dyn ThroughputEstimator,
+    view: &OrthoView,
+    samples: usize,
+    ui: &Ui,
+) -> Result<ThroughputImage> {
+    let bar = ui.bar(view.height as u64, "rendering");
+    let image = ground_truth::render::render_with_progress(estimator, view, samples, |rows| {
+        bar.inc(rows as u64)
+    })?;
+    bar.finish_and_clear();
+    Ok(image)
+}
+
+/// A colour for `v` in [0, 1]: black → purple → orange → yellow.
+fn heat(v: f32) -> [u8; 3] {
+    const STOPS: [[f32; 3]; 5] = [
+        [0.0, 0.0, 0.0],
+        [0.33, 0.05, 0.45],
+        [0.8, 0.2, 0.3],
+        [0.98, 0.6, 0.05],
+        [1.0, 1.0, 0.6],
+    ];
+    let x = v.clamp(0.0, 1.0) * (STOPS.len() - 1) as f32;
+    let i = (x.floor() as usize).min(STOPS.len() - 2);
+    let t = x - i as f32;
+    std::array::from_fn(|c| ((STOPS[i][c] * (1.0 - t) + STOPS[i + 1][c] * t) * 255.0).round() as u8)
+}
+
+/// exact | neural | heat map of |error| | colour bar, as one PNG.
+pub fn write_side_by_side(
+    path: &Path,
+    exact: &ThroughputImage,
+    neural: &ThroughputImage,
+    error: &[f32],
+) -> Result<()> {
+    let (width, height) = (exact.width, exact.height);
+    let gap = 8;
+    let bar = 24;
+    let total_w = 3 * width + 3 * gap + bar;
+    voxel_grid::budget::check(
+        format!("a {total_w}x{height} comparison image"),
+        total_w as u128 * height as u128 * 6,
+    )?;
+    let mut img =
+        image::RgbImage::from_pixel(total_w as u32, height as u32, image::Rgb([40, 40, 40]));
+    let grey = |v: f32| {
+        let g = (v.clamp(0.0, 1.0) * 255.0).round() as u8;
+        [g, g, g]
+    };
+    for y in 0..height {
+        for x in 0..width {
+            let i = y * width + x;
+            img.put_pixel(x as u32, y as u32, image::Rgb(grey(exact.tau[i])));
+            img.put_pixel(
+                (width + gap + x) as u32,
+                y as u32,
+                image::Rgb(grey(neural.tau[i])),
+            );
+            img.put_pixel(
+                (2 * (width + gap) + x) as u32,
+                y as u32,
+                image::Rgb(heat(error[i] / HEAT_SCALE)),
+            );
+        }
+    }
+    // The colour bar: HEAT_SCALE at the top, 0 at the bottom, ticks at quarters.
+    let x0 = 3 * (width + gap);
+    for y in 0..height {
+        let v = 1.0 - y as f32 / (height.max(2) - 1) as f32;
+        let tick = (0..=4).any(|q| (y as i64 - (q * (height - 1) / 4) as i64).abs() <= 1);
+        for x in 0..bar {
+            let c = if tick && x < 6 {
+                [255, 255, 255]
+            } else {
+                heat(v)
+            };
+            img.put_pixel((x0 + x) as u32, y as u32, image::Rgb(c));
+        }
+    }
+    let bytes = encode(path, |b| img.write_to(b, image::ImageFormat::Png))?;
+    write_atomically(path, |f| std::io::Write::write_all(f, &bytes))?;
+    Ok(())
+}

@@ -1,0 +1,436 @@
+//! The reports that `compare`, `bench tradeoff` and the demo write: exact and neural renders of
+//! the same pixels side by side, and run time against error of every method on one set of rays.
+
+use super::args::{DEFAULT_BRICK, DEFAULT_COMPRESSION, TracerArgs, demo_options};
+use super::failure::{Result, create_dir};
+use super::images::{HEAT_SCALE, render_image, write_image, write_side_by_side};
+use super::progress::Ui;
+use ground_truth::render::OrthoView;
+use ground_truth::{DdaTracer, Skipping};
+use neural_model::model::Model;
+use serde::Serialize;
+use std::path::Path;
+use std::time::Instant;
+use voxel_grid::VoxelGrid;
+use voxel_grid::files::write_atomically;
+
+/// Error and cost of one view.
+#[derive(Debug, Clone, Serialize)]
+pub struct ViewReport {
+    pub phi_degrees: f64,
+    pub theta_degrees: f64,
+    /// Pixels the volume covers (exact M = 1): the ones ρ_c and wMAPE are taken over.
+    pub covered_pixels: usize,
+    pub concordance: Option<f64>,
+    pub wmape: Option<f64>,
+    /// PSNR over the whole image (peak 1).
+    pub psnr_db: Option<f64>,
+    pub max_abs_error: Option<f64>,
+    /// Fraction of all pixels whose occlusion flag agrees.
+    pub occlusion_accuracy: f64,
+    pub exact_seconds: f64,
+    pub neural_seconds: f64,
+    pub image: String,
+}
+
+/// The summary of a comparison.
+#[derive(Debug, Clone, Serialize)]
+pub struct CompareReport {
+    pub grid_resolution: [usize; 3],
+    pub brick: usize,
+    pub latent_bits: u8,
+    pub encode_seconds: f64,
+    pub stats: compositor::Stats,
+    /// Dense grid bytes over representation bytes.
+    pub compression: f64,
+    pub views: Vec<ViewReport>,
+    /// Over all covered pixels of all views.
+    pub concordance: Option<f64>,
+    pub wmape: Option<f64>,
+}
+
+/// The `(φ, θ)` of `k` views (degrees): around the volume, alternating above and below.
+pub fn view_angles(k: usize) -> Vec<(f64, f64)> {
+    (0..k.max(1))
+        .map(|i| {
+            (
+                30.0 + 360.0 * i as f64 / k.max(1) as f64,
+                if i % 2 == 0 { 60.0 } else { 115.0 },
+            )
+        })
+        .collect()
+}
+
+/// The files `compare` writes into its folder for the views at `angles`.
+pub fn compare_files(angles: &[(f64, f64)]) -> Vec<String> {
+    let mut files = vec!["summary.json".to_owned(), "summary.md".to_owned()];
+    for &(phi, theta) in angles {
+        let name = view_name(phi, theta);
+        for suffix in [".png", "_exact.exr", "_neural.exr", "_error.exr"] {
+            files.push(format!("{name}{suffix}"));
+        }
+    }
+    files
+}
+
+/// The file name stem of a view.
+fn view_name(phi: f64, theta: f64) -> String {
+    format!("view_phi{phi:.0}_theta{theta:.0}")
+}
+
+/// Renders every view both ways, writes the images and `summary.{json,md}` into `out`.
+#[allow(clippy::too_many_arguments)]
+pub fn compare(
+    grid: &VoxelGrid,
+    model: &Model,
+    options: compositor::Options,
+    angles: &[(f64, f64)],
+    (width, height): (usize, usize),
+    tracer_args: &TracerArgs,
+    out: &Path,
+    ui: &Ui,
+) -> Result<CompareReport> {
+    create_dir(out)?;
+    let tracer = tracer_args.tracer(grid)?;
+    let start = Instant::now();
+    let comp = compositor::Compositor::with_options(model, grid, options)?;
+    let encode_seconds = start.elapsed().as_secs_f64();
+    let stats = comp.stats();
+    let mut views = Vec::new();
+    let (mut all_exact, mut all_neural) = (Vec::new(), Vec::new());
+    for &(phi, theta) in angles {
+        let view = OrthoView::new(
+            grid.bounds(),
+            phi.to_radians(),
+            theta.to_radians(),
+            width,
+            height,
+        );
+        let t = Instant::now();
+        let exact = render_image(&tracer, &view, 1, ui)?;
+        let exact_seconds = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let neural = render_image(&comp, &view, 1, ui)?;
+        let neural_seconds = t.elapsed().as_secs_f64();
+        let name = view_name(phi, theta);
+        write_image(
+            &out.join(format!("{name}_exact.exr")),
+            width,
+            height,
+            &exact.tau,
+        )?;
+        write_image(
+            &out.join(format!("{name}_neural.exr")),
+            width,
+            height,
+            &neural.tau,
+        )?;
+        let error: Vec<f32> = exact
+            .tau
+            .iter()
+            .zip(&neural.tau)
+            .map(|(a, b)| (a - b).abs())
+            .collect();
+        write_image(
+            &out.join(format!("{name}_error.exr")),
+            width,
+            height,
+            &error,
+        )?;
+        let png = out.join(format!("{name}.png"));
+        write_side_by_side(&png, &exact, &neural, &error)?;
+        let covered: Vec<usize> = (0..exact.tau.len())
+            .filter(|&i| exact.occlusion[i] > 0.5)
+            .collect();
+        let a: Vec<f64> = covered.iter().map(|&i| exact.tau[i] as f64).collect();
+        let f: Vec<f64> = covered.iter().map(|&i| neural.tau[i] as f64).collect();
+        let full_a: Vec<f64> = exact.tau.iter().map(|&v| v as f64).collect();
+        let full_f: Vec<f64> = neural.tau.iter().map(|&v| v as f64).collect();
+        let agree = exact
+            .occlusion
+            .iter()
+            .zip(&neural.occlusion)
+            .filter(|(a, b)| (**a > 0.5) == (**b > 0.5))
+            .count();
+        views.push(ViewReport {
+            phi_degrees: phi,
+            theta_degrees: theta,
+            covered_pixels: covered.len(),
+            concordance: metrics::concordance(&a, &f).ok(),
+            wmape: metrics::wmape(&a, &f).ok(),
+            psnr_db: metrics::psnr(&full_a, &full_f, 1.0).ok(),
+            max_abs_error: metrics::max_abs_error(&full_a, &full_f).ok(),
+            occlusion_accuracy: agree as f64 / exact.occlusion.len().max(1) as f64,
+            exact_seconds,
+            neural_seconds,
+            image: png.file_name().unwrap().to_string_lossy().into_owned(),
+        });
+        all_exact.extend(a);
+        all_neural.extend(f);
+    }
+    let report = CompareReport {
+        grid_resolution: grid.resolution(),
+        brick: options.brick_size,
+        latent_bits: options.latent_bits,
+        encode_seconds,
+        stats,
+        compression: stats.dense_bytes as f64 / stats.representation_bytes.max(1) as f64,
+        views,
+        concordance: metrics::concordance(&all_exact, &all_neural).ok(),
+        wmape: metrics::wmape(&all_exact, &all_neural).ok(),
+    };
+    let json = serde_json::to_string_pretty(&report)?;
+    write_atomically(&out.join("summary.json"), |w| {
+        std::io::Write::write_all(w, json.as_bytes())
+    })?;
+    let md = markdown(&report);
+    write_atomically(&out.join("summary.md"), |w| {
+        std::io::Write::write_all(w, md.as_bytes())
+    })?;
+    Ok(report)
+}
+
+/// The summary as Markdown.
+pub fn markdown(r: &CompareReport) -> String {
+    let f = |x: Option<f64>| x.map_or("—".to_owned(), |v| format!("{v:.4}"));
+    let mut s = format!(
+        "# Exact vs neural throughput\n\nGrid {}×{}×{}, bricks of {} voxels: {} bricks, {} occupied, {} split in eight, {} distinct latents of {}-bit numbers, {} traced exactly (outside the model's σ domain). Representation {} bytes against {} dense ({:.1}× smaller); encoding took {:.3} s.\n\nρ_c and wMAPE are over the pixels the volume covers (exact M = 1); PSNR over the whole image. Images: exact | neural | |error| (black 0 → yellow {HEAT_SCALE} and above; colour bar on the right).\n\n| view (φ, θ) | covered pixels | ρ_c | wMAPE | PSNR (dB) | max error | M accuracy | exact (s) | neural (s) | image |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
+        r.grid_resolution[0],
+        r.grid_resolution[1],
+        r.grid_resolution[2],
+        r.brick,
+        r.stats.bricks,
+        r.stats.occupied_bricks,
+        r.stats.split_bricks,
+        r.stats.unique_latents,
+        r.latent_bits,
+        r.stats.exact_bricks,
+        r.stats.representation_bytes,
+        r.stats.dense_bytes,
+        r.compression,
+        r.encode_seconds,
+    );
+    for v in &r.views {
+        s.push_str(&format!(
+            "| ({:.0}°, {:.0}°) | {} | {} | {} | {} | {} | {:.4} | {:.3} | {:.3} | {} |\n",
+            v.phi_degrees,
+            v.theta_degrees,
+            v.covered_pixels,
+            f(v.concordance),
+            f(v.wmape),
+            v.psnr_db.map_or("—".to_owned(), |p| format!("{p:.1}")),
+            f(v.max_abs_error),
+            v.occlusion_accuracy,
+            v.exact_seconds,
+            v.neural_seconds,
+            v.image
+        ));
+    }
+    s.push_str(&format!(
+        "| all views | | {} | {} | | | | | | |\n\nThe paper (Gillooly et al., CVMP 2023) reports ρ_c 0.961 / wMAPE 0.049 at cube size 4 and 0.920 / 0.093 at size 8.\n",
+        f(r.concordance),
+        f(r.wmape)
+    ));
+    s
+}
+
+/// One method's row of the trade-off table.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct TradeoffRow {
+    pub method: String,
+    pub parameters: String,
+    pub median_seconds: f64,
+    pub rays_per_second: f64,
+    pub wmape: Option<f64>,
+    pub concordance: Option<f64>,
+    pub max_abs_error: Option<f64>,
+    /// Bytes of what the method reads (grid or latents plus brick index).
+    pub bytes: usize,
+}
+
+/// Times every method on the rays of a 512×512 view at (φ, θ) = (30°, 60°); errors are against
+/// the exact DDA on the same rays, over the rays whose exact M = 1.
+pub fn tradeoff(
+    grid: &VoxelGrid,
+    model: &neural_model::model::Model,
+    bricks: &[usize],
+    runs: usize,
+    ui: &Ui,
+) -> Result<Vec<TradeoffRow>> {
+    use ground_truth::ThroughputEstimator;
+    let view = ground_truth::render::OrthoView::new(
+        grid.bounds(),
+        30f64.to_radians(),
+        60f64.to_radians(),
+        512,
+        512,
+    );
+    let rays = ground_truth::render::view_rays(&view, 1);
+    let reference = DdaTracer::with_options(grid, Skipping::None, None)?.trace_rays(&rays);
+    let covered: Vec<usize> = (0..rays.len()).filter(|&i| reference[i].occluded).collect();
+    let actual: Vec<f64> = covered.iter().map(|&i| reference[i].tau).collect();
+    let mut rows = Vec::new();
+    let mut measure = |method: &str,
+                       parameters: String,
+                       bytes: usize,
+                       estimator: &dyn ThroughputEstimator|
+     -> Result<()> {
+        let mut times = Vec::new();
+        let mut out = Vec::new();
+        for _ in 0..runs.max(1) {
+            let t = Instant::now();
+            out = estimator.trace(&rays)?;
+            times.push(t.elapsed().as_secs_f64());
+        }
+        let forecast: Vec<f64> = covered.iter().map(|&i| out[i].tau).collect();
+        let seconds = median(times);
+        rows.push(TradeoffRow {
+            method: method.to_owned(),
+            parameters,
+            median_seconds: seconds,
+            rays_per_second: rays.len() as f64 / seconds,
+            wmape: metrics::wmape(&actual, &forecast).ok(),
+            concordance: metrics::concordance(&actual, &forecast).ok(),
+            max_abs_error: metrics::max_abs_error(&actual, &forecast).ok(),
+            bytes,
+        });
+        ui.say(format!(
+            "{method} {} done",
+            rows.last().map_or("", |r| r.parameters.as_str())
+        ));
+        Ok(())
+    };
+    let dense = grid.sigma_t().len() * 4;
+    for (name, skipping) in [("auto", Skipping::Auto), ("none", Skipping::None)] {
+        let t = DdaTracer::with_options(grid, skipping, None)?;
+        measure("exact DDA", format!("skipping {name}"), dense, &t)?;
+    }
+    let mut coarse = grid.clone();
+    for factor in [2, 4] {
+        coarse = coarse.downsample2(voxel_grid::lod::Reduction::Mean);
+        let t = DdaTracer::with_options(&coarse, Skipping::Auto, None)?;
+        measure(
+            "DDA, downsampled grid",
+            format!("{factor}× (block mean)"),
+            coarse.sigma_t().len() * 4,
+            &t,
+        )?;
+    }
+    for eps in [1e-3, 1e-2] {
+        let t = DdaTracer::with_options(grid, Skipping::Auto, Some(eps))?;
+        measure("DDA, early exit", format!("τ < {eps}"), dense, &t)?;
+    }
+    let mut configs: Vec<(compositor::Options, String)> = bricks
+        .iter()
+        .map(|&b| (compositor::Options::new(b), format!("brick {b}")))
+        .collect();
+    configs.push((
+        demo_options(grid),
+        format!(
+            "brick {}, 8-bit latents, split within dense/{}",
+            DEFAULT_BRICK, DEFAULT_COMPRESSION
+        ),
+    ));
+    for (options, name) in configs {
+        let t = Instant::now();
+        let comp = compositor::Compositor::with_options(model, grid, options)?;
+        let encode = t.elapsed().as_secs_f64();
+        let stats = comp.stats();
+        measure(
+            "neural compositor",
+            format!(
+                "{name} ({} latents, encoded in {:.0} ms)",
+                stats.unique_latents,
+                1e3 * encode
+            ),
+            stats.representation_bytes,
+            &comp,
+        )?;
+    }
+    Ok(rows)
+}
+
+/// The files `write_tradeoff` writes into its folder.
+pub const TRADEOFF_FILES: [&str; 4] = [
+    "tradeoff.md",
+    "tradeoff.json",
+    "tradeoff.png",
+    "tradeoff.svg",
+];
+
+/// The trade-off table as Markdown.
+pub fn tradeoff_markdown(rows: &[TradeoffRow]) -> String {
+    let f = |x: Option<f64>| x.map_or("—".to_owned(), |v| format!("{v:.4}"));
+    let mut s = String::from(
+        "| method | parameters | median time (s) | rays/s | wMAPE | ρ_c | max error | bytes |\n| --- | --- | --- | --- | --- | --- | --- | --- |\n",
+    );
+    for r in rows {
+        s.push_str(&format!(
+            "| {} | {} | {:.4} | {:.2} M | {} | {} | {} | {} |\n",
+            r.method,
+            r.parameters,
+            r.median_seconds,
+            r.rays_per_second / 1e6,
+            f(r.wmape),
+            f(r.concordance),
+            f(r.max_abs_error),
+            r.bytes
+        ));
+    }
+    s
+}
+
+/// Writes `tradeoff.md`, `tradeoff.json` and the plot `tradeoff.{png,svg}` into `out`.
+pub fn write_tradeoff(out: &Path, rows: &[TradeoffRow]) -> Result<()> {
+    create_dir(out)?;
+    let md = tradeoff_markdown(rows);
+    write_atomically(&out.join("tradeoff.md"), |w| {
+        std::io::Write::write_all(w, md.as_bytes())
+    })?;
+    let json = serde_json::to_string_pretty(rows)?;
+    write_atomically(&out.join("tradeoff.json"), |w| {
+        std::io::Write::write_all(w, json.as_bytes())
+    })?;
+    // Exact methods have wMAPE 0, which a log axis cannot show: they sit on a floor of 1e-6.
+    let methods: Vec<&str> = rows.iter().fold(Vec::new(), |mut m, r| {
+        if !m.contains(&r.method.as_str()) {
+            m.push(r.method.as_str());
+        }
+        m
+    });
+    let points: Vec<super::plots::LabelledPoint> = rows
+        .iter()
+        .map(|r| super::plots::LabelledPoint {
+            x: r.median_seconds,
+            y: r.wmape.unwrap_or(0.0).max(1e-6),
+            label: if r.wmape.unwrap_or(0.0) > 1e-6 || r.method.starts_with("neural") {
+                format!("  {}", r.parameters.split(" (").next().unwrap_or(""))
+            } else {
+                String::new()
+            },
+            series: methods.iter().position(|m| *m == r.method).unwrap_or(0),
+        })
+        .collect();
+    let series: Vec<String> = methods.iter().map(|m| m.to_string()).collect();
+    super::plots::loglog_scatter(
+        &out.join("tradeoff.png"),
+        &out.join("tradeoff.svg"),
+        "Run time against error on the same rays",
+        "median time (s)",
+        "wMAPE over occluded rays (exact: 1e-6)",
+        &series,
+        &points,
+    )?;
+    Ok(())
+}
+
+/// The median of some timings.
+pub fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
