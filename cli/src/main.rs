@@ -68,8 +68,34 @@ enum Command {
     Demo(demo::DemoArgs),
 }
 
+/// clap's message for a bad command line, on one line: its first paragraph (the error and what it
+/// lists), without the usage and the hints that follow.
+fn one_line_usage_error(e: &clap::Error) -> String {
+    let text = e.render().to_string();
+    let first: Vec<&str> = text
+        .lines()
+        .map(str::trim)
+        .take_while(|l| !l.is_empty() && !l.starts_with("Usage:"))
+        .collect();
+    let line = first.join(" ");
+    shared::failure::escape_controls(line.strip_prefix("error: ").unwrap_or(&line))
+}
+
 fn main() -> ExitCode {
-    let cli = Cli::parse();
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => {
+            use clap::error::ErrorKind::*;
+            if matches!(
+                e.kind(),
+                DisplayHelp | DisplayVersion | DisplayHelpOnMissingArgumentOrSubcommand
+            ) {
+                e.exit();
+            }
+            eprintln!("voxtau: error: {}", one_line_usage_error(&e));
+            return ExitCode::from(2);
+        }
+    };
     let ui = shared::progress::Ui::new(cli.quiet);
     let result = match cli.command {
         Command::Voxelize(args) => grid_cmds::voxelize(args, &ui),

@@ -91,6 +91,11 @@ pub struct RenderArgs {
 pub fn render(args: RenderArgs, ui: &Ui) -> Result<()> {
     let start = Instant::now();
     let (width, height) = parse_size(&args.size)?;
+    // τ and occlusion as f32, and an encoded copy of one of them.
+    voxel_grid::budget::check(
+        format!("--size {width}x{height}: the image"),
+        width as u128 * height as u128 * 32,
+    )?;
     image_is_png(&args.out)?;
     let mut outputs = vec![("--out", args.out.as_path())];
     if let Some(p) = &args.occlusion {

@@ -1,38 +1,9 @@
 //! End-to-end tests of the `voxtau` binary: outputs, exit codes and one-line error messages.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
 
-fn voxtau(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_voxtau"))
-        .args(args)
-        .output()
-        .expect("the voxtau binary runs")
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("voxtau-cli-{name}-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-/// A failed run: exit status 2 and one line naming `must_mention`.
-fn assert_bad_input(o: &Output, must_mention: &[&str]) {
-    assert_eq!(o.status.code(), Some(2), "stderr: {}", stderr(o));
-    let err = stderr(o);
-    assert_eq!(
-        err.trim_end().lines().count(),
-        1,
-        "one line expected: {err}"
-    );
-    for m in must_mention {
-        assert!(err.contains(m), "{err:?} should mention {m:?}");
-    }
-}
+use common::*;
+use std::path::Path;
 
 #[test]
 fn generate_writes_the_library_grid_and_info_describes_it() {
@@ -100,12 +71,6 @@ fn voxelize_writes_a_solid_grid_in_both_formats() {
     }
 }
 
-fn write(d: &Path, name: &str, bytes: &[u8]) -> String {
-    let p = d.join(name);
-    std::fs::write(&p, bytes).unwrap();
-    p.to_str().unwrap().to_owned()
-}
-
 #[test]
 fn bad_inputs_exit_2_with_one_line_naming_the_file() {
     let d = scratch("bad");
@@ -152,14 +117,6 @@ fn bad_inputs_exit_2_with_one_line_naming_the_file() {
         "generate", "--shape", "sphere", "--res", "4", "--sigma", "NaN", "--out", out_s,
     ]);
     assert_bad_input(&o, &["NaN"]);
-}
-
-/// A homogeneous unit cube of σ_t = 2 in a .vol file.
-fn cube_grid(d: &Path) -> String {
-    let g = voxel_grid::VoxelGrid::filled([4, 4, 4], voxel_grid::Bounds::unit(), 2.0).unwrap();
-    let p = d.join("cube.vol");
-    voxel_grid::io::write_vol(&p, &g).unwrap();
-    p.to_str().unwrap().to_owned()
 }
 
 #[test]
@@ -223,15 +180,6 @@ fn trace_csv_gives_beer_lambert_per_row_in_order() {
     for (r, od) in expected.iter().enumerate() {
         assert!((values[3 * r + 1] - od).abs() < 1e-6, "{values:?}");
     }
-}
-
-/// The committed model of the shipped default config.
-fn committed_model() -> String {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../models/default.safetensors")
-        .to_str()
-        .unwrap()
-        .to_owned()
 }
 
 #[test]

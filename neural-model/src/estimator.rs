@@ -99,6 +99,16 @@ impl Model {
             };
             let od = p.optical_depth.to_vec1::<f32>()?;
             let logit = p.occlusion_logit.to_vec1::<f32>()?;
+            if let Some(i) = od
+                .iter()
+                .zip(&logit)
+                .position(|(o, l)| !(o.is_finite() && l.is_finite()))
+            {
+                return Err(ModelError::NonFiniteOutput {
+                    optical_depth: od[i],
+                    logit: logit[i],
+                });
+            }
             out.extend(od.into_iter().zip(logit).map(|(o, l)| (o as f64, l >= 0.0)));
         }
         Ok(out)

@@ -54,6 +54,10 @@ pub enum ModelError {
     },
     #[error("'{path}' is not a voxtau model: {reason}")]
     BadModelFile { path: PathBuf, reason: String },
+    #[error(
+        "the model answered optical depth {optical_depth} (occlusion logit {logit}): its weights overflow on this input"
+    )]
+    NonFiniteOutput { optical_depth: f32, logit: f32 },
     #[error(transparent)]
     Memory(#[from] voxel_grid::budget::MemoryError),
     #[error(transparent)]
@@ -75,6 +79,7 @@ impl ModelError {
             | ModelError::UnsupportedGrid { .. }
             | ModelError::NotInThisReadout { .. }
             | ModelError::BadModelFile { .. }
+            | ModelError::NonFiniteOutput { .. }
             | ModelError::Memory(_) => true,
             ModelError::Io(e) => e.is_bad_input(),
             ModelError::VolumeOutOfRange { .. }
@@ -269,6 +274,10 @@ fn chord_coarsening_weight(l: usize, seed: u64) -> Vec<f32> {
     }
     weight
 }
+
+/// The largest weight magnitude a model file may hold: trained weights are of order one, and
+/// beyond this the network's sums overflow f32 long before any answer means anything.
+pub const MAX_WEIGHT: f32 = 1e6;
 
 /// The network and its variables.
 pub struct Model {
@@ -826,9 +835,13 @@ impl Model {
             }
             let tensor = tensor.to_dtype(DType::F32)?;
             let values = tensor.flatten_all()?.to_vec1::<f32>()?;
-            if let Some((i, v)) = values.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            if let Some((i, v)) = values
+                .iter()
+                .enumerate()
+                .find(|(_, v)| !v.is_finite() || v.abs() > MAX_WEIGHT)
+            {
                 return Err(bad(format!(
-                    "tensor '{name}' holds {v} at element {i}; every weight must be finite"
+                    "tensor '{name}' holds {v} at element {i}; every weight must be finite, within ±{MAX_WEIGHT:e}"
                 )));
             }
             var.set(&tensor)?;

@@ -729,6 +729,7 @@ fn parse_npy_header(header: &str) -> Result<(String, bool, Vec<u64>), String> {
     enum Value {
         Str(String),
         Bool(bool),
+        Int(u64),
         Tuple(Vec<u64>),
     }
     struct Parser<'a> {
@@ -840,6 +841,9 @@ fn parse_npy_header(header: &str) -> Result<(String, bool, Vec<u64>), String> {
                     return Err("shape (n) is not a tuple; a one-axis shape is (n,)".to_owned());
                 }
                 return Ok(Value::Tuple(items));
+            }
+            if self.rest.starts_with(|c: char| c.is_ascii_digit()) {
+                return Ok(Value::Int(self.integer()?));
             }
             Err(format!("unexpected value at {:?}", self.snippet()))
         }

@@ -1,0 +1,666 @@
+//! The hostile inputs of issue 11, each through the release binary's front door: they crashed,
+//! panicked, aborted, answered wrongly, overwrote an input or exited with the wrong status. Each
+//! test here failed on the code before the fix.
+
+mod common;
+
+use common::*;
+use std::path::Path;
+
+fn write_text(d: &Path, name: &str, text: &str) -> String {
+    write(d, name, text.as_bytes())
+}
+
+/// A 4³ unit-cube grid with σ_t from `sigma_at`.
+fn grid_file(d: &Path, name: &str, sigma_at: impl FnMut([usize; 3]) -> f32) -> String {
+    let g =
+        voxel_grid::VoxelGrid::from_fn([4, 4, 4], voxel_grid::Bounds::unit(), sigma_at).unwrap();
+    let p = d.join(name);
+    voxel_grid::io::write_grid(&p, &g).unwrap();
+    p.to_str().unwrap().to_owned()
+}
+
+/// `tau,optical_depth,occluded` rows of a trace output.
+fn read_results(path: &Path) -> Vec<Vec<f64>> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+        .collect()
+}
+
+#[test]
+fn subnormal_direction_components_give_the_right_answer_in_every_mode() {
+    let d = scratch("rel-subnormal");
+    let ones = grid_file(&d, "ones.vol", |_| 1.0);
+    let single = grid_file(&d, "single.vol", |v| if v == [0, 1, 1] { 1.0 } else { 0.0 });
+    let crash = write_text(
+        &d,
+        "crash.csv",
+        "ox,oy,oz,dx,dy,dz\n0.3,-0.5,0.3,0,1,5e-324\n0.3,-0.5,0.3,0,1,-1e-310\n",
+    );
+    let wrong = write_text(
+        &d,
+        "wrong.csv",
+        "ox,oy,oz,dx,dy,dz\n-0.5,0.3,0.3,1,5e-324,0\n",
+    );
+    let out = d.join("o.csv");
+    let out_s = out.to_str().unwrap();
+    for skipping in ["none", "auto", "brick-bvh", "brick-dda"] {
+        for (grid, rays, depth) in [(&ones, &crash, 1.0), (&single, &wrong, 0.25)] {
+            let o = voxtau(&[
+                "trace",
+                "--grid",
+                grid,
+                "--rays",
+                rays,
+                "--out",
+                out_s,
+                "--skipping",
+                skipping,
+                "--brick-size",
+                "1",
+            ]);
+            assert_ok(&o);
+            for row in read_results(&out) {
+                assert!((row[1] - depth).abs() < 1e-12, "{skipping}: {row:?}");
+            }
+        }
+    }
+}
+
+#[test]
+fn no_command_writes_over_its_inputs_or_twice_to_one_file() {
+    let d = scratch("rel-overwrite");
+    let grid = cube_grid(&d);
+    let npy = d.join("g.npy");
+    voxel_grid::io::write_grid(
+        &npy,
+        &voxel_grid::io::read_grid(Path::new(&grid), None).unwrap(),
+    )
+    .unwrap();
+    let npy = npy.to_str().unwrap();
+    let rays = write_text(&d, "r.csv", "ox,oy,oz,dx,dy,dz\n-1,0.5,0.5,1,0,0\n");
+    let mesh = write_text(
+        &d,
+        "mesh.npy",
+        "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n",
+    );
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/default.toml");
+    let config_copy = d.join("train.toml");
+    std::fs::copy(&config, &config_copy).unwrap();
+    let config_copy = config_copy.to_str().unwrap();
+    let data = d.join("data");
+    assert_ok(&voxtau(&[
+        "dataset",
+        "--sizes",
+        "1",
+        "--volumes",
+        "4",
+        "--queries-per-volume",
+        "2",
+        "--out",
+        data.to_str().unwrap(),
+    ]));
+    let manifest = data.join("shard-000-of-001/manifest.json");
+    let model = committed_model();
+    let model_copy = d.join("m.safetensors");
+    std::fs::copy(&model, &model_copy).unwrap();
+    let model_copy = model_copy.to_str().unwrap();
+    let png = d.join("p.png");
+    let png = png.to_str().unwrap();
+    let cases: Vec<(Vec<&str>, [&str; 2], &str)> = vec![
+        (
+            vec!["trace", "--grid", &grid, "--rays", &rays, "--out", &rays],
+            ["--out", "--rays"],
+            &rays,
+        ),
+        (
+            vec!["trace", "--grid", npy, "--rays", &rays, "--out", npy],
+            ["--out", "--grid"],
+            npy,
+        ),
+        (
+            vec![
+                "eval",
+                "--model",
+                model_copy,
+                "--data",
+                data.to_str().unwrap(),
+                "--json",
+                model_copy,
+            ],
+            ["--json", "--model"],
+            model_copy,
+        ),
+        (
+            vec![
+                "eval",
+                "--model",
+                model_copy,
+                "--data",
+                data.to_str().unwrap(),
+                "--json",
+                manifest.to_str().unwrap(),
+            ],
+            ["--json", "--data"],
+            manifest.to_str().unwrap(),
+        ),
+        (
+            vec![
+                "train",
+                "--config",
+                config_copy,
+                "--data",
+                data.to_str().unwrap(),
+                "--out",
+                config_copy,
+            ],
+            ["--out", "--config"],
+            config_copy,
+        ),
+        (
+            vec!["voxelize", "--mesh", &mesh, "--res", "4", "--out", &mesh],
+            ["--out", "--mesh"],
+            &mesh,
+        ),
+        (
+            vec![
+                "render",
+                "--grid",
+                &grid,
+                "--phi",
+                "0",
+                "--theta",
+                "0",
+                "--size",
+                "4x4",
+                "--out",
+                png,
+                "--occlusion",
+                png,
+            ],
+            ["--occlusion", "--out"],
+            &grid,
+        ),
+    ];
+    for (args, flags, input) in cases {
+        let before = std::fs::read(input).unwrap();
+        let o = voxtau(&args);
+        assert_bad_input(&o, &flags);
+        assert_eq!(
+            std::fs::read(input).unwrap(),
+            before,
+            "{args:?} changed its input"
+        );
+    }
+}
+
+#[test]
+fn input_sized_allocations_are_refused_with_the_flag_and_the_bytes() {
+    let d = scratch("rel-memory");
+    let grid = cube_grid(&d);
+    let model = committed_model();
+    let out = d.join("o");
+    let out_s = out.to_str().unwrap();
+    let png = d.join("big.png");
+    // At a 64 MiB budget: what the commands would need, named, instead of an abort.
+    let small = [("VOXTAU_MEMORY_LIMIT", "64M")];
+    let random_out = format!("{out_s}.vol");
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        (
+            vec![
+                "render",
+                "--grid",
+                &grid,
+                "--phi",
+                "0",
+                "--theta",
+                "0",
+                "--size",
+                "16384x16384",
+                "--out",
+                png.to_str().unwrap(),
+            ],
+            "--size 16384x16384",
+        ),
+        (
+            vec!["bench", "inference", "--model", &model, "--sizes", "256"],
+            "--sizes 256",
+        ),
+        (
+            vec!["tsne", "--sizes", "128", "--out", out_s],
+            "--sizes 128",
+        ),
+        (
+            vec![
+                "generate",
+                "--shape",
+                "random",
+                "--res",
+                "512",
+                "--out",
+                &random_out,
+            ],
+            "random grid",
+        ),
+    ];
+    for (args, mention) in cases {
+        let o = voxtau_with(&args, &small);
+        assert_bad_input(&o, &[mention, "GiB"]);
+    }
+    // At the default budget, the hostile sizes of issue 11 are refused too (they need TiB).
+    assert_bad_input(
+        &voxtau(&["bench", "inference", "--model", &model, "--sizes", "1024"]),
+        &["--sizes 1024", "TiB"],
+    );
+    assert_bad_input(
+        &voxtau(&["tsne", "--sizes", "1024", "--out", out_s]),
+        &["--sizes 1024"],
+    );
+    // Streaming: a 128³ grid (8 MiB) is generated and described within a 1 MiB budget, while
+    // reading it whole is refused.
+    let tiny = [("VOXTAU_MEMORY_LIMIT", "1M")];
+    let big = d.join("big.vol");
+    let big_s = big.to_str().unwrap();
+    assert_ok(&voxtau_with(
+        &[
+            "generate", "--shape", "cloud", "--res", "128", "--out", big_s,
+        ],
+        &tiny,
+    ));
+    let o = voxtau_with(&["info", big_s], &tiny);
+    assert_ok(&o);
+    assert!(String::from_utf8_lossy(&o.stdout).contains("128 x 128 x 128"));
+    let rays = write(&d, "r.csv", b"ox,oy,oz,dx,dy,dz\n-1,0.5,0.5,1,0,0\n");
+    let o = voxtau_with(
+        &[
+            "trace",
+            "--grid",
+            big_s,
+            "--rays",
+            &rays,
+            "--out",
+            &format!("{out_s}.csv"),
+        ],
+        &tiny,
+    );
+    assert_bad_input(&o, &["big.vol", "the voxels"]);
+}
+
+#[test]
+fn corrupt_datasets_are_one_line_errors_for_eval_and_train() {
+    let d = scratch("rel-shards");
+    let data = d.join("data");
+    assert_ok(&voxtau(&[
+        "dataset",
+        "--sizes",
+        "1,2",
+        "--volumes",
+        "8",
+        "--queries-per-volume",
+        "4",
+        "--out",
+        data.to_str().unwrap(),
+    ]));
+    let shard = data.join("shard-000-of-001");
+    let model = committed_model();
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/default.toml");
+    let cases = [
+        ("size2_volumes.npy", 3, f32::NAN, "size2_volumes.npy"),
+        ("size2_volumes.npy", 5, -1.0, "σ_t"),
+        ("size1_queries.npy", 1, f32::NAN, "theta"),
+        ("size1_queries.npy", 2, 7.0, "the entry x"),
+        ("size1_labels.npy", 0, 2.0, "tau"),
+        ("size1_meta.npy", 1, 9.0, "family"),
+    ];
+    for (file, index, value, mention) in cases {
+        let path = shard.join(file);
+        let original = std::fs::read(&path).unwrap();
+        let mut bytes = original.clone();
+        let at = data_start(&bytes) + 4 * index;
+        bytes[at..at + 4].copy_from_slice(&value.to_le_bytes());
+        std::fs::write(&path, &bytes).unwrap();
+        let data_s = data.to_str().unwrap();
+        assert_bad_input(
+            &voxtau(&["eval", "--model", &model, "--data", data_s]),
+            &[mention],
+        );
+        let out = d.join("m.safetensors");
+        let o = voxtau(&[
+            "train",
+            "--config",
+            config.to_str().unwrap(),
+            "--data",
+            data_s,
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert_bad_input(&o, &[mention]);
+        std::fs::write(&path, &original).unwrap();
+    }
+    // A truncated shard file is bad input too (it exited 1).
+    let path = shard.join("size1_labels.npy");
+    let bytes = std::fs::read(&path).unwrap();
+    std::fs::write(&path, &bytes[..bytes.len() - 3]).unwrap();
+    assert_bad_input(
+        &voxtau(&["eval", "--model", &model, "--data", data.to_str().unwrap()]),
+        &["size1_labels.npy", "truncated"],
+    );
+}
+
+/// Where the data of a version 1.0 `.npy` file starts.
+fn data_start(bytes: &[u8]) -> usize {
+    10 + u16::from_le_bytes([bytes[8], bytes[9]]) as usize
+}
+
+#[test]
+fn nonsense_models_configs_and_flags_are_refused() {
+    let d = scratch("rel-nonsense");
+    let grid = cube_grid(&d);
+    let rays = write_text(&d, "r.csv", "ox,oy,oz,dx,dy,dz\n-1,0.5,0.5,1,0,0\n");
+    let out = d.join("o.csv");
+    let out_s = out.to_str().unwrap();
+    // Model files with a NaN or an infinite weight.
+    let model = neural_model::model::Model::load(Path::new(&committed_model())).unwrap();
+    for (name, value) in [
+        ("nan.safetensors", f32::NAN),
+        ("inf.safetensors", f32::INFINITY),
+    ] {
+        let (_, var) = model.sorted_vars().into_iter().next().unwrap();
+        let t = var.as_tensor();
+        let mut values = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let keep = values.clone();
+        values[0] = value;
+        var.set(&candle_core::Tensor::from_vec(values, t.dims(), t.device()).unwrap())
+            .unwrap();
+        let p = d.join(name);
+        model.save(&p).unwrap();
+        var.set(&candle_core::Tensor::from_vec(keep, t.dims(), t.device()).unwrap())
+            .unwrap();
+        let o = voxtau(&[
+            "trace",
+            "--grid",
+            &grid,
+            "--rays",
+            &rays,
+            "--out",
+            out_s,
+            "--method",
+            "neural",
+            "--model",
+            p.to_str().unwrap(),
+        ]);
+        assert_bad_input(&o, &[name, "finite"]);
+    }
+    // Config values without bounds.
+    let data = d.join("data");
+    assert_ok(&voxtau(&[
+        "dataset",
+        "--sizes",
+        "1",
+        "--volumes",
+        "64",
+        "--queries-per-volume",
+        "2",
+        "--out",
+        data.to_str().unwrap(),
+    ]));
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/default.toml"),
+    )
+    .unwrap();
+    for (from, to, field) in [
+        (
+            "occlusion_weight = 0.1",
+            "occlusion_weight = -1.0",
+            "occlusion_weight",
+        ),
+        (
+            "learning_rate = 1e-3",
+            "learning_rate = 1e30",
+            "learning_rate",
+        ),
+        (
+            "batch_volumes = 32",
+            "batch_volumes = 1000000",
+            "batch_volumes",
+        ),
+    ] {
+        assert!(text.contains(from), "{from}");
+        let config = write_text(&d, &format!("{field}.toml"), &text.replace(from, to));
+        let o = voxtau(&[
+            "train",
+            "--config",
+            &config,
+            "--data",
+            data.to_str().unwrap(),
+            "--out",
+            d.join("m.safetensors").to_str().unwrap(),
+        ]);
+        assert_bad_input(&o, &[field]);
+    }
+    // --resume with a config the checkpoint was not made with.
+    let short = write_text(
+        &d,
+        "short.toml",
+        &text
+            .replace("steps = 10000", "steps = 3")
+            .replace("checkpoint_every = 1000", "checkpoint_every = 1"),
+    );
+    let trained = d.join("r.safetensors");
+    assert_ok(&voxtau(&[
+        "train",
+        "--config",
+        &short,
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        trained.to_str().unwrap(),
+    ]));
+    std::fs::copy(&trained, d.join("r.safetensors.checkpoint")).unwrap();
+    let other = write_text(
+        &d,
+        "other.toml",
+        &std::fs::read_to_string(&short)
+            .unwrap()
+            .replace("hidden = 16", "hidden = 8"),
+    );
+    let o = voxtau(&[
+        "train",
+        "--config",
+        &other,
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        trained.to_str().unwrap(),
+        "--resume",
+    ]);
+    assert_bad_input(&o, &["r.safetensors.checkpoint", "[model]"]);
+    let lr = write_text(
+        &d,
+        "lr.toml",
+        &std::fs::read_to_string(&short)
+            .unwrap()
+            .replace("learning_rate = 1e-3", "learning_rate = 1e-2"),
+    );
+    let o = voxtau(&[
+        "train",
+        "--config",
+        &lr,
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        trained.to_str().unwrap(),
+        "--resume",
+    ]);
+    assert_bad_input(&o, &["[training]"]);
+    // Flags that need another flag, and values out of range.
+    for (args, mention) in [
+        (vec!["--brick-size", "0"], "--brick-size"),
+        (vec!["--latent-bits", "8"], "--brick"),
+        (vec!["--max-bytes", "100"], "--brick"),
+        (vec!["--bounds", "0,0,0,1,1,1"], "--bounds"),
+    ] {
+        let mut all = vec!["trace", "--grid", &grid, "--rays", &rays, "--out", out_s];
+        all.extend(args);
+        assert_bad_input(&voxtau(&all), &[mention]);
+    }
+    // A .npy header NumPy itself rejects (an extra key), with a control byte in it.
+    let header = "{'descr': '<f4', 'fortran_order': False, 'shape': (1, 1, 1), '\u{1b}[2J': 1}";
+    let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+    let padded = format!("{header}{}\n", " ".repeat(63 - (10 + header.len()) % 64));
+    bytes.extend_from_slice(&(padded.len() as u16).to_le_bytes());
+    bytes.extend_from_slice(padded.as_bytes());
+    bytes.extend_from_slice(&1f32.to_le_bytes());
+    let npy = write(&d, "bad.npy", &bytes);
+    let o = voxtau(&["info", &npy]);
+    assert_bad_input(&o, &["bad.npy", "keys"]);
+    assert!(
+        !stderr(&o).trim_end().chars().any(|c| c.is_control()),
+        "{:?}",
+        stderr(&o)
+    );
+}
+
+#[test]
+fn exit_status_two_is_for_bad_input_and_messages_name_their_paths() {
+    let d = scratch("rel-status");
+    let grid = cube_grid(&d);
+    let rays = write_text(&d, "r.csv", "ox,oy,oz,dx,dy,dz\n-1,0.5,0.5,1,0,0\n");
+    let out = d.join("o.csv");
+    let out_s = out.to_str().unwrap();
+    let missing = d.join("missing.safetensors");
+    assert_bad_input(
+        &voxtau(&[
+            "trace",
+            "--grid",
+            &grid,
+            "--rays",
+            &rays,
+            "--out",
+            out_s,
+            "--method",
+            "neural",
+            "--model",
+            missing.to_str().unwrap(),
+        ]),
+        &["missing.safetensors"],
+    );
+    assert_bad_input(
+        &voxtau(&[
+            "bench",
+            "inference",
+            "--model",
+            &committed_model(),
+            "--sizes",
+            "3",
+        ]),
+        &["size 3"],
+    );
+    // Bounds whose extent overflows say so, not "must be finite".
+    let npy = d.join("g.npy");
+    voxel_grid::io::write_grid(
+        &npy,
+        &voxel_grid::io::read_grid(Path::new(&grid), None).unwrap(),
+    )
+    .unwrap();
+    let o = voxtau(&[
+        "info",
+        npy.to_str().unwrap(),
+        "--bounds",
+        "-3e38,0,0,3e38,1,1",
+    ]);
+    assert_bad_input(&o, &["overflows"]);
+    // A grid the model cannot read as one volume is the grid's fault, not the model's.
+    let odd = {
+        let g = voxel_grid::VoxelGrid::filled([3, 3, 3], voxel_grid::Bounds::unit(), 1.0).unwrap();
+        let p = d.join("odd.vol");
+        voxel_grid::io::write_vol(&p, &g).unwrap();
+        p
+    };
+    let o = voxtau(&[
+        "trace",
+        "--grid",
+        odd.to_str().unwrap(),
+        "--rays",
+        &rays,
+        "--out",
+        out_s,
+        "--method",
+        "neural",
+        "--model",
+        &committed_model(),
+    ]);
+    assert_bad_input(&o, &["3×3×3"]);
+    assert!(!stderr(&o).contains("configuration"), "{}", stderr(&o));
+    // Write failures name the path: an output folder inside a file.
+    let blocked = Path::new(&grid).join("sub");
+    for args in [
+        vec![
+            "bench",
+            "tradeoff",
+            "--grid",
+            &grid,
+            "--out",
+            blocked.to_str().unwrap(),
+            "--bricks",
+            "4",
+            "--runs",
+            "1",
+        ],
+        vec![
+            "tsne",
+            "--sizes",
+            "1",
+            "--volumes",
+            "4",
+            "--out",
+            blocked.to_str().unwrap(),
+        ],
+    ] {
+        let o = voxtau(&args);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
+        assert!(stderr(&o).contains("cube.vol/sub"), "{}", stderr(&o));
+    }
+}
+
+#[test]
+fn a_killed_run_leaves_no_temporary_file() {
+    let d = scratch("rel-kill");
+    let out = d.join("g.vol");
+    for delay_ms in [30u64, 120, 400] {
+        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_voxtau"))
+            .args([
+                "generate",
+                "--shape",
+                "cloud",
+                "--res",
+                "192",
+                "--out",
+                out.to_str().unwrap(),
+                "-q",
+            ])
+            .spawn()
+            .unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(delay_ms));
+        let _ = child.kill();
+        let _ = child.wait();
+        let names: Vec<String> = std::fs::read_dir(&d)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        assert!(
+            names.iter().all(|n| n == "g.vol"),
+            "after {delay_ms} ms: {names:?}"
+        );
+        if out.exists() {
+            // Whatever is there is complete.
+            assert_eq!(
+                std::fs::metadata(&out).unwrap().len(),
+                48 + 4 * 192u64.pow(3)
+            );
+        }
+    }
+}
