@@ -31,8 +31,9 @@
 //!   the error of what is stored.
 
 use ground_truth::{
-    DVec3, DdaTracer, Ray, Skipping, Throughput, ThroughputEstimator, TraceError, clip_to_box,
+    DVec3, DdaTracer, Ray, Skipping, Throughput, ThroughputEstimator, TraceError,
 };
+use ground_truth::lattice::{Lattice, Segment};
 use neural_model::estimator::LocalQuery;
 use neural_model::model::{Model, ModelError};
 use rayon::prelude::*;
@@ -140,79 +141,9 @@ enum BrickSlot {
     Split(u32),
 }
 
-/// One step of a ray's brick walk: the brick (x-fastest index) and the ray's parameter interval
-/// inside it, world units.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct BrickSegment {
-    pub brick: usize,
-    pub t0: f64,
-    pub t1: f64,
-}
-
-/// The cells of the `n[0]×n[1]×n[2]` lattice of cubes of edge `edge` from `lo` that `ray`
-/// crosses over a positive length, in ray order (cell index x fastest).
-fn walk_lattice(ray: &Ray, lo: DVec3, edge: f64, n: [usize; 3], out: &mut Vec<BrickSegment>) {
-    out.clear();
-    let hi = lo + DVec3::new(n[0] as f64, n[1] as f64, n[2] as f64) * edge;
-    let Some((t0, t1)) = clip_to_box(ray, lo, hi) else {
-        return;
-    };
-    if t1 <= t0 {
-        return;
-    }
-    let (o, d) = (ray.origin(), ray.direction());
-    // Plane k of axis a lies at lo + k·edge; its crossing time is computed afresh.
-    let crossing = |a: usize, k: i64| (lo[a] + k as f64 * edge - o[a]) / d[a];
-    let mut next = [0i64; 3];
-    for a in 0..3 {
-        if d[a] == 0.0 {
-            continue;
-        }
-        let p = ((o[a] + t0 * d[a] - lo[a]) / edge).floor() as i64;
-        let mut k = if d[a] > 0.0 { p + 1 } else { p };
-        // Settle on the first plane strictly after t0 in the ray's direction.
-        let step = if d[a] > 0.0 { 1 } else { -1 };
-        while crossing(a, k - step) > t0 {
-            k -= step;
-        }
-        while crossing(a, k) <= t0 {
-            k += step;
-        }
-        next[a] = k;
-    }
-    let mut t = t0;
-    while t < t1 {
-        let mut t_next = t1;
-        for a in 0..3 {
-            if d[a] != 0.0 {
-                t_next = t_next.min(crossing(a, next[a]));
-            }
-        }
-        if t_next > t {
-            let mid = o + (0.5 * (t + t_next)) * d;
-            let cell =
-                |a: usize| (((mid[a] - lo[a]) / edge).floor().max(0.0) as usize).min(n[a] - 1);
-            let brick = cell(0) + n[0] * (cell(1) + n[1] * cell(2));
-            // A plane time that rounds to just past the entry can split one brick's segment
-            // in two; a ray crosses a convex brick once, so such pieces are one segment (the
-            // model answers from the entry point to the brick's exit).
-            match out.last_mut() {
-                Some(last) if last.brick == brick => last.t1 = t_next,
-                _ => out.push(BrickSegment {
-                    brick,
-                    t0: t,
-                    t1: t_next,
-                }),
-            }
-        }
-        for a in 0..3 {
-            if d[a] != 0.0 && crossing(a, next[a]) <= t_next {
-                next[a] += if d[a] > 0.0 { 1 } else { -1 };
-            }
-        }
-        t = t_next;
-    }
-}
+/// One step of a ray's brick walk: the brick (x-fastest index, [`Segment::cell`]) and the ray's
+/// parameter interval inside it, world units.
+pub type BrickSegment = Segment;
 
 /// A grid as bricks, each distinct non-empty brick encoded once.
 pub struct Compositor<'a> {
@@ -545,7 +476,12 @@ impl<'a> Compositor<'a> {
 
     /// The bricks `ray` crosses over a positive length, in ray order (the padded lattice).
     pub fn walk(&self, ray: &Ray, out: &mut Vec<BrickSegment>) {
-        walk_lattice(ray, self.lo, self.edge, self.per_axis, out);
+        Lattice::cubes(self.lo, self.edge, self.per_axis).segments(
+            ray.origin(),
+            ray.direction(),
+            ray.t_max(),
+            out,
+        );
     }
 
     /// The world box of brick `index` (padded to a full cube).
@@ -567,20 +503,25 @@ impl<'a> Compositor<'a> {
                     self.walk(ray, segments);
                     let (mut queries, mut exact_od, mut occluded) = (Vec::new(), 0.0f64, false);
                     for s in segments.iter() {
-                        match self.slots[s.brick] {
+                        match self.slots[s.cell] {
                             BrickSlot::Empty => {}
                             BrickSlot::Latent(id) => {
-                                let entry = (ray.at(s.t0) - self.brick_lo(s.brick)) / self.edge;
+                                let entry = (ray.at(s.t0) - self.brick_lo(s.cell)) / self.edge;
                                 queries.push(LocalQuery::from_travel(id, entry, ray.direction()));
                             }
                             BrickSlot::Split(t) => {
-                                let (lo, half) = (self.brick_lo(s.brick), 0.5 * self.edge);
-                                walk_lattice(ray, lo, half, [2, 2, 2], inner);
+                                let (lo, half) = (self.brick_lo(s.cell), 0.5 * self.edge);
+                                Lattice::cubes(lo, half, [2, 2, 2]).segments(
+                                    ray.origin(),
+                                    ray.direction(),
+                                    ray.t_max(),
+                                    inner,
+                                );
                                 for sub in inner.iter() {
                                     if let BrickSlot::Latent(id) =
-                                        self.splits[t as usize][sub.brick]
+                                        self.splits[t as usize][sub.cell]
                                     {
-                                        let k = sub.brick;
+                                        let k = sub.cell;
                                         let sub_lo = lo
                                             + DVec3::new(
                                                 (k & 1) as f64,

@@ -33,6 +33,7 @@
 //! pointing *to* the light, and light travels along its negative ([`light_travel_direction`]).
 
 mod dda;
+pub mod lattice;
 pub mod rays_io;
 pub mod render;
 

@@ -5,8 +5,8 @@
 //! `L³` lattice and reads it with the exact `ℓ` of the query ray, so ray geometry is computed, not
 //! learned. This module provides:
 //!
-//! - [`chords`]: the exact chord lengths of a ray through an `L³` lattice (a three-way merge of the
-//!   lattice planes' crossing times, each computed from the entry point, so nothing accumulates);
+//! - [`chords`]: the exact chord lengths of a ray through an `L³` lattice (the walk of
+//!   [`ground_truth::lattice`], which the compositor's brick walk shares);
 //! - [`ray_moment`]: the second moment `E[ℓ ℓᵀ]` of the chord vectors under the dataset's query
 //!   distribution;
 //! - [`optimal_coarsening`]: the linear map from a `(2L)³` grid to an `L³` code that minimises the
@@ -16,6 +16,7 @@
 //! - [`symmetric_eigen`]: a cyclic Jacobi eigensolver, for the information floor of a D-number code.
 
 use ground_truth::DVec3;
+use ground_truth::lattice::{Lattice, Segment};
 
 /// At most this many cells per axis for [`chords`].
 pub const MAX_LATTICE: usize = 64;
@@ -25,83 +26,15 @@ pub const MAX_LATTICE: usize = 64;
 /// in ray order, cells indexed `x + l·(y + l·z)`. `out` is cleared first. A ray that misses the
 /// cube leaves it empty.
 pub fn chords(entry: DVec3, dir: DVec3, l: usize, out: &mut Vec<(u32, f64)>) {
-    out.clear();
     assert!((1..=MAX_LATTICE).contains(&l), "lattice {l} out of range");
-    // Clip to the cube, t ≥ 0.
-    let (mut t0, mut t1) = (0.0f64, f64::INFINITY);
-    for a in 0..3 {
-        if dir[a] == 0.0 {
-            if !(0.0..=1.0).contains(&entry[a]) {
-                return;
-            }
-            continue;
-        }
-        let (ta, tb) = ((0.0 - entry[a]) / dir[a], (1.0 - entry[a]) / dir[a]);
-        t0 = t0.max(ta.min(tb));
-        t1 = t1.min(ta.max(tb));
+    thread_local! {
+        static SEGMENTS: std::cell::RefCell<Vec<Segment>> = const { std::cell::RefCell::new(Vec::new()) };
     }
-    // Also catches NaN from a degenerate direction.
-    if t1.partial_cmp(&t0) != Some(std::cmp::Ordering::Greater) {
-        return;
-    }
-    let lf = l as f64;
-    // Per axis, the next lattice plane crossed after t0, walking planes k/l in the ray's
-    // direction; each crossing time is computed afresh from the entry point.
-    let mut next_plane = [0i64; 3];
-    let mut step = [0i64; 3];
-    let crossing = |a: usize, k: i64| (k as f64 / lf - entry[a]) / dir[a];
-    for a in 0..3 {
-        if dir[a] == 0.0 {
-            continue;
-        }
-        let p = (entry[a] + t0 * dir[a]) * lf;
-        if dir[a] > 0.0 {
-            step[a] = 1;
-            let mut k = p.floor() as i64 + 1;
-            while k > 0 && crossing(a, k - 1) > t0 {
-                k -= 1;
-            }
-            while crossing(a, k) <= t0 {
-                k += 1;
-            }
-            next_plane[a] = k;
-        } else {
-            step[a] = -1;
-            let mut k = p.ceil() as i64 - 1;
-            while k < l as i64 && crossing(a, k + 1) > t0 {
-                k += 1;
-            }
-            while crossing(a, k) <= t0 {
-                k -= 1;
-            }
-            next_plane[a] = k;
-        }
-    }
-    let mut t = t0;
-    while t < t1 {
-        let mut t_next = t1;
-        for a in 0..3 {
-            if step[a] != 0 && (1..l as i64).contains(&next_plane[a]) {
-                t_next = t_next.min(crossing(a, next_plane[a]));
-            }
-        }
-        if t_next > t {
-            let mid = entry + (0.5 * (t + t_next)) * dir;
-            let cell = |a: usize| ((mid[a] * lf).floor().max(0.0) as usize).min(l - 1);
-            let index = cell(0) + l * (cell(1) + l * cell(2));
-            out.push((index as u32, t_next - t));
-        }
-        // Advance every axis whose plane lies at t_next.
-        for a in 0..3 {
-            if step[a] != 0
-                && (1..l as i64).contains(&next_plane[a])
-                && crossing(a, next_plane[a]) <= t_next
-            {
-                next_plane[a] += step[a];
-            }
-        }
-        t = t_next;
-    }
+    SEGMENTS.with_borrow_mut(|segments| {
+        Lattice::unit(l).segments(entry, dir, f64::INFINITY, segments);
+        out.clear();
+        out.extend(segments.iter().map(|s| (s.cell as u32, s.t1 - s.t0)));
+    });
 }
 
 /// `E[ℓ ℓᵀ]` (row-major, `l³ × l³`) over `samples` rays of the dataset's query distribution

@@ -112,11 +112,11 @@ fn the_brick_walk_is_in_ray_order_and_splits_the_exact_answer() {
                     segments[i - 1].t1,
                     "segments are contiguous, in order"
                 );
-                assert_ne!(s.brick, segments[i - 1].brick);
+                assert_ne!(s.cell, segments[i - 1].cell);
             }
             // The segment's midpoint lies in its brick's box.
             let mid = ray.at(0.5 * (s.t0 + s.t1));
-            let b = [s.brick % 4, (s.brick / 4) % 2, s.brick / 8];
+            let b = [s.cell % 4, (s.cell / 4) % 2, s.cell / 8];
             for a in 0..3 {
                 let lo = b[a] as f64 * edge;
                 assert!(mid[a] >= lo - 1e-12 && mid[a] <= lo + edge + 1e-12, "{s:?}");
@@ -167,7 +167,7 @@ fn empty_bricks_are_never_queried_and_deduplication_changes_nothing() {
         comp.walk(r, &mut segments);
         expected += segments
             .iter()
-            .filter(|s| occupied.contains(&s.brick))
+            .filter(|s| occupied.contains(&s.cell))
             .count();
     }
     assert_eq!(queries, expected);
