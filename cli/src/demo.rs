@@ -94,8 +94,8 @@ pub fn run(args: DemoArgs, ui: &Ui) -> Result<()> {
     print_line(&format!(
         "over the covered pixels of {} views: rho_c {:.4}, wMAPE {:.4} (paper: 0.961 / 0.049 at size 4, 0.920 / 0.093 at size 8)",
         report.views.len(),
-        report.concordance.unwrap_or(f64::NAN),
-        report.wmape.unwrap_or(f64::NAN)
+        report.covered.concordance.unwrap_or(f64::NAN),
+        report.covered.wmape.unwrap_or(f64::NAN)
     ));
     print_line(&format!("report: {}", report_path.display()));
     Ok(())

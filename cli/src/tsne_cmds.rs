@@ -6,6 +6,7 @@ use crate::shared::paths::check_distinct;
 use crate::shared::plots::{Panel, panels_png};
 use crate::shared::progress::{Ui, print_line};
 use clap::Args;
+use metrics::table::Table;
 use neural_model::analysis::{equivalent_volumes, knn_accuracy, tau_latents, tsne};
 use serde::Serialize;
 use std::path::PathBuf;
@@ -126,20 +127,25 @@ pub fn run(args: TsneArgs, ui: &Ui) -> Result<()> {
     write_atomically(&args.out.join("tsne.json"), |w| {
         std::io::Write::write_all(w, json.as_bytes())
     })?;
-    let mut md = String::from(
-        "| size | points | z_τ width | 5-NN angle accuracy in z_τ | in the t-SNE embedding | chance |\n| --- | --- | --- | --- | --- | --- |\n",
-    );
+    let mut table = Table::new(&[
+        "size",
+        "points",
+        "z_τ width",
+        "5-NN angle accuracy in z_τ",
+        "in the t-SNE embedding",
+        "chance",
+    ]);
     for s in &scores {
-        md.push_str(&format!(
-            "| {} | {} | {} | {:.3} | {:.3} | {:.3} |\n",
-            s.size,
-            s.points,
-            s.latent_width,
-            s.knn_accuracy_latent,
-            s.knn_accuracy_embedding,
-            s.chance
-        ));
+        table.row(vec![
+            s.size.to_string(),
+            s.points.to_string(),
+            s.latent_width.to_string(),
+            format!("{:.3}", s.knn_accuracy_latent),
+            format!("{:.3}", s.knn_accuracy_embedding),
+            format!("{:.3}", s.chance),
+        ]);
     }
+    let md = table.markdown();
     write_atomically(&args.out.join("tsne.md"), |w| {
         std::io::Write::write_all(w, md.as_bytes())
     })?;

@@ -524,7 +524,10 @@ fn compare_writes_images_and_a_summary_and_is_exact_with_bricks_of_4() {
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["views"].as_array().unwrap().len(), 2);
-    assert!(summary["wmape"].as_f64().unwrap() < 1e-5, "{summary}");
+    assert!(
+        summary["covered"]["wmape"].as_f64().unwrap() < 1e-5,
+        "{summary}"
+    );
     assert_eq!(summary["stats"]["bricks"], 8);
     let png = image::open(out.join("view_phi30_theta60.png")).unwrap();
     assert_eq!(png.height(), 48);
@@ -597,9 +600,13 @@ fn tsne_and_tradeoff_write_their_tables_and_plots() {
         serde_json::from_str(&std::fs::read_to_string(t.join("tradeoff.json")).unwrap()).unwrap();
     let rows = rows.as_array().unwrap();
     assert_eq!(rows.len(), 9);
-    assert_eq!(rows[0]["wmape"].as_f64(), Some(0.0));
+    assert_eq!(rows[0]["scores"]["wmape"].as_f64(), Some(0.0));
     // Bricks of 4 are exact with the chord model.
-    assert!(rows[6]["wmape"].as_f64().unwrap() < 1e-5, "{:?}", rows[6]);
+    assert!(
+        rows[6]["scores"]["wmape"].as_f64().unwrap() < 1e-5,
+        "{:?}",
+        rows[6]
+    );
     assert!(image::open(t.join("tradeoff.png")).is_ok());
     assert!(
         std::fs::read_to_string(t.join("tradeoff.svg"))

@@ -30,10 +30,8 @@
 //!   per latent; the queries use exactly the stored (dequantised) values, so the measured error is
 //!   the error of what is stored.
 
-use ground_truth::{
-    DVec3, DdaTracer, Ray, Skipping, Throughput, ThroughputEstimator, TraceError,
-};
 use ground_truth::lattice::{Lattice, Segment};
+use ground_truth::{DVec3, DdaTracer, Ray, Skipping, Throughput, ThroughputEstimator, TraceError};
 use neural_model::estimator::LocalQuery;
 use neural_model::model::{Model, ModelError};
 use rayon::prelude::*;
@@ -518,8 +516,7 @@ impl<'a> Compositor<'a> {
                                     inner,
                                 );
                                 for sub in inner.iter() {
-                                    if let BrickSlot::Latent(id) =
-                                        self.splits[t as usize][sub.cell]
+                                    if let BrickSlot::Latent(id) = self.splits[t as usize][sub.cell]
                                     {
                                         let k = sub.cell;
                                         let sub_lo = lo

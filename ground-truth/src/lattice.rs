@@ -52,7 +52,13 @@ impl Lattice {
 
     /// The lattice's upper corner.
     pub fn hi(&self) -> DVec3 {
-        self.lo + self.edge * DVec3::new(self.cells[0] as f64, self.cells[1] as f64, self.cells[2] as f64)
+        self.lo
+            + self.edge
+                * DVec3::new(
+                    self.cells[0] as f64,
+                    self.cells[1] as f64,
+                    self.cells[2] as f64,
+                )
     }
 
     /// The pieces of the ray `origin + t·dir` (`dir` non-zero, `0 ≤ t ≤ t_max`) inside cells,
@@ -69,7 +75,10 @@ impl Lattice {
                 }
                 continue;
             }
-            let (ta, tb) = ((self.lo[a] - origin[a]) / dir[a], (hi[a] - origin[a]) / dir[a]);
+            let (ta, tb) = (
+                (self.lo[a] - origin[a]) / dir[a],
+                (hi[a] - origin[a]) / dir[a],
+            );
             t0 = t0.max(ta.min(tb));
             t1 = t1.min(ta.max(tb));
         }
@@ -77,7 +86,8 @@ impl Lattice {
         if !(t1 > t0) {
             return;
         }
-        let crossing = |a: usize, k: i64| (self.lo[a] + k as f64 * self.edge[a] - origin[a]) / dir[a];
+        let crossing =
+            |a: usize, k: i64| (self.lo[a] + k as f64 * self.edge[a] - origin[a]) / dir[a];
         let mut next = [0i64; 3];
         let mut step = [0i64; 3];
         for a in 0..3 {
@@ -152,13 +162,23 @@ mod tests {
             assert_eq!(w[0].t1, w[1].t0);
         }
         // Along x in a plane between cells: the cells above it, the whole width.
-        l.segments(DVec3::new(-3.0, 0.5, 2.25), DVec3::X, f64::INFINITY, &mut out);
+        l.segments(
+            DVec3::new(-3.0, 0.5, 2.25),
+            DVec3::X,
+            f64::INFINITY,
+            &mut out,
+        );
         assert_eq!(out.iter().map(|s| s.cell).collect::<Vec<_>>(), [4, 5, 6, 7]);
         // t_max cuts, a miss gives nothing.
         l.segments(DVec3::new(-3.0, 0.25, 2.25), DVec3::X, 2.75, &mut out);
         assert_eq!(out.len(), 2);
         assert!((out[1].t1 - 2.75).abs() < 1e-15);
-        l.segments(DVec3::new(-3.0, 5.0, 2.25), DVec3::X, f64::INFINITY, &mut out);
+        l.segments(
+            DVec3::new(-3.0, 5.0, 2.25),
+            DVec3::X,
+            f64::INFINITY,
+            &mut out,
+        );
         assert!(out.is_empty());
     }
 }

@@ -161,35 +161,138 @@ pub fn psnr(actual: &[f64], forecast: &[f64], peak: f64) -> Result<f64, MetricEr
     Ok(10.0 * (peak * peak / mse).log10())
 }
 
-/// Every metric at once, for reports.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Summary {
+/// How well an estimate of throughput — and of occlusion, where there is one — agrees with the
+/// exact answer over a set of rays: the one scores type every report uses (`eval`, `compare`,
+/// `bench tradeoff`). A measure that is undefined for the data (any of them over no rays, wMAPE
+/// when Σ|actual| = 0) is `None`, never NaN.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+pub struct Scores {
+    /// Rays compared.
     pub count: usize,
-    pub concordance: f64,
-    /// `None` when Σ|actual| = 0.
+    /// Lin's ρ_c of τ.
+    pub concordance: Option<f64>,
+    /// wMAPE of τ.
     pub wmape: Option<f64>,
-    pub mae: f64,
-    pub rmse: f64,
-    pub max_abs_error: f64,
-    /// PSNR with peak 1 (throughput), dB.
-    pub psnr: f64,
+    /// Mean absolute error of τ.
+    pub mae: Option<f64>,
+    /// Root mean squared error of τ.
+    pub rmse: Option<f64>,
+    /// Largest absolute error of τ.
+    pub max_abs_error: Option<f64>,
+    /// PSNR of τ with peak 1, dB (`f64::INFINITY` when identical).
+    pub psnr_db: Option<f64>,
+    /// Fraction of rays whose occlusion flag agrees.
+    pub occlusion_agreement: Option<f64>,
+    /// F1 of the occlusion flag (1 when neither series has an occluded ray).
+    pub occlusion_f1: Option<f64>,
 }
 
-/// All metrics of `forecast` against `actual`.
-pub fn summarize(actual: &[f64], forecast: &[f64]) -> Result<Summary, MetricError> {
-    Ok(Summary {
-        count: actual.len(),
-        concordance: concordance(actual, forecast)?,
-        wmape: match wmape(actual, forecast) {
-            Ok(w) => Some(w),
-            Err(MetricError::ZeroActualSum) => None,
-            Err(e) => return Err(e),
-        },
-        mae: mae(actual, forecast)?,
-        rmse: rmse(actual, forecast)?,
-        max_abs_error: max_abs_error(actual, forecast)?,
-        psnr: psnr(actual, forecast, 1.0)?,
-    })
+impl Scores {
+    /// The scores of `forecast` τ against `actual` τ. Errors only for inputs that are not
+    /// comparable at all: different lengths, a non-finite value.
+    pub fn of(actual: &[f64], forecast: &[f64]) -> Result<Self, MetricError> {
+        if actual.is_empty() && forecast.is_empty() {
+            return Ok(Self::default());
+        }
+        check(actual, forecast)?;
+        Ok(Scores {
+            count: actual.len(),
+            concordance: Some(concordance(actual, forecast)?),
+            wmape: match wmape(actual, forecast) {
+                Ok(w) => Some(w),
+                Err(MetricError::ZeroActualSum) => None,
+                Err(e) => return Err(e),
+            },
+            mae: Some(mae(actual, forecast)?),
+            rmse: Some(rmse(actual, forecast)?),
+            max_abs_error: Some(max_abs_error(actual, forecast)?),
+            psnr_db: Some(psnr(actual, forecast, 1.0)?),
+            occlusion_agreement: None,
+            occlusion_f1: None,
+        })
+    }
+
+    /// The same scores with the occlusion flags' agreement and F1 (the two series must have
+    /// the scores' length).
+    pub fn with_occlusion(
+        mut self,
+        actual: &[bool],
+        forecast: &[bool],
+    ) -> Result<Self, MetricError> {
+        if actual.len() != forecast.len() || actual.len() != self.count {
+            return Err(MetricError::LengthMismatch {
+                actual: actual.len(),
+                forecast: forecast.len(),
+            });
+        }
+        if self.count == 0 {
+            return Ok(self);
+        }
+        let (mut tp, mut fp, mut fneg, mut right) = (0usize, 0usize, 0usize, 0usize);
+        for (&a, &f) in actual.iter().zip(forecast) {
+            right += (a == f) as usize;
+            tp += (a && f) as usize;
+            fp += (!a && f) as usize;
+            fneg += (a && !f) as usize;
+        }
+        self.occlusion_agreement = Some(right as f64 / self.count as f64);
+        self.occlusion_f1 = Some(if tp == 0 && fp == 0 && fneg == 0 {
+            1.0
+        } else {
+            2.0 * tp as f64 / (2 * tp + fp + fneg) as f64
+        });
+        Ok(self)
+    }
+}
+
+/// Markdown tables, the one writer every report's tables go through.
+pub mod table {
+    /// A table: a header and rows of cells.
+    #[derive(Debug, Clone, Default)]
+    pub struct Table {
+        header: Vec<String>,
+        rows: Vec<Vec<String>>,
+    }
+
+    impl Table {
+        /// A table with these column titles.
+        pub fn new(header: &[&str]) -> Self {
+            Self {
+                header: header.iter().map(|h| h.to_string()).collect(),
+                rows: Vec::new(),
+            }
+        }
+
+        /// Appends a row (padded or cut to the header's width).
+        pub fn row(&mut self, mut cells: Vec<String>) -> &mut Self {
+            cells.resize(self.header.len(), String::new());
+            self.rows.push(cells);
+            self
+        }
+
+        /// The table as GitHub Markdown, one line per row, `|` in cells escaped.
+        pub fn markdown(&self) -> String {
+            let line = |cells: &[String]| {
+                let cells: Vec<String> = cells.iter().map(|c| c.replace('|', "\\|")).collect();
+                format!("| {} |\n", cells.join(" | "))
+            };
+            let mut out = line(&self.header);
+            out.push_str(&line(&vec!["---".to_owned(); self.header.len()]));
+            for r in &self.rows {
+                out.push_str(&line(r));
+            }
+            out
+        }
+    }
+
+    /// A number with `digits` decimals, or `—` when it is undefined.
+    pub fn number(value: Option<f64>, digits: usize) -> String {
+        match value {
+            Some(v) if v.is_infinite() => "∞".to_owned(),
+            Some(v) => format!("{v:.digits$}"),
+            None => "—".to_owned(),
+        }
+    }
 }
 
 #[cfg(test)]
@@ -238,8 +341,40 @@ mod tests {
         assert_eq!(concordance(&[2.0; 3], &[1.0, 2.0, 3.0]).unwrap(), 0.0);
         assert_eq!(psnr(&[0.5], &[0.5], 1.0).unwrap(), f64::INFINITY);
         assert!(psnr(&[0.5], &[0.5], 0.0).is_err());
-        let s = summarize(&[0.0, 0.0], &[0.0, 0.1]).unwrap();
+        let s = Scores::of(&[0.0, 0.0], &[0.0, 0.1]).unwrap();
         assert_eq!(s.wmape, None);
+        assert_eq!(Scores::of(&[], &[]).unwrap(), Scores::default());
+    }
+
+    #[test]
+    fn scores_hold_every_measure_and_the_occlusion_counts() {
+        let s = Scores::of(&[1.0, 2.0, 3.0, 4.0], &[1.5, 2.0, 2.0, 5.0])
+            .unwrap()
+            .with_occlusion(&[true, true, false, false], &[true, false, true, false])
+            .unwrap();
+        assert_eq!(s.count, 4);
+        assert!((s.wmape.unwrap() - 0.25).abs() < 1e-15);
+        assert_eq!(s.max_abs_error, Some(1.0));
+        // One of each: tp 1, fn 1, fp 1, tn 1 → agreement 0.5, F1 2/(2 + 1 + 1).
+        assert_eq!(s.occlusion_agreement, Some(0.5));
+        assert_eq!(s.occlusion_f1, Some(0.5));
+        assert!(
+            Scores::of(&[1.0], &[1.0])
+                .unwrap()
+                .with_occlusion(&[true], &[])
+                .is_err()
+        );
+    }
+
+    #[test]
+    fn tables_are_markdown_with_undefined_cells_marked() {
+        let mut t = table::Table::new(&["a", "b"]);
+        t.row(vec!["x|y".into(), table::number(None, 3)]);
+        t.row(vec![table::number(Some(0.12345), 3)]);
+        assert_eq!(
+            t.markdown(),
+            "| a | b |\n| --- | --- |\n| x\\|y | — |\n| 0.123 |  |\n"
+        );
     }
 
     #[test]

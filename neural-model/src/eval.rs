@@ -11,6 +11,8 @@ use crate::lattice;
 use crate::model::Model;
 use crate::train::TrainError;
 use ground_truth::{DdaTracer, Skipping};
+use metrics::Scores;
+use metrics::table::{Table, number};
 use serde::Serialize;
 use voxel_grid::lod::Reduction;
 use voxel_grid::{Bounds, VoxelGrid};
@@ -20,17 +22,6 @@ pub const PAPER: [(usize, f64, f64); 2] = [(4, 0.961, 0.049), (8, 0.920, 0.093)]
 
 /// The row label of the paper's kind of data: both optically equivalent families together.
 pub const PAPER_PROTOCOL: &str = "paper protocol (equivalent ± morphology)";
-
-/// Scores of one method on one slice of the data.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct Scores {
-    pub queries: usize,
-    pub concordance: f64,
-    /// `None` when every τ is 0.
-    pub wmape: Option<f64>,
-    pub occlusion_accuracy: f64,
-    pub occlusion_f1: f64,
-}
 
 /// One row of the report: a size and a family (or all families).
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -47,27 +38,13 @@ pub struct Row {
     pub paper_wmape: Option<f64>,
 }
 
-fn scores(truth: &[(f32, bool)], tau: &[f64], occluded: &[bool]) -> Scores {
+/// The scores of τ and M estimates against the labels.
+fn scores(truth: &[(f32, bool)], tau: &[f64], occluded: &[bool]) -> Result<Scores, TrainError> {
     let actual: Vec<f64> = truth.iter().map(|t| t.0 as f64).collect();
-    let (mut tp, mut fp, mut fneg, mut right) = (0usize, 0usize, 0usize, 0usize);
-    for (t, &m) in truth.iter().zip(occluded) {
-        right += (t.1 == m) as usize;
-        tp += (t.1 && m) as usize;
-        fp += (!t.1 && m) as usize;
-        fneg += (t.1 && !m) as usize;
-    }
-    let f1 = if tp == 0 {
-        if fp == 0 && fneg == 0 { 1.0 } else { 0.0 }
-    } else {
-        2.0 * tp as f64 / (2 * tp + fp + fneg) as f64
-    };
-    Scores {
-        queries: truth.len(),
-        concordance: metrics::concordance(&actual, tau).unwrap_or(f64::NAN),
-        wmape: metrics::wmape(&actual, tau).ok(),
-        occlusion_accuracy: right as f64 / truth.len().max(1) as f64,
-        occlusion_f1: f1,
-    }
+    let flags: Vec<bool> = truth.iter().map(|t| t.1).collect();
+    Scores::of(&actual, tau)
+        .and_then(|s| s.with_occlusion(&flags, occluded))
+        .map_err(TrainError::Metric)
 }
 
 /// The baseline's τ and occlusion for every query of a block.
@@ -182,12 +159,12 @@ pub fn evaluate(model: &Model, blocks: &[SizeBlock]) -> Result<Vec<Row>, TrainEr
         let (base_tau, base_occ) = baseline(block);
         let floor = linear_code_floor(block, model.config.latent);
         let paper = PAPER.iter().find(|p| p.0 == n);
-        let mut slice = |label: String, keep: &dyn Fn(Family) -> bool| {
+        let mut slice = |label: String, keep: &dyn Fn(Family) -> bool| -> Result<(), TrainError> {
             let picked: Vec<usize> = (0..block.queries.len())
                 .filter(|&i| keep(block.meta[i / q_per].1))
                 .collect();
             if picked.is_empty() {
-                return;
+                return Ok(());
             }
             let truth: Vec<(f32, bool)> = picked.iter().map(|&i| block.labels[i]).collect();
             let take = |v: &[f64]| picked.iter().map(|&i| v[i]).collect::<Vec<_>>();
@@ -203,18 +180,19 @@ pub fn evaluate(model: &Model, blocks: &[SizeBlock]) -> Result<Vec<Row>, TrainEr
                     .and_then(|f| metrics::wmape(&actual, f).ok()),
                 size: n,
                 family: label,
-                model: scores(&truth, &take(&tau), &take_b(&occ)),
-                baseline: scores(&truth, &take(&base_tau), &take_b(&base_occ)),
+                model: scores(&truth, &take(&tau), &take_b(&occ))?,
+                baseline: scores(&truth, &take(&base_tau), &take_b(&base_occ))?,
                 paper_concordance: paper.map(|p| p.1),
                 paper_wmape: paper.map(|p| p.2),
             });
+            Ok(())
         };
-        slice("all".to_owned(), &|_| true);
+        slice("all".to_owned(), &|_| true)?;
         slice(PAPER_PROTOCOL.to_owned(), &|f| {
             matches!(f, Family::Equivalent | Family::EquivalentMorph)
-        });
+        })?;
         for family in Family::ALL {
-            slice(family.name().to_owned(), &|f| f == family);
+            slice(family.name().to_owned(), &|f| f == family)?;
         }
     }
     Ok(rows)
@@ -222,29 +200,39 @@ pub fn evaluate(model: &Model, blocks: &[SizeBlock]) -> Result<Vec<Row>, TrainEr
 
 /// The report as a Markdown table.
 pub fn markdown(rows: &[Row]) -> String {
-    let fmt = |x: Option<f64>| x.map_or("—".to_owned(), |v| format!("{v:.3}"));
-    let mut s = String::from(
-        "| size | family | queries | model ρ_c | model wMAPE | M accuracy | M F1 | baseline ρ_c | baseline wMAPE | floor ρ_c | floor wMAPE | paper ρ_c | paper wMAPE |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
-    );
+    let mut t = Table::new(&[
+        "size",
+        "family",
+        "queries",
+        "model ρ_c",
+        "model wMAPE",
+        "M agreement",
+        "M F1",
+        "baseline ρ_c",
+        "baseline wMAPE",
+        "floor ρ_c",
+        "floor wMAPE",
+        "paper ρ_c",
+        "paper wMAPE",
+    ]);
     for r in rows {
-        s.push_str(&format!(
-            "| {} | {} | {} | {:.3} | {} | {:.3} | {:.3} | {:.3} | {} | {} | {} | {} | {} |\n",
-            r.size,
-            r.family,
-            r.model.queries,
-            r.model.concordance,
-            fmt(r.model.wmape),
-            r.model.occlusion_accuracy,
-            r.model.occlusion_f1,
-            r.baseline.concordance,
-            fmt(r.baseline.wmape),
-            fmt(r.floor_concordance),
-            fmt(r.floor_wmape),
-            fmt(r.paper_concordance),
-            fmt(r.paper_wmape),
-        ));
+        t.row(vec![
+            r.size.to_string(),
+            r.family.clone(),
+            r.model.count.to_string(),
+            number(r.model.concordance, 3),
+            number(r.model.wmape, 3),
+            number(r.model.occlusion_agreement, 3),
+            number(r.model.occlusion_f1, 3),
+            number(r.baseline.concordance, 3),
+            number(r.baseline.wmape, 3),
+            number(r.floor_concordance, 3),
+            number(r.floor_wmape, 3),
+            number(r.paper_concordance, 3),
+            number(r.paper_wmape, 3),
+        ]);
     }
-    s
+    t.markdown()
 }
 
 #[cfg(test)]
@@ -276,7 +264,7 @@ mod tests {
         assert_eq!(rows.len(), 3 * 6);
         for r in rows.iter().filter(|r| r.size <= 4) {
             assert!(r.baseline.wmape.is_none_or(|w| w < 1e-6), "{r:?}");
-            assert_eq!(r.baseline.occlusion_accuracy, 1.0);
+            assert_eq!(r.baseline.occlusion_agreement, Some(1.0));
         }
         let eight = rows
             .iter()
@@ -291,11 +279,11 @@ mod tests {
     #[test]
     fn scores_match_hand_counts() {
         let truth = [(0.5f32, true), (1.0, false), (0.25, true), (1.0, false)];
-        let s = scores(&truth, &[0.5, 1.0, 0.25, 1.0], &[true, true, false, false]);
-        assert_eq!(s.occlusion_accuracy, 0.5);
+        let s = scores(&truth, &[0.5, 1.0, 0.25, 1.0], &[true, true, false, false]).unwrap();
+        assert_eq!(s.occlusion_agreement, Some(0.5));
         // tp 1, fp 1, fn 1 → F1 = 2/4.
-        assert_eq!(s.occlusion_f1, 0.5);
+        assert_eq!(s.occlusion_f1, Some(0.5));
         assert_eq!(s.wmape, Some(0.0));
-        assert!((s.concordance - 1.0).abs() < 1e-12);
+        assert!((s.concordance.unwrap() - 1.0).abs() < 1e-12);
     }
 }

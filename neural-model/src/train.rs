@@ -70,6 +70,8 @@ pub enum TrainError {
     },
     #[error(transparent)]
     Dataset(#[from] DatasetError),
+    #[error("scoring failed: {0}")]
+    Metric(#[from] metrics::MetricError),
     #[error(transparent)]
     Model(#[from] ModelError),
 }
@@ -79,7 +81,7 @@ impl TrainError {
     /// from valid input is not.
     pub fn is_bad_input(&self) -> bool {
         match self {
-            TrainError::Diverged { .. } => false,
+            TrainError::Diverged { .. } | TrainError::Metric(_) => false,
             TrainError::Dataset(e) => e.is_bad_input(),
             TrainError::Model(e) => e.is_bad_input(),
             _ => true,

@@ -5,8 +5,10 @@ use super::args::{DEFAULT_BRICK, DEFAULT_COMPRESSION, TracerArgs, demo_options};
 use super::failure::{Result, create_dir};
 use super::images::{HEAT_SCALE, render_image, write_image, write_side_by_side};
 use super::progress::Ui;
-use ground_truth::render::OrthoView;
+use ground_truth::render::{OrthoView, ThroughputImage};
 use ground_truth::{DdaTracer, Skipping};
+use metrics::Scores;
+use metrics::table::{Table, number};
 use neural_model::model::Model;
 use serde::Serialize;
 use std::path::Path;
@@ -19,15 +21,10 @@ use voxel_grid::files::write_atomically;
 pub struct ViewReport {
     pub phi_degrees: f64,
     pub theta_degrees: f64,
-    /// Pixels the volume covers (exact M = 1): the ones ρ_c and wMAPE are taken over.
-    pub covered_pixels: usize,
-    pub concordance: Option<f64>,
-    pub wmape: Option<f64>,
-    /// PSNR over the whole image (peak 1).
-    pub psnr_db: Option<f64>,
-    pub max_abs_error: Option<f64>,
-    /// Fraction of all pixels whose occlusion flag agrees.
-    pub occlusion_accuracy: f64,
+    /// Over the pixels the volume covers (exact M = 1): ρ_c, wMAPE and the others of τ.
+    pub covered: Scores,
+    /// Over the whole image: PSNR, the largest error and the occlusion agreement of every pixel.
+    pub image_scores: Scores,
     pub exact_seconds: f64,
     pub neural_seconds: f64,
     pub image: String,
@@ -45,8 +42,7 @@ pub struct CompareReport {
     pub compression: f64,
     pub views: Vec<ViewReport>,
     /// Over all covered pixels of all views.
-    pub concordance: Option<f64>,
-    pub wmape: Option<f64>,
+    pub covered: Scores,
 }
 
 /// The `(φ, θ)` of `k` views (degrees): around the volume, alternating above and below.
@@ -146,21 +142,15 @@ pub fn compare(
         let f: Vec<f64> = covered.iter().map(|&i| neural.tau[i] as f64).collect();
         let full_a: Vec<f64> = exact.tau.iter().map(|&v| v as f64).collect();
         let full_f: Vec<f64> = neural.tau.iter().map(|&v| v as f64).collect();
-        let agree = exact
-            .occlusion
-            .iter()
-            .zip(&neural.occlusion)
-            .filter(|(a, b)| (**a > 0.5) == (**b > 0.5))
-            .count();
+        let flags = |img: &ThroughputImage| -> Vec<bool> {
+            img.occlusion.iter().map(|&o| o > 0.5).collect()
+        };
         views.push(ViewReport {
             phi_degrees: phi,
             theta_degrees: theta,
-            covered_pixels: covered.len(),
-            concordance: metrics::concordance(&a, &f).ok(),
-            wmape: metrics::wmape(&a, &f).ok(),
-            psnr_db: metrics::psnr(&full_a, &full_f, 1.0).ok(),
-            max_abs_error: metrics::max_abs_error(&full_a, &full_f).ok(),
-            occlusion_accuracy: agree as f64 / exact.occlusion.len().max(1) as f64,
+            covered: Scores::of(&a, &f)?,
+            image_scores: Scores::of(&full_a, &full_f)?
+                .with_occlusion(&flags(&exact), &flags(&neural))?,
             exact_seconds,
             neural_seconds,
             image: png.file_name().unwrap().to_string_lossy().into_owned(),
@@ -176,8 +166,7 @@ pub fn compare(
         stats,
         compression: stats.dense_bytes as f64 / stats.representation_bytes.max(1) as f64,
         views,
-        concordance: metrics::concordance(&all_exact, &all_neural).ok(),
-        wmape: metrics::wmape(&all_exact, &all_neural).ok(),
+        covered: Scores::of(&all_exact, &all_neural)?,
     };
     let json = serde_json::to_string_pretty(&report)?;
     write_atomically(&out.join("summary.json"), |w| {
@@ -192,9 +181,8 @@ pub fn compare(
 
 /// The summary as Markdown.
 pub fn markdown(r: &CompareReport) -> String {
-    let f = |x: Option<f64>| x.map_or("—".to_owned(), |v| format!("{v:.4}"));
     let mut s = format!(
-        "# Exact vs neural throughput\n\nGrid {}×{}×{}, bricks of {} voxels: {} bricks, {} occupied, {} split in eight, {} distinct latents of {}-bit numbers, {} traced exactly (outside the model's σ domain). Representation {} bytes against {} dense ({:.1}× smaller); encoding took {:.3} s.\n\nρ_c and wMAPE are over the pixels the volume covers (exact M = 1); PSNR over the whole image. Images: exact | neural | |error| (black 0 → yellow {HEAT_SCALE} and above; colour bar on the right).\n\n| view (φ, θ) | covered pixels | ρ_c | wMAPE | PSNR (dB) | max error | M accuracy | exact (s) | neural (s) | image |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
+        "# Exact vs neural throughput\n\nGrid {}×{}×{}, bricks of {} voxels: {} bricks, {} occupied, {} split in eight, {} distinct latents of {}-bit numbers, {} traced exactly (outside the model's σ domain). Representation {} bytes against {} dense ({:.1}× smaller); encoding took {:.3} s.\n\nρ_c and wMAPE are over the pixels the volume covers (exact M = 1); PSNR, the largest error and M agreement over the whole image. Images: exact | neural | |error| (black 0 → yellow {HEAT_SCALE} and above; colour bar on the right).\n\n",
         r.grid_resolution[0],
         r.grid_resolution[1],
         r.grid_resolution[2],
@@ -210,27 +198,40 @@ pub fn markdown(r: &CompareReport) -> String {
         r.compression,
         r.encode_seconds,
     );
+    let mut t = Table::new(&[
+        "view (φ, θ)",
+        "covered pixels",
+        "ρ_c",
+        "wMAPE",
+        "PSNR (dB)",
+        "max error",
+        "M agreement",
+        "exact (s)",
+        "neural (s)",
+        "image",
+    ]);
     for v in &r.views {
-        s.push_str(&format!(
-            "| ({:.0}°, {:.0}°) | {} | {} | {} | {} | {} | {:.4} | {:.3} | {:.3} | {} |\n",
-            v.phi_degrees,
-            v.theta_degrees,
-            v.covered_pixels,
-            f(v.concordance),
-            f(v.wmape),
-            v.psnr_db.map_or("—".to_owned(), |p| format!("{p:.1}")),
-            f(v.max_abs_error),
-            v.occlusion_accuracy,
-            v.exact_seconds,
-            v.neural_seconds,
-            v.image
-        ));
+        t.row(vec![
+            format!("({:.0}°, {:.0}°)", v.phi_degrees, v.theta_degrees),
+            v.covered.count.to_string(),
+            number(v.covered.concordance, 4),
+            number(v.covered.wmape, 4),
+            number(v.image_scores.psnr_db, 1),
+            number(v.image_scores.max_abs_error, 4),
+            number(v.image_scores.occlusion_agreement, 4),
+            format!("{:.3}", v.exact_seconds),
+            format!("{:.3}", v.neural_seconds),
+            v.image.clone(),
+        ]);
     }
-    s.push_str(&format!(
-        "| all views | | {} | {} | | | | | | |\n\nThe paper (Gillooly et al., CVMP 2023) reports ρ_c 0.961 / wMAPE 0.049 at cube size 4 and 0.920 / 0.093 at size 8.\n",
-        f(r.concordance),
-        f(r.wmape)
-    ));
+    t.row(vec![
+        "all views".to_owned(),
+        r.covered.count.to_string(),
+        number(r.covered.concordance, 4),
+        number(r.covered.wmape, 4),
+    ]);
+    s.push_str(&t.markdown());
+    s.push_str("\nThe paper (Gillooly et al., CVMP 2023) reports ρ_c 0.961 / wMAPE 0.049 at cube size 4 and 0.920 / 0.093 at size 8.\n");
     s
 }
 
@@ -241,9 +242,8 @@ pub struct TradeoffRow {
     pub parameters: String,
     pub median_seconds: f64,
     pub rays_per_second: f64,
-    pub wmape: Option<f64>,
-    pub concordance: Option<f64>,
-    pub max_abs_error: Option<f64>,
+    /// τ against the exact DDA's over the rays it finds occluded.
+    pub scores: Scores,
     /// Bytes of what the method reads (grid or latents plus brick index).
     pub bytes: usize,
 }
@@ -289,9 +289,7 @@ pub fn tradeoff(
             parameters,
             median_seconds: seconds,
             rays_per_second: rays.len() as f64 / seconds,
-            wmape: metrics::wmape(&actual, &forecast).ok(),
-            concordance: metrics::concordance(&actual, &forecast).ok(),
-            max_abs_error: metrics::max_abs_error(&actual, &forecast).ok(),
+            scores: Scores::of(&actual, &forecast)?,
             bytes,
         });
         ui.say(format!(
@@ -360,24 +358,29 @@ pub const TRADEOFF_FILES: [&str; 4] = [
 
 /// The trade-off table as Markdown.
 pub fn tradeoff_markdown(rows: &[TradeoffRow]) -> String {
-    let f = |x: Option<f64>| x.map_or("—".to_owned(), |v| format!("{v:.4}"));
-    let mut s = String::from(
-        "| method | parameters | median time (s) | rays/s | wMAPE | ρ_c | max error | bytes |\n| --- | --- | --- | --- | --- | --- | --- | --- |\n",
-    );
+    let mut t = Table::new(&[
+        "method",
+        "parameters",
+        "median time (s)",
+        "rays/s",
+        "wMAPE",
+        "ρ_c",
+        "max error",
+        "bytes",
+    ]);
     for r in rows {
-        s.push_str(&format!(
-            "| {} | {} | {:.4} | {:.2} M | {} | {} | {} | {} |\n",
-            r.method,
-            r.parameters,
-            r.median_seconds,
-            r.rays_per_second / 1e6,
-            f(r.wmape),
-            f(r.concordance),
-            f(r.max_abs_error),
-            r.bytes
-        ));
+        t.row(vec![
+            r.method.clone(),
+            r.parameters.clone(),
+            format!("{:.4}", r.median_seconds),
+            format!("{:.2} M", r.rays_per_second / 1e6),
+            number(r.scores.wmape, 4),
+            number(r.scores.concordance, 4),
+            number(r.scores.max_abs_error, 4),
+            r.bytes.to_string(),
+        ]);
     }
-    s
+    t.markdown()
 }
 
 /// Writes `tradeoff.md`, `tradeoff.json` and the plot `tradeoff.{png,svg}` into `out`.
@@ -402,8 +405,8 @@ pub fn write_tradeoff(out: &Path, rows: &[TradeoffRow]) -> Result<()> {
         .iter()
         .map(|r| super::plots::LabelledPoint {
             x: r.median_seconds,
-            y: r.wmape.unwrap_or(0.0).max(1e-6),
-            label: if r.wmape.unwrap_or(0.0) > 1e-6 || r.method.starts_with("neural") {
+            y: r.scores.wmape.unwrap_or(0.0).max(1e-6),
+            label: if r.scores.wmape.unwrap_or(0.0) > 1e-6 || r.method.starts_with("neural") {
                 format!("  {}", r.parameters.split(" (").next().unwrap_or(""))
             } else {
                 String::new()
