@@ -82,8 +82,8 @@ impl Lattice {
             t0 = t0.max(ta.min(tb));
             t1 = t1.min(ta.max(tb));
         }
-        // Also false for NaN (a degenerate direction).
-        if !(t1 > t0) {
+        // Also catches NaN (a degenerate direction).
+        if t1.partial_cmp(&t0) != Some(std::cmp::Ordering::Greater) {
             return;
         }
         let crossing =
