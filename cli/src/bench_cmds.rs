@@ -9,7 +9,8 @@ use clap::{Args, Subcommand};
 use ground_truth::{DVec3, DdaTracer, Ray, Skipping};
 use std::path::PathBuf;
 use std::time::Instant;
-use voxel_grid::generate::{SplitMix64, random_occupancy};
+use voxel_grid::generate::random_occupancy;
+use voxel_grid::random::SplitMix64;
 use voxel_grid::voxelize::{Mode, Placement, SigmaT, load_obj, voxelize};
 use voxel_grid::{Bounds, VoxelGrid};
 

@@ -459,7 +459,7 @@ mod tests {
     #[test]
     fn batch_lanes_equal_the_single_ray_walk() {
         let b = Bounds::new(Vec3::new(-1.0, 0.5, 2.0), Vec3::new(3.0, 1.5, 4.5)).unwrap();
-        let mut rng = voxel_grid::generate::SplitMix64::new(7);
+        let mut rng = voxel_grid::random::SplitMix64::new(7);
         let g = VoxelGrid::from_fn([13, 5, 9], b, |_| {
             if rng.next_f64() < 0.3 {
                 0.0
@@ -470,7 +470,7 @@ mod tests {
         .unwrap();
         let mut rays = Vec::new();
         for i in 0..5000 {
-            let p = |rng: &mut voxel_grid::generate::SplitMix64| {
+            let p = |rng: &mut voxel_grid::random::SplitMix64| {
                 DVec3::new(
                     -2.0 + 6.0 * rng.next_f64(),
                     -0.5 + 3.0 * rng.next_f64(),
@@ -684,7 +684,7 @@ mod tests {
                 Vec3::new(offset + 1.0, 1.0, 1.0),
             )
             .unwrap();
-            let mut rng = voxel_grid::generate::SplitMix64::new(3);
+            let mut rng = voxel_grid::random::SplitMix64::new(3);
             let g = VoxelGrid::from_fn(
                 [16; 3],
                 b,
@@ -704,11 +704,11 @@ mod tests {
                 .chain([Skipping::Auto])
                 .collect();
             let plain = DdaTracer::with_options(&g, Skipping::None, None).unwrap();
-            let mut rng = voxel_grid::generate::SplitMix64::new(9);
+            let mut rng = voxel_grid::random::SplitMix64::new(9);
             let mut rays = Vec::new();
             for _ in 0..4000 {
                 // On voxel planes and half planes; along an axis plus ±1, ±0.5 or 0 on another.
-                let c = |rng: &mut voxel_grid::generate::SplitMix64| rng.below(33) as f64 / 32.0;
+                let c = |rng: &mut voxel_grid::random::SplitMix64| rng.below(33) as f64 / 32.0;
                 let mut o = [c(&mut rng), c(&mut rng), c(&mut rng)];
                 let a = rng.below(3) as usize;
                 o[a] = -0.5;

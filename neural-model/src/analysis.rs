@@ -12,7 +12,7 @@
 
 use crate::dataset::{Family, GROUP, entry_point, volume};
 use crate::model::{Model, ModelError};
-use voxel_grid::generate::SplitMix64;
+use voxel_grid::random::SplitMix64;
 
 /// The angle-conditioned latents of `volumes` (σ_t, `n³` each) for every angle `(φ, θ)` (radians):
 /// row `v·A + a` is volume `v` under angle `a`.

@@ -42,9 +42,10 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use voxel_grid::files::write_atomically;
-use voxel_grid::generate::{SplitMix64, fractal_noise, mix64};
+use voxel_grid::generate::fractal_noise;
 use voxel_grid::io::{IoError, read_npy_matrix, write_npy_matrix_f32};
 use voxel_grid::morphology::{MorphOp, Neighbourhood};
+use voxel_grid::random::{SplitMix64, mix64};
 use voxel_grid::{Bounds, VoxelGrid};
 
 /// The largest σ_t of the model's domain, 1/unit length in the unit cube.

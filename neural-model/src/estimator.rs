@@ -245,7 +245,7 @@ mod tests {
     use crate::model::{Encoder, InputEncoding, ModelConfig, Readout};
     use ground_truth::{DdaTracer, Skipping};
     use voxel_grid::Bounds;
-    use voxel_grid::generate::SplitMix64;
+    use voxel_grid::random::SplitMix64;
 
     #[test]
     fn a_chord_model_traces_small_grids_in_any_cubic_box_exactly_and_misses_are_clear() {

@@ -42,7 +42,7 @@ pub fn chords(entry: DVec3, dir: DVec3, l: usize, out: &mut Vec<(u32, f64)>) {
 pub fn ray_moment(l: usize, samples: usize, seed: u64) -> Vec<f64> {
     let cells = l * l * l;
     let mut moment = vec![0.0f64; cells * cells];
-    let mut rng = voxel_grid::generate::SplitMix64::new(seed);
+    let mut rng = voxel_grid::random::SplitMix64::new(seed);
     let mut ell = Vec::new();
     for _ in 0..samples {
         let q = crate::dataset::random_query(&mut rng);
@@ -232,7 +232,7 @@ pub fn symmetric_eigen(a: &[f64], n: usize) -> (Vec<f64>, Vec<f64>) {
 mod tests {
     use super::*;
     use ground_truth::{DdaTracer, Ray, Skipping};
-    use voxel_grid::generate::SplitMix64;
+    use voxel_grid::random::SplitMix64;
     use voxel_grid::{Bounds, VoxelGrid};
 
     #[test]

@@ -333,7 +333,7 @@ impl Model {
     /// a sensible coarse grid.
     pub fn new(config: ModelConfig, seed: u64) -> Result<Self, ModelError> {
         let model = Self::build(config)?;
-        let mut rng = voxel_grid::generate::SplitMix64::new(seed);
+        let mut rng = voxel_grid::random::SplitMix64::new(seed);
         let mut normal = move || {
             // Box–Muller.
             let (u, v) = (1.0 - rng.next_f64(), rng.next_f64());
@@ -931,7 +931,7 @@ mod tests {
         use ground_truth::{DdaTracer, Skipping};
         use voxel_grid::{Bounds, VoxelGrid};
         let m = Model::new(chord_config(8), 3)?;
-        let mut rng = voxel_grid::generate::SplitMix64::new(12);
+        let mut rng = voxel_grid::random::SplitMix64::new(12);
         for n in [1usize, 2, 4, 8] {
             let cells = n * n * n;
             let sigma: Vec<f32> = (0..cells)

@@ -21,7 +21,7 @@ use candle_core::{Tensor, Var};
 use candle_nn::Optimizer;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
-use voxel_grid::generate::{SplitMix64, mix64};
+use voxel_grid::random::{SplitMix64, mix64};
 
 /// Errors from training.
 #[derive(Debug, thiserror::Error)]

@@ -14,7 +14,7 @@
 
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::PathBuf;
-use voxel_grid::generate::SplitMix64;
+use voxel_grid::random::SplitMix64;
 
 /// What a case did: accepted a valid input, or rejected it with a typed error.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

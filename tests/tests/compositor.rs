@@ -4,7 +4,7 @@ use compositor::{BrickSegment, Compositor};
 use ground_truth::{DVec3, DdaTracer, Ray, Skipping, clip_to_box};
 use neural_model::estimator::NeuralVolume;
 use neural_model::model::{Encoder, InputEncoding, Model, ModelConfig, Readout};
-use voxel_grid::generate::SplitMix64;
+use voxel_grid::random::SplitMix64;
 use voxel_grid::{Bounds, VoxelGrid};
 
 fn chord_model() -> Model {

@@ -7,7 +7,7 @@
 
 use ground_truth::{DVec3, DdaTracer, Ray, Skipping};
 use std::path::Path;
-use voxel_grid::generate::SplitMix64;
+use voxel_grid::random::SplitMix64;
 use voxel_grid::{Bounds, GridSummary, Vec3, VoxelGrid, io};
 use voxtau_tests::fuzz::{self, Outcome, Report, Verdict, check_error};
 

@@ -7,7 +7,7 @@ use voxel_grid::{Bounds, Vec3, VoxelGrid, io};
 /// Small grids with random shape, occupancy and σ_t (including exact zeros).
 fn grids() -> impl Strategy<Value = VoxelGrid> {
     ([1usize..7, 1usize..7, 1usize..7], 0.0f64..1.0, any::<u64>()).prop_map(|(res, fill, seed)| {
-        let mut rng = voxel_grid::generate::SplitMix64::new(seed);
+        let mut rng = voxel_grid::random::SplitMix64::new(seed);
         let n = res.iter().product();
         let sigma: Vec<f32> = (0..n)
             .map(|_| {

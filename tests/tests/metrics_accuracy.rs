@@ -1,7 +1,7 @@
 //! The metrics against an independent two-pass formula on random data, and independence of order.
 
 use metrics::{concordance, mae, max_abs_error, rmse, wmape};
-use voxel_grid::generate::SplitMix64;
+use voxel_grid::random::SplitMix64;
 
 /// Textbook two-pass ρ_c with plain f64 sums, written independently of the crate.
 fn two_pass_concordance(a: &[f64], f: &[f64]) -> f64 {

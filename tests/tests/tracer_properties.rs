@@ -16,7 +16,7 @@ fn grids() -> impl Strategy<Value = VoxelGrid> {
         any::<u64>(),
     )
         .prop_map(|(res, min, size, fill, seed)| {
-            let mut rng = voxel_grid::generate::SplitMix64::new(seed);
+            let mut rng = voxel_grid::random::SplitMix64::new(seed);
             let n = res.iter().product();
             let sigma = (0..n)
                 .map(|_| {

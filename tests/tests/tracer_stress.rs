@@ -6,7 +6,7 @@
 //! [0, 1], and agreement with the f64 plane-crossing integrator.
 
 use ground_truth::{DVec3, DdaTracer, Ray, Skipping};
-use voxel_grid::generate::SplitMix64;
+use voxel_grid::random::SplitMix64;
 use voxel_grid::{Bounds, Vec3, VoxelGrid};
 use voxtau_tests::{plane_crossing_optical_depth, tracer_agrees};
 

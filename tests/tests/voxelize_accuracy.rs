@@ -4,7 +4,7 @@
 
 use glam::DVec3;
 use std::collections::VecDeque;
-use voxel_grid::generate::SplitMix64;
+use voxel_grid::random::SplitMix64;
 use voxel_grid::voxelize::{Mode, Placement, SigmaT, load_obj, voxelize};
 use voxel_grid::{VoxelGrid, unflatten};
 use voxtau_tests::{shared_file, winding_numbers};

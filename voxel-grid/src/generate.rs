@@ -3,47 +3,11 @@
 //!
 //! All shapes fill the unit cube `[0, 1]³` at N³ voxels and are decided at voxel centres, so the same
 //! shape at another resolution is the same continuous object sampled more finely. Randomness comes
-//! from [`SplitMix64`] seeded by the caller: the same seed gives the same grid on every machine.
+//! from [`crate::random::SplitMix64`] seeded by the caller: the same seed gives the same grid on every machine.
 
+use crate::random::{SplitMix64, mix64};
 use crate::{Bounds, GridError, VoxelGrid, checked_voxel_count};
 use glam::Vec3;
-
-/// A small, fast, seedable generator (SplitMix64); deterministic across platforms.
-#[derive(Debug, Clone)]
-pub struct SplitMix64 {
-    state: u64,
-}
-
-impl SplitMix64 {
-    /// A generator from a seed.
-    pub fn new(seed: u64) -> Self {
-        Self { state: seed }
-    }
-
-    /// The next 64 random bits.
-    pub fn next_u64(&mut self) -> u64 {
-        self.state = self.state.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        mix64(self.state)
-    }
-
-    /// Uniform in `[0, 1)`.
-    pub fn next_f64(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
-    }
-
-    /// Uniform in `[0, n)`; `n` must be positive.
-    pub fn below(&mut self, n: u64) -> u64 {
-        // Lemire's multiply-shift; the bias for the n used here (< 2^32) is negligible.
-        ((self.next_u64() as u128 * n as u128) >> 64) as u64
-    }
-}
-
-/// The SplitMix64 finaliser: a bijective 64-bit mix.
-pub fn mix64(mut z: u64) -> u64 {
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
-}
 
 /// The procedural shapes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -15,6 +15,8 @@
 //! The modules are the ways in and the derived views:
 //! - [`io`]: Mitsuba `.vol` and NumPy `.npy`, strict readers and atomic writers;
 //! - [`budget`]: the memory budget every input-sized allocation is checked against;
+//! - [`files`]: atomic writes that leave nothing behind, and [`random`]: seeded generators —
+//!   used far beyond grids, kept here because every crate depends on this one;
 //! - [`voxelize`]: OBJ meshes (tobj) to grids, surface or solid, with an obvhs BVH;
 //! - [`generate`]: seeded procedural shapes that need no files;
 //! - [`bricks`]: sub-volumes with content hashes, for sharing identical bricks;
@@ -28,6 +30,7 @@ pub mod generate;
 pub mod io;
 pub mod lod;
 pub mod morphology;
+pub mod random;
 pub mod voxelize;
 
 pub use glam::Vec3;

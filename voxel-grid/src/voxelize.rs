@@ -769,7 +769,7 @@ mod tests {
 
     #[test]
     fn prepared_triangle_agrees_with_the_plain_sat_test() {
-        let mut rng = crate::generate::SplitMix64::new(11);
+        let mut rng = crate::random::SplitMix64::new(11);
         let mut r = || rng.next_f64() * 2.0 - 1.0;
         let e = [0.3, 0.2, 0.25];
         let mut overlapping = 0;

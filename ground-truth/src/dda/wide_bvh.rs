@@ -280,7 +280,7 @@ impl Stack {
 mod tests {
     use super::*;
     use glam::Vec3A;
-    use voxel_grid::generate::SplitMix64;
+    use voxel_grid::random::SplitMix64;
 
     /// Brute force over every box, with the plain one-box slab test.
     fn brute_force(boxes: &[Aabb], ray: &WideRay) -> Vec<usize> {
