@@ -30,6 +30,9 @@
 //!   per latent; the queries use exactly the stored (dequantised) values, so the measured error is
 //!   the error of what is stored.
 
+#![deny(missing_docs)]
+#![forbid(unsafe_code)]
+
 use ground_truth::lattice::Segment;
 use ground_truth::{DVec3, DdaTracer, Ray, Throughput, ThroughputEstimator, TraceError};
 use neural_model::model::{Model, ModelError};
@@ -39,16 +42,30 @@ use voxel_grid::VoxelGrid;
 #[derive(Debug, thiserror::Error)]
 pub enum CompositorError {
     #[error("brick size {brick_size} must be a power of two from 1 to 256")]
-    InvalidBrickSize { brick_size: usize },
+    /// A brick size that is not a power of two from 1 to 256.
+    InvalidBrickSize {
+        /// The brick size given.
+        brick_size: usize,
+    },
     #[error(
         "the compositor needs cubic voxels (bricks are read in the model's unit cube); this grid's voxels are {size:?} world units"
     )]
-    NonCubicVoxels { size: [f64; 3] },
+    /// Voxels that are not cubes.
+    NonCubicVoxels {
+        /// The voxel size along x, y, z, world units.
+        size: [f64; 3],
+    },
     #[error("latent bits {bits} must be 32 or 8")]
-    InvalidLatentBits { bits: u8 },
+    /// Latent bits other than 32 or 8.
+    InvalidLatentBits {
+        /// The bits given.
+        bits: u8,
+    },
     #[error(transparent)]
+    /// A model error.
     Model(#[from] ModelError),
     #[error(transparent)]
+    /// A tracer error (out-of-domain bricks are traced exactly).
     Trace(#[from] TraceError),
 }
 

@@ -10,10 +10,12 @@ use rayon::prelude::*;
 use voxel_grid::VoxelGrid;
 
 impl<'a> Compositor<'a> {
+    /// What the compositor holds and how it was built.
     pub fn stats(&self) -> Stats {
         self.stats
     }
 
+    /// Brick edge, voxels.
     pub fn brick_size(&self) -> usize {
         self.brick_size
     }

@@ -29,11 +29,17 @@ pub enum Skipping {
     None,
     /// Walk coarse cells of (4·`brick_size`)³ voxels, then bricks of `brick_size`³, and descend
     /// only where some σ_t > 0, walking each run of consecutive occupied bricks in one voxel walk.
-    BrickDda { brick_size: usize },
+    BrickDda {
+        /// Brick edge, voxels (at least 1).
+        brick_size: usize,
+    },
     /// Find where a ray crosses boxes of non-empty bricks (`brick_size`³ voxels) with an
     /// eight-wide BVH (built by obvhs), and walk the voxels of those stretches (up to eight per
     /// ray, gaps shorter than a brick walked through; in SIMD lanes for batches).
-    BrickBvh { brick_size: usize },
+    BrickBvh {
+        /// Brick edge, voxels (at least 1).
+        brick_size: usize,
+    },
 }
 
 /// The default: [`Skipping::Auto`].
@@ -330,13 +336,8 @@ impl DdaTracer<'_> {
             const CHUNK: usize = 2048;
             rays.par_chunks(CHUNK)
                 .zip(out.par_chunks_mut(CHUNK))
-                // SAFETY: `lanes::available` checked that the CPU has AVX2.
-                .for_each(|(rays, out)| unsafe {
-                    if self.stop_optical_depth.is_finite() {
-                        lanes::trace_spans::<true>(self, rays, out)
-                    } else {
-                        lanes::trace_spans::<false>(self, rays, out)
-                    }
+                .for_each(|(rays, out)| {
+                    lanes::trace(self, rays, out);
                 });
             return out;
         }
@@ -517,17 +518,11 @@ mod tests {
                     let batch = t.trace_rays(&rays);
                     // The four-lane kernel too, where the CPU would pick eight.
                     #[cfg(target_arch = "x86_64")]
-                    if lanes::available() {
+                    {
                         let mut four = vec![Throughput::CLEAR; rays.len()];
-                        // SAFETY: AVX2 checked.
-                        unsafe {
-                            if early_exit.is_some() {
-                                lanes::trace_spans_4::<true>(&t, &rays, &mut four)
-                            } else {
-                                lanes::trace_spans_4::<false>(&t, &rays, &mut four)
-                            }
+                        if lanes::trace_four(&t, &rays, &mut four) {
+                            assert_eq!(four, batch, "{skipping:?}: four lanes");
                         }
-                        assert_eq!(four, batch, "{skipping:?}: four lanes");
                     }
                     for ((r, got), want) in rays.iter().zip(&batch).zip(&reference) {
                         assert_eq!(*got, t.trace_ray(r), "{skipping:?} {r:?}");

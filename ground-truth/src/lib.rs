@@ -32,6 +32,8 @@
 //! from +z and `phi` the azimuth from +x towards +y; [`direction_towards_light`] is the unit vector
 //! pointing *to* the light, and light travels along its negative ([`light_travel_direction`]).
 
+#![deny(missing_docs)]
+
 mod dda;
 pub mod lattice;
 pub mod rays_io;
@@ -46,21 +48,46 @@ use voxel_grid::VoxelGrid;
 #[derive(Debug, Clone, thiserror::Error)]
 pub enum TraceError {
     #[error("ray origin {origin:?} has a non-finite component")]
-    NonFiniteOrigin { origin: [f64; 3] },
+    /// The origin has a NaN or infinite component.
+    NonFiniteOrigin {
+        /// The origin given.
+        origin: [f64; 3],
+    },
     #[error(
         "ray origin {origin:?} lies beyond ±{MAX_ORIGIN:e} world units, where distances along the ray overflow"
     )]
-    OriginOutOfRange { origin: [f64; 3] },
+    /// The origin lies beyond ±[`MAX_ORIGIN`].
+    OriginOutOfRange {
+        /// The origin given.
+        origin: [f64; 3],
+    },
     #[error("ray direction {direction:?} has a non-finite component")]
-    NonFiniteDirection { direction: [f64; 3] },
+    /// The direction has a NaN or infinite component.
+    NonFiniteDirection {
+        /// The direction given.
+        direction: [f64; 3],
+    },
     #[error("ray direction is zero; a ray needs a direction")]
+    /// The direction is the zero vector.
     ZeroDirection,
     #[error("t_max {t_max} is invalid: it must be >= 0 (not NaN)")]
-    InvalidTMax { t_max: f64 },
+    /// `t_max` is negative or NaN.
+    InvalidTMax {
+        /// The value given.
+        t_max: f64,
+    },
     #[error("brick size {brick_size} is invalid: it must be at least 1")]
-    InvalidBrickSize { brick_size: usize },
+    /// A brick size of zero.
+    InvalidBrickSize {
+        /// Brick edge, voxels (at least 1).
+        brick_size: usize,
+    },
     #[error("early-exit threshold {epsilon} is invalid: it must lie in (0, 1)")]
-    InvalidEpsilon { epsilon: f64 },
+    /// An early-exit threshold outside (0, 1).
+    InvalidEpsilon {
+        /// The threshold given.
+        epsilon: f64,
+    },
     /// A skipping structure would need more memory than the budget allows.
     #[error(transparent)]
     Memory(#[from] voxel_grid::budget::MemoryError),
@@ -69,7 +96,9 @@ pub enum TraceError {
     #[error("{source}")]
     Estimator {
         #[source]
+        /// What failed.
         source: std::sync::Arc<dyn std::error::Error + Send + Sync>,
+        /// Whether the input caused it.
         bad_input: bool,
     },
 }

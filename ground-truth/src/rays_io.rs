@@ -20,23 +20,42 @@ use voxel_grid::io::{IoError, lowercase_extension, read_npy_matrix, write_npy_ma
 #[derive(Debug, thiserror::Error)]
 pub enum RaysFileError {
     #[error(transparent)]
+    /// Reading or writing the file failed.
     Io(#[from] IoError),
     #[error("'{path}' line 1: expected the header 'ox,oy,oz,dx,dy,dz', found {found:?}")]
-    BadHeader { path: PathBuf, found: String },
-    #[error("'{path}' line {line}: {reason}")]
-    BadRow {
+    /// The CSV header is not `ox,oy,oz,dx,dy,dz`.
+    BadHeader {
+        /// The file.
         path: PathBuf,
+        /// What the first line holds.
+        found: String,
+    },
+    #[error("'{path}' line {line}: {reason}")]
+    /// A CSV row that is not six numbers.
+    BadRow {
+        /// The file.
+        path: PathBuf,
+        /// The line, counting from 1.
         line: usize,
+        /// What is wrong with it.
         reason: String,
     },
     #[error("'{path}' line {line}: {source}")]
+    /// A row that is six numbers but not a valid ray.
     BadRay {
+        /// The file.
         path: PathBuf,
+        /// The line (or `.npy` row), counting from 1.
         line: usize,
+        /// Why the ray is invalid.
         source: TraceError,
     },
     #[error("'{path}' is not a ray file this tool knows: use a .csv or .npy extension")]
-    UnknownExtension { path: PathBuf },
+    /// The extension is neither `.csv` nor `.npy`.
+    UnknownExtension {
+        /// The file.
+        path: PathBuf,
+    },
 }
 
 impl RaysFileError {
@@ -56,7 +75,9 @@ const CSV_MEMORY_PER_BYTE: u128 = 6;
 /// The ray file formats.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum RaysFormat {
+    /// Comma-separated text with a header.
     Csv,
+    /// A NumPy `[n, 6]` (rays) or `[n, 3]` (results) array.
     Npy,
 }
 

@@ -16,15 +16,17 @@ use voxel_grid::Bounds;
 /// The camera of a directional render: where each pixel's ray starts and where it goes.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct OrthoView {
-    /// Image width and height, pixels.
+    /// Image width, pixels.
     pub width: usize,
+    /// Image height, pixels.
     pub height: usize,
     /// Light travel direction (unit).
     pub direction: DVec3,
     /// World position of the image's centre, on a plane in front of the volume.
     pub centre: DVec3,
-    /// World vector of one pixel step to the right and one step down.
+    /// World vector of one pixel step to the right.
     pub right: DVec3,
+    /// World vector of one pixel step down.
     pub down: DVec3,
 }
 
@@ -74,7 +76,9 @@ impl OrthoView {
 /// A rendered image: τ and the occluded fraction per pixel, row-major from the top-left.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ThroughputImage {
+    /// Width, pixels.
     pub width: usize,
+    /// Height, pixels.
     pub height: usize,
     /// Mean τ over each pixel's rays, in [0, 1].
     pub tau: Vec<f32>,

@@ -13,23 +13,42 @@
 //!   `var(a) + var(f) + (mean(a) − mean(f))²` is zero otherwise cannot happen;
 //! - PSNR of identical images is `f64::INFINITY`.
 
+#![deny(missing_docs)]
+#![forbid(unsafe_code)]
+
 /// Errors from metrics, with the offending sizes or index.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum MetricError {
     #[error("no values to compare")]
+    /// Nothing to compare.
     Empty,
     #[error("{actual} actual values but {forecast} forecast values")]
-    LengthMismatch { actual: usize, forecast: usize },
+    /// The two series differ in length.
+    LengthMismatch {
+        /// Values of the actual series.
+        actual: usize,
+        /// Values of the forecast series.
+        forecast: usize,
+    },
     #[error("value {index} of the {series} series is {value}, not a finite number")]
+    /// A value is NaN or infinite.
     NonFinite {
+        /// `"actual"` or `"forecast"`.
         series: &'static str,
+        /// Its position in the series.
         index: usize,
+        /// The value itself.
         value: f64,
     },
     #[error("the actual values sum to zero in absolute value, so wMAPE is undefined")]
+    /// wMAPE's denominator is zero.
     ZeroActualSum,
     #[error("PSNR peak {peak} must be finite and > 0")]
-    InvalidPeak { peak: f64 },
+    /// The PSNR peak is not a positive finite number.
+    InvalidPeak {
+        /// The peak given.
+        peak: f64,
+    },
 }
 
 /// A compensated (Neumaier) sum: exact to within a couple of ulps of the total, whatever the order.

@@ -61,32 +61,66 @@ pub const GENERATOR_VERSION: u32 = 1;
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetError {
     #[error("cube size {size} is invalid: sizes are powers of two from 1 to 64")]
-    InvalidSize { size: usize },
+    /// A cube size that is not a power of two from 1 to 64.
+    InvalidSize {
+        /// The size given.
+        size: usize,
+    },
     #[error("shard {index}/{count} is invalid: it needs count >= 1 and index < count")]
-    InvalidShard { index: usize, count: usize },
+    /// A shard `i/n` with `n = 0` or `i ≥ n`.
+    InvalidShard {
+        /// The shard index given.
+        index: usize,
+        /// The shard count given.
+        count: usize,
+    },
     #[error("{what} must be at least 1, got {value}")]
-    Empty { what: &'static str, value: usize },
+    /// A count of zero.
+    Empty {
+        /// What it counts.
+        what: &'static str,
+        /// The value given.
+        value: usize,
+    },
     #[error(
         "{volumes} volumes × {queries} queries is over the limits ({limit} queries and 2^24 volumes per size)"
     )]
+    /// More volumes or queries than the limits.
     TooLarge {
+        /// Volumes per size.
         volumes: usize,
+        /// Queries per volume.
         queries: usize,
+        /// The query limit.
         limit: usize,
     },
     #[error(transparent)]
+    /// Reading or writing a file failed.
     Io(#[from] IoError),
     #[error("'{path}' is not a finished dataset shard: {reason}")]
-    BadShard { path: PathBuf, reason: String },
-    #[error("'{path}' row {row}: {what} is {value}, {requirement}")]
-    BadValue {
+    /// A folder that is not a finished shard.
+    BadShard {
+        /// The file or folder.
         path: PathBuf,
+        /// What is wrong with it.
+        reason: String,
+    },
+    #[error("'{path}' row {row}: {what} is {value}, {requirement}")]
+    /// A value in a shard file that the generator never writes.
+    BadValue {
+        /// The file.
+        path: PathBuf,
+        /// The row, from 0.
         row: usize,
+        /// What the value is.
         what: &'static str,
+        /// The value.
         value: f64,
+        /// What it must be.
         requirement: &'static str,
     },
     #[error(transparent)]
+    /// The shard would exceed the memory budget.
     Memory(#[from] voxel_grid::budget::MemoryError),
 }
 
@@ -109,13 +143,18 @@ impl From<voxel_grid::files::WriteError> for DatasetError {
 /// The structure families; the discriminant is the code stored in `meta`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub enum Family {
+    /// Optically equivalent structures.
     Equivalent = 0,
+    /// Optically equivalent structures after a morphological operation.
     EquivalentMorph = 1,
+    /// Random occupancy and σ_t.
     Heterogeneous = 2,
+    /// Smooth noise blobs.
     Blob = 3,
 }
 
 impl Family {
+    /// The families, in code order.
     pub const ALL: [Family; 4] = [
         Family::Equivalent,
         Family::EquivalentMorph,
@@ -128,6 +167,7 @@ impl Family {
         Family::ALL[group % 4]
     }
 
+    /// The family's name in reports.
     pub fn name(self) -> &'static str {
         match self {
             Family::Equivalent => "equivalent",
@@ -145,7 +185,9 @@ pub struct DatasetSpec {
     pub sizes: Vec<usize>,
     /// Volumes per size (over all shards).
     pub volumes: usize,
+    /// Queries per volume.
     pub queries_per_volume: usize,
+    /// The seed every volume's generator derives from.
     pub seed: u64,
 }
 
@@ -305,8 +347,11 @@ fn equivalent(seed: u64, n: usize, group: usize, r: &mut SplitMix64) -> VoxelGri
 /// One query: `(phi, theta)` of the light (radians) and the entry point on the cube's surface.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Query {
+    /// Light azimuth, radians.
     pub phi: f64,
+    /// Light polar angle, radians.
     pub theta: f64,
+    /// Where the ray enters the unit cube.
     pub entry: DVec3,
 }
 
@@ -352,6 +397,7 @@ pub fn entry_point(d: DVec3, r: &mut SplitMix64) -> DVec3 {
 /// The data of one size in one shard.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SizeBlock {
+    /// The cube size N.
     pub size: usize,
     /// Global index, family and group of each volume.
     pub meta: Vec<(usize, Family, usize)>,
@@ -417,15 +463,23 @@ pub fn generate_shard(
 /// The manifest of a finished shard.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Manifest {
+    /// `"voxtau-dataset"`.
     pub format: String,
+    /// [`GENERATOR_VERSION`] of the generator that wrote it.
     pub generator_version: u32,
+    /// What was generated.
     pub spec: DatasetSpec,
+    /// This shard's index.
     pub shard_index: usize,
+    /// The number of shards.
     pub shard_count: usize,
     /// Volumes of each size in this shard.
     pub volumes_in_shard: usize,
+    /// [`SIGMA_MAX`] when written.
     pub sigma_max: f32,
+    /// [`GROUP`] when written.
     pub group: usize,
+    /// The families' names, in code order.
     pub families: Vec<String>,
 }
 
@@ -585,7 +639,8 @@ fn check_values(
 }
 
 /// Reads a finished shard: its manifest and, per size, the volumes, meta, queries and labels,
-/// every value checked ([`check_values`]).
+/// every value checked: σ_t finite and ≥ 0, meta whole numbers, angles and entry points in range,
+/// τ in [0, 1], occlusion 0 or 1.
 pub fn read_shard(dir: &Path) -> Result<(Manifest, Vec<SizeBlock>), DatasetError> {
     let bad = |reason: String| DatasetError::BadShard {
         path: dir.to_owned(),

@@ -18,8 +18,9 @@ use voxel_grid::VoxelGrid;
 pub struct LocalQuery {
     /// Index of the volume's latent in the batch passed to [`Model::query`].
     pub volume: u32,
-    /// Light azimuth and polar angle, radians (convention of [`ground_truth::direction_towards_light`]).
+    /// Light azimuth, radians (convention of [`ground_truth::direction_towards_light`]).
     pub phi: f32,
+    /// Light polar angle, radians.
     pub theta: f32,
     /// Where the ray enters (or starts inside) the unit cube.
     pub entry: [f32; 3],

@@ -26,15 +26,22 @@ pub const PAPER_PROTOCOL: &str = "paper protocol (equivalent ± morphology)";
 /// One row of the report: a size and a family (or all families).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Row {
+    /// Cube size.
     pub size: usize,
+    /// The family, or `all`, or the paper's protocol.
     pub family: String,
+    /// The model's scores.
     pub model: Scores,
+    /// The block-mean baseline's scores.
     pub baseline: Scores,
     /// ρ_c and wMAPE of the information floor of a linear code with as many numbers as the
     /// model's latent ([`linear_code_floor`]), where it is defined.
     pub floor_concordance: Option<f64>,
+    /// wMAPE of the same floor.
     pub floor_wmape: Option<f64>,
+    /// The paper's ρ_c at this size, where it gives one.
     pub paper_concordance: Option<f64>,
+    /// The paper's wMAPE at this size.
     pub paper_wmape: Option<f64>,
 }
 

@@ -12,6 +12,9 @@
 //! It leans on `ground-truth` for labels, baselines and the ray/throughput types, so every method
 //! answers through the same interface.
 
+#![deny(missing_docs)]
+#![forbid(unsafe_code)]
+
 pub mod analysis;
 pub mod conv;
 pub mod dataset;

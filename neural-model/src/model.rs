@@ -28,43 +28,85 @@ use std::path::{Path, PathBuf};
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {
     #[error("model configuration: {field} = {value} is invalid: {requirement}")]
+    /// A config value out of its range, or a combination a readout cannot use.
     InvalidConfig {
+        /// The field.
         field: &'static str,
+        /// Its value.
         value: String,
+        /// What it must be.
         requirement: &'static str,
     },
     #[error("cube size {size} is not a power of two from 1 to 1024")]
-    InvalidSize { size: usize },
+    /// A cube size the encoder cannot reduce to one latent.
+    InvalidSize {
+        /// The size given.
+        size: usize,
+    },
     #[error("{values} σ_t values are not whole {size}³ volumes")]
-    NotWholeVolumes { values: usize, size: usize },
+    /// σ_t values that do not fill whole volumes.
+    NotWholeVolumes {
+        /// σ_t values given.
+        values: usize,
+        /// The size given.
+        size: usize,
+    },
     #[error(
         "the model reads one N³ grid (N a power of two) in a cubic box; this grid is {}×{}×{} voxels over {:.6}×{:.6}×{:.6} world units",
         resolution[0], resolution[1], resolution[2], extent[0], extent[1], extent[2]
     )]
+    /// A grid the model cannot read as one volume.
     UnsupportedGrid {
+        /// Its resolution.
         resolution: [usize; 3],
+        /// Its box's extent, world units.
         extent: [f64; 3],
     },
     #[error("a query names volume {volume}, but only {latents} latents were given")]
-    VolumeOutOfRange { volume: u32, latents: usize },
+    /// A query names a volume with no latent.
+    VolumeOutOfRange {
+        /// The volume index.
+        volume: u32,
+        /// Latents given.
+        latents: usize,
+    },
     #[error("the {readout} readout has no {what}")]
+    /// A readout lacks what was asked of it.
     NotInThisReadout {
+        /// The readout.
         readout: &'static str,
+        /// What it lacks.
         what: &'static str,
     },
     #[error("'{path}' is not a voxtau model: {reason}")]
-    BadModelFile { path: PathBuf, reason: String },
+    /// A file that is not a valid model.
+    BadModelFile {
+        /// The file or folder.
+        path: PathBuf,
+        /// What is wrong with it.
+        reason: String,
+    },
     #[error(
         "the model answered optical depth {optical_depth} (occlusion logit {logit}): its weights overflow on this input"
     )]
-    NonFiniteOutput { optical_depth: f32, logit: f32 },
+    /// The network's answer overflowed.
+    NonFiniteOutput {
+        /// The optical depth.
+        optical_depth: f32,
+        /// The occlusion logit.
+        logit: f32,
+    },
     #[error(transparent)]
+    /// Encoding would exceed the memory budget.
     Memory(#[from] voxel_grid::budget::MemoryError),
     #[error(transparent)]
+    /// Reading or writing the file failed.
     Io(#[from] voxel_grid::io::IoError),
     #[error("the model's configuration cannot be serialised: {0}")]
+    /// The config cannot be written into the file's metadata.
     Serialise(#[from] toml::ser::Error),
     #[error("tensor computation failed: {0}")]
+    /// A tensor operation failed.
     Candle(#[from] candle_core::Error),
 }
 
@@ -99,7 +141,9 @@ impl From<voxel_grid::files::WriteError> for ModelError {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Encoder {
+    /// σ·a and a linear g_w: the latent is a linear code of the grid.
     Linear,
+    /// The paper's: an MLP of σ, ReLU after every g_w level.
     Mlp,
 }
 
@@ -140,12 +184,16 @@ pub struct ModelConfig {
     pub latent: usize,
     /// Width of the hidden layers of g_τ and f_τ.
     pub hidden: usize,
+    /// f_σ and g_w.
     pub encoder: Encoder,
+    /// f_ω.
     pub angle_encoding: InputEncoding,
+    /// f_x.
     pub position_encoding: InputEncoding,
     /// Octaves of the Fourier features.
     pub frequencies: usize,
     #[serde(default)]
+    /// g_τ and f_τ.
     pub readout: Readout,
 }
 
@@ -281,6 +329,7 @@ pub const MAX_WEIGHT: f32 = 1e6;
 
 /// The network and its variables.
 pub struct Model {
+    /// The hyper-parameters it was built from.
     pub config: ModelConfig,
     vars: VarMap,
     device: Device,
@@ -466,6 +515,7 @@ impl Model {
         v
     }
 
+    /// The device tensors live on (the CPU).
     pub fn device(&self) -> &Device {
         &self.device
     }

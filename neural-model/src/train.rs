@@ -27,52 +27,84 @@ use voxel_grid::random::{SplitMix64, mix64};
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
     #[error("cannot read config '{path}': {source}")]
+    /// The config file cannot be read.
     ConfigRead {
+        /// The file.
         path: PathBuf,
         #[source]
+        /// The cause.
         source: std::io::Error,
     },
     #[error("config '{path}' is not a valid config file: {source}")]
+    /// The config file is not valid TOML of the expected tables.
     ConfigSyntax {
+        /// The file.
         path: PathBuf,
         #[source]
+        /// The parser's error.
         source: Box<toml::de::Error>,
     },
     #[error("config '{path}': [training] {field} = {value} is invalid: {requirement}")]
+    /// A `[training]` value out of its range.
     ConfigValue {
+        /// The file.
         path: PathBuf,
+        /// The field.
         field: &'static str,
+        /// Its value.
         value: String,
+        /// What it must be.
         requirement: &'static str,
     },
     #[error("config '{path}': {source}")]
+    /// The `[model]` table is invalid.
     ConfigModel {
+        /// The file.
         path: PathBuf,
         #[source]
+        /// Why.
         source: Box<ModelError>,
     },
     #[error(
         "checkpoint '{checkpoint}' was made with another [{table}] table than the config's; resume with the config it was made with, or start afresh without --resume"
     )]
+    /// `--resume` with a config the checkpoint was not made with.
     ResumeMismatch {
+        /// The checkpoint.
         checkpoint: PathBuf,
+        /// The table that differs.
         table: &'static str,
     },
     #[error("'{path}' holds no finished dataset shard (folders with a manifest.json)")]
-    NoData { path: PathBuf },
+    /// A folder without finished shards.
+    NoData {
+        /// The file or folder.
+        path: PathBuf,
+    },
     #[error("the dataset has no {what} volumes; change validation_percent or generate more")]
-    EmptySplit { what: &'static str },
-    #[error("training diverged at step {step}: the {what} is {value}")]
-    Diverged {
-        step: usize,
+    /// The validation split leaves one side empty.
+    EmptySplit {
+        /// What it counts.
         what: &'static str,
+    },
+    #[error("training diverged at step {step}: the {what} is {value}")]
+    /// The loss or the gradient stopped being finite.
+    Diverged {
+        /// The step.
+        step: usize,
+        /// Which quantity.
+        what: &'static str,
+        /// Its value.
         value: f64,
     },
     #[error(transparent)]
+    /// A dataset error.
     Dataset(#[from] DatasetError),
     #[error("scoring failed: {0}")]
+    /// Scoring failed.
     Metric(#[from] metrics::MetricError),
     #[error(transparent)]
+    /// A model error.
     Model(#[from] ModelError),
 }
 
@@ -99,17 +131,25 @@ impl From<candle_core::Error> for TrainError {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrainingConfig {
+    /// Optimiser steps.
     pub steps: usize,
+    /// AdamW's learning rate.
     pub learning_rate: f64,
+    /// AdamW's weight decay.
     pub weight_decay: f64,
+    /// Volumes per batch.
     pub batch_volumes: usize,
+    /// Queries per volume per batch.
     pub queries_per_volume: usize,
+    /// Percent of volumes (by global index) held out for validation.
     pub validation_percent: u64,
     /// Largest global gradient norm; larger gradients are scaled down to it.
     pub clip_norm: f64,
+    /// Weight of the occlusion loss beside L1(τ).
     pub occlusion_weight: f64,
     /// Steps between validation and checkpoints.
     pub checkpoint_every: usize,
+    /// Seed of the initial weights and of every batch.
     pub seed: u64,
 }
 
@@ -117,7 +157,9 @@ pub struct TrainingConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ConfigFile {
+    /// The network.
     pub model: ModelConfig,
+    /// How it is trained.
     pub training: TrainingConfig,
 }
 
@@ -382,8 +424,11 @@ pub fn validation_l1(
 /// What a training run reports per evaluation.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Progress {
+    /// Steps done.
     pub step: usize,
+    /// The last batch's L1(τ).
     pub train_l1: f64,
+    /// L1(τ) over the validation volumes.
     pub validation_l1: f64,
 }
 

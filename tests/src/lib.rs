@@ -1,6 +1,8 @@
 //! Helpers shared by voxtau's cross-crate tests: where the shared reference data lives, and
 //! independent computations (written here, not taken from the code under test) to compare with.
 
+#![forbid(unsafe_code)]
+
 pub mod fuzz;
 
 use glam::DVec3;

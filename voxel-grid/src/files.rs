@@ -25,8 +25,10 @@ use std::sync::atomic::{AtomicU64, Ordering};
 #[derive(Debug, thiserror::Error)]
 #[error("cannot write '{path}': {source}")]
 pub struct WriteError {
+    /// The file that was to be written.
     pub path: PathBuf,
     #[source]
+    /// What went wrong.
     pub source: std::io::Error,
 }
 

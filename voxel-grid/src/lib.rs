@@ -23,6 +23,9 @@
 //! - [`morphology`]: dilate / erode / open / close of the occupancy;
 //! - [`lod`]: downsampling by two for levels of detail.
 
+#![deny(missing_docs)]
+#![forbid(unsafe_code)]
+
 pub mod bricks;
 pub mod budget;
 pub mod files;
@@ -45,36 +48,73 @@ pub const MAX_VOXELS: u64 = 1 << 30;
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum GridError {
     #[error("resolution {resolution:?} has a zero axis; every axis needs at least one voxel")]
-    ZeroResolution { resolution: [usize; 3] },
+    /// An axis has no voxels.
+    ZeroResolution {
+        /// The resolution given.
+        resolution: [usize; 3],
+    },
     #[error(
         "resolution {resolution:?} has {count} voxels, more than the limit of {limit} (MAX_VOXELS)"
     )]
+    /// More voxels than [`MAX_VOXELS`].
     TooManyVoxels {
+        /// The resolution asked for.
         resolution: [usize; 3],
         /// Saturated at `u64::MAX`.
         count: u64,
+        /// [`MAX_VOXELS`].
         limit: u64,
     },
     #[error(
         "bounds min {min:?} max {max:?} are invalid: they must be finite with max > min on every axis"
     )]
-    InvalidBounds { min: [f32; 3], max: [f32; 3] },
+    /// Bounds that are not finite, or not increasing on some axis.
+    InvalidBounds {
+        /// The lower corner given.
+        min: [f32; 3],
+        /// The upper corner given.
+        max: [f32; 3],
+    },
     #[error(
         "bounds min {min:?} max {max:?} span more than an f32 can hold: max − min overflows on some axis"
     )]
-    BoundsTooLarge { min: [f32; 3], max: [f32; 3] },
+    /// Finite, increasing bounds whose extent overflows f32.
+    BoundsTooLarge {
+        /// The lower corner given.
+        min: [f32; 3],
+        /// The upper corner given.
+        max: [f32; 3],
+    },
     #[error("sigma_t at voxel {voxel:?} is {value}; it must be finite and >= 0 (1/world units)")]
-    InvalidSigma { voxel: [usize; 3], value: f32 },
+    /// A voxel's σ_t is negative or not finite.
+    InvalidSigma {
+        /// The voxel.
+        voxel: [usize; 3],
+        /// The value.
+        value: f32,
+    },
     #[error("sigma_t {value} is invalid: it must be finite and >= 0 (1/world units)")]
-    InvalidSigmaValue { value: f32 },
+    /// A single σ_t value given for a whole shape is negative or not finite.
+    InvalidSigmaValue {
+        /// The value.
+        value: f32,
+    },
     #[error("{found} sigma_t values given for resolution {resolution:?}, which needs {expected}")]
+    /// The number of σ_t values does not match the resolution.
     LengthMismatch {
+        /// The resolution.
         resolution: [usize; 3],
+        /// Values it needs.
         expected: usize,
+        /// Values given.
         found: usize,
     },
     #[error("brick size {brick_size} is invalid: it must be at least 1")]
-    InvalidBrickSize { brick_size: usize },
+    /// A brick size of zero.
+    InvalidBrickSize {
+        /// The brick size given.
+        brick_size: usize,
+    },
 }
 
 impl GridError {
@@ -160,7 +200,9 @@ pub fn checked_voxel_count(resolution: [usize; 3]) -> Result<usize, GridError> {
 /// [`VoxelGrid`] or, without holding the voxels, while streaming a file ([`io::summarise`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GridSummary {
+    /// Voxels along x, y, z.
     pub resolution: [usize; 3],
+    /// The world box.
     pub bounds: Bounds,
     /// Voxels with σ_t > 0.
     pub occupied: usize,

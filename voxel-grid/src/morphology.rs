@@ -27,9 +27,13 @@ pub enum Neighbourhood {
 /// A morphological operation on occupancy.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum MorphOp {
+    /// Adds every empty voxel with an occupied neighbour.
     Dilate,
+    /// Removes every occupied voxel with an empty neighbour.
     Erode,
+    /// Erosion, then dilation: removes specks and thin parts.
     Open,
+    /// Dilation, then erosion: fills small holes and gaps.
     Close,
 }
 

@@ -47,39 +47,70 @@ use std::sync::atomic::{AtomicI8, AtomicU64, Ordering};
 #[derive(Debug, thiserror::Error)]
 pub enum MeshError {
     #[error("cannot read '{path}': {source}")]
+    /// The mesh file cannot be read.
     Read {
+        /// The file.
         path: PathBuf,
+        /// The cause.
         source: std::io::Error,
     },
     #[error("'{path}' is not a valid OBJ file: {source}")]
+    /// tobj cannot parse the file.
     Obj {
+        /// The file.
         path: PathBuf,
+        /// tobj's error.
         source: tobj::LoadError,
     },
     #[error("'{path}' contains no triangles")]
-    NoTriangles { path: PathBuf },
-    #[error("'{path}': vertex {vertex} has a non-finite coordinate {value} (nan or inf)")]
-    NonFiniteVertex {
+    /// The mesh has no triangles.
+    NoTriangles {
+        /// The file.
         path: PathBuf,
+    },
+    #[error("'{path}': vertex {vertex} has a non-finite coordinate {value} (nan or inf)")]
+    /// A vertex coordinate is NaN or infinite.
+    NonFiniteVertex {
+        /// The file.
+        path: PathBuf,
+        /// The vertex's index.
         vertex: usize,
+        /// The coordinate.
         value: f32,
     },
     #[error(
         "'{path}': triangle {triangle} refers to vertex {index}, but there are only {vertex_count} vertices"
     )]
+    /// A face refers to a vertex that does not exist.
     IndexOutOfRange {
+        /// The file.
         path: PathBuf,
+        /// The triangle's index.
         triangle: usize,
+        /// The vertex index it names.
         index: u32,
+        /// Vertices in the mesh.
         vertex_count: usize,
     },
     #[error("'{path}': all vertices lie at one point, so there is nothing to voxelise")]
-    Degenerate { path: PathBuf },
+    /// Every vertex lies at one point.
+    Degenerate {
+        /// The file.
+        path: PathBuf,
+    },
     #[error("sigma_t function gave {value} at voxel {voxel:?}; it must be finite and >= 0")]
-    InvalidSigma { voxel: [usize; 3], value: f32 },
+    /// A σ_t function gave a negative or non-finite value.
+    InvalidSigma {
+        /// The voxel.
+        voxel: [usize; 3],
+        /// The value.
+        value: f32,
+    },
     #[error(transparent)]
+    /// The grid the placement asks for is invalid.
     Grid(#[from] GridError),
     #[error(transparent)]
+    /// The voxeliser's buffers would exceed the memory budget.
     Memory(#[from] crate::budget::MemoryError),
 }
 
@@ -223,10 +254,16 @@ pub fn load_obj(path: &Path) -> Result<Mesh, MeshError> {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Placement {
     /// Cubic voxels, `resolution` along the mesh's longest axis, centred (see the module docs).
-    Fit { resolution: usize },
+    /// Fit the mesh: `resolution` voxels along its longest axis, cubic voxels.
+    Fit {
+        /// Voxels along the mesh's longest axis.
+        resolution: usize,
+    },
     /// A given box and resolution.
     Explicit {
+        /// The box, world units.
         bounds: Bounds,
+        /// Voxels along each axis.
         resolution: [usize; 3],
     },
 }

@@ -16,6 +16,10 @@
 //! stops at the first plane that leaves the grid, so its voxel index never leaves it (the argument
 //! is at `walk::start_voxel_walk`; debug builds, which the tests use, check every gather's index).
 
+// The SIMD kernel: the one place (with the BVH's node test) where voxtau uses `unsafe`, each
+// block stating its invariant.
+#![allow(unsafe_code)]
+
 use super::DdaTracer;
 use super::skip::Spans;
 use super::walk::{RayFrame, VoxelWalk, start_voxel_walk};
@@ -106,6 +110,40 @@ impl<const L: usize> Spill<L> {
     }
 }
 
+/// Traces `rays` into `out` in the lanes, if this CPU has AVX2; `false` (and `out` untouched)
+/// otherwise. The safe face of [`trace_spans`].
+pub(super) fn trace(tracer: &DdaTracer<'_>, rays: &[Ray], out: &mut [Throughput]) -> bool {
+    if !available() {
+        return false;
+    }
+    // SAFETY: AVX2 checked just above.
+    unsafe {
+        if tracer.stop_optical_depth.is_finite() {
+            trace_spans::<true>(tracer, rays, out)
+        } else {
+            trace_spans::<false>(tracer, rays, out)
+        }
+    }
+    true
+}
+
+/// [`trace`] on four lanes whatever the CPU, so tests cover both widths; `false` without AVX2.
+#[cfg(test)]
+pub(super) fn trace_four(tracer: &DdaTracer<'_>, rays: &[Ray], out: &mut [Throughput]) -> bool {
+    if !available() {
+        return false;
+    }
+    // SAFETY: AVX2 checked just above.
+    unsafe {
+        if tracer.stop_optical_depth.is_finite() {
+            trace_4::<true>(tracer, rays, out)
+        } else {
+            trace_4::<false>(tracer, rays, out)
+        }
+    }
+    true
+}
+
 /// Traces `rays` through `tracer`'s grid, walking every voxel of each ray's spans
 /// ([`DdaTracer::spans`]), and writes each result to the same index of `out`: eight lanes with
 /// AVX-512 (measured ~10–20% faster than four), else four with AVX2. `EARLY_EXIT` says whether the
@@ -114,7 +152,7 @@ impl<const L: usize> Spill<L> {
 ///
 /// # Safety
 /// The CPU must have AVX2 ([`available`]).
-pub(super) unsafe fn trace_spans<const EARLY_EXIT: bool>(
+unsafe fn trace_spans<const EARLY_EXIT: bool>(
     tracer: &DdaTracer<'_>,
     rays: &[Ray],
     out: &mut [Throughput],
@@ -128,20 +166,6 @@ pub(super) unsafe fn trace_spans<const EARLY_EXIT: bool>(
             trace_4::<EARLY_EXIT>(tracer, rays, out)
         }
     }
-}
-
-/// [`trace_spans`] on four lanes whatever the CPU, so tests cover both widths.
-///
-/// # Safety
-/// The CPU must have AVX2.
-#[cfg(test)]
-pub(super) unsafe fn trace_spans_4<const EARLY_EXIT: bool>(
-    tracer: &DdaTracer<'_>,
-    rays: &[Ray],
-    out: &mut [Throughput],
-) {
-    // SAFETY: the caller checked AVX2.
-    unsafe { trace_4::<EARLY_EXIT>(tracer, rays, out) }
 }
 
 #[target_feature(enable = "avx2")]
@@ -262,8 +286,10 @@ fn walk_4<const EARLY_EXIT: bool>(spill: &mut Spill<4>, sigma: &[f32], stop: f64
     let one = _mm256_set1_pd(1.0);
     let all = _mm256_castsi256_pd(_mm256_set1_epi64x(-1));
     let stop_v = _mm256_set1_pd(stop);
-    // SAFETY (all loads and stores below): `Spill` is 64-byte aligned and each row is 32 bytes.
+    // SAFETY: every row of `Spill` is 32 bytes at a 32-byte boundary (the struct is 64-byte
+    // aligned, rows are whole multiples of 32 bytes), so aligned 256-bit loads are in bounds.
     let load = |p: &[f64; 4]| unsafe { _mm256_load_pd(p.as_ptr()) };
+    // SAFETY: as for `load`.
     let load_i = |p: &[i64; 4]| unsafe { _mm256_load_si256(p.as_ptr().cast()) };
     let [bx, by, bz] = spill.base.each_ref().map(load);
     let [gx, gy, gz] = spill.gap.each_ref().map(load);
@@ -336,8 +362,10 @@ fn walk_4<const EARLY_EXIT: bool>(spill: &mut Spill<4>, sigma: &[f32], stop: f64
 fn walk_8<const EARLY_EXIT: bool>(spill: &mut Spill<8>, sigma: &[f32], stop: f64) -> u32 {
     let one = _mm512_set1_pd(1.0);
     let stop_v = _mm512_set1_pd(stop);
-    // SAFETY (all loads and stores below): `Spill` is 64-byte aligned and each row is 64 bytes.
+    // SAFETY: every row of `Spill` is 64 bytes at a 64-byte boundary (the struct is 64-byte
+    // aligned), so aligned 512-bit loads are in bounds.
     let load = |p: &[f64; 8]| unsafe { _mm512_load_pd(p.as_ptr()) };
+    // SAFETY: as for `load`.
     let load_i = |p: &[i64; 8]| unsafe { _mm512_load_epi64(p.as_ptr()) };
     let [bx, by, bz] = spill.base.each_ref().map(load);
     let [gx, gy, gz] = spill.gap.each_ref().map(load);

@@ -11,8 +11,12 @@
 //! not move along get a huge finite reciprocal instead of ±∞ (no `0·∞` NaN), which can only make
 //! a slab wider. The caller decides exactly with f64 what a candidate covers.
 
+// The SSE node test is a SIMD kernel: `unsafe` for the intrinsics, each block stating its
+// invariant.
+#![allow(unsafe_code)]
+
+use arrayvec::ArrayVec;
 use obvhs::{BvhBuildParams, aabb::Aabb, bvh2::Bvh2};
-use std::mem::MaybeUninit;
 
 const WIDTH: usize = 8;
 /// Reciprocal used for direction components of (nearly) zero: finite, so `0 · it` is 0.
@@ -233,12 +237,10 @@ impl WideBvh {
     }
 }
 
-/// Node indices still to visit: a fixed array (left uninitialised: zeroing it showed up at 5% of
-/// a sparse trace), spilling to the heap only for a tree deeper than any the bricks of a grid
-/// within the size limits produce.
+/// The traversal stack: on the stack up to 128 entries (an `ArrayVec`, not zeroed), spilling to
+/// the heap beyond.
 struct Stack {
-    fixed: [MaybeUninit<u32>; 128],
-    len: usize,
+    fixed: ArrayVec<u32, 128>,
     spill: Vec<u32>,
 }
 
@@ -246,33 +248,21 @@ impl Stack {
     #[inline(always)]
     fn new() -> Self {
         Self {
-            fixed: [const { MaybeUninit::uninit() }; 128],
-            len: 0,
+            fixed: ArrayVec::new(),
             spill: Vec::new(),
         }
     }
 
     #[inline(always)]
     fn push(&mut self, v: u32) {
-        if self.len < self.fixed.len() {
-            self.fixed[self.len] = MaybeUninit::new(v);
-            self.len += 1;
-        } else {
-            self.spill.push(v);
+        if let Err(full) = self.fixed.try_push(v) {
+            self.spill.push(full.element());
         }
     }
 
     #[inline(always)]
     fn pop(&mut self) -> Option<u32> {
-        if let Some(v) = self.spill.pop() {
-            return Some(v);
-        }
-        if self.len == 0 {
-            return None;
-        }
-        self.len -= 1;
-        // SAFETY: entries below `len` were written by `push`.
-        Some(unsafe { self.fixed[self.len].assume_init() })
+        self.spill.pop().or_else(|| self.fixed.pop())
     }
 }
 

@@ -6,7 +6,7 @@
 //! validation. Every error names the file, and says whether it is the input's fault
 //! ([`IoError::is_bad_input`]). Voxels are read straight into the grid's buffer (no second copy of
 //! the file in memory), after checking the memory budget ([`crate::budget`]). Writers stream through
-//! [`write_atomically`](crate::files::write_atomically): an interrupted run never leaves a
+//! [`write_atomically`]: an interrupted run never leaves a
 //! half-written grid that looks finished, nor a temporary file.
 //!
 //! `.vol` (little endian): `b"VOL"`, version byte 3, `i32` encoding (1 = float32), `i32` xres, yres,
@@ -42,65 +42,127 @@ pub use vol::{VOL_HEADER_BYTES, read_vol, vol_bytes, vol_header, write_vol};
 #[derive(Debug, thiserror::Error)]
 pub enum IoError {
     #[error("cannot read '{path}': {source}")]
+    /// The file cannot be opened or read.
     Read {
+        /// The file.
         path: PathBuf,
+        /// The cause.
         source: std::io::Error,
     },
     #[error("cannot write '{path}': {source}")]
+    /// The file cannot be written.
     Write {
+        /// The file.
         path: PathBuf,
+        /// The cause.
         source: std::io::Error,
     },
     #[error("'{path}' is not a grid file this tool knows: use a .vol or .npy extension")]
-    UnknownExtension { path: PathBuf },
-    #[error("'{path}' is truncated: {what} needs {expected} bytes but the file has {found}")]
-    Truncated {
+    /// The extension names no format voxtau knows.
+    UnknownExtension {
+        /// The file.
         path: PathBuf,
+    },
+    #[error("'{path}' is truncated: {what} needs {expected} bytes but the file has {found}")]
+    /// The file ends before what its header promises.
+    Truncated {
+        /// The file.
+        path: PathBuf,
+        /// What is missing.
         what: &'static str,
+        /// Bytes needed.
         expected: u64,
+        /// Bytes in the file.
         found: u64,
     },
     #[error(
         "'{path}' has {extra} bytes after the voxel data the header describes ({expected} bytes expected in all)"
     )]
+    /// The file goes on after its data.
     TrailingBytes {
+        /// The file.
         path: PathBuf,
+        /// Bytes the header accounts for.
         expected: u64,
+        /// Bytes beyond them.
         extra: u64,
     },
     #[error("'{path}' is not a {format} file: it starts with {found:?}")]
+    /// The file does not start with its format's magic bytes.
     BadMagic {
+        /// The file.
         path: PathBuf,
+        /// The format expected.
         format: &'static str,
+        /// What it starts with instead.
         found: Vec<u8>,
     },
     #[error(
         "'{path}' has {format} version {version}, which is not supported (expected {supported})"
     )]
+    /// A format version voxtau does not read.
     UnsupportedVersion {
+        /// The file.
         path: PathBuf,
+        /// The format.
         format: &'static str,
+        /// The version found.
         version: u32,
+        /// The versions voxtau reads.
         supported: &'static str,
     },
     #[error(
         "'{path}' uses .vol encoding {encoding} ({name}); only encoding 1 (float32) is supported"
     )]
+    /// A `.vol` encoding other than float32.
     UnsupportedEncoding {
+        /// The file.
         path: PathBuf,
+        /// Its encoding code.
         encoding: i32,
+        /// Mitsuba's name for it.
         name: &'static str,
     },
     #[error("'{path}' has {channels} channels; a σ_t grid has exactly 1")]
-    UnsupportedChannels { path: PathBuf, channels: i32 },
+    /// A `.vol` with more than one channel.
+    UnsupportedChannels {
+        /// The file.
+        path: PathBuf,
+        /// Channels in the file.
+        channels: i32,
+    },
     #[error("'{path}' declares resolution {resolution:?}: every axis must be at least 1")]
-    BadResolution { path: PathBuf, resolution: [i64; 3] },
+    /// A `.vol` header with a zero or negative resolution.
+    BadResolution {
+        /// The file.
+        path: PathBuf,
+        /// The resolution given.
+        resolution: [i64; 3],
+    },
     #[error("'{path}' has a malformed .npy header: {reason}")]
-    NpyHeader { path: PathBuf, reason: String },
+    /// A `.npy` header that NumPy would not read, or voxtau cannot use.
+    NpyHeader {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong with it.
+        reason: String,
+    },
     #[error("'{path}' holds an invalid grid: {source}")]
-    Grid { path: PathBuf, source: GridError },
+    /// The file's values do not make a valid grid.
+    Grid {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: GridError,
+    },
     #[error("'{path}': {source}")]
-    Memory { path: PathBuf, source: MemoryError },
+    /// Reading the file would exceed the memory budget.
+    Memory {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: MemoryError,
+    },
 }
 
 impl IoError {
