@@ -6,7 +6,7 @@ use crate::shared::describe::describe;
 use crate::shared::failure::{Result, create_dir};
 use crate::shared::load::builtin_model;
 use crate::shared::paths::check_distinct;
-use crate::shared::progress::{Ui, print_line};
+use crate::shared::progress::Ui;
 use crate::shared::reports::{
     TRADEOFF_FILES, compare, compare_files, markdown, tradeoff, tradeoff_markdown, view_angles,
     write_tradeoff,
@@ -64,8 +64,8 @@ pub fn run(args: DemoArgs, ui: &Ui) -> Result<()> {
     let path = args.out.join(grid_name);
     voxel_grid::io::write_grid(&path, &grid)?;
     let description = describe(&GridSummary::of(&grid));
-    print_line(&format!("wrote {}", path.display()));
-    print_line(&description);
+    ui.say(format!("wrote {}", path.display()));
+    ui.say(&description);
     // Exact and neural renders of three views with the built-in model, and the trade-off table.
     let model = builtin_model()?;
     let report = compare(
@@ -91,12 +91,12 @@ pub fn run(args: DemoArgs, ui: &Ui) -> Result<()> {
     write_atomically(&report_path, |w| {
         std::io::Write::write_all(w, text.as_bytes())
     })?;
-    print_line(&format!(
+    ui.say(format!(
         "over the covered pixels of {} views: rho_c {:.4}, wMAPE {:.4} (paper: 0.961 / 0.049 at size 4, 0.920 / 0.093 at size 8)",
         report.views.len(),
         report.covered.concordance.unwrap_or(f64::NAN),
         report.covered.wmape.unwrap_or(f64::NAN)
     ));
-    print_line(&format!("report: {}", report_path.display()));
+    ui.say(format!("report: {}", report_path.display()));
     Ok(())
 }

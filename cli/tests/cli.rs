@@ -573,9 +573,15 @@ fn tsne_and_tradeoff_write_their_tables_and_plots() {
     let scores: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("tsne.json")).unwrap()).unwrap();
     assert_eq!(scores.as_array().unwrap().len(), 2);
-    let acc = scores[0]["knn_accuracy_latent"].as_f64().unwrap();
-    assert!((0.0..=1.0).contains(&acc));
-    assert!(image::open(out.join("tsne.png")).is_ok());
+    // The paper's trained design clusters z_τ by angle far above chance (1/8).
+    for s in scores.as_array().unwrap() {
+        let acc = s["knn_accuracy_latent"].as_f64().unwrap();
+        assert!(acc > 0.5, "{s}");
+        assert_eq!(s["chance"].as_f64(), Some(0.125));
+    }
+    // One 360×400 panel per size.
+    let png = image::open(out.join("tsne.png")).unwrap();
+    assert_eq!((png.width(), png.height()), (720, 400));
     // The trade-off table on a small grid: every method present, exact rows error-free.
     let grid = d.join("g.vol");
     let sigma: Vec<f32> = (0..16 * 16 * 16).map(|i| ((i * 7) % 5) as f32).collect();
@@ -607,7 +613,8 @@ fn tsne_and_tradeoff_write_their_tables_and_plots() {
         "{:?}",
         rows[6]
     );
-    assert!(image::open(t.join("tradeoff.png")).is_ok());
+    let plot = image::open(t.join("tradeoff.png")).unwrap();
+    assert_eq!((plot.width(), plot.height()), (960, 640));
     assert!(
         std::fs::read_to_string(t.join("tradeoff.svg"))
             .unwrap()

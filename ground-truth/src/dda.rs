@@ -450,8 +450,14 @@ mod tests {
         let (e, f) = (exact.trace_ray(&r), fast.trace_ray(&r));
         assert!(f.voxels_visited < e.voxels_visited);
         assert!(f.tau >= e.tau && f.tau - e.tau < 1e-3 && f.tau < 1e-3);
-        assert!(DdaTracer::with_options(&g, Skipping::None, Some(1.5)).is_err());
-        assert!(DdaTracer::with_options(&g, Skipping::BrickDda { brick_size: 0 }, None).is_err());
+        assert!(matches!(
+            DdaTracer::with_options(&g, Skipping::None, Some(1.5)),
+            Err(TraceError::InvalidEpsilon { .. })
+        ));
+        assert!(matches!(
+            DdaTracer::with_options(&g, Skipping::BrickDda { brick_size: 0 }, None),
+            Err(TraceError::InvalidBrickSize { brick_size: 0 })
+        ));
     }
 
     /// The batch path (four lanes at a time where the CPU has AVX2) against the one-ray walk, bit

@@ -337,7 +337,10 @@ mod tests {
             Ray::new(DVec3::ZERO, DVec3::new(f64::INFINITY, 0.0, 0.0)),
             Err(TraceError::NonFiniteDirection { .. })
         ));
-        assert!(Ray::with_t_max(DVec3::ZERO, DVec3::X, -1.0).is_err());
+        assert!(matches!(
+            Ray::with_t_max(DVec3::ZERO, DVec3::X, -1.0),
+            Err(TraceError::InvalidTMax { .. })
+        ));
     }
 
     #[test]

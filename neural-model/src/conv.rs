@@ -139,8 +139,10 @@ mod tests {
     fn odd_or_non_cubic_inputs_are_errors() -> Result<()> {
         let dev = Device::Cpu;
         let w = Tensor::zeros((8, 1), DType::F32, &dev)?;
-        assert!(conv2x2x2(&Tensor::zeros((1, 3, 3, 3, 1), DType::F32, &dev)?, &w, None).is_err());
-        assert!(conv2x2x2(&Tensor::zeros((1, 2, 4, 2, 1), DType::F32, &dev)?, &w, None).is_err());
+        for shape in [(1, 3, 3, 3, 1), (1, 2, 4, 2, 1)] {
+            let e = conv2x2x2(&Tensor::zeros(shape, DType::F32, &dev)?, &w, None).unwrap_err();
+            assert!(e.to_string().contains("even cube"), "{e}");
+        }
         Ok(())
     }
 }

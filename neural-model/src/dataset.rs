@@ -790,7 +790,10 @@ mod tests {
             let q = spec.queries_per_volume;
             assert_eq!(b[k].labels[q..2 * q], size_block.labels[4 * q..5 * q]);
         }
-        assert!(generate_shard(&spec, (3, 3), &|_| {}).is_err());
+        assert!(matches!(
+            generate_shard(&spec, (3, 3), &|_| {}),
+            Err(DatasetError::InvalidShard { index: 3, count: 3 })
+        ));
         let bad = DatasetSpec {
             sizes: vec![3],
             ..spec.clone()

@@ -297,7 +297,13 @@ mod tests {
         assert!(misses > 20, "{misses}");
         // Not a power-of-two cube, or not a cubic box: clear errors.
         let odd = VoxelGrid::new([3; 3], Bounds::unit(), vec![1.0; 27]).unwrap();
-        assert!(NeuralVolume::new(&model, &odd).is_err());
+        assert!(matches!(
+            NeuralVolume::new(&model, &odd),
+            Err(ModelError::UnsupportedGrid {
+                resolution: [3, 3, 3],
+                ..
+            })
+        ));
         let flat = VoxelGrid::new(
             [4; 3],
             Bounds::new([0.0; 3].into(), [1.0, 1.0, 2.0].into()).unwrap(),

@@ -25,10 +25,21 @@ pub fn shared_file(rel: &str, test: &str) -> Option<PathBuf> {
     match shared_dir().map(|d| d.join(rel)).filter(|p| p.exists()) {
         Some(p) => Some(p),
         None => {
-            eprintln!("skipping {test}: ../shared/{rel} is not available");
+            skip(test, rel);
             None
         }
     }
+}
+
+/// Skips a test whose shared data is missing: a message on a developer's machine, a failure
+/// under CI (`CI=true`), where a silent skip would leave the reference checks unrun.
+fn skip(test: &str, rel: &str) {
+    let ci = std::env::var("CI").is_ok_and(|v| v == "true" || v == "1");
+    assert!(
+        !ci,
+        "{test}: ../shared/{rel} is missing, and CI must not skip the reference checks (set VOXTAU_SHARED to the shared folder)"
+    );
+    eprintln!("skipping {test}: ../shared/{rel} is not available");
 }
 
 /// The reference cases in ../shared/reference/gt: `(name, grid path)` for every `.vol`, sorted,
@@ -38,7 +49,7 @@ pub fn reference_gt_cases(test: &str) -> Option<Vec<(String, PathBuf)>> {
         .map(|d| d.join("reference/gt"))
         .filter(|d| d.is_dir())
     else {
-        eprintln!("skipping {test}: ../shared/reference/gt is not available");
+        skip(test, "reference/gt");
         return None;
     };
     let mut cases: Vec<(String, PathBuf)> = std::fs::read_dir(&dir)

@@ -218,7 +218,10 @@ fn bricks_outside_the_model_domain_are_traced_exactly_and_bad_settings_are_error
         assert!((g.optical_depth - e.optical_depth).abs() <= 1e-9 * (1.0 + e.optical_depth));
         assert_eq!(g.occluded, e.occluded);
     }
-    assert!(Compositor::new(&model, &grid, 3).is_err());
+    assert!(matches!(
+        Compositor::new(&model, &grid, 3),
+        Err(compositor::CompositorError::InvalidBrickSize { brick_size: 3 })
+    ));
     let stretched = VoxelGrid::new(
         [4; 3],
         Bounds::new([0.0; 3].into(), [1.0, 2.0, 1.0].into()).unwrap(),
@@ -298,7 +301,10 @@ fn splitting_within_a_budget_is_exact_when_unbounded_and_respects_the_budget_oth
         total += x.optical_depth;
     }
     assert!(moved < 0.01 * total, "{moved} of {total}");
-    assert!(Compositor::with_options(&model, &grid, options(16, None)).is_err());
+    assert!(matches!(
+        Compositor::with_options(&model, &grid, options(16, None)),
+        Err(compositor::CompositorError::InvalidLatentBits { bits: 16 })
+    ));
 }
 
 #[test]

@@ -323,13 +323,22 @@ mod tests {
 
     #[test]
     fn generators_reject_bad_arguments() {
-        assert!(sphere(0, 1.0).is_err());
+        assert!(matches!(
+            sphere(0, 1.0),
+            Err(GridError::ZeroResolution { .. })
+        ));
         assert!(matches!(
             sphere(100_000, 1.0),
             Err(GridError::TooManyVoxels { .. })
         ));
-        assert!(cloud(4, f32::NAN, 0).is_err());
-        assert!(random_occupancy(4, 0.5, -1.0, 0).is_err());
+        assert!(matches!(
+            cloud(4, f32::NAN, 0),
+            Err(GridError::InvalidSigmaValue { .. })
+        ));
+        assert!(matches!(
+            random_occupancy(4, 0.5, -1.0, 0),
+            Err(GridError::InvalidSigmaValue { value: -1.0 })
+        ));
     }
 
     #[test]
@@ -343,6 +352,12 @@ mod tests {
             assert_eq!(crate::io::read_vol(&p).unwrap(), want, "{shape:?}");
             assert_eq!(summary, crate::GridSummary::of(&want));
         }
-        assert!(write_generated(&d.join("x.vol"), Shape::Cloud, 0, 1.0, 0).is_err());
+        assert!(matches!(
+            write_generated(&d.join("x.vol"), Shape::Cloud, 0, 1.0, 0),
+            Err(crate::io::IoError::Grid {
+                source: GridError::ZeroResolution { .. },
+                ..
+            })
+        ));
     }
 }

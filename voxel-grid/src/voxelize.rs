@@ -890,7 +890,12 @@ mod tests {
             ),
             "{err}"
         );
-        assert!(voxelize(&mesh, placement, Mode::Solid, SigmaT::Constant(-1.0)).is_err());
+        assert!(matches!(
+            voxelize(&mesh, placement, Mode::Solid, SigmaT::Constant(-1.0)),
+            Err(MeshError::Grid(GridError::InvalidSigmaValue {
+                value: -1.0
+            }))
+        ));
     }
 
     #[test]
