@@ -1,5 +1,6 @@
 //! `voxtau bench …`: reproducible benchmarks that print Markdown tables for `BENCHMARKS.md`.
 
+use crate::shared::args::check_encoding_budget;
 use crate::shared::failure::Result;
 use crate::shared::load::{model_or_builtin, read_grid};
 use crate::shared::paths::check_distinct;
@@ -111,14 +112,7 @@ fn bench_inference(args: BenchInferenceArgs, ui: &Ui) -> Result<()> {
     );
     let volumes = 64;
     for &n in &args.sizes {
-        if !n.is_power_of_two() || n > 1024 {
-            return Err(neural_model::model::ModelError::InvalidSize { size: n }.into());
-        }
-        // The σ_t of 64 volumes and g_w's first level of `latent` features per voxel, twice.
-        voxel_grid::budget::check(
-            format!("{volumes} volumes of {n}³ (--sizes {n})"),
-            volumes as u128 * (n as u128).pow(3) * (1 + model.config.latent as u128) * 8,
-        )?;
+        check_encoding_budget(&model, volumes, n)?;
         let mut rng = SplitMix64::new(n as u64);
         let sigma: Vec<f32> = (0..volumes * n * n * n)
             .map(|_| {

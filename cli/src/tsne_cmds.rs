@@ -1,5 +1,6 @@
 //! `tsne`: the angle-conditioned latent of optically equivalent structures, embedded and scored.
 
+use crate::shared::args::check_encoding_budget;
 use crate::shared::failure::{Result, create_dir};
 use crate::shared::load::model_or_builtin;
 use crate::shared::paths::check_distinct;
@@ -72,14 +73,7 @@ pub fn run(args: TsneArgs, ui: &Ui) -> Result<()> {
     let model = model_or_builtin(args.model.as_deref())?;
     let volumes = args.volumes as usize;
     for &n in &args.sizes {
-        if !n.is_power_of_two() || n > 1024 {
-            return Err(neural_model::model::ModelError::InvalidSize { size: n }.into());
-        }
-        // σ_t of the volumes and g_w's first level of latent features per voxel, twice.
-        voxel_grid::budget::check(
-            format!("{volumes} volumes of {n}³ (--sizes {n})"),
-            volumes as u128 * (n as u128).pow(3) * (1 + model.config.latent as u128) * 8,
-        )?;
+        check_encoding_budget(&model, volumes, n)?;
     }
     create_dir(&args.out)?;
     let angles: Vec<(f64, f64)> = ANGLES

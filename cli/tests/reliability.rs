@@ -460,42 +460,24 @@ fn nonsense_models_configs_and_flags_are_refused() {
         trained.to_str().unwrap(),
     ]));
     std::fs::copy(&trained, d.join("r.safetensors.checkpoint")).unwrap();
-    let other = write_text(
-        &d,
-        "other.toml",
-        &std::fs::read_to_string(&short)
-            .unwrap()
-            .replace("hidden = 16", "hidden = 8"),
-    );
-    let o = voxtau(&[
-        "train",
-        "--config",
-        &other,
-        "--data",
-        data.to_str().unwrap(),
-        "--out",
-        trained.to_str().unwrap(),
-        "--resume",
-    ]);
-    assert_bad_input(&o, &["r.safetensors.checkpoint", "[model]"]);
-    let lr = write_text(
-        &d,
-        "lr.toml",
-        &std::fs::read_to_string(&short)
-            .unwrap()
-            .replace("learning_rate = 1e-3", "learning_rate = 1e-2"),
-    );
-    let o = voxtau(&[
-        "train",
-        "--config",
-        &lr,
-        "--data",
-        data.to_str().unwrap(),
-        "--out",
-        trained.to_str().unwrap(),
-        "--resume",
-    ]);
-    assert_bad_input(&o, &["[training]"]);
+    let base = std::fs::read_to_string(&short).unwrap();
+    for (from, to, table) in [
+        ("hidden = 16", "hidden = 8", "[model]"),
+        ("learning_rate = 1e-3", "learning_rate = 1e-2", "[training]"),
+    ] {
+        let changed = write_text(&d, "changed.toml", &base.replace(from, to));
+        let o = voxtau(&[
+            "train",
+            "--config",
+            &changed,
+            "--data",
+            data.to_str().unwrap(),
+            "--out",
+            trained.to_str().unwrap(),
+            "--resume",
+        ]);
+        assert_bad_input(&o, &["r.safetensors.checkpoint", table]);
+    }
     // Flags that need another flag, and values out of range.
     for (args, mention) in [
         (vec!["--brick-size", "0"], "--brick-size"),

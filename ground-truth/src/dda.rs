@@ -790,4 +790,23 @@ mod tests {
             Err(TraceError::OriginOutOfRange { .. })
         ));
     }
+
+    /// A thin grid of 2²² voxels along z (the old 4³-tiled copy padded it to 2²⁸ and indexed it
+    /// with u32 offsets that truncate from 2³² on; the walk now indexes σ_t with 64-bit strides
+    /// and keeps no padded copy): a ray down its length sums every voxel.
+    #[test]
+    fn thin_tall_grids_are_walked_end_to_end() {
+        let n = 1 << 22;
+        let b = Bounds::new(Vec3::ZERO, Vec3::new(1.0, 1.0, n as f32)).unwrap();
+        let g = VoxelGrid::from_fn([1, 1, n], b, |[_, _, z]| (z % 4) as f32 * 0.25).unwrap();
+        // Σ over z of (z mod 4)/4 = n/4 · (0 + 0.25 + 0.5 + 0.75) = 0.375·n, voxels of length 1.
+        let want = 0.375 * n as f64;
+        for skipping in [Skipping::None, Skipping::Auto, Skipping::BrickDda { brick_size: 8 }] {
+            let t = DdaTracer::with_options(&g, skipping, None).unwrap();
+            let r = ray([0.5, 0.5, -1.0], [0.0, 0.0, 1.0]);
+            for got in [t.trace_ray(&r), t.trace_rays(&[r])[0]] {
+                assert!((got.optical_depth - want).abs() < 1e-9 * want, "{skipping:?}: {got:?}");
+            }
+        }
+    }
 }

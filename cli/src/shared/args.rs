@@ -26,6 +26,19 @@ pub fn demo_options(grid: &VoxelGrid) -> compositor::Options {
     }
 }
 
+/// Checks that encoding `volumes` volumes of `n`³ voxels with `model` fits the memory budget (the
+/// σ_t, and g_w's first level of `latent` features per voxel, twice), naming `--sizes n`.
+pub fn check_encoding_budget(model: &Model, volumes: usize, n: usize) -> Result<()> {
+    if !n.is_power_of_two() || n > 1024 {
+        return Err(neural_model::model::ModelError::InvalidSize { size: n }.into());
+    }
+    voxel_grid::budget::check(
+        format!("{volumes} volumes of {n}³ (--sizes {n})"),
+        volumes as u128 * (n as u128).pow(3) * (1 + model.config.latent as u128) * 8,
+    )?;
+    Ok(())
+}
+
 /// Parses `x0,y0,z0,x1,y1,z1` into bounds.
 pub fn parse_bounds(text: &str) -> Result<Bounds> {
     let values: Vec<f32> = text
