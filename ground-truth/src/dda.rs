@@ -229,7 +229,7 @@ impl<'g> DdaTracer<'g> {
         let Some(Entry { ray, inv, t0, t1 }) = self.enter(ray) else {
             return Throughput::CLEAR;
         };
-        let f = RayFrame::new(self, &ray);
+        let f = RayFrame::new(self, &ray, inv);
         let mut acc = Accumulator::default();
         let full = self.full_range();
         match &self.skip {
@@ -295,14 +295,15 @@ impl<'g> DdaTracer<'g> {
         }
     }
 
-    /// The ray as walked and its spans (see [`DdaTracer::spans_within`]); `None` when there is
+    /// The ray as walked, its direction's reciprocal and its spans (see
+    /// [`DdaTracer::spans_within`]); `None` when there is
     /// nothing to walk.
     #[inline(always)]
-    fn spans(&self, ray: &Ray, spans: &mut Spans) -> Option<Ray> {
+    fn spans(&self, ray: &Ray, spans: &mut Spans) -> Option<(Ray, DVec3)> {
         spans.len = 0;
         let Entry { ray, inv, t0, t1 } = self.enter(ray)?;
         self.spans_within(&ray, inv, t0, t1, spans);
-        (spans.len > 0).then_some(ray)
+        (spans.len > 0).then_some((ray, inv))
     }
 
     /// The spans to walk of the part `[t0, t1]` of `ray` inside the box: all of it, or (BVH)
@@ -801,11 +802,18 @@ mod tests {
         let g = VoxelGrid::from_fn([1, 1, n], b, |[_, _, z]| (z % 4) as f32 * 0.25).unwrap();
         // Σ over z of (z mod 4)/4 = n/4 · (0 + 0.25 + 0.5 + 0.75) = 0.375·n, voxels of length 1.
         let want = 0.375 * n as f64;
-        for skipping in [Skipping::None, Skipping::Auto, Skipping::BrickDda { brick_size: 8 }] {
+        for skipping in [
+            Skipping::None,
+            Skipping::Auto,
+            Skipping::BrickDda { brick_size: 8 },
+        ] {
             let t = DdaTracer::with_options(&g, skipping, None).unwrap();
             let r = ray([0.5, 0.5, -1.0], [0.0, 0.0, 1.0]);
             for got in [t.trace_ray(&r), t.trace_rays(&[r])[0]] {
-                assert!((got.optical_depth - want).abs() < 1e-9 * want, "{skipping:?}: {got:?}");
+                assert!(
+                    (got.optical_depth - want).abs() < 1e-9 * want,
+                    "{skipping:?}: {got:?}"
+                );
             }
         }
     }

@@ -262,11 +262,11 @@ impl<const L: usize> Lanes<L> {
         while self.next_ray < rays.len() {
             let id = self.next_ray;
             self.next_ray += 1;
-            let Some(ray) = tracer.spans(&rays[id], &mut self.spans[l]) else {
+            let Some((ray, inv)) = tracer.spans(&rays[id], &mut self.spans[l]) else {
                 out[id] = Throughput::CLEAR;
                 continue;
             };
-            let f = self.frames[l].insert(RayFrame::new(tracer, &ray));
+            let f = self.frames[l].insert(RayFrame::new(tracer, &ray, inv));
             self.spill.start_span(tracer, l, f, self.spans[l].list[0]);
             self.next_span[l] = 1;
             self.spill.od[l] = 0.0;

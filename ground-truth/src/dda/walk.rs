@@ -25,6 +25,7 @@
 
 use super::DdaTracer;
 use crate::Ray;
+use glam::DVec3;
 
 /// Pieces of a walk shorter than this fraction of its end time count nothing: 2⁻⁴⁹, sixteen
 /// units in the last place — above the few roundings that separate two computations of one
@@ -46,10 +47,14 @@ pub(super) struct RayFrame {
 }
 
 impl RayFrame {
+    /// The frame of `ray`, whose direction's reciprocal (±∞ for zero and subnormal components)
+    /// is `inv`.
     #[inline(always)]
-    pub(super) fn new(tracer: &DdaTracer<'_>, ray: &Ray) -> Self {
+    pub(super) fn new(tracer: &DdaTracer<'_>, ray: &Ray, inv: DVec3) -> Self {
         let o = ray.origin();
         let u = ray.direction();
+        // Finite reciprocals, or 0 where a component is too small to have one.
+        let inv = inv.to_array().map(|r| if r.is_finite() { r } else { 0.0 });
         Self {
             step: std::array::from_fn(|a| {
                 if u[a] > 0.0 {
@@ -63,16 +68,15 @@ impl RayFrame {
             gap: std::array::from_fn(|a| {
                 if u[a] == 0.0 {
                     0.0
+                } else if inv[a] != 0.0 {
+                    (tracer.h[a] * inv[a].abs()).min(f64::MAX)
                 } else {
                     (tracer.h[a] / u[a].abs()).min(f64::MAX)
                 }
             }),
             origin: o.to_array(),
             dir: u.to_array(),
-            inv: std::array::from_fn(|a| {
-                let r = 1.0 / u[a];
-                if r.is_finite() { r } else { 0.0 }
-            }),
+            inv,
         }
     }
 
@@ -104,7 +108,8 @@ impl RayFrame {
         (first, last): (i64, i64),
     ) -> (i64, f64) {
         let res = tracer.res[a];
-        let x = (self.origin[a] + self.dir[a] * t0 - tracer.lo[a]) * tracer.inv_h[a] / cell as f64;
+        let x = (self.origin[a] + self.dir[a] * t0 - tracer.lo[a]) * tracer.inv_h[a];
+        let x = if cell == 1 { x } else { x / cell as f64 };
         let s = self.step[a];
         let mut i = cell_index(x, s, first, last);
         if s == 0 {
@@ -115,12 +120,17 @@ impl RayFrame {
         let plane = |j: i64| (j * cell).min(res);
         let ahead = |i: i64| plane(if s > 0 { i + 1 } else { i });
         let behind = |i: i64| plane(if s > 0 { i } else { i + 1 });
+        let left = self.plane_time(tracer, a, ahead(i));
+        // Well inside its cell (not within a millionth of a cell of a plane, where rounding of
+        // the position and of plane times could disagree, nor clamped into the range), the
+        // rounded position is the cell: no correction to look for.
+        let fraction = x - i as f64;
+        if fraction > 1e-6 && fraction < 1.0 - 1e-6 {
+            return (i, left.max(t0));
+        }
         let snap = t0 * (1.0 + SLIVER);
         let in_range = |j: i64| j >= first && j <= last;
-        let (entered, left) = (
-            self.plane_time(tracer, a, behind(i)),
-            self.plane_time(tracer, a, ahead(i)),
-        );
+        let entered = self.plane_time(tracer, a, behind(i));
         let left = if in_range(i - s) && entered > snap {
             i -= s;
             entered
