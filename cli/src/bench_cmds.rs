@@ -1,8 +1,8 @@
 //! `voxtau bench …`: reproducible benchmarks that print Markdown tables for `BENCHMARKS.md`.
 
-use crate::shared::args::check_encoding_budget;
+use crate::shared::args::{ModelMethodArg, check_encoding_budget};
 use crate::shared::failure::Result;
-use crate::shared::load::{model_or_builtin, read_grid};
+use crate::shared::load::read_grid;
 use crate::shared::paths::check_distinct;
 use crate::shared::progress::{Ui, print_line};
 use crate::shared::reports::{TRADEOFF_FILES, median, tradeoff, tradeoff_markdown, write_tradeoff};
@@ -35,6 +35,10 @@ pub struct BenchTradeoffArgs {
     /// A model written by `voxtau train` (the committed default model when absent).
     #[arg(long)]
     model: Option<PathBuf>,
+    /// The compositors to measure, comma-separated: the trained model (`neural`) and the
+    /// non-learned linear code (`linear`), side by side at the same settings.
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "neural,linear")]
+    method: Vec<ModelMethodArg>,
     /// Brick sizes for the neural compositor.
     #[arg(long, value_delimiter = ',', default_value = "4,8,16")]
     bricks: Vec<usize>,
@@ -53,8 +57,16 @@ fn bench_tradeoff(args: BenchTradeoffArgs, ui: &Ui) -> Result<()> {
     let outputs: Vec<_> = written.iter().map(|p| ("--out", p.as_path())).collect();
     check_distinct(&inputs, &outputs)?;
     let grid = read_grid(&args.grid, None)?;
-    let model = model_or_builtin(args.model.as_deref())?;
-    let rows = tradeoff(&grid, &model, &args.bricks, args.runs as usize, ui)?;
+    let models = args
+        .method
+        .iter()
+        .map(|m| {
+            let path = (*m == ModelMethodArg::Neural).then_some(args.model.as_deref()).flatten();
+            Ok((m.label(), m.model(path)?))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let models: Vec<_> = models.iter().map(|(l, m)| (*l, m)).collect();
+    let rows = tradeoff(&grid, &models, &args.bricks, args.runs as usize, ui)?;
     write_tradeoff(&args.out, &rows)?;
     print_line(&tradeoff_markdown(&rows));
     Ok(())

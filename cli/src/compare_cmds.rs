@@ -1,9 +1,9 @@
 //! `compare`: exact and neural renders of the same pixels, side by side with an error heat map,
 //! and a summary of error, time and size (see `shared::reports::compare`).
 
-use crate::shared::args::{DEFAULT_BRICK, NeuralArgs, TracerArgs, parse_size};
+use crate::shared::args::{DEFAULT_BRICK, ModelMethodArg, NeuralArgs, TracerArgs, parse_size};
 use crate::shared::failure::{Result, bad_argument};
-use crate::shared::load::{model_or_builtin, read_grid};
+use crate::shared::load::read_grid;
 use crate::shared::paths::check_distinct;
 use crate::shared::progress::{Ui, print_line};
 use crate::shared::reports::{compare, compare_files, markdown, view_angles};
@@ -18,6 +18,10 @@ pub struct CompareArgs {
     /// Bounds of a `.npy` grid (`xmin,ymin,zmin,xmax,ymax,zmax`); the unit cube by default.
     #[arg(long, allow_hyphen_values = true)]
     bounds: Option<String>,
+    /// What to compare with the exact answer: a trained model (`--model`, or the built-in one)
+    /// or the non-learned linear code.
+    #[arg(long, value_enum, default_value = "neural")]
+    method: ModelMethodArg,
     /// The compositor (`--brick` defaults to 8 here; without `--model`, the built-in model).
     #[command(flatten)]
     neural: NeuralArgs,
@@ -60,7 +64,7 @@ pub fn run(args: CompareArgs, ui: &Ui) -> Result<()> {
     inputs.extend(args.neural.model.as_deref().map(|m| ("--model", m)));
     let outputs: Vec<_> = written.iter().map(|p| ("--out", p.as_path())).collect();
     check_distinct(&inputs, &outputs)?;
-    let model = model_or_builtin(args.neural.model.as_deref())?;
+    let model = args.method.model(args.neural.model.as_deref())?;
     let grid = read_grid(&args.grid, args.bounds.as_deref())?;
     let options = args
         .neural

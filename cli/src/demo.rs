@@ -1,7 +1,7 @@
 //! `demo`: the main job on a built-in scene — exact and neural renders of three views with error
 //! heat maps, the run time against error table and plot, and a report beside the paper's figures.
 
-use crate::shared::args::{TracerArgs, demo_options};
+use crate::shared::args::{ModelMethodArg, TracerArgs, demo_options};
 use crate::shared::describe::describe;
 use crate::shared::failure::{Result, create_dir};
 use crate::shared::load::builtin_model;
@@ -78,7 +78,17 @@ pub fn run(args: DemoArgs, ui: &Ui) -> Result<()> {
         &args.out,
         ui,
     )?;
-    let rows = tradeoff(&grid, &model, &[4, 8, 16], 3, ui)?;
+    let linear = neural_model::model::Model::linear_code()?;
+    let rows = tradeoff(
+        &grid,
+        &[
+            (ModelMethodArg::Neural.label(), &model),
+            (ModelMethodArg::Linear.label(), &linear),
+        ],
+        &[4, 8, 16],
+        3,
+        ui,
+    )?;
     write_tradeoff(&args.out, &rows)?;
     let text = format!(
         "# voxtau demo\n\nScene: {} ({}).\n\n{}\n## Run time against error\n\nOn the 262,144 rays of a 512×512 view at (φ, θ) = (30°, 60°); errors against the exact DDA over the rays it finds occluded.\n\n{}\nFiles: `view_*.png` (exact | neural | |error| heat map with its colour bar), `view_*_{{exact,neural,error}}.exr` (linear f32), `summary.json`, `tradeoff.json`, the grid itself.\n",

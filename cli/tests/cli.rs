@@ -183,7 +183,7 @@ fn trace_csv_gives_beer_lambert_per_row_in_order() {
 }
 
 #[test]
-fn trace_method_neural_uses_the_csv_columns_of_the_dda_and_is_exact_on_a_4_cube() {
+fn trace_method_linear_uses_the_csv_columns_of_the_dda_and_is_exact_on_a_4_cube() {
     let d = scratch("trace-neural");
     // A 4³ grid of varied σ in a cubic box away from the origin, and rays that hit and miss.
     let sigma: Vec<f32> = (0..64).map(|i| ((i * 7) % 5) as f32 * 0.8).collect();
@@ -210,8 +210,9 @@ fn trace_method_neural_uses_the_csv_columns_of_the_dda_and_is_exact_on_a_4_cube(
     };
     let o = run(&[], &exact);
     assert!(o.status.success(), "{}", stderr(&o));
+    // The linear code holds a 4³ grid exactly, M included.
     let model = committed_model();
-    let o = run(&["--method", "neural", "--model", &model], &neural);
+    let o = run(&["--method", "linear"], &neural);
     assert!(o.status.success(), "{}", stderr(&o));
     let (a, b) = (
         std::fs::read_to_string(&exact).unwrap(),
@@ -250,9 +251,94 @@ fn trace_method_neural_uses_the_csv_columns_of_the_dda_and_is_exact_on_a_4_cube(
     assert_bad_input(&o, &["power of two", "3×3×3"]);
     let o = run(&["--method", "neural"], &neural);
     assert_bad_input(&o, &["--model"]);
+    let o = run(&["--method", "linear", "--model", &model], &neural);
+    assert_bad_input(&o, &["--method linear", "--model"]);
     let junk = write(&d, "junk.safetensors", b"nonsense");
     let o = run(&["--method", "neural", "--model", &junk], &neural);
     assert_bad_input(&o, &["junk.safetensors"]);
+}
+
+/// wMAPE of the first CSV column of two `trace` outputs.
+fn tau_wmape(exact: &Path, estimate: &Path) -> f64 {
+    let column = |p: &Path| -> Vec<f64> {
+        std::fs::read_to_string(p)
+            .unwrap()
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').next().unwrap().parse().unwrap())
+            .collect()
+    };
+    let (a, f) = (column(exact), column(estimate));
+    assert_eq!(a.len(), f.len());
+    let err: f64 = a.iter().zip(&f).map(|(a, f)| (a - f).abs()).sum();
+    err / a.iter().sum::<f64>()
+}
+
+#[test]
+fn trace_method_neural_with_the_learned_model_is_close_to_the_exact_answer_on_held_out_cubes() {
+    // Cubes of the data generator under a seed no committed model was trained on, placed in a
+    // box away from the origin, lit by random directions of the dataset's query distribution.
+    let d = scratch("trace-learned");
+    let (lo, edge) = (ground_truth::DVec3::new(-3.0, 1.0, 2.0), 2.5);
+    for (n, bound) in [(4usize, 0.04), (8, 0.25)] {
+        let mut rng = voxel_grid::random::SplitMix64::new(0x4e1d + n as u64);
+        let (mut exact_sum, mut rows) = (0.0, String::from("ox,oy,oz,dx,dy,dz\n"));
+        let mut grids = Vec::new();
+        for index in (0..40).map(|i| 17 * i + 5) {
+            let (unit, _, _) = neural_model::dataset::volume(0x5eed_7e57, n, index);
+            grids.push(unit);
+        }
+        let mut scores = Vec::new();
+        for (g, unit) in grids.iter().enumerate() {
+            let bounds = voxel_grid::Bounds::new(
+                lo.as_vec3(),
+                (lo + ground_truth::DVec3::splat(edge)).as_vec3(),
+            )
+            .unwrap();
+            let grid = voxel_grid::VoxelGrid::new([n; 3], bounds, unit.sigma_t().to_vec()).unwrap();
+            let path = d.join(format!("g{n}_{g}.vol"));
+            voxel_grid::io::write_vol(&path, &grid).unwrap();
+            rows.truncate("ox,oy,oz,dx,dy,dz\n".len());
+            for _ in 0..32 {
+                let ray = neural_model::dataset::random_query(&mut rng).ray();
+                // Start a little outside the box, back along the ray.
+                let o = lo + edge * (ray.origin() - 0.1 * ray.direction());
+                let dir = ray.direction();
+                rows.push_str(&format!("{},{},{},{},{},{}\n", o.x, o.y, o.z, dir.x, dir.y, dir.z));
+            }
+            let rays = write(&d, &format!("r{n}_{g}.csv"), rows.as_bytes());
+            let (exact, learned) = (d.join(format!("e{n}_{g}.csv")), d.join(format!("l{n}_{g}.csv")));
+            let base = ["trace", "--grid", path.to_str().unwrap(), "--rays", &rays];
+            let o = voxtau(&[&base[..], &["--out", exact.to_str().unwrap()]].concat());
+            assert_ok(&o);
+            let o = voxtau(
+                &[
+                    &base[..],
+                    &["--out", learned.to_str().unwrap(), "--method", "neural"],
+                    &["--model", &committed_model()],
+                ]
+                .concat(),
+            );
+            assert_ok(&o);
+            scores.push((exact, learned));
+        }
+        // wMAPE over every ray of every cube of this size.
+        let (mut num, mut den) = (0.0, 0.0);
+        for (exact, learned) in &scores {
+            let w = tau_wmape(exact, learned);
+            let total: f64 = std::fs::read_to_string(exact)
+                .unwrap()
+                .lines()
+                .skip(1)
+                .map(|l| l.split(',').next().unwrap().parse::<f64>().unwrap())
+                .sum();
+            num += w * total;
+            den += total;
+        }
+        exact_sum += den;
+        let wmape = num / exact_sum;
+        assert!(wmape < bound, "size {n}: wMAPE {wmape} (bound {bound})");
+    }
 }
 
 #[test]

@@ -88,7 +88,12 @@ impl Model {
                 &device,
             )?;
             let p = match &directional {
-                Some(z_tau) => self.predict_directional(z_tau, &volume, &entry)?,
+                Some(z_tau) => self.predict_directional(
+                    z_tau,
+                    &volume,
+                    &entry,
+                    (chunk[0].phi, chunk[0].theta),
+                )?,
                 None => {
                     let angles = Tensor::from_vec(
                         chunk.iter().flat_map(|q| [q.phi, q.theta]).collect(),
@@ -206,6 +211,7 @@ mod tests {
             position_encoding: InputEncoding::Fourier,
             frequencies: 2,
             readout: Readout::Mlp,
+            lattice: None,
         };
         let model = Model::new(config, 2).unwrap();
         let sigma: Vec<f32> = (0..3 * 64).map(|i| (i % 5) as f32).collect();
@@ -258,6 +264,7 @@ mod tests {
             position_encoding: InputEncoding::Fourier,
             frequencies: 2,
             readout: Readout::Chord,
+            lattice: None,
         };
         let model = Model::new(config, 1).unwrap();
         let mut rng = SplitMix64::new(4);

@@ -97,9 +97,20 @@ pub enum TrainError {
         /// Its value.
         value: f64,
     },
+    #[error(
+        "the {readout} readout has nothing to train: it is the non-learned linear code (use it with --method linear; train the lattice or mlp readout)"
+    )]
+    /// A config whose model has no trainable weights.
+    NothingToTrain {
+        /// The readout.
+        readout: &'static str,
+    },
     #[error(transparent)]
     /// A dataset error.
     Dataset(#[from] DatasetError),
+    #[error("a dataset volume is not a valid grid: {0}")]
+    /// A dataset volume that is not a valid grid.
+    Grid(#[from] voxel_grid::GridError),
     #[error("scoring failed: {0}")]
     /// Scoring failed.
     Metric(#[from] metrics::MetricError),
@@ -151,6 +162,37 @@ pub struct TrainingConfig {
     pub checkpoint_every: usize,
     /// Seed of the initial weights and of every batch.
     pub seed: u64,
+    /// Weight of a loss on the optical depth beside L1(τ): the mean squared relative error
+    /// `((od̂ − od)/(1 + od))²` of the unclamped optical depth, where the readout has one. L1(τ)
+    /// alone has a gradient of constant size at its optimum, and Adam random-walks there.
+    #[serde(default)]
+    pub optical_depth_weight: f64,
+    /// Steps over which the learning rate rises linearly from zero.
+    #[serde(default)]
+    pub warmup_steps: usize,
+    /// The learning rate at the last step, reached by a cosine decay after the warm-up; the
+    /// rate stays constant when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub final_learning_rate: Option<f64>,
+    /// Weight of the lattice readout's self-consistency term ([`Model::consistency_loss`]) over
+    /// `batch_volumes` composites of eight random latents of the batch.
+    #[serde(default)]
+    pub consistency_weight: f64,
+}
+
+impl TrainingConfig {
+    /// The learning rate at `step`: linear warm-up, then cosine decay to the final rate.
+    pub fn learning_rate_at(&self, step: usize) -> f64 {
+        if step < self.warmup_steps {
+            return self.learning_rate * (step + 1) as f64 / self.warmup_steps as f64;
+        }
+        let Some(last) = self.final_learning_rate else {
+            return self.learning_rate;
+        };
+        let span = self.steps.saturating_sub(self.warmup_steps).max(1) as f64;
+        let progress = ((step - self.warmup_steps) as f64 / span).min(1.0);
+        last + 0.5 * (self.learning_rate - last) * (1.0 + (std::f64::consts::PI * progress).cos())
+    }
 }
 
 /// A config file: `[model]` and `[training]`.
@@ -181,6 +223,9 @@ pub fn read_config(path: &Path) -> Result<ConfigFile, TrainError> {
             path: path.to_owned(),
             source: Box::new(source),
         })?;
+    if config.model.readout == crate::model::Readout::Chord {
+        return Err(TrainError::NothingToTrain { readout: "chord" });
+    }
     config.training.validate(path)?;
     Ok(config)
 }
@@ -254,6 +299,32 @@ impl TrainingConfig {
             self.checkpoint_every.to_string(),
             "it must be at least 1",
         )?;
+        check(
+            (0.0..=1000.0).contains(&self.optical_depth_weight),
+            "optical_depth_weight",
+            self.optical_depth_weight.to_string(),
+            "it must lie in [0, 1000]",
+        )?;
+        check(
+            (0.0..=1000.0).contains(&self.consistency_weight),
+            "consistency_weight",
+            self.consistency_weight.to_string(),
+            "it must lie in [0, 1000]",
+        )?;
+        check(
+            self.warmup_steps <= self.steps,
+            "warmup_steps",
+            self.warmup_steps.to_string(),
+            "it must be at most steps",
+        )?;
+        if let Some(last) = self.final_learning_rate {
+            check(
+                last > 0.0 && last <= self.learning_rate,
+                "final_learning_rate",
+                last.to_string(),
+                "it must lie in (0, learning_rate]",
+            )?;
+        }
         Ok(())
     }
 }
@@ -379,12 +450,29 @@ fn stable_bce_with_logits(x: &Tensor, t: &Tensor) -> candle_core::Result<Tensor>
 }
 
 /// The loss of a batch: mean |τ̂ − τ| + w·BCE(M̂, M), and its two parts.
-fn loss(model: &Model, b: &Batch, occlusion_weight: f64) -> Result<(Tensor, f64, f64), TrainError> {
+fn loss(
+    model: &Model,
+    b: &Batch,
+    config: &TrainingConfig,
+    children: &[u32],
+) -> Result<(Tensor, f64, f64), TrainError> {
     let latents = model.encode(&b.sigma, b.size)?;
     let p = model.predict(&latents, &b.volume, &b.angles, &b.entry)?;
     let l1 = (p.tau()? - &b.tau)?.abs()?.mean_all()?;
     let bce = stable_bce_with_logits(&p.occlusion_logit, &b.occluded)?;
-    let total = (&l1 + bce.affine(occlusion_weight, 0.0)?)?;
+    let mut total = (&l1 + bce.affine(config.occlusion_weight, 0.0)?)?;
+    if let (Some(raw), true) = (&p.raw_optical_depth, config.optical_depth_weight > 0.0) {
+        // od = −ln τ of the labels (τ ≥ e^−28 in the domain, so finite).
+        let od = b.tau.clamp(1e-30f32, 1.0f32)?.log()?.neg()?;
+        let relative = ((raw - &od)? / od.affine(1.0, 1.0)?)?;
+        let term = relative.sqr()?.mean_all()?;
+        total = (total + term.affine(config.optical_depth_weight, 0.0)?)?;
+    }
+    if config.consistency_weight > 0.0
+        && let Some(term) = model.consistency_loss(&latents, children)?
+    {
+        total = (total + term.affine(config.consistency_weight, 0.0)?)?;
+    }
     Ok((
         total,
         l1.to_scalar::<f32>()? as f64,
@@ -408,7 +496,7 @@ pub fn validation_l1(
         for chunk in vols.chunks(64) {
             let qs: Vec<Vec<usize>> = chunk.iter().map(|_| (0..q_per).collect()).collect();
             let batch = batch(b, chunk, &qs, &device)?;
-            let (_, l1, _) = loss(model, &batch, config.occlusion_weight)?;
+            let (_, l1, _) = loss(model, &batch, config, &[])?;
             let n = chunk.len() * q_per;
             sum += l1 * n as f64;
             count += n;
@@ -469,6 +557,9 @@ pub fn train(
         return Err(TrainError::EmptySplit { what: "validation" });
     }
     let vars: Vec<Var> = model.trainable_vars();
+    if vars.is_empty() {
+        return Err(TrainError::NothingToTrain { readout: "chord" });
+    }
     let mut opt = candle_nn::AdamW::new(
         vars.clone(),
         candle_nn::ParamsAdamW {
@@ -502,7 +593,10 @@ pub fn train(
             })
             .collect();
         let b = batch(block, &volumes, &queries, &device)?;
-        let (total, l1, _) = loss(model, &b, config.occlusion_weight)?;
+        let children: Vec<u32> = (0..8 * config.batch_volumes)
+            .map(|_| rng.below(config.batch_volumes as u64) as u32)
+            .collect();
+        let (total, l1, _) = loss(model, &b, config, &children)?;
         let value = total.to_scalar::<f32>()? as f64;
         if !value.is_finite() {
             return Err(TrainError::Diverged {
@@ -535,6 +629,7 @@ pub fn train(
                 }
             }
         }
+        opt.set_learning_rate(config.learning_rate_at(step));
         opt.step(&grads)?;
         report(step + 1, l1);
         last.train_l1 = l1;
@@ -566,6 +661,7 @@ mod tests {
                 position_encoding: InputEncoding::Fourier,
                 frequencies: 3,
                 readout: Readout::Mlp,
+                lattice: None,
             },
             training: TrainingConfig {
                 steps: 150,
@@ -578,6 +674,10 @@ mod tests {
                 occlusion_weight: 0.1,
                 checkpoint_every: 50,
                 seed: 9,
+                optical_depth_weight: 0.0,
+                warmup_steps: 0,
+                final_learning_rate: None,
+                consistency_weight: 0.0,
             },
         }
     }
@@ -621,6 +721,80 @@ mod tests {
         );
         assert_eq!(first, run()?, "same seed, same run");
         Ok(())
+    }
+
+    #[test]
+    fn a_learned_lattice_model_beats_its_untrained_self_on_held_out_seeds_and_reloads_exactly()
+    -> Result<(), TrainError> {
+        // Every weight random at the start (linear f_σ and g_w, lattice readout), a few hundred
+        // steps on sizes 1, 2 and 4 of seed 11, scored on seed 12 (never trained on).
+        let spec = |seed| DatasetSpec {
+            sizes: vec![1, 2, 4],
+            volumes: 96,
+            queries_per_volume: 32,
+            seed,
+        };
+        let data = generate_shard(&spec(11), (0, 1), &|_| {})?;
+        let held_out = generate_shard(&spec(12), (0, 1), &|_| {})?;
+        let mut cfg = tiny();
+        cfg.model = ModelConfig {
+            latent: 8,
+            hidden: 8,
+            encoder: Encoder::Linear,
+            angle_encoding: InputEncoding::Fourier,
+            position_encoding: InputEncoding::Fourier,
+            frequencies: 1,
+            readout: Readout::Lattice,
+            lattice: Some(2),
+        };
+        cfg.training.steps = 300;
+        cfg.training.checkpoint_every = 300;
+        cfg.training.optical_depth_weight = 1.0;
+        cfg.training.consistency_weight = 1.0;
+        cfg.training.warmup_steps = 30;
+        cfg.training.final_learning_rate = Some(1e-4);
+        let held_out_wmape = |model: &Model| -> Result<Vec<f64>, TrainError> {
+            let by_size = crate::eval::wmape_by_size(model, &held_out, |_| true)?;
+            Ok(by_size.into_iter().map(|(_, w)| w).collect())
+        };
+        let model = Model::new(cfg.model.clone(), cfg.training.seed)?;
+        let before = held_out_wmape(&model)?;
+        train(&model, &cfg.training, &data, 0, |_, _| {}, |_, _| Ok(()))?;
+        let after = held_out_wmape(&model)?;
+        assert_eq!(before.len(), 3);
+        // The stated margin: at least a third lower at every size (an 8-number code cannot hold
+        // a 4³ grid, so size 4 falls least), and less than half on average.
+        for (b, a) in before.iter().zip(&after) {
+            assert!(*a < 0.65 * b, "held-out wMAPE {before:?} → {after:?}");
+        }
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        assert!(mean(&after) < 0.5 * mean(&before), "{before:?} → {after:?}");
+        let dir = std::env::temp_dir().join(format!("voxtau-learned-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("learned.safetensors");
+        model.save(&path)?;
+        let back = Model::load(&path)?;
+        for block in &held_out {
+            assert_eq!(
+                crate::eval::predictions(&model, block)?,
+                crate::eval::predictions(&back, block)?
+            );
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn the_chord_readout_is_refused_for_training() {
+        let dir = std::env::temp_dir().join(format!("voxtau-chord-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("chord.toml");
+        let text = toml::to_string(&tiny()).unwrap().replace("readout = \"mlp\"", "readout = \"chord\"");
+        assert!(text.contains("chord"));
+        std::fs::write(&path, text).unwrap();
+        assert!(matches!(
+            read_config(&path),
+            Err(TrainError::NothingToTrain { .. })
+        ));
     }
 
     #[test]

@@ -16,6 +16,7 @@ fn chord_model() -> Model {
         position_encoding: InputEncoding::Fourier,
         frequencies: 2,
         readout: Readout::Chord,
+        lattice: None,
     };
     Model::new(config, 1).unwrap()
 }

@@ -260,6 +260,7 @@ fn fuzz_safetensors_models() {
             position_encoding: InputEncoding::Learned,
             frequencies: 1,
             readout: Readout::Mlp,
+            lattice: None,
         },
         1,
     )

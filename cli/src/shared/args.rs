@@ -85,6 +85,39 @@ pub enum MethodArg {
     Dda,
     /// A trained model (`--model`): the whole grid as one volume, or bricks with `--brick`.
     Neural,
+    /// The non-learned baseline: the least-squares 64-number linear code of each volume (or
+    /// brick, with `--brick`), read along each ray's exact chords; no `--model`.
+    Linear,
+}
+
+/// The representation `compare` and `bench tradeoff` measure against the exact answer.
+#[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
+pub enum ModelMethodArg {
+    /// A trained model: `--model`, or the built-in one.
+    Neural,
+    /// The non-learned linear code (no `--model`).
+    Linear,
+}
+
+impl ModelMethodArg {
+    /// The model this method reads volumes with: the file, the built-in model, or the linear code.
+    pub fn model(self, path: Option<&std::path::Path>) -> Result<Model> {
+        match (self, path) {
+            (ModelMethodArg::Neural, path) => super::load::model_or_builtin(path),
+            (ModelMethodArg::Linear, None) => Ok(Model::linear_code()?),
+            (ModelMethodArg::Linear, Some(_)) => Err(bad_argument(
+                "--method linear is derived from ray geometry and takes no --model",
+            )),
+        }
+    }
+
+    /// How reports name it.
+    pub fn label(self) -> &'static str {
+        match self {
+            ModelMethodArg::Neural => "neural compositor",
+            ModelMethodArg::Linear => "linear code compositor (non-learned)",
+        }
+    }
 }
 
 /// The neural compositor's settings, shared by every command that uses it.
@@ -164,6 +197,9 @@ impl MethodArgs {
                     })?;
                 Ok(Some(Model::load(path)?))
             }
+            MethodArg::Linear => Ok(Some(
+                ModelMethodArg::Linear.model(self.neural.model.as_deref())?,
+            )),
             MethodArg::Dda => Ok(None),
         }
     }
@@ -175,13 +211,13 @@ impl MethodArgs {
         model: Option<&'a Model>,
     ) -> Result<Box<dyn ThroughputEstimator + 'a>> {
         Ok(match (self.method, self.neural.brick, model) {
-            (MethodArg::Neural, None, Some(model)) => {
+            (MethodArg::Neural | MethodArg::Linear, None, Some(model)) => {
                 Box::new(neural_model::estimator::NeuralVolume::new(model, grid)?)
             }
-            (MethodArg::Neural, Some(brick), Some(model)) => Box::new(
+            (MethodArg::Neural | MethodArg::Linear, Some(brick), Some(model)) => Box::new(
                 compositor::Compositor::with_options(model, grid, self.neural.options(brick))?,
             ),
-            (MethodArg::Neural, _, None) => {
+            (MethodArg::Neural | MethodArg::Linear, _, None) => {
                 return Err(bad_argument("--method neural needs --model M.safetensors"));
             }
             (MethodArg::Dda, _, _) => Box::new(self.tracer.tracer(grid)?),

@@ -252,7 +252,7 @@ pub struct TradeoffRow {
 /// the exact DDA on the same rays, over the rays whose exact M = 1.
 pub fn tradeoff(
     grid: &VoxelGrid,
-    model: &neural_model::model::Model,
+    models: &[(&str, &neural_model::model::Model)],
     bricks: &[usize],
     runs: usize,
     ui: &Ui,
@@ -329,13 +329,16 @@ pub fn tradeoff(
             DEFAULT_BRICK, DEFAULT_COMPRESSION
         ),
     ));
-    for (options, name) in configs {
+    for ((options, name), (label, model)) in configs
+        .iter()
+        .flat_map(|c| models.iter().map(move |m| (c, m)))
+    {
         let t = Instant::now();
-        let comp = compositor::Compositor::with_options(model, grid, options)?;
+        let comp = compositor::Compositor::with_options(model, grid, *options)?;
         let encode = t.elapsed().as_secs_f64();
         let stats = comp.stats();
         measure(
-            "neural compositor",
+            label,
             format!(
                 "{name} ({} latents, encoded in {:.0} ms)",
                 stats.unique_latents,
@@ -406,7 +409,7 @@ pub fn write_tradeoff(out: &Path, rows: &[TradeoffRow]) -> Result<()> {
         .map(|r| super::plots::LabelledPoint {
             x: r.median_seconds,
             y: r.scores.wmape.unwrap_or(0.0).max(1e-6),
-            label: if r.scores.wmape.unwrap_or(0.0) > 1e-6 || r.method.starts_with("neural") {
+            label: if r.scores.wmape.unwrap_or(0.0) > 1e-6 || r.method.contains("compositor") {
                 format!("  {}", r.parameters.split(" (").next().unwrap_or(""))
             } else {
                 String::new()
