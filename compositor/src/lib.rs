@@ -9,7 +9,8 @@
 //!   share one latent: the angle-independent `w_n` is computed once per distinct brick per scene,
 //!   and when all rays of a batch share one direction (a directional render) a model with a
 //!   per-direction latent computes `z_τ = g_τ(z_ω, w_n)` once per distinct brick for it
-//!   ([`neural_model::model::Model::directional_latents`]); the chord readout has none to compute.
+//!   ([`neural_model::model::Model::directional_latents`]); the linear code (chord readout) has
+//!   none to compute.
 //! - **Rays** walk the brick lattice with a DDA whose plane crossings are computed afresh from the
 //!   origin (no drift), and every (ray, brick) pair becomes one query; all queries of a batch go
 //!   to the model together.
@@ -22,8 +23,8 @@
 //!   extrapolate. Measured (BENCHMARKS.md): extrapolating is much worse in optically thick bricks,
 //!   splitting and exact tracing both keep the error down.
 //! - **Refinement within a byte budget** ([`Options::max_bytes`]): a brick of S³ voxels is read
-//!   through a 64-number code, which is exact only when its content is uniform over 2×2×2 blocks
-//!   (for the shipped 4³ lattice at S = 8). Bricks with the most detail (Σ|σ − its 2×2×2 block
+//!   through a D-number code, which cannot hold every detail (the linear code's 4³ lattice is
+//!   exact only when the content is uniform over 2×2×2 blocks at S = 8). Bricks with the most detail (Σ|σ − its 2×2×2 block
 //!   mean|) are split into eight sub-bricks of (S/2)³, each with its own latent, for as long as the
 //!   representation stays within the budget.
 //! - **Latent storage** ([`Options::latent_bits`]): f32, or 8 bits per number with one f32 scale

@@ -65,6 +65,9 @@ impl Model {
         latents: &Tensor,
         queries: &[LocalQuery],
     ) -> Result<Vec<(f64, bool)>, ModelError> {
+        if let Some(answers) = self.lattice_query(latents, queries)? {
+            return Ok(answers);
+        }
         let device = self.device().clone();
         let mut out = Vec::with_capacity(queries.len());
         // One direction for every query (a directional render): z_τ once per volume.

@@ -5,7 +5,8 @@
 //!   angles and entry points) and exact labels from `ground-truth`;
 //! - [`model`] (candle), [`conv`] (kernel-2/stride-2 conv as a matmul) and [`lattice`] (exact
 //!   chords through a reference lattice, the least-squares coarsening, the eigensolver);
-//! - [`train`], [`eval`] (against the paper, a block-mean baseline and the information floor) and
+//! - [`train`], [`eval`] (beside the non-learned linear code, the block mean, two linear
+//!   references and the paper) and
 //!   [`estimator`] (batched queries; a whole grid behind `ThroughputEstimator`);
 //! - [`analysis`]: z_τ of optically equivalent structures, t-SNE and k-NN accuracy by angle.
 //!

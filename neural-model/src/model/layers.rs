@@ -31,6 +31,48 @@ impl Mlp {
     pub(super) fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         self.b.forward(&self.a.forward(x)?.relu()?)
     }
+
+    /// The weights as plain numbers, for evaluating many small inputs without tensors.
+    pub(super) fn to_plain(&self) -> candle_core::Result<PlainMlp> {
+        let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+        let zeros = |n: usize| vec![0.0; n];
+        let (hidden, input) = self.a.weight().dims2()?;
+        let (output, _) = self.b.weight().dims2()?;
+        Ok(PlainMlp {
+            input,
+            hidden,
+            output,
+            a: flat(self.a.weight())?,
+            a_bias: self.a.bias().map(flat).transpose()?.unwrap_or_else(|| zeros(hidden)),
+            b: flat(self.b.weight())?,
+            b_bias: self.b.bias().map(flat).transpose()?.unwrap_or_else(|| zeros(output)),
+        })
+    }
+}
+
+/// [`Mlp`]'s weights in row-major `Vec`s.
+pub(super) struct PlainMlp {
+    input: usize,
+    hidden: usize,
+    output: usize,
+    a: Vec<f32>,
+    a_bias: Vec<f32>,
+    b: Vec<f32>,
+    b_bias: Vec<f32>,
+}
+
+impl PlainMlp {
+    /// The first output for input `x` (`input` values), as [`Mlp::forward`] computes it.
+    pub(super) fn first_output(&self, x: &[f32]) -> f32 {
+        debug_assert!(x.len() == self.input && self.output >= 1);
+        let mut out = self.b_bias[0];
+        for h in 0..self.hidden {
+            let row = &self.a[h * self.input..(h + 1) * self.input];
+            let pre: f32 = self.a_bias[h] + row.iter().zip(x).map(|(w, v)| w * v).sum::<f32>();
+            out += self.b[h] * pre.max(0.0);
+        }
+        out
+    }
 }
 
 /// g_w's `[8·L³, L³]` weight that applies [`crate::lattice::optimal_coarsening`] to the eight

@@ -328,4 +328,124 @@ impl Model {
             });
         Ok((od, crossed))
     }
+
+    /// The lattice readout's answers for queries, computed sparsely: per volume `B·w` and `V·w`
+    /// once (`[B, L³]` each), per query only the at most `3L − 2` lattice cells its chord
+    /// crosses — the same numbers as [`Model::predict`] (which builds the dense `[Q, L³]` chord
+    /// matrix for the autograd graph) without touching the other cells. `None` for the other
+    /// readouts.
+    pub(crate) fn lattice_query(
+        &self,
+        latents: &Tensor,
+        queries: &[crate::estimator::LocalQuery],
+    ) -> Result<Option<Vec<(f64, bool)>>, ModelError> {
+        use rayon::prelude::*;
+        let Head::Lattice {
+            lattice,
+            decode,
+            angle,
+            mix,
+            occlusion,
+        } = &self.head
+        else {
+            return Ok(None);
+        };
+        let l = *lattice;
+        let cells = l * l * l;
+        let base = latents.matmul(&decode.t()?)?.flatten_all()?.to_vec1::<f32>()?;
+        let mixed = latents.matmul(&mix.t()?)?.flatten_all()?.to_vec1::<f32>()?;
+        let b = base.len() / cells;
+        if let Some(bad) = queries.iter().find(|q| q.volume as usize >= b) {
+            return Err(ModelError::VolumeOutOfRange {
+                volume: bad.volume,
+                latents: b,
+            });
+        }
+        let (features, width) = (self.config.frequencies, angle.dim(1)?);
+        let u = angle.flatten_all()?.to_vec1::<f32>()?;
+        let gate = occlusion.to_plain()?;
+        // z_ω of the light direction, as `fourier(light_direction(angles))` lays it out:
+        // [v, sin(π·2⁰v), cos(π·2⁰v), sin(π·2¹v), …], each part three wide.
+        let z_omega = |phi: f32, theta: f32| -> Vec<f32> {
+            let v = [theta.sin() * phi.cos(), theta.sin() * phi.sin(), theta.cos()];
+            let mut z = v.to_vec();
+            for k in 0..features {
+                let scale = (std::f64::consts::PI * 2f64.powi(k as i32)) as f32;
+                z.extend(v.iter().map(|x| (x * scale).sin()));
+                z.extend(v.iter().map(|x| (x * scale).cos()));
+            }
+            debug_assert_eq!(z.len(), width);
+            z
+        };
+        let gain_of = |z: &[f32], c: usize| -> f32 {
+            u[c * width..(c + 1) * width]
+                .iter()
+                .zip(z)
+                .map(|(a, b)| a * b)
+                .sum()
+        };
+        // One direction for every query (a directional render): U·z_ω once for every cell.
+        let shared = match queries.first() {
+            Some(first)
+                if queries.iter().all(|q| {
+                    q.phi.to_bits() == first.phi.to_bits()
+                        && q.theta.to_bits() == first.theta.to_bits()
+                }) =>
+            {
+                let z = z_omega(first.phi, first.theta);
+                Some((0..cells).map(|c| gain_of(&z, c)).collect::<Vec<f32>>())
+            }
+            _ => None,
+        };
+        let answers: Vec<(f32, f32)> = queries
+            .par_iter()
+            .with_min_len(256)
+            .map_init(Vec::new, |ell, q| {
+                let dir = ground_truth::light_travel_direction(q.phi as f64, q.theta as f64);
+                let x = ground_truth::DVec3::new(
+                    q.entry[0] as f64,
+                    q.entry[1] as f64,
+                    q.entry[2] as f64,
+                );
+                crate::lattice::chords(x, dir, l, ell);
+                let z = match shared {
+                    Some(_) => Vec::new(),
+                    None => z_omega(q.phi, q.theta),
+                };
+                let v = q.volume as usize;
+                let (mut od, mut positive, mut total) = (0.0f32, 0.0f32, 0.0f32);
+                for &(c, len) in ell.iter() {
+                    let c = c as usize;
+                    let gain = match &shared {
+                        Some(g) => g[c],
+                        None => gain_of(&z, c),
+                    };
+                    let value = base[v * cells + c] + gain * mixed[v * cells + c];
+                    let len = len as f32;
+                    od += len * value;
+                    positive += len * value.max(0.0);
+                    total += len;
+                }
+                let od = od.max(0.0);
+                let log = |t: f32| (t + 1e-6).ln();
+                let logit = gate.first_output(&[log(od), log(positive), log(total)]);
+                (od, logit)
+            })
+            .collect();
+        if let Some(&(od, logit)) = answers
+            .iter()
+            .find(|(o, l)| !(o.is_finite() && l.is_finite()))
+        {
+            return Err(ModelError::NonFiniteOutput {
+                optical_depth: od,
+                logit,
+            });
+        }
+        Ok(Some(
+            answers
+                .into_iter()
+                .map(|(o, l)| (o as f64, l >= 0.0))
+                .collect(),
+        ))
+    }
 }

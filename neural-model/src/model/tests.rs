@@ -395,3 +395,47 @@ fn the_loss_falls_when_overfitting_a_tiny_set() -> Result<(), ModelError> {
     assert!(last < 0.5 * first, "{first} → {last}");
     Ok(())
 }
+
+#[test]
+fn the_sparse_lattice_query_gives_the_dense_prediction() -> Result<(), ModelError> {
+    use crate::estimator::LocalQuery;
+    let m = Model::new(lattice_config(8, 4), 3)?;
+    let mut rng = voxel_grid::random::SplitMix64::new(21);
+    let sigma: Vec<f32> = (0..3 * 64).map(|_| 4.0 * rng.next_f64() as f32).collect();
+    let w = m.encode(&sigma, 4)?;
+    for one_direction in [false, true] {
+        let (v, mut a, e) = queries(300, 3, m.device());
+        if one_direction {
+            a = Tensor::from_vec([0.7f32, 2.1].repeat(300), (300, 2), m.device())?;
+        }
+        let dense = m.predict(&w, &v, &a, &e)?;
+        let od = dense.optical_depth.to_vec1::<f32>()?;
+        let logit = dense.occlusion_logit.to_vec1::<f32>()?;
+        let (vs, av, ev) = (v.to_vec1::<u32>()?, a.to_vec2::<f32>()?, e.to_vec2::<f32>()?);
+        let local: Vec<LocalQuery> = (0..300)
+            .map(|i| LocalQuery {
+                volume: vs[i],
+                phi: av[i][0],
+                theta: av[i][1],
+                entry: [ev[i][0], ev[i][1], ev[i][2]],
+            })
+            .collect();
+        let sparse = m.query(&w, &local)?;
+        let mut positive = 0;
+        for i in 0..300 {
+            let (got, flag) = sparse[i];
+            assert!(
+                (got - od[i] as f64).abs() <= 1e-4 * (1.0 + od[i] as f64),
+                "{i}: sparse {got}, dense {}",
+                od[i]
+            );
+            if logit[i].abs() > 1e-3 {
+                assert_eq!(flag, logit[i] >= 0.0, "{i}");
+            }
+            positive += (od[i] > 0.0) as usize;
+        }
+        // Not a comparison of zeros.
+        assert!(positive > 30, "{positive}");
+    }
+    Ok(())
+}
