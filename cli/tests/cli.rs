@@ -280,14 +280,24 @@ fn trace_method_neural_with_the_learned_model_is_close_to_the_exact_answer_on_he
     // box away from the origin, lit by random directions of the dataset's query distribution.
     let d = scratch("trace-learned");
     let (lo, edge) = (ground_truth::DVec3::new(-3.0, 1.0, 2.0), 2.5);
-    for (n, bound) in [(4usize, 0.04), (8, 0.25)] {
+    // The paper's protocol (optically equivalent structures ± morphology) and the issue's
+    // required bounds: wMAPE ≤ 0.049 at size 4, ≤ 0.12 at size 8.
+    for (n, bound) in [(4usize, 0.049), (8, 0.12)] {
         let mut rng = voxel_grid::random::SplitMix64::new(0x4e1d + n as u64);
         let (mut exact_sum, mut rows) = (0.0, String::from("ox,oy,oz,dx,dy,dz\n"));
         let mut grids = Vec::new();
-        for index in (0..40).map(|i| 17 * i + 5) {
-            let (unit, _, _) = neural_model::dataset::volume(0x5eed_7e57, n, index);
-            grids.push(unit);
+        for index in (0..400).map(|i| 17 * i + 5) {
+            let (unit, family, _) = neural_model::dataset::volume(0x5eed_7e57, n, index);
+            let paper = matches!(
+                family,
+                neural_model::dataset::Family::Equivalent
+                    | neural_model::dataset::Family::EquivalentMorph
+            );
+            if paper && grids.len() < 40 {
+                grids.push(unit);
+            }
         }
+        assert_eq!(grids.len(), 40);
         let mut scores = Vec::new();
         for (g, unit) in grids.iter().enumerate() {
             let bounds = voxel_grid::Bounds::new(
@@ -295,7 +305,9 @@ fn trace_method_neural_with_the_learned_model_is_close_to_the_exact_answer_on_he
                 (lo + ground_truth::DVec3::splat(edge)).as_vec3(),
             )
             .unwrap();
-            let grid = voxel_grid::VoxelGrid::new([n; 3], bounds, unit.sigma_t().to_vec()).unwrap();
+            // σ_t per world unit scaled by 1 / edge: the same optical depths as in the unit cube.
+            let sigma = unit.sigma_t().iter().map(|s| s / edge as f32).collect();
+            let grid = voxel_grid::VoxelGrid::new([n; 3], bounds, sigma).unwrap();
             let path = d.join(format!("g{n}_{g}.vol"));
             voxel_grid::io::write_vol(&path, &grid).unwrap();
             rows.truncate("ox,oy,oz,dx,dy,dz\n".len());
@@ -547,7 +559,7 @@ fn train_writes_a_loadable_model_and_names_bad_configs() {
     assert!(
         std::fs::read_to_string(&json)
             .unwrap()
-            .contains("\"baseline\"")
+            .contains("\"block_mean\"")
     );
     let junk = write(&d, "junk.safetensors", b"junk");
     let o = voxtau(&["eval", "--model", &junk, "--data", data.to_str().unwrap()]);
@@ -589,14 +601,14 @@ fn compare_writes_images_and_a_summary_and_is_exact_with_bricks_of_4() {
     let grid = d.join("g.vol");
     voxel_grid::io::write_vol(&grid, &g).unwrap();
     let out = d.join("cmp");
-    let model = committed_model();
+    // The linear code holds bricks of 4 exactly.
     let o = voxtau(&[
         "-q",
         "compare",
         "--grid",
         grid.to_str().unwrap(),
-        "--model",
-        &model,
+        "--method",
+        "linear",
         "--brick",
         "4",
         "--views",
@@ -620,6 +632,7 @@ fn compare_writes_images_and_a_summary_and_is_exact_with_bricks_of_4() {
     assert!(png.width() > 3 * 64);
     assert!(out.join("view_phi30_theta60_error.exr").is_file());
     // A brick size that is not a power of two is a one-line error.
+    let model = committed_model();
     let o = voxtau(&[
         "compare",
         "--grid",
@@ -691,11 +704,19 @@ fn tsne_and_tradeoff_write_their_tables_and_plots() {
     let rows: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(t.join("tradeoff.json")).unwrap()).unwrap();
     let rows = rows.as_array().unwrap();
-    assert_eq!(rows.len(), 9);
+    // Six DDA rows, then the learned model and the linear code at bricks 4, 8 and the demo's.
+    assert_eq!(rows.len(), 12);
     assert_eq!(rows[0]["scores"]["wmape"].as_f64(), Some(0.0));
-    // Bricks of 4 are exact with the chord model.
+    assert_eq!(rows[6]["method"], "neural compositor");
+    assert_eq!(rows[7]["method"], "linear code compositor (non-learned)");
+    // Bricks of 4 are exact with the linear code, and close with the learned model.
     assert!(
-        rows[6]["scores"]["wmape"].as_f64().unwrap() < 1e-5,
+        rows[7]["scores"]["wmape"].as_f64().unwrap() < 1e-5,
+        "{:?}",
+        rows[7]
+    );
+    assert!(
+        rows[6]["scores"]["wmape"].as_f64().unwrap() < 0.05,
         "{:?}",
         rows[6]
     );

@@ -83,9 +83,14 @@ mod tests {
     fn matmul_convolution_equals_the_loop_convolution_in_values_and_gradients() -> Result<()> {
         let dev = Device::Cpu;
         let (b, n, c, c_out) = (2, 4, 3, 5);
-        let x = Tensor::randn(0f32, 1.0, (b, n, n, n, c), &dev)?;
-        let w = Var::randn(0f32, 1.0, (8 * c, c_out), &dev)?;
-        let bias = Tensor::randn(0f32, 1.0, c_out, &dev)?;
+        // Seeded inputs (candle's CPU generator cannot be seeded).
+        let mut rng = voxel_grid::random::SplitMix64::new(6);
+        let mut draw = |count: usize| -> Vec<f32> {
+            (0..count).map(|_| 2.0 * rng.next_f64() as f32 - 1.0).collect()
+        };
+        let x = Tensor::from_vec(draw(b * n * n * n * c), (b, n, n, n, c), &dev)?;
+        let w = Var::from_tensor(&Tensor::from_vec(draw(8 * c * c_out), (8 * c, c_out), &dev)?)?;
+        let bias = Tensor::from_vec(draw(c_out), c_out, &dev)?;
         let got = conv2x2x2(&x, w.as_tensor(), Some(&bias))?;
         assert_eq!(got.dims(), &[b, 2, 2, 2, c_out]);
         let xs = x.flatten_all()?.to_vec1::<f32>()?;
