@@ -37,7 +37,12 @@ pub struct BenchTradeoffArgs {
     model: Option<PathBuf>,
     /// The compositors to measure, comma-separated: the trained model (`neural`) and the
     /// non-learned linear code (`linear`), side by side at the same settings.
-    #[arg(long, value_enum, value_delimiter = ',', default_value = "neural,linear")]
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "neural,linear"
+    )]
     method: Vec<ModelMethodArg>,
     /// Brick sizes for the neural compositor.
     #[arg(long, value_delimiter = ',', default_value = "4,8,16")]
@@ -61,7 +66,9 @@ fn bench_tradeoff(args: BenchTradeoffArgs, ui: &Ui) -> Result<()> {
         .method
         .iter()
         .map(|m| {
-            let path = (*m == ModelMethodArg::Neural).then_some(args.model.as_deref()).flatten();
+            let path = (*m == ModelMethodArg::Neural)
+                .then_some(args.model.as_deref())
+                .flatten();
             Ok((m.label(), m.model(path)?))
         })
         .collect::<Result<Vec<_>>>()?;

@@ -4,22 +4,26 @@ use crate::shared::failure::Result;
 use crate::shared::paths::check_distinct;
 use crate::shared::progress::Ui;
 use clap::Args;
+use neural_model::dataset::Family;
+use neural_model::eval::wmape_by_size;
 use neural_model::model::Model;
+use neural_model::train::Progress;
 use neural_model::train::{
     TrainError, TrainingConfig, dataset_files, load_dataset, read_config, train,
 };
-use neural_model::dataset::Family;
-use neural_model::eval::wmape_by_size;
-use neural_model::train::Progress;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use voxel_grid::files::write_atomically;
+
+/// One checkpoint of the learning curve: the progress, the training seconds so far and the
+/// held-out wMAPE per cube size.
+type CurvePoint = (Progress, f64, Vec<(usize, f64)>);
 
 /// The learning curve: one row per checkpoint.
 #[derive(Default)]
 struct LearningCurve {
     sizes: Vec<usize>,
-    rows: Vec<(Progress, f64, Vec<(usize, f64)>)>,
+    rows: Vec<CurvePoint>,
 }
 
 impl LearningCurve {

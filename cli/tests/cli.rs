@@ -316,10 +316,16 @@ fn trace_method_neural_with_the_learned_model_is_close_to_the_exact_answer_on_he
                 // Start a little outside the box, back along the ray.
                 let o = lo + edge * (ray.origin() - 0.1 * ray.direction());
                 let dir = ray.direction();
-                rows.push_str(&format!("{},{},{},{},{},{}\n", o.x, o.y, o.z, dir.x, dir.y, dir.z));
+                rows.push_str(&format!(
+                    "{},{},{},{},{},{}\n",
+                    o.x, o.y, o.z, dir.x, dir.y, dir.z
+                ));
             }
             let rays = write(&d, &format!("r{n}_{g}.csv"), rows.as_bytes());
-            let (exact, learned) = (d.join(format!("e{n}_{g}.csv")), d.join(format!("l{n}_{g}.csv")));
+            let (exact, learned) = (
+                d.join(format!("e{n}_{g}.csv")),
+                d.join(format!("l{n}_{g}.csv")),
+            );
             let base = ["trace", "--grid", path.to_str().unwrap(), "--rays", &rays];
             let o = voxtau(&[&base[..], &["--out", exact.to_str().unwrap()]].concat());
             assert_ok(&o);
@@ -720,6 +726,16 @@ fn tsne_and_tradeoff_write_their_tables_and_plots() {
         "{:?}",
         rows[6]
     );
+    // The decoder's weights, reported apart: every f32 of the built-in model's file, and none
+    // for the linear code; the DDA rows have none either.
+    let tensors =
+        candle_core::safetensors::load(committed_model(), &candle_core::Device::Cpu).unwrap();
+    let file_weights: usize = tensors.values().map(|t| t.elem_count() * 4).sum();
+    assert_eq!(rows[6]["weight_bytes"].as_u64(), Some(file_weights as u64));
+    assert_eq!(rows[7]["weight_bytes"].as_u64(), Some(0));
+    assert_eq!(rows[0]["weight_bytes"].as_u64(), Some(0));
+    let table = std::fs::read_to_string(t.join("tradeoff.md")).unwrap();
+    assert!(table.contains(&format!("| {file_weights} |")), "{table}");
     let plot = image::open(t.join("tradeoff.png")).unwrap();
     assert_eq!((plot.width(), plot.height()), (960, 640));
     assert!(

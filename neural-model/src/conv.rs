@@ -86,10 +86,16 @@ mod tests {
         // Seeded inputs (candle's CPU generator cannot be seeded).
         let mut rng = voxel_grid::random::SplitMix64::new(6);
         let mut draw = |count: usize| -> Vec<f32> {
-            (0..count).map(|_| 2.0 * rng.next_f64() as f32 - 1.0).collect()
+            (0..count)
+                .map(|_| 2.0 * rng.next_f64() as f32 - 1.0)
+                .collect()
         };
         let x = Tensor::from_vec(draw(b * n * n * n * c), (b, n, n, n, c), &dev)?;
-        let w = Var::from_tensor(&Tensor::from_vec(draw(8 * c * c_out), (8 * c, c_out), &dev)?)?;
+        let w = Var::from_tensor(&Tensor::from_vec(
+            draw(8 * c * c_out),
+            (8 * c, c_out),
+            &dev,
+        )?)?;
         let bias = Tensor::from_vec(draw(c_out), c_out, &dev)?;
         let got = conv2x2x2(&x, w.as_tensor(), Some(&bias))?;
         assert_eq!(got.dims(), &[b, 2, 2, 2, c_out]);

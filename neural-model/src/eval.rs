@@ -122,7 +122,11 @@ pub fn predictions(model: &Model, block: &SizeBlock) -> Result<(Vec<f64>, Vec<bo
     for chunk in (0..block.meta.len()).collect::<Vec<_>>().chunks(64) {
         let sigma: Vec<f32> = chunk
             .iter()
-            .flat_map(|&v| block.volumes[v * n * n * n..(v + 1) * n * n * n].iter().copied())
+            .flat_map(|&v| {
+                block.volumes[v * n * n * n..(v + 1) * n * n * n]
+                    .iter()
+                    .copied()
+            })
             .collect();
         let latents = model.encode(&sigma, n)?;
         let queries: Vec<LocalQuery> = block.queries
@@ -201,7 +205,10 @@ fn generator_moment(n: usize) -> Vec<f64> {
                 a
             },
         );
-    moment.into_iter().map(|x| x / REFERENCE_VOLUMES as f64).collect()
+    moment
+        .into_iter()
+        .map(|x| x / REFERENCE_VOLUMES as f64)
+        .collect()
 }
 
 /// The two reference codes' τ for every query of a block (see the module docs): `None` when the
@@ -238,12 +245,20 @@ pub fn linear_references(block: &SizeBlock, d: usize) -> Option<(Vec<f64>, Vec<f
     let largest = values[0].max(f64::MIN_POSITIVE);
     let root = spectral(&values, &vectors, cells, |x| x.max(0.0).sqrt());
     let inverse_root = spectral(&values, &vectors, cells, |x| {
-        if x > 1e-12 * largest { 1.0 / x.sqrt() } else { 0.0 }
+        if x > 1e-12 * largest {
+            1.0 / x.sqrt()
+        } else {
+            0.0
+        }
     });
     let sigma = generator_moment(n);
     let whitened = matmul(&matmul(&root, &sigma, cells), &root, cells);
     let (_, u) = lattice::symmetric_eigen(&whitened, cells);
-    let aware = matmul(&matmul(&inverse_root, &top_projector(&u, cells, d), cells), &root, cells);
+    let aware = matmul(
+        &matmul(&inverse_root, &top_projector(&u, cells, d), cells),
+        &root,
+        cells,
+    );
     let q_per = block.queries.len() / block.meta.len();
     let read = |projector: &[f64]| -> Vec<f64> {
         (0..block.meta.len())
@@ -448,7 +463,10 @@ mod tests {
             assert!(r.block_mean.wmape.unwrap() > 0.0);
         }
         // The paper's figures sit on its protocol's rows only.
-        assert!(rows.iter().all(|r| r.paper.is_none() || r.family == PAPER_PROTOCOL));
+        assert!(
+            rows.iter()
+                .all(|r| r.paper.is_none() || r.family == PAPER_PROTOCOL)
+        );
         assert!(markdown(&rows).contains("| 8 | all |"));
         Ok(())
     }

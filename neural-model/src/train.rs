@@ -788,7 +788,9 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("voxtau-chord-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("chord.toml");
-        let text = toml::to_string(&tiny()).unwrap().replace("readout = \"mlp\"", "readout = \"chord\"");
+        let text = toml::to_string(&tiny())
+            .unwrap()
+            .replace("readout = \"mlp\"", "readout = \"chord\"");
         assert!(text.contains("chord"));
         std::fs::write(&path, text).unwrap();
         assert!(matches!(

@@ -19,7 +19,12 @@ fn wmape(a: &[f64], f: &[f64]) -> f64 {
 fn lin(a: &[f64], f: &[f64]) -> f64 {
     let n = a.len() as f64;
     let (ma, mf) = (a.iter().sum::<f64>() / n, f.iter().sum::<f64>() / n);
-    let cov = a.iter().zip(f).map(|(a, f)| (a - ma) * (f - mf)).sum::<f64>() / n;
+    let cov = a
+        .iter()
+        .zip(f)
+        .map(|(a, f)| (a - ma) * (f - mf))
+        .sum::<f64>()
+        / n;
     let va = a.iter().map(|a| (a - ma).powi(2)).sum::<f64>() / n;
     let vf = f.iter().map(|f| (f - mf).powi(2)).sum::<f64>() / n;
     2.0 * cov / (va + vf + (ma - mf).powi(2))
@@ -46,7 +51,8 @@ fn block_mean(sigma: &[f32], n: usize) -> (Vec<f32>, usize) {
 fn reference_tau(sigma: Vec<f32>, n: usize, q: &neural_model::dataset::Query) -> f64 {
     let grid = VoxelGrid::new([n; 3], Bounds::unit(), sigma).unwrap();
     let ray = q.ray();
-    let (od, _, _) = plane_crossing_optical_depth(&grid, ray.origin(), ray.direction(), f64::INFINITY);
+    let (od, _, _) =
+        plane_crossing_optical_depth(&grid, ray.origin(), ray.direction(), f64::INFINITY);
     (-od).exp()
 }
 
@@ -71,8 +77,10 @@ fn eval_rows_match_scores_computed_independently() {
             let sigma = &block.volumes[v * cells..(v + 1) * cells];
             let latents = model.encode(sigma, n).unwrap();
             let queries = &block.queries[v * q_per..(v + 1) * q_per];
-            let local: Vec<LocalQuery> =
-                queries.iter().map(|q| LocalQuery::from_query(0, q)).collect();
+            let local: Vec<LocalQuery> = queries
+                .iter()
+                .map(|q| LocalQuery::from_query(0, q))
+                .collect();
             let answers = model.query(&latents, &local).unwrap();
             let (coarse, m) = block_mean(sigma, n);
             for (i, q) in queries.iter().enumerate() {

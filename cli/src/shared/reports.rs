@@ -40,6 +40,8 @@ pub struct CompareReport {
     pub stats: compositor::Stats,
     /// Dense grid bytes over representation bytes.
     pub compression: f64,
+    /// Bytes of the decoder's weights, shared by every volume (0 for the linear code).
+    pub weight_bytes: usize,
     pub views: Vec<ViewReport>,
     /// Over all covered pixels of all views.
     pub covered: Scores,
@@ -165,6 +167,7 @@ pub fn compare(
         encode_seconds,
         stats,
         compression: stats.dense_bytes as f64 / stats.representation_bytes.max(1) as f64,
+        weight_bytes: model.stored_weight_bytes(),
         views,
         covered: Scores::of(&all_exact, &all_neural)?,
     };
@@ -182,7 +185,7 @@ pub fn compare(
 /// The summary as Markdown.
 pub fn markdown(r: &CompareReport) -> String {
     let mut s = format!(
-        "# Exact vs neural throughput\n\nGrid {}×{}×{}, bricks of {} voxels: {} bricks, {} occupied, {} split in eight, {} distinct latents of {}-bit numbers, {} traced exactly (outside the model's σ domain). Representation {} bytes against {} dense ({:.1}× smaller); encoding took {:.3} s.\n\nρ_c and wMAPE are over the pixels the volume covers (exact M = 1); PSNR, the largest error and M agreement over the whole image. Images: exact | neural | |error| (black 0 → yellow {HEAT_SCALE} and above; colour bar on the right).\n\n",
+        "# Exact vs neural throughput\n\nGrid {}×{}×{}, bricks of {} voxels: {} bricks, {} occupied, {} split in eight, {} distinct latents of {}-bit numbers, {} traced exactly (outside the model's σ domain). Representation {} bytes against {} dense ({:.1}× smaller); encoding took {:.3} s. The decoder's weights are {} bytes more, shared by every volume: {} bytes with them on this one volume, {} with them amortised over 100.\n\nρ_c and wMAPE are over the pixels the volume covers (exact M = 1); PSNR, the largest error and M agreement over the whole image. Images: exact | neural | |error| (black 0 → yellow {HEAT_SCALE} and above; colour bar on the right).\n\n",
         r.grid_resolution[0],
         r.grid_resolution[1],
         r.grid_resolution[2],
@@ -197,6 +200,9 @@ pub fn markdown(r: &CompareReport) -> String {
         r.stats.dense_bytes,
         r.compression,
         r.encode_seconds,
+        r.weight_bytes,
+        r.stats.representation_bytes + r.weight_bytes,
+        r.stats.representation_bytes + r.weight_bytes.div_ceil(100),
     );
     let mut t = Table::new(&[
         "view (φ, θ)",
@@ -244,8 +250,11 @@ pub struct TradeoffRow {
     pub rays_per_second: f64,
     /// τ against the exact DDA's over the rays it finds occluded.
     pub scores: Scores,
-    /// Bytes of what the method reads (grid or latents plus brick index).
+    /// Bytes of what the method reads per volume (grid, or latents plus brick index and split
+    /// tables).
     pub bytes: usize,
+    /// Bytes of the decoder's weights, shared by every volume (0 for methods without one).
+    pub weight_bytes: usize,
 }
 
 /// Times every method on the rays of a 512×512 view at (φ, θ) = (30°, 60°); errors are against
@@ -272,7 +281,7 @@ pub fn tradeoff(
     let mut rows = Vec::new();
     let mut measure = |method: &str,
                        parameters: String,
-                       bytes: usize,
+                       (bytes, weight_bytes): (usize, usize),
                        estimator: &dyn ThroughputEstimator|
      -> Result<()> {
         let mut times = Vec::new();
@@ -291,6 +300,7 @@ pub fn tradeoff(
             rays_per_second: rays.len() as f64 / seconds,
             scores: Scores::of(&actual, &forecast)?,
             bytes,
+            weight_bytes,
         });
         ui.say(format!(
             "{method} {} done",
@@ -301,7 +311,7 @@ pub fn tradeoff(
     let dense = grid.sigma_t().len() * 4;
     for (name, skipping) in [("auto", Skipping::Auto), ("none", Skipping::None)] {
         let t = DdaTracer::with_options(grid, skipping, None)?;
-        measure("exact DDA", format!("skipping {name}"), dense, &t)?;
+        measure("exact DDA", format!("skipping {name}"), (dense, 0), &t)?;
     }
     let mut coarse = grid.clone();
     for factor in [2, 4] {
@@ -310,13 +320,13 @@ pub fn tradeoff(
         measure(
             "DDA, downsampled grid",
             format!("{factor}× (block mean)"),
-            coarse.sigma_t().len() * 4,
+            (coarse.sigma_t().len() * 4, 0),
             &t,
         )?;
     }
     for eps in [1e-3, 1e-2] {
         let t = DdaTracer::with_options(grid, Skipping::Auto, Some(eps))?;
-        measure("DDA, early exit", format!("τ < {eps}"), dense, &t)?;
+        measure("DDA, early exit", format!("τ < {eps}"), (dense, 0), &t)?;
     }
     let mut configs: Vec<(compositor::Options, String)> = bricks
         .iter()
@@ -344,7 +354,7 @@ pub fn tradeoff(
                 stats.unique_latents,
                 1e3 * encode
             ),
-            stats.representation_bytes,
+            (stats.representation_bytes, model.stored_weight_bytes()),
             &comp,
         )?;
     }
@@ -369,7 +379,10 @@ pub fn tradeoff_markdown(rows: &[TradeoffRow]) -> String {
         "wMAPE",
         "ρ_c",
         "max error",
-        "bytes",
+        "bytes per volume",
+        "decoder weights (bytes)",
+        "bytes, weights on 1 volume",
+        "bytes, weights over 100",
     ]);
     for r in rows {
         t.row(vec![
@@ -381,6 +394,9 @@ pub fn tradeoff_markdown(rows: &[TradeoffRow]) -> String {
             number(r.scores.concordance, 4),
             number(r.scores.max_abs_error, 4),
             r.bytes.to_string(),
+            r.weight_bytes.to_string(),
+            (r.bytes + r.weight_bytes).to_string(),
+            (r.bytes + r.weight_bytes.div_ceil(100)).to_string(),
         ]);
     }
     t.markdown()

@@ -43,9 +43,19 @@ impl Mlp {
             hidden,
             output,
             a: flat(self.a.weight())?,
-            a_bias: self.a.bias().map(flat).transpose()?.unwrap_or_else(|| zeros(hidden)),
+            a_bias: self
+                .a
+                .bias()
+                .map(flat)
+                .transpose()?
+                .unwrap_or_else(|| zeros(hidden)),
             b: flat(self.b.weight())?,
-            b_bias: self.b.bias().map(flat).transpose()?.unwrap_or_else(|| zeros(output)),
+            b_bias: self
+                .b
+                .bias()
+                .map(flat)
+                .transpose()?
+                .unwrap_or_else(|| zeros(output)),
         })
     }
 }
@@ -131,7 +141,11 @@ pub(super) fn lattice_latent(
 
 /// The lattice readout's f_τ: the optical depth `max(0, ℓ · z_τ)` and the occlusion gate, from
 /// `z_τ` and the chords `ℓ` (both `[Q, L³]`).
-pub(super) fn lattice_readout(z_tau: &Tensor, ell: &Tensor, occlusion: &Mlp) -> Result<Prediction, ModelError> {
+pub(super) fn lattice_readout(
+    z_tau: &Tensor,
+    ell: &Tensor,
+    occlusion: &Mlp,
+) -> Result<Prediction, ModelError> {
     let raw = (ell * z_tau)?.sum(1)?;
     let optical_depth = raw.relu()?;
     let positive = (ell * z_tau.relu()?)?.sum(1)?;

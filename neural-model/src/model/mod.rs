@@ -41,7 +41,6 @@ use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-
 /// The network and its variables.
 pub struct Model {
     /// The hyper-parameters it was built from.
@@ -269,6 +268,19 @@ impl Model {
             },
             LINEAR_CODE_SEED,
         )
+    }
+
+    /// Bytes of decoder weights a user of this model must store beside the latents (f32): every
+    /// variable of a trained model; none for the linear code, whose weights follow from ray
+    /// geometry alone ([`Model::linear_code`] rebuilds them).
+    pub fn stored_weight_bytes(&self) -> usize {
+        if self.is_chord() {
+            return 0;
+        }
+        self.sorted_vars()
+            .iter()
+            .map(|(_, v)| v.as_tensor().elem_count() * 4)
+            .sum()
     }
 
     /// The model's variables, sorted by name (VarMap hands them out in hash order).

@@ -56,7 +56,9 @@ impl Model {
             levels += 1;
             level = parent.detach();
         }
-        Ok(total.map(|t| t.affine(1.0 / levels as f64, 0.0)).transpose()?)
+        Ok(total
+            .map(|t| t.affine(1.0 / levels as f64, 0.0))
+            .transpose()?)
     }
 
     /// One level of [`Model::consistency_loss`]: the relative squared error of `kids.len() / 8`
@@ -69,8 +71,8 @@ impl Model {
         d: usize,
     ) -> Result<(Tensor, Tensor), ModelError> {
         let (h, k) = (l / 2, kids.dim(0)? / 8);
-        let parent = conv2x2x2(&kids.reshape((k, 2, 2, 2, d))?, &self.conv_weight, None)?
-            .reshape((k, d))?;
+        let parent =
+            conv2x2x2(&kids.reshape((k, 2, 2, 2, d))?, &self.conv_weight, None)?.reshape((k, d))?;
         let decoded = parent.matmul(&both.t()?)?;
         // The children's decodings `[K, oz, oy, ox, head, cz, fz, cy, fy, cx, fx]`, averaged over
         // the fine offsets and laid out at parent resolution `[K, head, oz, cz, oy, cy, ox, cx]`.
@@ -92,11 +94,22 @@ impl Model {
 
     /// The chord lengths of each query's ray through the `l³` lattice, `[Q, l³]` (data, not in the
     /// graph): the geometric input of the lattice readout.
-    pub(super) fn chord_matrix(&self, l: usize, angles: &Tensor, entry: &Tensor) -> Result<Tensor, ModelError> {
+    pub(super) fn chord_matrix(
+        &self,
+        l: usize,
+        angles: &Tensor,
+        entry: &Tensor,
+    ) -> Result<Tensor, ModelError> {
         use rayon::prelude::*;
         let cells = l * l * l;
-        let angles = angles.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
-        let entry = entry.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+        let angles = angles
+            .to_dtype(DType::F32)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        let entry = entry
+            .to_dtype(DType::F32)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
         let q = angles.len() / 2;
         let mut out = vec![0.0f32; q * cells];
         out.par_chunks_mut(cells)
@@ -352,7 +365,10 @@ impl Model {
         };
         let l = *lattice;
         let cells = l * l * l;
-        let base = latents.matmul(&decode.t()?)?.flatten_all()?.to_vec1::<f32>()?;
+        let base = latents
+            .matmul(&decode.t()?)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
         let mixed = latents.matmul(&mix.t()?)?.flatten_all()?.to_vec1::<f32>()?;
         let b = base.len() / cells;
         if let Some(bad) = queries.iter().find(|q| q.volume as usize >= b) {
@@ -367,7 +383,11 @@ impl Model {
         // z_ω of the light direction, as `fourier(light_direction(angles))` lays it out:
         // [v, sin(π·2⁰v), cos(π·2⁰v), sin(π·2¹v), …], each part three wide.
         let z_omega = |phi: f32, theta: f32| -> Vec<f32> {
-            let v = [theta.sin() * phi.cos(), theta.sin() * phi.sin(), theta.cos()];
+            let v = [
+                theta.sin() * phi.cos(),
+                theta.sin() * phi.sin(),
+                theta.cos(),
+            ];
             let mut z = v.to_vec();
             for k in 0..features {
                 let scale = (std::f64::consts::PI * 2f64.powi(k as i32)) as f32;

@@ -68,7 +68,9 @@ fn consistency_is_zero_for_a_block_averaging_coarsening_and_matches_a_hand_compu
     set_var(&m, "g_tau.decode", identity.clone())?;
     set_var(&m, "g_tau.mix", identity)?;
     let mut rng = voxel_grid::random::SplitMix64::new(77);
-    let kids: Vec<f32> = (0..8 * k * d).map(|_| rng.next_f64() as f32 - 0.3).collect();
+    let kids: Vec<f32> = (0..8 * k * d)
+        .map(|_| rng.next_f64() as f32 - 0.3)
+        .collect();
     let latents = Tensor::from_vec(kids.clone(), (8 * k, d), m.device())?;
     let children: Vec<u32> = (0..8 * k as u32).collect();
     // g_w rows are (octant j, child latent i), columns parent latent c.
@@ -82,7 +84,9 @@ fn consistency_is_zero_for_a_block_averaging_coarsening_and_matches_a_hand_compu
     let zero = m.consistency_loss(&latents, &children)?.unwrap();
     assert!(zero.to_scalar::<f32>()? < 1e-10, "{zero}");
     // A random g_w, against the loss computed by hand.
-    let random: Vec<f32> = (0..8 * d * d).map(|_| rng.next_f64() as f32 - 0.5).collect();
+    let random: Vec<f32> = (0..8 * d * d)
+        .map(|_| rng.next_f64() as f32 - 0.5)
+        .collect();
     set_var(&m, "g_w.weight", random.clone())?;
     let got = m.consistency_loss(&latents, &children)?.unwrap();
     let (mut err, mut norm) = (0.0f64, 0.0f64);
@@ -90,12 +94,12 @@ fn consistency_is_zero_for_a_block_averaging_coarsening_and_matches_a_hand_compu
         for c in 0..d {
             let parent: f64 = (0..8)
                 .flat_map(|j| (0..d).map(move |i| (j, i)))
-                .map(|(j, i)| {
-                    random[(j * d + i) * d + c] as f64 * kids[(8 * p + j) * d + i] as f64
-                })
+                .map(|(j, i)| random[(j * d + i) * d + c] as f64 * kids[(8 * p + j) * d + i] as f64)
                 .sum();
-            let target: f64 =
-                (0..d).map(|i| kids[(8 * p + c) * d + i] as f64).sum::<f64>() / 8.0;
+            let target: f64 = (0..d)
+                .map(|i| kids[(8 * p + c) * d + i] as f64)
+                .sum::<f64>()
+                / 8.0;
             err += (parent - target).powi(2);
             norm += target * target;
         }
@@ -103,11 +107,17 @@ fn consistency_is_zero_for_a_block_averaging_coarsening_and_matches_a_hand_compu
     let expected = err / norm;
     let got = got.to_scalar::<f32>()? as f64;
     assert!(expected > 0.1, "{expected}");
-    assert!((got - expected).abs() < 1e-4 * expected, "{got} vs {expected}");
+    assert!(
+        (got - expected).abs() < 1e-4 * expected,
+        "{got} vs {expected}"
+    );
     // Other readouts have no such term.
     let mlp = Model::new(config(Encoder::Linear, InputEncoding::Fourier), 1)?;
     let w = mlp.encode(&[1.0; 8 * 8], 2)?;
-    assert!(mlp.consistency_loss(&w, &(0..8).collect::<Vec<_>>())?.is_none());
+    assert!(
+        mlp.consistency_loss(&w, &(0..8).collect::<Vec<_>>())?
+            .is_none()
+    );
     Ok(())
 }
 
@@ -200,12 +210,20 @@ fn the_chord_code_is_exact_on_grids_its_lattice_holds_and_least_squares_beyond()
         let cells = n * n * n;
         let block: Vec<f32> = (0..8)
             .map(|_| {
-                if rng.next_f64() < 0.4 { 0.0 } else { 8.0 * rng.next_f64() as f32 }
+                if rng.next_f64() < 0.4 {
+                    0.0
+                } else {
+                    8.0 * rng.next_f64() as f32
+                }
             })
             .collect();
         let random: Vec<f32> = (0..cells)
             .map(|_| {
-                if rng.next_f64() < 0.5 { 0.0 } else { 8.0 * rng.next_f64() as f32 }
+                if rng.next_f64() < 0.5 {
+                    0.0
+                } else {
+                    8.0 * rng.next_f64() as f32
+                }
             })
             .collect();
         let coarse: Vec<f32> = (0..cells)
@@ -317,8 +335,7 @@ fn linear_encoder_latent_is_linear_in_sigma() -> Result<(), ModelError> {
 }
 
 #[test]
-fn save_then_load_gives_identical_predictions_and_bad_files_are_named() -> Result<(), ModelError>
-{
+fn save_then_load_gives_identical_predictions_and_bad_files_are_named() -> Result<(), ModelError> {
     let dir = std::env::temp_dir().join(format!("voxtau-model-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("m.safetensors");
@@ -411,7 +428,11 @@ fn the_sparse_lattice_query_gives_the_dense_prediction() -> Result<(), ModelErro
         let dense = m.predict(&w, &v, &a, &e)?;
         let od = dense.optical_depth.to_vec1::<f32>()?;
         let logit = dense.occlusion_logit.to_vec1::<f32>()?;
-        let (vs, av, ev) = (v.to_vec1::<u32>()?, a.to_vec2::<f32>()?, e.to_vec2::<f32>()?);
+        let (vs, av, ev) = (
+            v.to_vec1::<u32>()?,
+            a.to_vec2::<f32>()?,
+            e.to_vec2::<f32>()?,
+        );
         let local: Vec<LocalQuery> = (0..300)
             .map(|i| LocalQuery {
                 volume: vs[i],
