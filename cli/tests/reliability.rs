@@ -87,7 +87,7 @@ fn no_command_writes_over_its_inputs_or_twice_to_one_file() {
         "mesh.npy",
         "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n",
     );
-    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/default.toml");
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/learned.toml");
     let config_copy = d.join("train.toml");
     std::fs::copy(&config, &config_copy).unwrap();
     let config_copy = config_copy.to_str().unwrap();
@@ -248,7 +248,8 @@ fn input_sized_allocations_are_refused_with_the_flag_and_the_bytes() {
     ];
     for (args, mention) in cases {
         let o = voxtau_with(&args, &small);
-        assert_bad_input(&o, &[mention, "GiB"]);
+        // The bytes it would need, in GiB or TiB.
+        assert_bad_input(&o, &[mention, "iB of memory"]);
     }
     // At the default budget, the hostile sizes of issue 11 are refused too (they need TiB).
     assert_bad_input(
@@ -306,7 +307,7 @@ fn corrupt_datasets_are_one_line_errors_for_eval_and_train() {
     ]));
     let shard = data.join("shard-000-of-001");
     let model = committed_model();
-    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/default.toml");
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/learned.toml");
     let cases = [
         ("size2_volumes.npy", 3, f32::NAN, "size2_volumes.npy"),
         ("size2_volumes.npy", 5, -1.0, "σ_t"),
@@ -408,7 +409,7 @@ fn nonsense_models_configs_and_flags_are_refused() {
         data.to_str().unwrap(),
     ]));
     let text = std::fs::read_to_string(
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/default.toml"),
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/learned.toml"),
     )
     .unwrap();
     for (from, to, field) in [
@@ -418,7 +419,7 @@ fn nonsense_models_configs_and_flags_are_refused() {
             "occlusion_weight",
         ),
         (
-            "learning_rate = 1e-3",
+            "learning_rate = 1.5e-3",
             "learning_rate = 1e30",
             "learning_rate",
         ),
@@ -446,7 +447,8 @@ fn nonsense_models_configs_and_flags_are_refused() {
         &d,
         "short.toml",
         &text
-            .replace("steps = 10000", "steps = 3")
+            .replace("steps = 20000", "steps = 3")
+            .replace("warmup_steps = 300", "warmup_steps = 1")
             .replace("checkpoint_every = 1000", "checkpoint_every = 1"),
     );
     let trained = d.join("r.safetensors");
@@ -463,7 +465,11 @@ fn nonsense_models_configs_and_flags_are_refused() {
     let base = std::fs::read_to_string(&short).unwrap();
     for (from, to, table) in [
         ("hidden = 16", "hidden = 8", "[model]"),
-        ("learning_rate = 1e-3", "learning_rate = 1e-2", "[training]"),
+        (
+            "learning_rate = 1.5e-3",
+            "learning_rate = 1e-2",
+            "[training]",
+        ),
     ] {
         let changed = write_text(&d, "changed.toml", &base.replace(from, to));
         let o = voxtau(&[

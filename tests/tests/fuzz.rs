@@ -319,7 +319,7 @@ fn fuzz_safetensors_models() {
 #[test]
 fn fuzz_toml_configs() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
-    let corpus: Vec<Vec<u8>> = ["default.toml", "paper.toml"]
+    let corpus: Vec<Vec<u8>> = ["learned.toml", "paper.toml"]
         .iter()
         .map(|f| std::fs::read(dir.join(f)).unwrap())
         .collect();
