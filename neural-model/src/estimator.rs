@@ -52,6 +52,32 @@ impl LocalQuery {
     }
 }
 
+/// The direction `(φ, θ)` every query shares (bit for bit), if they share one: a directional
+/// render, where per-direction work is done once.
+pub(crate) fn shared_direction(queries: &[LocalQuery]) -> Option<(f32, f32)> {
+    let first = queries.first()?;
+    queries
+        .iter()
+        .all(|q| {
+            q.phi.to_bits() == first.phi.to_bits() && q.theta.to_bits() == first.theta.to_bits()
+        })
+        .then_some((first.phi, first.theta))
+}
+
+/// `(optical depth, occluded)` from the network's `(optical depth, occlusion logit)` pairs, or
+/// the first pair that is not finite as an error.
+fn answers(raw: Vec<(f32, f32)>) -> Result<Vec<(f64, bool)>, ModelError> {
+    if let Some(&(optical_depth, logit)) =
+        raw.iter().find(|(o, l)| !(o.is_finite() && l.is_finite()))
+    {
+        return Err(ModelError::NonFiniteOutput {
+            optical_depth,
+            logit,
+        });
+    }
+    Ok(raw.into_iter().map(|(o, l)| (o as f64, l >= 0.0)).collect())
+}
+
 /// Queries per tensor batch: large enough to amortise the per-call overhead, small enough to
 /// keep a batch's intermediates in a few MB.
 pub const QUERY_BATCH: usize = 32_768;
@@ -65,22 +91,15 @@ impl Model {
         latents: &Tensor,
         queries: &[LocalQuery],
     ) -> Result<Vec<(f64, bool)>, ModelError> {
-        if let Some(answers) = self.lattice_query(latents, queries)? {
-            return Ok(answers);
+        if let Some(raw) = self.lattice_query(latents, queries)? {
+            return answers(raw);
         }
         let device = self.device().clone();
         let mut out = Vec::with_capacity(queries.len());
         // One direction for every query (a directional render): z_τ once per volume.
-        let directional = match queries.first() {
-            Some(first)
-                if queries.iter().all(|q| {
-                    q.phi.to_bits() == first.phi.to_bits()
-                        && q.theta.to_bits() == first.theta.to_bits()
-                }) =>
-            {
-                self.directional_latents(latents, first.phi, first.theta)?
-            }
-            _ => None,
+        let directional = match shared_direction(queries) {
+            Some((phi, theta)) => self.directional_latents(latents, phi, theta)?,
+            None => None,
         };
         for chunk in queries.chunks(QUERY_BATCH) {
             let n = chunk.len();
@@ -108,19 +127,9 @@ impl Model {
             };
             let od = p.optical_depth.to_vec1::<f32>()?;
             let logit = p.occlusion_logit.to_vec1::<f32>()?;
-            if let Some(i) = od
-                .iter()
-                .zip(&logit)
-                .position(|(o, l)| !(o.is_finite() && l.is_finite()))
-            {
-                return Err(ModelError::NonFiniteOutput {
-                    optical_depth: od[i],
-                    logit: logit[i],
-                });
-            }
-            out.extend(od.into_iter().zip(logit).map(|(o, l)| (o as f64, l >= 0.0)));
+            out.extend(od.into_iter().zip(logit));
         }
-        Ok(out)
+        answers(out)
     }
 }
 

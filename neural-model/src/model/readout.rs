@@ -345,13 +345,13 @@ impl Model {
     /// The lattice readout's answers for queries, computed sparsely: per volume `B·w` and `V·w`
     /// once (`[B, L³]` each), per query only the at most `3L − 2` lattice cells its chord
     /// crosses — the same numbers as [`Model::predict`] (which builds the dense `[Q, L³]` chord
-    /// matrix for the autograd graph) without touching the other cells. `None` for the other
-    /// readouts.
+    /// matrix for the autograd graph) without touching the other cells: `(optical depth,
+    /// occlusion logit)` per query, checked by the caller. `None` for the other readouts.
     pub(crate) fn lattice_query(
         &self,
         latents: &Tensor,
         queries: &[crate::estimator::LocalQuery],
-    ) -> Result<Option<Vec<(f64, bool)>>, ModelError> {
+    ) -> Result<Option<Vec<(f32, f32)>>, ModelError> {
         use rayon::prelude::*;
         let Head::Lattice {
             lattice,
@@ -405,18 +405,10 @@ impl Model {
                 .sum()
         };
         // One direction for every query (a directional render): U·z_ω once for every cell.
-        let shared = match queries.first() {
-            Some(first)
-                if queries.iter().all(|q| {
-                    q.phi.to_bits() == first.phi.to_bits()
-                        && q.theta.to_bits() == first.theta.to_bits()
-                }) =>
-            {
-                let z = z_omega(first.phi, first.theta);
-                Some((0..cells).map(|c| gain_of(&z, c)).collect::<Vec<f32>>())
-            }
-            _ => None,
-        };
+        let shared = crate::estimator::shared_direction(queries).map(|(phi, theta)| {
+            let z = z_omega(phi, theta);
+            (0..cells).map(|c| gain_of(&z, c)).collect::<Vec<f32>>()
+        });
         let answers: Vec<(f32, f32)> = queries
             .par_iter()
             .with_min_len(256)
@@ -452,20 +444,6 @@ impl Model {
                 (od, logit)
             })
             .collect();
-        if let Some(&(od, logit)) = answers
-            .iter()
-            .find(|(o, l)| !(o.is_finite() && l.is_finite()))
-        {
-            return Err(ModelError::NonFiniteOutput {
-                optical_depth: od,
-                logit,
-            });
-        }
-        Ok(Some(
-            answers
-                .into_iter()
-                .map(|(o, l)| (o as f64, l >= 0.0))
-                .collect(),
-        ))
+        Ok(Some(answers))
     }
 }
