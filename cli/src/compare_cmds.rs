@@ -72,6 +72,7 @@ pub fn run(args: CompareArgs, ui: &Ui) -> Result<()> {
     let report = compare(
         &grid,
         &model,
+        None,
         options,
         &angles,
         (width, height),

@@ -4,13 +4,13 @@
 use crate::shared::args::{ModelMethodArg, TracerArgs, demo_options};
 use crate::shared::describe::describe;
 use crate::shared::failure::{Result, create_dir};
-use crate::shared::load::builtin_model;
 use crate::shared::paths::check_distinct;
 use crate::shared::progress::Ui;
 use crate::shared::reports::{
     TRADEOFF_FILES, compare, compare_files, markdown, tradeoff, tradeoff_markdown, view_angles,
     write_tradeoff,
 };
+use crate::shared::representation::Representation;
 use clap::Args;
 use std::path::PathBuf;
 use voxel_grid::GridSummary;
@@ -19,7 +19,8 @@ use voxel_grid::voxelize::{Mode, Placement, SigmaT};
 
 #[derive(Args)]
 pub struct DemoArgs {
-    /// Voxelise this OBJ mesh (64 voxels along its longest axis) instead of the built-in cloud.
+    /// Voxelise this OBJ mesh (64 voxels along its longest axis, σ_t 30) instead of the built-in
+    /// multi-octave cloud (128³, σ_t up to 3).
     #[arg(long)]
     mesh: Option<PathBuf>,
     /// Where to write the demo's files.
@@ -59,18 +60,21 @@ pub fn run(args: DemoArgs, ui: &Ui) -> Result<()> {
             spinner.finish_and_clear();
             grid
         }
-        None => voxel_grid::generate::cloud(64, 4.0, 1)?,
+        None => voxel_grid::generate::octave_cloud(128, 3.0, 1)?,
     };
     let path = args.out.join(grid_name);
     voxel_grid::io::write_grid(&path, &grid)?;
     let description = describe(&GridSummary::of(&grid));
     ui.say(format!("wrote {}", path.display()));
     ui.say(&description);
-    // Exact and neural renders of three views with the built-in model, and the trade-off table.
-    let model = builtin_model()?;
+    // Exact, learned and linear-code renders of three views at the same bytes, and the trade-off
+    // table.
+    let model = Representation::builtin()?;
+    let linear = Representation::linear()?;
     let report = compare(
         &grid,
         &model,
+        Some(("linear code", &linear)),
         demo_options(&grid),
         &angles,
         (512, 512),
@@ -78,7 +82,6 @@ pub fn run(args: DemoArgs, ui: &Ui) -> Result<()> {
         &args.out,
         ui,
     )?;
-    let linear = neural_model::model::Model::linear_code()?;
     let rows = tradeoff(
         &grid,
         &[
@@ -91,7 +94,7 @@ pub fn run(args: DemoArgs, ui: &Ui) -> Result<()> {
     )?;
     write_tradeoff(&args.out, &rows)?;
     let text = format!(
-        "# voxtau demo\n\nScene: {} ({}).\n\n{}\n## Run time against error\n\nOn the 262,144 rays of a 512×512 view at (φ, θ) = (30°, 60°); errors against the exact DDA over the rays it finds occluded.\n\n{}\nFiles: `view_*.png` (exact | neural | |error| heat map with its colour bar), `view_*_{{exact,neural,error}}.exr` (linear f32), `summary.json`, `tradeoff.json`, the grid itself.\n",
+        "# voxtau demo\n\nScene: {} ({}).\n\n{}\n## Run time against error\n\nOn the 262,144 rays of a 512×512 view at (φ, θ) = (30°, 60°); errors against the exact DDA over the rays it finds occluded.\n\n{}\nFiles: `view_*.png` (exact | learned bricks | linear code | both |error| heat maps with their colour bar, each panel labelled), `view_*_{{exact,neural,error}}.exr` (linear f32), `summary.json`, `tradeoff.json`, the grid itself.\n",
         path.display(),
         description.lines().next().unwrap_or(""),
         markdown(&report),
@@ -102,10 +105,15 @@ pub fn run(args: DemoArgs, ui: &Ui) -> Result<()> {
         std::io::Write::write_all(w, text.as_bytes())
     })?;
     ui.say(format!(
-        "over the covered pixels of {} views: rho_c {:.4}, wMAPE {:.4} (paper: 0.961 / 0.049 at size 4, 0.920 / 0.093 at size 8)",
+        "over the covered pixels of {} views: learned bricks rho_c {:.4}, wMAPE {:.4}; linear code at the same bytes wMAPE {:.4}",
         report.views.len(),
         report.covered.concordance.unwrap_or(f64::NAN),
-        report.covered.wmape.unwrap_or(f64::NAN)
+        report.covered.wmape.unwrap_or(f64::NAN),
+        report
+            .baseline
+            .as_ref()
+            .and_then(|b| b.covered.wmape)
+            .unwrap_or(f64::NAN)
     ));
     ui.say(format!("report: {}", report_path.display()));
     Ok(())

@@ -100,6 +100,8 @@ pub enum ShapeArg {
     Torus,
     Menger,
     Cloud,
+    /// A multi-octave cloud: wisps at every scale down to two voxels, hard density edges.
+    OctaveCloud,
     Random,
 }
 
@@ -110,6 +112,7 @@ impl From<ShapeArg> for Shape {
             ShapeArg::Torus => Shape::Torus,
             ShapeArg::Menger => Shape::Menger,
             ShapeArg::Cloud => Shape::Cloud,
+            ShapeArg::OctaveCloud => Shape::OctaveCloud,
             ShapeArg::Random => Shape::Random,
         }
     }
@@ -123,10 +126,10 @@ pub struct GenerateArgs {
     /// Voxels per axis.
     #[arg(long)]
     res: usize,
-    /// Seed for the random shapes (`cloud`, `random`).
+    /// Seed for the random shapes (`cloud`, `octave-cloud`, `random`).
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// σ_t of solid shapes, or the largest σ_t of `cloud` and `random` (1/world units).
+    /// σ_t of solid shapes, or the largest σ_t of `cloud`, `octave-cloud` and `random` (1/world units).
     #[arg(long, default_value_t = 4.0, allow_negative_numbers = true)]
     sigma: f32,
     /// Output grid, `.vol` or `.npy`.

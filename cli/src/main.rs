@@ -16,6 +16,7 @@ mod eval_cmds;
 mod grid_cmds;
 mod shared;
 mod trace_cmds;
+mod train_bricks_cmds;
 mod train_cmds;
 mod tsne_cmds;
 
@@ -52,6 +53,8 @@ enum Command {
     Dataset(dataset_cmds::DatasetArgs),
     /// Train a neural model on a dataset (config in TOML; see configs/).
     Train(train_cmds::TrainArgs),
+    /// Train the learned brick model (the compositor's default) on its generated corpus.
+    TrainBricks(train_bricks_cmds::TrainBricksArgs),
     /// Score a model per cube size and family, beside the paper and a block-mean baseline.
     Eval(eval_cmds::EvalArgs),
     /// Exact and neural renders of the same pixels, an error heat map and a summary.
@@ -105,6 +108,7 @@ fn main() -> ExitCode {
         Command::Render(args) => trace_cmds::render(args, &ui),
         Command::Dataset(args) => dataset_cmds::dataset(args, &ui),
         Command::Train(args) => train_cmds::run(args, &ui),
+        Command::TrainBricks(args) => train_bricks_cmds::run(args, &ui),
         Command::Eval(args) => eval_cmds::run(args, &ui),
         Command::Bench(command) => bench_cmds::run(command, &ui),
         Command::Demo(args) => demo::run(args, &ui),

@@ -249,8 +249,13 @@ fn trace_method_linear_uses_the_csv_columns_of_the_dda_and_is_exact_on_a_4_cube(
         &model,
     ]);
     assert_bad_input(&o, &["power of two", "3×3×3"]);
+    // Without --model, --method neural reads the grid with the built-in learned brick model.
     let o = run(&["--method", "neural"], &neural);
-    assert_bad_input(&o, &["--model"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(
+        std::fs::read_to_string(&neural).unwrap().lines().count(),
+        a.lines().count()
+    );
     let o = run(&["--method", "linear", "--model", &model], &neural);
     assert_bad_input(&o, &["--method linear", "--model"]);
     let junk = write(&d, "junk.safetensors", b"nonsense");
@@ -634,7 +639,8 @@ fn compare_writes_images_and_a_summary_and_is_exact_with_bricks_of_4() {
     );
     assert_eq!(summary["stats"]["bricks"], 8);
     let png = image::open(out.join("view_phi30_theta60.png")).unwrap();
-    assert_eq!(png.height(), 48);
+    // The panels and a 22-pixel strip of labels above them.
+    assert_eq!(png.height(), 48 + 22);
     assert!(png.width() > 3 * 64);
     assert!(out.join("view_phi30_theta60_error.exr").is_file());
     // A brick size that is not a power of two is a one-line error.
@@ -710,29 +716,36 @@ fn tsne_and_tradeoff_write_their_tables_and_plots() {
     let rows: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(t.join("tradeoff.json")).unwrap()).unwrap();
     let rows = rows.as_array().unwrap();
-    // Six DDA rows, then the learned model and the linear code at bricks 4, 8 and the demo's.
-    assert_eq!(rows.len(), 12);
+    // Eight DDA rows (skipping, downsampled as dense f32 and as 8-bit bricks, early exit), then
+    // per brick configuration the learned brick model (bricks of 8 only) and the linear code:
+    // 4 (linear), 8 (both), the demo's (both).
+    assert_eq!(rows.len(), 13);
     assert_eq!(rows[0]["scores"]["wmape"].as_f64(), Some(0.0));
-    assert_eq!(rows[6]["method"], "neural compositor");
-    assert_eq!(rows[7]["method"], "linear code compositor (non-learned)");
-    // Bricks of 4 are exact with the linear code, and close with the learned model.
+    assert_eq!(rows[8]["method"], "linear code compositor (non-learned)");
+    assert_eq!(rows[9]["method"], "neural compositor");
+    assert_eq!(rows[10]["method"], "linear code compositor (non-learned)");
+    // Bricks of 4 are exact with the linear code; the learned model at bricks of 8 is close.
     assert!(
-        rows[7]["scores"]["wmape"].as_f64().unwrap() < 1e-5,
+        rows[8]["scores"]["wmape"].as_f64().unwrap() < 1e-5,
         "{:?}",
-        rows[7]
+        rows[8]
     );
+    // (This grid is a periodic voxel-scale pattern, the hardest case for a 2× code: the learned
+    // model stays within 10% of the linear code there.)
+    let wmape = |r: &serde_json::Value| r["scores"]["wmape"].as_f64().unwrap();
     assert!(
-        rows[6]["scores"]["wmape"].as_f64().unwrap() < 0.05,
-        "{:?}",
-        rows[6]
+        wmape(&rows[9]) < 1.1 * wmape(&rows[10]),
+        "{:?} vs {:?}",
+        rows[9],
+        rows[10]
     );
-    // The decoder's weights, reported apart: every f32 of the built-in model's file, and none
-    // for the linear code; the DDA rows have none either.
-    let tensors =
-        candle_core::safetensors::load(committed_model(), &candle_core::Device::Cpu).unwrap();
+    // The decoder's weights, reported apart: every f32 of the built-in brick model's file, and
+    // none for the linear code; the DDA rows have none either.
+    let builtin = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/default.safetensors");
+    let tensors = candle_core::safetensors::load(builtin, &candle_core::Device::Cpu).unwrap();
     let file_weights: usize = tensors.values().map(|t| t.elem_count() * 4).sum();
-    assert_eq!(rows[6]["weight_bytes"].as_u64(), Some(file_weights as u64));
-    assert_eq!(rows[7]["weight_bytes"].as_u64(), Some(0));
+    assert_eq!(rows[9]["weight_bytes"].as_u64(), Some(file_weights as u64));
+    assert_eq!(rows[8]["weight_bytes"].as_u64(), Some(0));
     assert_eq!(rows[0]["weight_bytes"].as_u64(), Some(0));
     let table = std::fs::read_to_string(t.join("tradeoff.md")).unwrap();
     assert!(table.contains(&format!("| {file_weights} |")), "{table}");

@@ -262,19 +262,30 @@ fn the_demo_writes_its_report_images_and_grid() {
     );
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(report.contains("Run time against error") && report.contains("exact DDA"));
-    // The built-in scene: the 64³ cloud of seed 1, voxel for voxel.
+    // The built-in scene: the 128³ multi-octave cloud of seed 1, voxel for voxel (compared
+    // without printing sixteen million numbers on failure).
     let grid = voxel_grid::io::read_vol(&out.join("cloud.vol")).unwrap();
-    assert_eq!(grid, voxel_grid::generate::cloud(64, 4.0, 1).unwrap());
+    let expected = voxel_grid::generate::octave_cloud(128, 3.0, 1).unwrap();
+    assert!(
+        grid == expected,
+        "the demo's grid is not the built-in cloud"
+    );
+    // Five labelled panels (exact, learned, linear code, two error maps) over a label strip.
     for (phi, theta) in [(30, 60), (150, 115), (270, 60)] {
         let png = image::open(out.join(format!("view_phi{phi}_theta{theta}.png"))).unwrap();
-        assert_eq!(png.height(), 512);
-        assert!(png.width() > 3 * 512);
+        assert_eq!(png.height(), 512 + 22);
+        assert!(png.width() > 5 * 512);
     }
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    // The learned model is close to the exact answer, and closer than the linear code at the
+    // same bytes.
+    let learned = summary["covered"]["wmape"].as_f64().unwrap();
+    let linear = summary["baseline"]["covered"]["wmape"].as_f64().unwrap();
+    assert!(learned < 0.02, "learned {learned}");
     assert!(
-        summary["covered"]["wmape"].as_f64().unwrap() < 0.05,
-        "{summary}"
+        learned < linear,
+        "learned {learned} vs linear code {linear}"
     );
 }
 
@@ -352,7 +363,9 @@ fn compare_panels_hold_the_exact_and_neural_renders() {
     let png = image::open(out.join("view_phi30_theta60.png"))
         .unwrap()
         .to_rgb8();
-    assert_eq!(png.height(), 24);
+    // The panels sit below a 22-pixel strip of labels.
+    let strip = 22u32;
+    assert_eq!(png.height(), 24 + strip);
     let view = OrthoView::new(
         grid.bounds(),
         30f64.to_radians(),
@@ -366,8 +379,8 @@ fn compare_panels_hold_the_exact_and_neural_renders() {
     for y in 0..24u32 {
         for x in 0..32u32 {
             let expected = (want.tau[(y * 32 + x) as usize] * 255.0).round() as i32;
-            let left = png.get_pixel(x, y).0;
-            let middle = png.get_pixel(32 + 8 + x, y).0;
+            let left = png.get_pixel(x, strip + y).0;
+            let middle = png.get_pixel(32 + 8 + x, strip + y).0;
             assert!((left[0] as i32 - expected).abs() <= 1, "exact ({x}, {y})");
             assert!(
                 (middle[0] as i32 - expected).abs() <= 1,

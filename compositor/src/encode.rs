@@ -68,9 +68,9 @@ fn detail(sigma: &[f32], s: usize) -> f64 {
 
 /// Distinct contents: hash → ids, with a content check on every hash match.
 #[derive(Default)]
-struct Distinct {
+pub(crate) struct Distinct {
     by_hash: HashMap<u64, Vec<u32>>,
-    contents: Vec<Vec<f32>>,
+    pub(crate) contents: Vec<Vec<f32>>,
 }
 
 impl Distinct {
@@ -79,7 +79,7 @@ impl Distinct {
     }
 
     /// The id of `content` if it is already known.
-    fn find(&self, content: &[f32]) -> Option<u32> {
+    pub(crate) fn find(&self, content: &[f32]) -> Option<u32> {
         self.by_hash
             .get(&Self::hash(content))?
             .iter()
@@ -88,7 +88,7 @@ impl Distinct {
     }
 
     /// The id of `content`, adding it when new; `true` when it was new.
-    fn id(&mut self, content: &[f32]) -> (u32, bool) {
+    pub(crate) fn id(&mut self, content: &[f32]) -> (u32, bool) {
         if let Some(id) = self.find(content) {
             return (id, false);
         }
@@ -128,15 +128,9 @@ impl<'a> Compositor<'a> {
                 bits: options.latent_bits,
             });
         }
-        let (lo, hi) = ground_truth::grid_box(grid);
+        let (lo, _) = ground_truth::grid_box(grid);
         let res = grid.resolution();
-        let voxel = std::array::from_fn::<f64, 3, _>(|a| (hi[a] - lo[a]) / res[a] as f64);
-        if (voxel[1] - voxel[0]).abs() > 1e-5 * voxel[0]
-            || (voxel[2] - voxel[0]).abs() > 1e-5 * voxel[0]
-        {
-            return Err(CompositorError::NonCubicVoxels { size: voxel });
-        }
-        let edge = voxel[0] * brick_size as f64;
+        let edge = crate::cubic_voxel(grid)? * brick_size as f64;
         let split = grid
             .split_into_bricks(brick_size)
             .expect("brick size checked above");
@@ -293,6 +287,7 @@ impl<'a> Compositor<'a> {
             out_of_domain_bricks: outside,
             exact_bricks: exact,
             split_bricks: splits.len(),
+            raw_bricks: 0,
             representation_bytes: unique * latent_bytes + index_bytes + splits.len() * 8 * 4,
             dense_bytes: res.iter().product::<usize>() * 4,
         };

@@ -62,6 +62,18 @@ pub enum CompositorError {
         /// The bits given.
         bits: u8,
     },
+    #[error(
+        "the learned brick model reads bricks of {}³ voxels; --brick {brick_size} needs a model of that size (or --method linear)",
+        neural_model::brick::BRICK
+    )]
+    /// A brick size the brick model was not built for.
+    BrickModelSize {
+        /// The brick size given.
+        brick_size: usize,
+    },
+    #[error("the decoded grid is invalid: {0}")]
+    /// The brick model decoded values a grid cannot hold (an internal failure).
+    Decoded(String),
     #[error(transparent)]
     /// A model error.
     Model(#[from] ModelError),
@@ -77,6 +89,7 @@ impl CompositorError {
         match self {
             CompositorError::Model(e) => e.is_bad_input(),
             CompositorError::Trace(e) => e.is_bad_input(),
+            CompositorError::Decoded(_) => false,
             _ => true,
         }
     }
@@ -97,6 +110,9 @@ pub struct Stats {
     pub exact_bricks: usize,
     /// Distinct bricks split into eight sub-bricks (within the byte budget).
     pub split_bricks: usize,
+    /// Distinct bricks stored voxel by voxel within the byte budget (the learned brick model's
+    /// refinement, [`BrickCompositor`]).
+    pub raw_bricks: usize,
     /// Bytes of the representation: the unique latents (f32) plus the brick index (u32 per brick).
     pub representation_bytes: usize,
     /// Bytes of the dense grid (f32 per voxel).
@@ -174,8 +190,25 @@ pub struct Compositor<'a> {
     stats: Stats,
 }
 
+pub mod baseline;
 mod encode;
+mod learned;
 mod query;
+
+pub use learned::BrickCompositor;
+
+/// The edge of `grid`'s voxels (world units), which must be cubes: bricks are read in a unit cube.
+pub(crate) fn cubic_voxel(grid: &VoxelGrid) -> Result<f64, CompositorError> {
+    let (lo, hi) = ground_truth::grid_box(grid);
+    let res = grid.resolution();
+    let voxel = std::array::from_fn::<f64, 3, _>(|a| (hi[a] - lo[a]) / res[a] as f64);
+    if (voxel[1] - voxel[0]).abs() > 1e-5 * voxel[0]
+        || (voxel[2] - voxel[0]).abs() > 1e-5 * voxel[0]
+    {
+        return Err(CompositorError::NonCubicVoxels { size: voxel });
+    }
+    Ok(voxel[0])
+}
 
 impl ThroughputEstimator for Compositor<'_> {
     fn trace(&self, rays: &[Ray]) -> Result<Vec<Throughput>, TraceError> {

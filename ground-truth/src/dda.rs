@@ -62,7 +62,8 @@ const REBASE_DIAGONALS: f64 = 4.0;
 /// The exact tracer over one grid. Cheap to build (one pass over the grid for the brick flags);
 /// borrow the grid for as long as you trace.
 pub struct DdaTracer<'g> {
-    grid: &'g VoxelGrid,
+    /// Borrowed, or owned ([`DdaTracer::owning`]) by a representation that decodes into a grid.
+    grid: std::borrow::Cow<'g, VoxelGrid>,
     lo: DVec3,
     hi: DVec3,
     /// Voxel size, world units, and its reciprocal.
@@ -149,7 +150,7 @@ impl<'g> DdaTracer<'g> {
         let res = grid.resolution().map(|n| n as i64);
         let h = (hi - lo) / DVec3::new(res[0] as f64, res[1] as f64, res[2] as f64);
         Ok(Self {
-            grid,
+            grid: std::borrow::Cow::Borrowed(grid),
             lo,
             hi,
             h,
@@ -161,9 +162,41 @@ impl<'g> DdaTracer<'g> {
         })
     }
 
+    /// [`DdaTracer::with_options`] on a grid it owns: for representations that decode into a
+    /// grid and trace it (the learned brick compositor).
+    pub fn owning(
+        grid: VoxelGrid,
+        skipping: Skipping,
+        early_exit_below: Option<f64>,
+    ) -> Result<DdaTracer<'static>, TraceError> {
+        let borrowed = DdaTracer::with_options(&grid, skipping, early_exit_below)?;
+        let DdaTracer {
+            grid: _,
+            lo,
+            hi,
+            h,
+            inv_h,
+            res,
+            skip,
+            stop_optical_depth,
+            rebase_distance,
+        } = borrowed;
+        Ok(DdaTracer {
+            grid: std::borrow::Cow::Owned(grid),
+            lo,
+            hi,
+            h,
+            inv_h,
+            res,
+            skip,
+            stop_optical_depth,
+            rebase_distance,
+        })
+    }
+
     /// The grid being traced.
     pub fn grid(&self) -> &VoxelGrid {
-        self.grid
+        &self.grid
     }
 
     /// Flat-index strides of the three axes (x fastest).

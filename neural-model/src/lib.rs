@@ -17,6 +17,7 @@
 #![forbid(unsafe_code)]
 
 pub mod analysis;
+pub mod brick;
 pub mod conv;
 pub mod dataset;
 pub mod estimator;

@@ -249,7 +249,7 @@ fn fuzz_obj_meshes() {
 fn fuzz_safetensors_models() {
     use neural_model::model::{Encoder, InputEncoding, Model, ModelConfig, Readout};
     let committed =
-        std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/default.safetensors"))
+        std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/cube.safetensors"))
             .unwrap();
     let tiny = Model::new(
         ModelConfig {

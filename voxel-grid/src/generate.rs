@@ -20,17 +20,22 @@ pub enum Shape {
     Menger,
     /// A smooth fractal-noise density inside a soft ball, σ_t from 0 to the given maximum.
     Cloud,
+    /// A multi-octave cloud: noise with an octave at every scale from half the cube down to two
+    /// voxels (wisps at every scale), cut by a hard threshold (σ_t jumps from 0 to 35% of the
+    /// maximum at its edge) inside a soft ball.
+    OctaveCloud,
     /// Exactly `round(0.3·N³)` occupied voxels at random, σ_t uniform in `(0, sigma_t]`.
     Random,
 }
 
 impl Shape {
     /// Every shape, for listings and tests.
-    pub const ALL: [Shape; 5] = [
+    pub const ALL: [Shape; 6] = [
         Shape::Sphere,
         Shape::Torus,
         Shape::Menger,
         Shape::Cloud,
+        Shape::OctaveCloud,
         Shape::Random,
     ];
 
@@ -41,6 +46,7 @@ impl Shape {
             Shape::Torus => "torus",
             Shape::Menger => "menger",
             Shape::Cloud => "cloud",
+            Shape::OctaveCloud => "octave-cloud",
             Shape::Random => "random",
         }
     }
@@ -117,6 +123,7 @@ fn voxel_function(
         })),
         Shape::Menger => Some(solid(res, sigma_t, menger_inside(res))),
         Shape::Cloud => Some(cloud_function(res, sigma_t, seed)),
+        Shape::OctaveCloud => Some(octave_cloud_function(res, sigma_t, seed)),
         Shape::Random => None,
     })
 }
@@ -182,8 +189,8 @@ fn lattice_value(x: i64, y: i64, z: i64, seed: u64) -> f64 {
     (h >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
 }
 
-/// Smooth (C¹) trilinear value noise at `p` with `frequency` lattice cells per unit.
-fn value_noise(p: [f64; 3], frequency: f64, seed: u64) -> f64 {
+/// Smooth (C¹) trilinear value noise in [0, 1] at `p` with `frequency` lattice cells per unit.
+pub fn value_noise(p: [f64; 3], frequency: f64, seed: u64) -> f64 {
     let q = p.map(|c| c * frequency);
     let i = q.map(|c| c.floor() as i64);
     let f = std::array::from_fn::<f64, 3, _>(|a| {
@@ -238,6 +245,49 @@ fn cloud_function(
         let ball = (1.0 - r / 0.45).max(0.0);
         let density = (1.6 * ball + fractal_noise(p, seed) - 1.0).clamp(0.0, 0.5) * 2.0;
         (density * max_sigma_t as f64) as f32
+    })
+}
+
+/// A multi-octave cloud ([`Shape::OctaveCloud`]), σ_t in `{0} ∪ [0.35, 1] × max_sigma_t`.
+pub fn octave_cloud(res: usize, max_sigma_t: f32, seed: u64) -> Result<VoxelGrid, GridError> {
+    generate(Shape::OctaveCloud, res, max_sigma_t, seed)
+}
+
+/// Octaves of the multi-octave cloud at `res`: base frequency 2 per unit, doubling until the
+/// finest period is two voxels.
+pub fn octave_count(res: usize) -> i32 {
+    let mut octaves = 1;
+    while 2usize << octaves <= res / 2 && octaves < 12 {
+        octaves += 1;
+    }
+    octaves
+}
+
+/// The multi-octave cloud's σ_t as a function of the voxel.
+fn octave_cloud_function(
+    res: usize,
+    max_sigma_t: f32,
+    seed: u64,
+) -> Box<dyn Fn([usize; 3]) -> f32 + Sync> {
+    let inv = 1.0 / res as f64;
+    let octaves = octave_count(res);
+    Box::new(move |[x, y, z]| {
+        let p = [x, y, z].map(|i| (i as f64 + 0.5) * inv);
+        let r = ((p[0] - 0.5).powi(2) + (p[1] - 0.5).powi(2) + (p[2] - 0.5).powi(2)).sqrt();
+        let ball = (1.0 - r / 0.48).max(0.0);
+        let (mut sum, mut norm) = (0.0, 0.0);
+        for octave in 0..octaves {
+            let amplitude = 0.7f64.powi(octave);
+            let frequency = 2.0 * 2f64.powi(octave);
+            sum += amplitude * value_noise(p, frequency, seed.wrapping_add(0x0c7a + octave as u64));
+            norm += amplitude;
+        }
+        let v = 0.8 * ball + 1.6 * (sum / norm - 0.5) - 0.2;
+        if v <= 0.0 {
+            0.0
+        } else {
+            ((0.35 + 0.65 * (v / 0.25).min(1.0)) * max_sigma_t as f64) as f32
+        }
     })
 }
 

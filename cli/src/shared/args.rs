@@ -2,6 +2,7 @@
 //! neural compositor), bounds and image sizes, and the defaults behind them.
 
 use super::failure::{Result, bad_argument};
+use super::representation::Representation;
 use clap::{Args, ValueEnum};
 use ground_truth::{DdaTracer, Skipping, ThroughputEstimator};
 use neural_model::model::Model;
@@ -100,11 +101,12 @@ pub enum ModelMethodArg {
 }
 
 impl ModelMethodArg {
-    /// The model this method reads volumes with: the file, the built-in model, or the linear code.
-    pub fn model(self, path: Option<&std::path::Path>) -> Result<Model> {
+    /// The representation this method reads volumes with: the file, the built-in brick model, or
+    /// the linear code.
+    pub fn model(self, path: Option<&std::path::Path>) -> Result<Representation> {
         match (self, path) {
-            (ModelMethodArg::Neural, path) => super::load::model_or_builtin(path),
-            (ModelMethodArg::Linear, None) => Ok(Model::linear_code()?),
+            (ModelMethodArg::Neural, path) => Representation::load_or_builtin(path),
+            (ModelMethodArg::Linear, None) => Representation::linear(),
             (ModelMethodArg::Linear, Some(_)) => Err(bad_argument(
                 "--method linear is derived from ray geometry and takes no --model",
             )),
@@ -123,8 +125,8 @@ impl ModelMethodArg {
 /// The neural compositor's settings, shared by every command that uses it.
 #[derive(Args, Clone)]
 pub struct NeuralArgs {
-    /// A model written by `voxtau train` (`--method neural` needs one; `compare` uses the
-    /// built-in model without it).
+    /// A model written by `voxtau train-bricks` or `voxtau train`; without it `--method neural`
+    /// uses the built-in learned brick model (bricks of 8).
     #[arg(long)]
     pub model: Option<PathBuf>,
     /// Split the grid into bricks of this many voxels per axis (a power of two) and composite
@@ -187,16 +189,12 @@ pub struct MethodArgs {
 }
 
 impl MethodArgs {
-    /// The model when the method needs one.
-    pub fn load_model(&self) -> Result<Option<Model>> {
+    /// The representation when the method needs one: `--model`, or the built-in brick model.
+    pub fn load_model(&self) -> Result<Option<Representation>> {
         match self.method {
-            MethodArg::Neural => {
-                let path =
-                    self.neural.model.as_ref().ok_or_else(|| {
-                        bad_argument("--method neural needs --model M.safetensors")
-                    })?;
-                Ok(Some(Model::load(path)?))
-            }
+            MethodArg::Neural => Ok(Some(Representation::load_or_builtin(
+                self.neural.model.as_deref(),
+            )?)),
             MethodArg::Linear => Ok(Some(
                 ModelMethodArg::Linear.model(self.neural.model.as_deref())?,
             )),
@@ -208,15 +206,21 @@ impl MethodArgs {
     pub fn estimator<'a>(
         &self,
         grid: &'a VoxelGrid,
-        model: Option<&'a Model>,
+        model: Option<&'a Representation>,
     ) -> Result<Box<dyn ThroughputEstimator + 'a>> {
         Ok(match (self.method, self.neural.brick, model) {
-            (MethodArg::Neural | MethodArg::Linear, None, Some(model)) => {
+            (MethodArg::Neural | MethodArg::Linear, None, Some(Representation::Cube(model))) => {
                 Box::new(neural_model::estimator::NeuralVolume::new(model, grid)?)
             }
-            (MethodArg::Neural | MethodArg::Linear, Some(brick), Some(model)) => Box::new(
-                compositor::Compositor::with_options(model, grid, self.neural.options(brick))?,
-            ),
+            // The brick model reads nothing but bricks of its own size.
+            (
+                MethodArg::Neural | MethodArg::Linear,
+                None,
+                Some(model @ Representation::Bricks(_)),
+            ) => Box::new(model.compositor(grid, self.neural.options(neural_model::brick::BRICK))?),
+            (MethodArg::Neural | MethodArg::Linear, Some(brick), Some(model)) => {
+                Box::new(model.compositor(grid, self.neural.options(brick))?)
+            }
             (MethodArg::Neural | MethodArg::Linear, _, None) => {
                 return Err(bad_argument("--method neural needs --model M.safetensors"));
             }

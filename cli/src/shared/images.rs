@@ -89,45 +89,48 @@ fn heat(v: f32) -> [u8; 3] {
     std::array::from_fn(|c| ((STOPS[i][c] * (1.0 - t) + STOPS[i + 1][c] * t) * 255.0).round() as u8)
 }
 
-/// exact | neural | heat map of |error| | colour bar, as one PNG.
-pub fn write_side_by_side(
-    path: &Path,
-    exact: &ThroughputImage,
-    neural: &ThroughputImage,
-    error: &[f32],
-) -> Result<()> {
-    let (width, height) = (exact.width, exact.height);
-    let gap = 8;
-    let bar = 24;
-    let total_w = 3 * width + 3 * gap + bar;
+/// One panel of a comparison image: τ in grey, or an absolute error as a heat map.
+pub struct Panel<'a> {
+    /// The label drawn above it.
+    pub label: String,
+    /// One value per pixel, rows top to bottom.
+    pub values: &'a [f32],
+    /// A heat map (error, 0 → [`HEAT_SCALE`]) rather than grey (τ, 0 → 1).
+    pub heat: bool,
+}
+
+/// Panels of `width`×`height` side by side, each labelled in the image, with the heat map's
+/// colour bar on the right.
+pub fn write_panels(path: &Path, width: usize, height: usize, panels: &[Panel]) -> Result<()> {
+    let (gap, bar, strip) = (8, 24, 22);
+    let total_w = panels.len() * (width + gap) + bar;
+    let total_h = height + strip;
     voxel_grid::budget::check(
-        format!("a {total_w}x{height} comparison image"),
-        total_w as u128 * height as u128 * 6,
+        format!("a {total_w}x{total_h} comparison image"),
+        total_w as u128 * total_h as u128 * 6,
     )?;
     let mut img =
-        image::RgbImage::from_pixel(total_w as u32, height as u32, image::Rgb([40, 40, 40]));
+        image::RgbImage::from_pixel(total_w as u32, total_h as u32, image::Rgb([40, 40, 40]));
     let grey = |v: f32| {
         let g = (v.clamp(0.0, 1.0) * 255.0).round() as u8;
         [g, g, g]
     };
-    for y in 0..height {
-        for x in 0..width {
-            let i = y * width + x;
-            img.put_pixel(x as u32, y as u32, image::Rgb(grey(exact.tau[i])));
-            img.put_pixel(
-                (width + gap + x) as u32,
-                y as u32,
-                image::Rgb(grey(neural.tau[i])),
-            );
-            img.put_pixel(
-                (2 * (width + gap) + x) as u32,
-                y as u32,
-                image::Rgb(heat(error[i] / HEAT_SCALE)),
-            );
+    for (p, panel) in panels.iter().enumerate() {
+        let x0 = p * (width + gap);
+        for y in 0..height {
+            for x in 0..width {
+                let v = panel.values[y * width + x];
+                let c = if panel.heat {
+                    heat(v / HEAT_SCALE)
+                } else {
+                    grey(v)
+                };
+                img.put_pixel((x0 + x) as u32, (strip + y) as u32, image::Rgb(c));
+            }
         }
     }
     // The colour bar: HEAT_SCALE at the top, 0 at the bottom, ticks at quarters.
-    let x0 = 3 * (width + gap);
+    let x0 = panels.len() * (width + gap);
     for y in 0..height {
         let v = 1.0 - y as f32 / (height.max(2) - 1) as f32;
         let tick = (0..=4).any(|q| (y as i64 - (q * (height - 1) / 4) as i64).abs() <= 1);
@@ -137,10 +140,31 @@ pub fn write_side_by_side(
             } else {
                 heat(v)
             };
-            img.put_pixel((x0 + x) as u32, y as u32, image::Rgb(c));
+            img.put_pixel((x0 + x) as u32, (strip + y) as u32, image::Rgb(c));
         }
     }
+    label_panels(&mut img, width + gap, panels)?;
     let bytes = encode(path, |b| img.write_to(b, image::ImageFormat::Png))?;
     write_atomically(path, |f| std::io::Write::write_all(f, &bytes))?;
+    Ok(())
+}
+
+/// Draws each panel's label in the strip above it (the shipped font).
+fn label_panels(img: &mut image::RgbImage, pitch: usize, panels: &[Panel]) -> Result<()> {
+    use plotters::prelude::*;
+    super::plots::register_font();
+    let (w, h) = img.dimensions();
+    let root = BitMapBackend::with_buffer(img.as_mut(), (w, h)).into_drawing_area();
+    let style = ("sans-serif", 15).into_font().color(&WHITE);
+    for (p, panel) in panels.iter().enumerate() {
+        root.draw(&Text::new(
+            panel.label.clone(),
+            ((p * pitch + 4) as i32, 3),
+            style.clone(),
+        ))
+        .map_err(|e| Failure::internal(anyhow::anyhow!("drawing a panel label: {e}")))?;
+    }
+    root.present()
+        .map_err(|e| Failure::internal(anyhow::anyhow!("drawing the panel labels: {e}")))?;
     Ok(())
 }

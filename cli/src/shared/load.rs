@@ -30,10 +30,11 @@ pub fn summarise_grid(path: &Path, bounds: Option<&str>) -> Result<GridSummary> 
     Ok(io::summarise(path, bounds)?)
 }
 
-/// The committed default model, built into the binary so the demo works anywhere.
+/// The committed cube model (the paper's network, learned: `configs/learned.toml`), built into
+/// the binary for the commands that read whole cubes (eval, t-SNE).
 pub fn builtin_model() -> Result<Model> {
-    const BYTES: &[u8] = include_bytes!("../../../models/default.safetensors");
-    Ok(Model::from_bytes(BYTES, Path::new("<built-in models/default.safetensors>"))?.0)
+    const BYTES: &[u8] = include_bytes!("../../../models/cube.safetensors");
+    Ok(Model::from_bytes(BYTES, Path::new("<built-in models/cube.safetensors>"))?.0)
 }
 
 /// The model at `path`, or the built-in one.

@@ -12,3 +12,4 @@ pub mod paths;
 pub mod plots;
 pub mod progress;
 pub mod reports;
+pub mod representation;

@@ -2,14 +2,14 @@
 //! the same pixels side by side, and run time against error of every method on one set of rays.
 
 use super::args::{DEFAULT_BRICK, DEFAULT_COMPRESSION, TracerArgs, demo_options};
-use super::failure::{Result, create_dir};
-use super::images::{HEAT_SCALE, render_image, write_image, write_side_by_side};
+use super::failure::{Failure, Result, create_dir};
+use super::images::{HEAT_SCALE, Panel, render_image, write_image, write_panels};
 use super::progress::Ui;
+use super::representation::Representation;
 use ground_truth::render::{OrthoView, ThroughputImage};
 use ground_truth::{DdaTracer, Skipping};
 use metrics::Scores;
 use metrics::table::{Table, number};
-use neural_model::model::Model;
 use serde::Serialize;
 use std::path::Path;
 use std::time::Instant;
@@ -28,6 +28,26 @@ pub struct ViewReport {
     pub exact_seconds: f64,
     pub neural_seconds: f64,
     pub image: String,
+    /// The same scores of the baseline at the same bytes, when one is compared.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub baseline: Option<BaselineView>,
+}
+
+/// A baseline's scores on one view.
+#[derive(Debug, Clone, Serialize)]
+pub struct BaselineView {
+    pub covered: Scores,
+    pub image_scores: Scores,
+    pub seconds: f64,
+}
+
+/// The baseline (the linear code at the same options) beside the model.
+#[derive(Debug, Clone, Serialize)]
+pub struct BaselineReport {
+    pub label: String,
+    pub stats: compositor::Stats,
+    /// Over all covered pixels of all views.
+    pub covered: Scores,
 }
 
 /// The summary of a comparison.
@@ -45,6 +65,9 @@ pub struct CompareReport {
     pub views: Vec<ViewReport>,
     /// Over all covered pixels of all views.
     pub covered: Scores,
+    /// The baseline rendered beside the model, when one is compared.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub baseline: Option<BaselineReport>,
 }
 
 /// The `(φ, θ)` of `k` views (degrees): around the volume, alternating above and below.
@@ -57,6 +80,17 @@ pub fn view_angles(k: usize) -> Vec<(f64, f64)> {
             )
         })
         .collect()
+}
+
+/// How a comparison image labels a representation.
+fn model_label(model: &Representation) -> &'static str {
+    match model {
+        Representation::Bricks(_) => "learned bricks",
+        Representation::Cube(m) if m.config.readout == neural_model::model::Readout::Chord => {
+            "linear code"
+        }
+        Representation::Cube(_) => "neural",
+    }
 }
 
 /// The files `compare` writes into its folder for the views at `angles`.
@@ -76,11 +110,13 @@ fn view_name(phi: f64, theta: f64) -> String {
     format!("view_phi{phi:.0}_theta{theta:.0}")
 }
 
-/// Renders every view both ways, writes the images and `summary.{json,md}` into `out`.
+/// Renders every view both ways (and with `baseline`, when given, at the same options), writes
+/// the images and `summary.{json,md}` into `out`.
 #[allow(clippy::too_many_arguments)]
 pub fn compare(
     grid: &VoxelGrid,
-    model: &Model,
+    model: &Representation,
+    baseline: Option<(&str, &Representation)>,
     options: compositor::Options,
     angles: &[(f64, f64)],
     (width, height): (usize, usize),
@@ -91,11 +127,14 @@ pub fn compare(
     create_dir(out)?;
     let tracer = tracer_args.tracer(grid)?;
     let start = Instant::now();
-    let comp = compositor::Compositor::with_options(model, grid, options)?;
+    let comp = model.compositor(grid, options)?;
     let encode_seconds = start.elapsed().as_secs_f64();
     let stats = comp.stats();
+    let base = baseline
+        .map(|(label, b)| Ok::<_, Failure>((label, b.compositor(grid, options)?)))
+        .transpose()?;
     let mut views = Vec::new();
-    let (mut all_exact, mut all_neural) = (Vec::new(), Vec::new());
+    let (mut all_exact, mut all_neural, mut all_base) = (Vec::new(), Vec::new(), Vec::new());
     for &(phi, theta) in angles {
         let view = OrthoView::new(
             grid.bounds(),
@@ -136,17 +175,79 @@ pub fn compare(
             &error,
         )?;
         let png = out.join(format!("{name}.png"));
-        write_side_by_side(&png, &exact, &neural, &error)?;
         let covered: Vec<usize> = (0..exact.tau.len())
             .filter(|&i| exact.occlusion[i] > 0.5)
             .collect();
-        let a: Vec<f64> = covered.iter().map(|&i| exact.tau[i] as f64).collect();
-        let f: Vec<f64> = covered.iter().map(|&i| neural.tau[i] as f64).collect();
-        let full_a: Vec<f64> = exact.tau.iter().map(|&v| v as f64).collect();
-        let full_f: Vec<f64> = neural.tau.iter().map(|&v| v as f64).collect();
         let flags = |img: &ThroughputImage| -> Vec<bool> {
             img.occlusion.iter().map(|&o| o > 0.5).collect()
         };
+        let full_a: Vec<f64> = exact.tau.iter().map(|&v| v as f64).collect();
+        let mut panels = vec![
+            Panel {
+                label: "exact".into(),
+                values: &exact.tau,
+                heat: false,
+            },
+            Panel {
+                label: model_label(model).into(),
+                values: &neural.tau,
+                heat: false,
+            },
+        ];
+        let (mut base_view, base_image, base_error);
+        if let Some((label, b)) = &base {
+            let t = Instant::now();
+            let image = render_image(b, &view, 1, ui)?;
+            let seconds = t.elapsed().as_secs_f64();
+            base_error = exact
+                .tau
+                .iter()
+                .zip(&image.tau)
+                .map(|(a, b)| (a - b).abs())
+                .collect::<Vec<f32>>();
+            let f: Vec<f64> = covered.iter().map(|&i| image.tau[i] as f64).collect();
+            let full_f: Vec<f64> = image.tau.iter().map(|&v| v as f64).collect();
+            base_view = Some(BaselineView {
+                covered: Scores::of(
+                    &covered
+                        .iter()
+                        .map(|&i| exact.tau[i] as f64)
+                        .collect::<Vec<_>>(),
+                    &f,
+                )?,
+                image_scores: Scores::of(&full_a, &full_f)?
+                    .with_occlusion(&flags(&exact), &flags(&image))?,
+                seconds,
+            });
+            all_base.extend(f);
+            base_image = image;
+            panels.push(Panel {
+                label: (*label).into(),
+                values: &base_image.tau,
+                heat: false,
+            });
+            panels.push(Panel {
+                label: format!("|error|, {}", model_label(model)),
+                values: &error,
+                heat: true,
+            });
+            panels.push(Panel {
+                label: format!("|error|, {label}"),
+                values: &base_error,
+                heat: true,
+            });
+        } else {
+            base_view = None;
+            panels.push(Panel {
+                label: "|error|".into(),
+                values: &error,
+                heat: true,
+            });
+        }
+        write_panels(&png, width, height, &panels)?;
+        let a: Vec<f64> = covered.iter().map(|&i| exact.tau[i] as f64).collect();
+        let f: Vec<f64> = covered.iter().map(|&i| neural.tau[i] as f64).collect();
+        let full_f: Vec<f64> = neural.tau.iter().map(|&v| v as f64).collect();
         views.push(ViewReport {
             phi_degrees: phi,
             theta_degrees: theta,
@@ -156,6 +257,7 @@ pub fn compare(
             exact_seconds,
             neural_seconds,
             image: png.file_name().unwrap().to_string_lossy().into_owned(),
+            baseline: base_view.take(),
         });
         all_exact.extend(a);
         all_neural.extend(f);
@@ -167,9 +269,17 @@ pub fn compare(
         encode_seconds,
         stats,
         compression: stats.dense_bytes as f64 / stats.representation_bytes.max(1) as f64,
-        weight_bytes: model.stored_weight_bytes(),
+        weight_bytes: model.weight_bytes(),
         views,
         covered: Scores::of(&all_exact, &all_neural)?,
+        baseline: match &base {
+            Some((label, b)) => Some(BaselineReport {
+                label: (*label).to_owned(),
+                stats: b.stats(),
+                covered: Scores::of(&all_exact, &all_base)?,
+            }),
+            None => None,
+        },
     };
     let json = serde_json::to_string_pretty(&report)?;
     write_atomically(&out.join("summary.json"), |w| {
@@ -185,7 +295,7 @@ pub fn compare(
 /// The summary as Markdown.
 pub fn markdown(r: &CompareReport) -> String {
     let mut s = format!(
-        "# Exact vs neural throughput\n\nGrid {}×{}×{}, bricks of {} voxels: {} bricks, {} occupied, {} split in eight, {} distinct latents of {}-bit numbers, {} traced exactly (outside the model's σ domain). Representation {} bytes against {} dense ({:.1}× smaller); encoding took {:.3} s. The decoder's weights are {} bytes more, shared by every volume: {} bytes with them on this one volume, {} with them amortised over 100.\n\nρ_c and wMAPE are over the pixels the volume covers (exact M = 1); PSNR, the largest error and M agreement over the whole image. Images: exact | neural | |error| (black 0 → yellow {HEAT_SCALE} and above; colour bar on the right).\n\n",
+        "# Exact vs neural throughput\n\nGrid {}×{}×{}, bricks of {} voxels: {} bricks, {} occupied, {} split in eight, {} also stored voxel by voxel, {} distinct latents of {}-bit numbers, {} traced exactly (outside the model's σ domain). Representation {} bytes against {} dense ({:.1}× smaller); encoding took {:.3} s. The decoder's weights are {} bytes more, shared by every volume: {} bytes with them on this one volume, {} with them amortised over 100.\n\nρ_c and wMAPE are over the pixels the volume covers (exact M = 1); PSNR, the largest error and M agreement over the whole image. Images: exact | neural | |error| (black 0 → yellow {HEAT_SCALE} and above; colour bar on the right).\n\n",
         r.grid_resolution[0],
         r.grid_resolution[1],
         r.grid_resolution[2],
@@ -193,6 +303,7 @@ pub fn markdown(r: &CompareReport) -> String {
         r.stats.bricks,
         r.stats.occupied_bricks,
         r.stats.split_bricks,
+        r.stats.raw_bricks,
         r.stats.unique_latents,
         r.latent_bits,
         r.stats.exact_bricks,
@@ -237,6 +348,36 @@ pub fn markdown(r: &CompareReport) -> String {
         number(r.covered.wmape, 4),
     ]);
     s.push_str(&t.markdown());
+    if let Some(b) = &r.baseline {
+        let mut t = Table::new(&[
+            "view (φ, θ)",
+            &format!("{} ρ_c", b.label),
+            &format!("{} wMAPE", b.label),
+            &format!("{} M agreement", b.label),
+            "seconds",
+        ]);
+        for v in &r.views {
+            if let Some(bv) = &v.baseline {
+                t.row(vec![
+                    format!("({:.0}°, {:.0}°)", v.phi_degrees, v.theta_degrees),
+                    number(bv.covered.concordance, 4),
+                    number(bv.covered.wmape, 4),
+                    number(bv.image_scores.occlusion_agreement, 4),
+                    format!("{:.3}", bv.seconds),
+                ]);
+            }
+        }
+        t.row(vec![
+            "all views".to_owned(),
+            number(b.covered.concordance, 4),
+            number(b.covered.wmape, 4),
+        ]);
+        s.push_str(&format!(
+            "\nBeside it, the {} at the same options: {} bytes, {} of its bricks split in eight.\n\n",
+            b.label, b.stats.representation_bytes, b.stats.split_bricks
+        ));
+        s.push_str(&t.markdown());
+    }
     s.push_str("\nThe paper (Gillooly et al., CVMP 2023) reports ρ_c 0.961 / wMAPE 0.049 at cube size 4 and 0.920 / 0.093 at size 8.\n");
     s
 }
@@ -261,7 +402,7 @@ pub struct TradeoffRow {
 /// the exact DDA on the same rays, over the rays whose exact M = 1.
 pub fn tradeoff(
     grid: &VoxelGrid,
-    models: &[(&str, &neural_model::model::Model)],
+    models: &[(&str, &Representation)],
     bricks: &[usize],
     runs: usize,
     ui: &Ui,
@@ -319,8 +460,17 @@ pub fn tradeoff(
         let t = DdaTracer::with_options(&coarse, Skipping::Auto, None)?;
         measure(
             "DDA, downsampled grid",
-            format!("{factor}× (block mean)"),
+            format!("{factor}× (block mean, dense f32)"),
             (coarse.sigma_t().len() * 4, 0),
+            &t,
+        )?;
+        // The same level stored as compactly as the bricks: 8-bit, empty bricks skipped.
+        let (stored, bytes) = compositor::baseline::stored_8bit(&coarse);
+        let t = DdaTracer::with_options(&stored, Skipping::Auto, None)?;
+        measure(
+            "DDA, downsampled grid",
+            format!("{factor}× (block mean, 8-bit bricks of 8³, empty skipped)"),
+            (bytes, 0),
             &t,
         )?;
     }
@@ -342,9 +492,13 @@ pub fn tradeoff(
     for ((options, name), (label, model)) in configs
         .iter()
         .flat_map(|c| models.iter().map(move |m| (c, m)))
+        // The brick model reads bricks of its own size only.
+        .filter(|((o, _), (_, m))| {
+            !matches!(m, Representation::Bricks(_)) || o.brick_size == neural_model::brick::BRICK
+        })
     {
         let t = Instant::now();
-        let comp = compositor::Compositor::with_options(model, grid, *options)?;
+        let comp = model.compositor(grid, *options)?;
         let encode = t.elapsed().as_secs_f64();
         let stats = comp.stats();
         measure(
@@ -354,7 +508,7 @@ pub fn tradeoff(
                 stats.unique_latents,
                 1e3 * encode
             ),
-            (stats.representation_bytes, model.stored_weight_bytes()),
+            (stats.representation_bytes, model.weight_bytes()),
             &comp,
         )?;
     }

@@ -67,7 +67,7 @@ pub fn cube_grid(d: &Path) -> String {
 /// The committed model of the shipped default config.
 pub fn committed_model() -> String {
     Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../models/default.safetensors")
+        .join("../models/cube.safetensors")
         .to_str()
         .unwrap()
         .to_owned()

@@ -58,6 +58,11 @@ impl Model {
         let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
             .map_err(|e| bad(format!("not a safetensors file ({e})")))?;
         let info = meta.metadata().clone().unwrap_or_default();
+        if crate::brick::BrickModel::is_brick_model(bytes) {
+            return Err(bad(
+                "it is a brick model (voxtau train-bricks), read by the compositor with --brick 8; this command needs a cube model (voxtau train)".to_owned(),
+            ));
+        }
         if info.get("format").map(String::as_str) != Some("voxtau-model-1") {
             return Err(bad(
                 "no voxtau-model-1 format tag in its metadata".to_owned()

@@ -1,0 +1,854 @@
+//! The learned brick model: a nonlinear autoencoder of 8³ bricks whose decoder writes σ on the
+//! brick's own voxels, read by exact ray walks — the compositor's default representation.
+//!
+//! Why this shape (measured in BENCHMARKS.md, "issue 14"):
+//! - **One byte per 2×2×2 block.** A brick of 8³ voxels is stored as 64 latent numbers (8-bit)
+//!   and one f32 σ scale: the bytes of the 4³ linear code. The linear code spends each number on
+//!   a block's (least-squares) mean, so a hard surface blurs across two voxels; here a learned
+//!   encoder (an MLP over the 4³ voxels around each block) chooses the number and a learned
+//!   decoder (an MLP over the 3³ neighbouring numbers) writes the block's eight voxels, so the
+//!   code can say *where* in the block the surface sits — 256 levels can name any occupancy of 8
+//!   voxels, and the neighbours say which way the surface runs.
+//! - **The decoder writes a field, not an answer per ray.** Its output is σ on the 8³ voxels
+//!   (an occupancy logit and a density per voxel: σ = scale × density where the logit is
+//!   positive, exactly zero elsewhere), so τ = exp(−ℓ·σ) along exact chords and M = "crosses a
+//!   decoded voxel with σ > 0" are right for every direction by construction, and a brick is
+//!   decoded once per scene, not once per ray.
+//! - **Trained on what is measured.** The loss is the wMAPE of τ over random lines through
+//!   bricks of the corpus ([`corpus`]) at σ scales spanning optically thin to opaque (σ_local
+//!   0.02–100 per brick edge), with the latents rounded to 8 bits on the forward pass and the
+//!   occupancy gate hard on the forward pass (straight-through gradients), plus a small
+//!   occupancy cross-entropy; not a σ reconstruction error, which weighs every voxel alike.
+//! - **Scale apart.** Patterns are normalised to peak 1 and the scale enters both networks as
+//!   `ln σ_scale`, so one model covers every optical thickness; there is no domain to leave.
+
+pub mod corpus;
+pub mod train;
+
+use crate::model::ModelError;
+use candle_core::{DType, Device, Module, Tensor};
+use candle_nn::{Linear, VarBuilder, VarMap, linear};
+use ndarray::{Array1, Array2};
+use rayon::prelude::*;
+use std::collections::HashMap;
+use std::path::Path;
+use std::sync::LazyLock;
+
+/// Voxels per brick edge.
+pub const BRICK: usize = 8;
+/// Voxels per brick.
+pub const VOXELS: usize = BRICK * BRICK * BRICK;
+/// Latent numbers per brick: one per 2×2×2 block.
+pub const LATENT: usize = 64;
+/// Bytes of one stored brick at `bits` per latent number: the numbers and the f32 σ scale.
+pub fn code_bytes(bits: u8) -> usize {
+    LATENT * bits as usize / 8 + 4
+}
+
+const ENCODER_INPUT: usize = 64 + 1;
+const DECODER_INPUT: usize = 27 + 27 + 1;
+const DECODER_OUTPUT: usize = 16;
+/// `ln σ_scale` enters the networks divided by this.
+const LOG_SCALE_UNIT: f64 = 4.0;
+/// The file format tag.
+const FORMAT: &str = "voxtau-brick-model-1";
+
+/// Per voxel of a brick (x fastest), its place in the decoder's output order (block, then
+/// x-fastest sub-voxel).
+static SCATTER: LazyLock<Vec<u32>> = LazyLock::new(|| {
+    (0..VOXELS)
+        .map(|v| {
+            let (x, y, z) = (v % 8, (v / 8) % 8, v / 64);
+            let block = x / 2 + 4 * (y / 2 + 4 * (z / 2));
+            let sub = (x & 1) + 2 * (y & 1) + 4 * (z & 1);
+            (8 * block + sub) as u32
+        })
+        .collect()
+});
+
+/// A block's coordinates inside its brick, blocks x fastest.
+fn block_coords(k: usize) -> [usize; 3] {
+    [k % 4, (k / 4) % 4, k / 16]
+}
+
+/// The bricks of a scene as the networks read them: which bricks of the lattice are occupied (in
+/// slot order) and each one's σ scale. Blocks read their neighbours across brick faces — the
+/// encoder the voxels around each block, the decoder the numbers of the 3³ blocks around it
+/// (converted to its own brick's scale); an empty brick reads as zeros, outside the lattice as
+/// "outside" (a mask input).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scene {
+    /// Bricks per axis.
+    pub bricks: [usize; 3],
+    /// Per brick of the lattice (x fastest), its slot, or `u32::MAX` when empty.
+    pub slot: Vec<u32>,
+    /// The occupied bricks' lattice indices, in slot order.
+    pub occupied: Vec<usize>,
+    /// Per slot, σ_local of the brick's densest voxel.
+    pub scales: Vec<f32>,
+}
+
+impl Scene {
+    /// The scene of σ_local (1/brick edge) on voxels `res` (x fastest), padded with empty voxels
+    /// to whole bricks.
+    pub fn of(res: [usize; 3], sigma: &[f32]) -> Self {
+        let bricks = res.map(|n| n.div_ceil(BRICK));
+        let mut peak = vec![0.0f32; bricks.iter().product()];
+        for (i, &v) in sigma.iter().enumerate() {
+            if v > 0.0 {
+                let (x, y, z) = (i % res[0], (i / res[0]) % res[1], i / (res[0] * res[1]));
+                let b = x / BRICK + bricks[0] * (y / BRICK + bricks[1] * (z / BRICK));
+                peak[b] = peak[b].max(v);
+            }
+        }
+        Self::from_scales(bricks, &peak)
+    }
+
+    /// The scene of a brick index: per brick of the lattice its σ scale, 0 when empty.
+    pub fn from_scales(bricks: [usize; 3], peak: &[f32]) -> Self {
+        let mut slot = vec![u32::MAX; peak.len()];
+        let (mut occupied, mut scales) = (Vec::new(), Vec::new());
+        for (b, &p) in peak.iter().enumerate() {
+            if p > 0.0 {
+                slot[b] = occupied.len() as u32;
+                occupied.push(b);
+                scales.push(p);
+            }
+        }
+        Self {
+            bricks,
+            slot,
+            occupied,
+            scales,
+        }
+    }
+
+    fn brick_coords(&self, b: usize) -> [usize; 3] {
+        let n = self.bricks;
+        [b % n[0], (b / n[0]) % n[1], b / (n[0] * n[1])]
+    }
+
+    /// Encoder rows `[(len·64), 65]` of the slots `slots`: per block the 4³ voxels from one
+    /// before to one after it over `sigma` (on voxels `res`), divided by the brick's scale, and
+    /// the brick's `ln scale / unit`.
+    fn encoder_rows(
+        &self,
+        res: [usize; 3],
+        sigma: &[f32],
+        slots: std::ops::Range<usize>,
+    ) -> Vec<f32> {
+        let mut rows = Vec::with_capacity(slots.len() * LATENT * ENCODER_INPUT);
+        for i in slots {
+            let b = self.brick_coords(self.occupied[i]);
+            let s = self.scales[i];
+            for k in 0..LATENT {
+                let c = block_coords(k);
+                let first =
+                    std::array::from_fn::<i64, 3, _>(|a| (BRICK * b[a] + 2 * c[a]) as i64 - 1);
+                for dz in 0..4 {
+                    for dy in 0..4 {
+                        for dx in 0..4 {
+                            let v = [first[0] + dx, first[1] + dy, first[2] + dz];
+                            let inside = (0..3).all(|a| v[a] >= 0 && (v[a] as usize) < res[a]);
+                            rows.push(if inside {
+                                let (x, y, z) = (v[0] as usize, v[1] as usize, v[2] as usize);
+                                sigma[x + res[0] * (y + res[1] * z)] / s
+                            } else {
+                                0.0
+                            });
+                        }
+                    }
+                }
+                rows.push(log_scale(s));
+            }
+        }
+        rows
+    }
+
+    /// The decoder's gather for the slots `slots`: per (brick, block) the indices of its 3³
+    /// neighbouring blocks into all slots' numbers (`occupied·64` for none), the factors that
+    /// convert their numbers to its brick's scale, and whether each lies inside the lattice.
+    fn decoder_gather(&self, slots: std::ops::Range<usize>) -> (Vec<u32>, Vec<f32>, Vec<f32>) {
+        let pad = (self.occupied.len() * LATENT) as u32;
+        let blocks = self.bricks.map(|n| (4 * n) as i64);
+        let (mut index, mut factor, mut inside) = (Vec::new(), Vec::new(), Vec::new());
+        for i in slots {
+            let b = self.brick_coords(self.occupied[i]);
+            for k in 0..LATENT {
+                let c = block_coords(k);
+                for dz in -1..2 {
+                    for dy in -1..2 {
+                        for dx in -1..2 {
+                            let d = [dx, dy, dz];
+                            let g: [i64; 3] =
+                                std::array::from_fn(|a| (4 * b[a] + c[a]) as i64 + d[a]);
+                            if (0..3).any(|a| g[a] < 0 || g[a] >= blocks[a]) {
+                                index.push(pad);
+                                factor.push(0.0);
+                                inside.push(0.0);
+                                continue;
+                            }
+                            let g = g.map(|v| v as usize);
+                            let nb = g[0] / 4
+                                + self.bricks[0] * (g[1] / 4 + self.bricks[1] * (g[2] / 4));
+                            inside.push(1.0);
+                            match self.slot[nb] {
+                                u32::MAX => {
+                                    index.push(pad);
+                                    factor.push(0.0);
+                                }
+                                j => {
+                                    let local = g[0] % 4 + 4 * (g[1] % 4 + 4 * (g[2] % 4));
+                                    index.push(j * LATENT as u32 + local as u32);
+                                    factor.push(self.scales[j as usize] / self.scales[i]);
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        (index, factor, inside)
+    }
+}
+/// A three-layer perceptron with ReLU between layers.
+struct Mlp3 {
+    layers: [Linear; 3],
+}
+
+impl Mlp3 {
+    fn new(
+        input: usize,
+        hidden: usize,
+        output: usize,
+        vb: VarBuilder,
+    ) -> candle_core::Result<Self> {
+        Ok(Self {
+            layers: [
+                linear(input, hidden, vb.pp("0"))?,
+                linear(hidden, hidden, vb.pp("1"))?,
+                linear(hidden, output, vb.pp("2"))?,
+            ],
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let h = self.layers[0].forward(x)?.relu()?;
+        let h = self.layers[1].forward(&h)?.relu()?;
+        self.layers[2].forward(&h)
+    }
+
+    /// The weights as plain matrices, transposed (`[in, out]`), for inference without tensors.
+    fn plain(&self) -> candle_core::Result<PlainMlp3> {
+        let layer = |l: &Linear| -> candle_core::Result<(Array2<f32>, Array1<f32>)> {
+            let (out, input) = l.weight().dims2()?;
+            let w = l
+                .weight()
+                .t()?
+                .contiguous()?
+                .flatten_all()?
+                .to_vec1::<f32>()?;
+            let b = match l.bias() {
+                Some(b) => b.to_vec1::<f32>()?,
+                None => vec![0.0; out],
+            };
+            let w = Array2::from_shape_vec((input, out), w)
+                .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+            Ok((w, Array1::from(b)))
+        };
+        Ok(PlainMlp3 {
+            layers: [
+                layer(&self.layers[0])?,
+                layer(&self.layers[1])?,
+                layer(&self.layers[2])?,
+            ],
+        })
+    }
+}
+
+/// [`Mlp3`] as plain matrices (per layer the transposed weights `[in, out]` and the bias), for
+/// batched inference with ndarray's matrix product (runtime-detected SIMD kernels, no tensors).
+struct PlainMlp3 {
+    layers: [(Array2<f32>, Array1<f32>); 3],
+}
+
+impl PlainMlp3 {
+    /// The outputs of `rows` (each `input` wide), row-major.
+    fn forward(&self, rows: Vec<f32>, input: usize) -> Vec<f32> {
+        let m = rows.len() / input;
+        let mut x = Array2::from_shape_vec((m, input), rows).expect("whole rows");
+        for (k, (w, b)) in self.layers.iter().enumerate() {
+            let mut y = x.dot(w) + b;
+            if k < 2 {
+                y.mapv_inplace(|v| v.max(0.0));
+            }
+            x = y;
+        }
+        x.into_raw_vec_and_offset().0
+    }
+}
+
+/// One stored brick: the σ scale (σ_local of its densest voxel, 1/brick edge) and the 64 block
+/// numbers in [0, 1] as stored (rounded to the stored bits).
+#[derive(Debug, Clone, PartialEq)]
+pub struct BrickCode {
+    /// σ_local of the brick's densest voxel (0 for an empty brick).
+    pub scale: f32,
+    /// The block numbers, blocks x fastest.
+    pub latent: [f32; LATENT],
+}
+
+/// The learned brick autoencoder and its variables.
+pub struct BrickModel {
+    /// Width of the hidden layers of both networks.
+    pub hidden: usize,
+    vars: VarMap,
+    device: Device,
+    encoder: Mlp3,
+    decoder: Mlp3,
+}
+
+impl BrickModel {
+    fn build(hidden: usize) -> Result<Self, ModelError> {
+        if !(1..=1024).contains(&hidden) {
+            return Err(ModelError::InvalidConfig {
+                field: "hidden",
+                value: hidden.to_string(),
+                requirement: "it must lie in 1..=1024",
+            });
+        }
+        let vars = VarMap::new();
+        let device = Device::Cpu;
+        let vb = VarBuilder::from_varmap(&vars, DType::F32, &device);
+        let encoder = Mlp3::new(ENCODER_INPUT, hidden, 1, vb.pp("encoder"))?;
+        let decoder = Mlp3::new(DECODER_INPUT, hidden, DECODER_OUTPUT, vb.pp("decoder"))?;
+        Ok(Self {
+            hidden,
+            vars,
+            device,
+            encoder,
+            decoder,
+        })
+    }
+
+    /// A freshly initialised model, the same for the same `hidden` and `seed` everywhere: weights
+    /// normal with variance 2/fan-in (drawn from a seeded generator in name order; candle's CPU
+    /// generator cannot be seeded), biases zero.
+    pub fn new(hidden: usize, seed: u64) -> Result<Self, ModelError> {
+        let model = Self::build(hidden)?;
+        let mut rng = voxel_grid::random::SplitMix64::new(seed);
+        for (name, var) in model.sorted_vars() {
+            let dims = var.dims().to_vec();
+            let count: usize = dims.iter().product();
+            let values: Vec<f32> = if name.ends_with(".bias") {
+                vec![0.0; count]
+            } else {
+                let std = (2.0 / dims[1] as f64).sqrt();
+                (0..count)
+                    .map(|_| {
+                        let (u, v) = (1.0 - rng.next_f64(), rng.next_f64());
+                        (std * (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()) as f32
+                    })
+                    .collect()
+            };
+            var.set(&Tensor::from_vec(values, dims, &model.device)?)?;
+        }
+        Ok(model)
+    }
+
+    fn sorted_vars(&self) -> Vec<(String, candle_core::Var)> {
+        let data = self
+            .vars
+            .data()
+            .lock()
+            .expect("the variable map is never poisoned");
+        let mut vars: Vec<(String, candle_core::Var)> =
+            data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        vars
+    }
+
+    /// The trainable variables.
+    pub(crate) fn vars(&self) -> Vec<candle_core::Var> {
+        self.sorted_vars().into_iter().map(|(_, v)| v).collect()
+    }
+
+    /// Bytes of the stored weights (f32): what a reader needs besides the per-volume codes.
+    pub fn weight_bytes(&self) -> usize {
+        self.sorted_vars()
+            .iter()
+            .map(|(_, v)| v.elem_count() * 4)
+            .sum()
+    }
+
+    /// Block numbers in (0, 1), `[m]`, from encoder rows `[m, 65]`.
+    pub(crate) fn encode_rows(&self, rows: &Tensor) -> candle_core::Result<Tensor> {
+        let own = Tensor::from_slice(&OWN_BLOCK, 8, &self.device)?;
+        let mean = rows.index_select(&own, 1)?.mean_keepdim(1)?;
+        candle_nn::ops::sigmoid(&(self.encoder.forward(rows)? + logit_tensor(&mean)?)?)?.squeeze(1)
+    }
+
+    /// Decoder outputs `[m, 16]` (eight occupancy logits, eight density pre-activations per
+    /// block) from all slots' numbers `[N]` and the gather of m blocks (27 per block) with each
+    /// block's `ln scale / unit`.
+    pub(crate) fn decode_rows(
+        &self,
+        numbers: &Tensor,
+        gather: &(Vec<u32>, Vec<f32>, Vec<f32>),
+        log_scales: &[f32],
+    ) -> candle_core::Result<Tensor> {
+        let m = log_scales.len();
+        let (index, factor, inside) = gather;
+        let padded = Tensor::cat(&[numbers, &Tensor::zeros(1, DType::F32, &self.device)?], 0)?;
+        let index = Tensor::from_slice(index, index.len(), &self.device)?;
+        let around = (padded.index_select(&index, 0)?.reshape((m, 27))?
+            * Tensor::from_slice(factor, (m, 27), &self.device)?)?;
+        let input = Tensor::cat(
+            &[
+                &around,
+                &Tensor::from_slice(inside, (m, 27), &self.device)?,
+                &Tensor::from_slice(log_scales, (m, 1), &self.device)?,
+            ],
+            1,
+        )?;
+        let out = self.decoder.forward(&input)?;
+        let trilinear = Tensor::from_slice(&TRILINEAR, (27, 8), &self.device)?;
+        let base = logit_tensor(&around.matmul(&trilinear)?)?;
+        Tensor::cat(&[out.narrow(1, 0, 8)?, (out.narrow(1, 8, 8)? + base)?], 1)
+    }
+
+    /// Encodes the occupied bricks of σ_local (1/brick edge, on voxels `res`, x fastest, each
+    /// ≥ 0 and finite) whose scene is `scene` (from [`Scene::of`] on the same values), storing each
+    /// block number at `bits` (8: rounded to k/255; 32: as computed). One code per slot.
+    pub fn encode(
+        &self,
+        scene: &Scene,
+        res: [usize; 3],
+        sigma: &[f32],
+        bits: u8,
+    ) -> Result<Vec<BrickCode>, ModelError> {
+        if sigma.len() != res.iter().product::<usize>() {
+            return Err(ModelError::NotWholeVolumes {
+                values: sigma.len(),
+                size: BRICK,
+            });
+        }
+        let encoder = self.encoder.plain()?;
+        let n = scene.occupied.len();
+        let codes = (0..n.div_ceil(CHUNK))
+            .into_par_iter()
+            .flat_map_iter(|c| {
+                let slots = c * CHUNK..((c + 1) * CHUNK).min(n);
+                let rows = scene.encoder_rows(res, sigma, slots.clone());
+                let base: Vec<f32> = rows
+                    .chunks(ENCODER_INPUT)
+                    .map(|r| logit(OWN_BLOCK.iter().map(|&i| r[i as usize]).sum::<f32>() / 8.0))
+                    .collect();
+                let z = encoder.forward(rows, ENCODER_INPUT);
+                slots
+                    .enumerate()
+                    .map(|(j, i)| BrickCode {
+                        scale: scene.scales[i],
+                        latent: std::array::from_fn(|k| {
+                            let r = j * LATENT + k;
+                            quantise(sigmoid(z[r] + base[r]), bits)
+                        }),
+                    })
+                    .collect::<Vec<_>>()
+            })
+            .collect::<Vec<_>>();
+        Ok(codes)
+    }
+
+    /// Decodes a scene's stored bricks (one code per slot) into σ_local on their voxels (`n ×
+    /// 512`, slot order, voxels x fastest): `scale × density` where the occupancy logit is
+    /// positive, exactly 0 elsewhere.
+    pub fn decode(&self, scene: &Scene, codes: &[BrickCode]) -> Result<Vec<f32>, ModelError> {
+        let n = scene.occupied.len();
+        if codes.len() != n {
+            return Err(ModelError::VolumeOutOfRange {
+                volume: codes.len() as u32,
+                latents: n,
+            });
+        }
+        let numbers: Vec<f32> = codes.iter().flat_map(|c| c.latent).collect();
+        let decoder = self.decoder.plain()?;
+        let chunks = (0..n.div_ceil(CHUNK))
+            .into_par_iter()
+            .map(|c| {
+                let slots = c * CHUNK..((c + 1) * CHUNK).min(n);
+                let (index, factor, inside) = scene.decoder_gather(slots.clone());
+                let mut rows = Vec::with_capacity(slots.len() * LATENT * DECODER_INPUT);
+                for (j, i) in slots.clone().enumerate() {
+                    let ls = log_scale(scene.scales[i]);
+                    for k in 0..LATENT {
+                        let at = (j * LATENT + k) * 27..(j * LATENT + k + 1) * 27;
+                        rows.extend(
+                            index[at.clone()]
+                                .iter()
+                                .zip(&factor[at.clone()])
+                                .map(|(&g, &f)| numbers.get(g as usize).map_or(0.0, |z| z * f)),
+                        );
+                        rows.extend_from_slice(&inside[at]);
+                        rows.push(ls);
+                    }
+                }
+                let base: Vec<f32> = rows
+                    .chunks(DECODER_INPUT)
+                    .flat_map(|r| {
+                        (0..8).map(move |k| {
+                            logit((0..27).map(|n| r[n] * TRILINEAR[n * 8 + k]).sum::<f32>())
+                        })
+                    })
+                    .collect();
+                let mut raw = decoder.forward(rows, DECODER_INPUT);
+                for (row, b) in raw.chunks_mut(DECODER_OUTPUT).zip(base.chunks(8)) {
+                    for k in 0..8 {
+                        row[8 + k] += b[k];
+                    }
+                }
+                let mut fields = vec![0.0f32; slots.len() * VOXELS];
+                for (j, i) in slots.enumerate() {
+                    let scale = codes[i].scale;
+                    for v in 0..VOXELS {
+                        let p = SCATTER[v] as usize;
+                        let row = (j * LATENT + p / 8) * DECODER_OUTPUT;
+                        let (logit, pre) = (raw[row + p % 8], raw[row + 8 + p % 8]);
+                        let value = scale * sigmoid(pre);
+                        if !value.is_finite() {
+                            return Err(ModelError::NonFiniteOutput {
+                                optical_depth: value,
+                                logit,
+                            });
+                        }
+                        fields[j * VOXELS + v] = if logit > 0.0 { value } else { 0.0 };
+                    }
+                }
+                Ok(fields)
+            })
+            .collect::<Result<Vec<_>, ModelError>>()?;
+        Ok(chunks.concat())
+    }
+
+    /// Saves the weights to a safetensors file (tagged as a brick model), atomically.
+    pub fn save(&self, path: &Path, extra: &[(&str, String)]) -> Result<(), ModelError> {
+        let vars = self.sorted_vars();
+        let mut metadata = HashMap::from([
+            ("format".to_owned(), FORMAT.to_owned()),
+            ("hidden".to_owned(), self.hidden.to_string()),
+        ]);
+        for (k, v) in extra {
+            metadata.insert((*k).to_owned(), v.clone());
+        }
+        let bytes = safetensors::serialize(
+            vars.iter().map(|(k, v)| (k.as_str(), v.as_tensor())),
+            Some(metadata),
+        )
+        .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        voxel_grid::files::write_atomically(path, |w| std::io::Write::write_all(w, &bytes))?;
+        Ok(())
+    }
+
+    /// Whether `bytes` are a brick-model file (by its format tag), without reading the tensors.
+    pub fn is_brick_model(bytes: &[u8]) -> bool {
+        safetensors::SafeTensors::read_metadata(bytes)
+            .ok()
+            .and_then(|(_, m)| m.metadata().clone())
+            .and_then(|m| m.get("format").cloned())
+            .as_deref()
+            == Some(FORMAT)
+    }
+
+    /// Loads a file written by [`BrickModel::save`].
+    pub fn load(path: &Path) -> Result<Self, ModelError> {
+        let bytes = std::fs::read(path).map_err(|source| voxel_grid::io::IoError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        Self::from_bytes(&bytes, path)
+    }
+
+    /// A model from the bytes of a saved file; `path` names it in errors.
+    pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Self, ModelError> {
+        let bad = |reason: String| ModelError::BadModelFile {
+            path: path.to_owned(),
+            reason,
+        };
+        let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
+            .map_err(|e| bad(format!("not a safetensors file ({e})")))?;
+        let info = meta.metadata().clone().unwrap_or_default();
+        if info.get("format").map(String::as_str) != Some(FORMAT) {
+            return Err(bad(format!("no {FORMAT} format tag in its metadata")));
+        }
+        let hidden: usize = info
+            .get("hidden")
+            .and_then(|h| h.parse().ok())
+            .ok_or_else(|| bad("no hidden width in its metadata".to_owned()))?;
+        let model = Self::build(hidden).map_err(|e| bad(e.to_string()))?;
+        let stored = candle_core::safetensors::load_buffer(bytes, &model.device)
+            .map_err(|e| bad(e.to_string()))?;
+        let vars = model.sorted_vars();
+        if stored.len() != vars.len() {
+            return Err(bad(format!(
+                "{} tensors stored, a brick model has {}",
+                stored.len(),
+                vars.len()
+            )));
+        }
+        for (name, var) in vars {
+            let tensor = stored
+                .get(&name)
+                .ok_or_else(|| bad(format!("tensor '{name}' is missing")))?;
+            if tensor.dims() != var.dims() {
+                return Err(bad(format!(
+                    "tensor '{name}' has shape {:?}, a brick model of width {hidden} needs {:?}",
+                    tensor.dims(),
+                    var.dims()
+                )));
+            }
+            let tensor = tensor.to_dtype(DType::F32)?;
+            let values = tensor.flatten_all()?.to_vec1::<f32>()?;
+            if let Some((i, v)) = values
+                .iter()
+                .enumerate()
+                .find(|(_, v)| !v.is_finite() || v.abs() > crate::model::MAX_WEIGHT)
+            {
+                return Err(bad(format!(
+                    "tensor '{name}' holds {v} at element {i}; every weight must be finite"
+                )));
+            }
+            var.set(&tensor)?;
+        }
+        Ok(model)
+    }
+}
+
+/// A block number as stored at `bits`: 8 rounds to the nearest k/255.
+pub fn quantise(value: f32, bits: u8) -> f32 {
+    if bits == 8 {
+        (value.clamp(0.0, 1.0) * 255.0).round() / 255.0
+    } else {
+        value
+    }
+}
+
+/// `ln σ_scale / unit` of a brick's scale (0 for an empty one).
+pub(crate) fn log_scale(scale: f32) -> f32 {
+    if scale > 0.0 {
+        ((scale as f64).ln() / LOG_SCALE_UNIT) as f32
+    } else {
+        0.0
+    }
+}
+
+/// Bricks per batch through the networks at inference.
+const CHUNK: usize = 16;
+
+/// The encoder's window positions (of its 4³) that are the block's own eight voxels: its number
+/// starts from their mean.
+const OWN_BLOCK: [u32; 8] = [21, 22, 25, 26, 37, 38, 41, 42];
+
+/// Trilinear weights `[27, 8]` from a block's 3³ neighbourhood of numbers to its eight
+/// sub-voxel centres (a quarter block from its centre): the decoder's densities start from this
+/// interpolation of the numbers and learn the rest.
+static TRILINEAR: LazyLock<Vec<f32>> = LazyLock::new(|| {
+    let mut a = vec![0.0f32; 27 * 8];
+    for k in 0..8 {
+        let side = [k & 1, (k >> 1) & 1, k >> 2];
+        for n in 0..27 {
+            let d = [n % 3, (n / 3) % 3, n / 9];
+            let w: f32 = (0..3)
+                .map(|axis| match (d[axis], side[axis]) {
+                    (1, _) => 0.75,
+                    (0, 0) | (2, 1) => 0.25,
+                    _ => 0.0,
+                })
+                .product();
+            a[n * 8 + k] = w;
+        }
+    }
+    a
+});
+
+/// `ln(z / (1 − z))` with z kept within [10⁻³, 1 − 10⁻³].
+fn logit(z: f32) -> f32 {
+    let z = z.clamp(1e-3, 1.0 - 1e-3);
+    (z / (1.0 - z)).ln()
+}
+
+/// [`logit`] of every element.
+fn logit_tensor(z: &Tensor) -> candle_core::Result<Tensor> {
+    let z = z.clamp(1e-3f32, 1.0f32 - 1e-3)?;
+    z.log()? - z.affine(-1.0, 1.0)?.log()?
+}
+
+/// The logistic function.
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn scene_gathers_neighbours_across_brick_faces() {
+        // 16×8×8 voxels: bricks 0 and 1 along x; only brick 1 occupied, at voxel (8, 0, 0).
+        let res = [16, 8, 8];
+        let mut sigma = vec![0.0f32; 16 * 64];
+        sigma[8] = 2.0;
+        sigma[9] = 0.5;
+        let scene = Scene::of(res, &sigma);
+        assert_eq!(scene.occupied, vec![1]);
+        assert_eq!(scene.scales, vec![2.0]);
+        // Block 0 of brick 1 (voxels 8–9): its encoder window starts at voxel 7 of brick 0.
+        let rows = scene.encoder_rows(res, &sigma, 0..1);
+        assert_eq!(rows.len(), LATENT * ENCODER_INPUT);
+        // Window position (dx, dy, dz) = (1, 1, 1) is voxel (8, 0, 0): 2 / 2 = 1; (2, 1, 1) is 0.25.
+        assert_eq!(rows[21], 1.0);
+        assert_eq!(rows[22], 0.25);
+        // Outside the grid (y = −1) reads 0; the last entry is ln(scale) / unit.
+        assert_eq!(rows[0], 0.0);
+        assert!((rows[64] - (2f64.ln() / LOG_SCALE_UNIT) as f32).abs() < 1e-7);
+        let (index, factor, inside) = scene.decoder_gather(0..1);
+        // Block 0's neighbour at dx = −1 lies in the empty brick 0: inside, no number.
+        let n = 12; // (dx, dy, dz) = (−1, 0, 0): 0 + 3·1 + 9·1
+        assert_eq!((index[n], factor[n], inside[n]), (64, 0.0, 1.0));
+        // At dy = −1 it is outside the lattice.
+        let n = 1 + 9;
+        assert_eq!((index[n], inside[n]), (64, 0.0));
+        // Its centre is itself.
+        assert_eq!((index[13], factor[13], inside[13]), (0, 1.0, 1.0));
+        // The scatter is a permutation; voxel (3, 0, 1) is block 1, sub-voxel 5.
+        let mut sorted = SCATTER.clone();
+        sorted.sort();
+        assert_eq!(sorted, (0..VOXELS as u32).collect::<Vec<_>>());
+        assert_eq!(SCATTER[3 + 64], 8 + 5);
+    }
+
+    #[test]
+    fn trilinear_weights_reproduce_constant_and_linear_fields() {
+        for k in 0..8 {
+            let total: f32 = (0..27).map(|n| TRILINEAR[n * 8 + k]).sum();
+            assert!((total - 1.0).abs() < 1e-6);
+            // A field rising by 1 per block along x is read at the sub-voxel's x: ±0.25.
+            let x: f32 = (0..27)
+                .map(|n| ((n % 3) as f32 - 1.0) * TRILINEAR[n * 8 + k])
+                .sum();
+            let expected = if k & 1 == 1 { 0.25 } else { -0.25 };
+            assert!((x - expected).abs() < 1e-6, "{k}: {x}");
+        }
+        assert_eq!(
+            OWN_BLOCK.map(|i| [i % 4, (i / 4) % 4, i / 16]),
+            [
+                [1, 1, 1],
+                [2, 1, 1],
+                [1, 2, 1],
+                [2, 2, 1],
+                [1, 1, 2],
+                [2, 1, 2],
+                [1, 2, 2],
+                [2, 2, 2]
+            ]
+        );
+    }
+
+    #[test]
+    fn quantised_numbers_are_within_half_a_step() {
+        for k in 0..=1000 {
+            let v = k as f32 / 1000.0;
+            assert!((quantise(v, 8) - v).abs() <= 0.5 / 255.0 + 1e-7);
+            assert_eq!(quantise(v, 32), v);
+        }
+        assert_eq!(quantise(-0.2, 8), 0.0);
+        assert_eq!(code_bytes(8), 68);
+    }
+
+    /// A small random scene of 16×8×8 voxels.
+    fn scene_values() -> ([usize; 3], Vec<f32>) {
+        let mut r = voxel_grid::random::SplitMix64::new(5);
+        let sigma = (0..16 * 64)
+            .map(|_| {
+                if r.next_f64() < 0.4 {
+                    (3.0 * r.next_f64()) as f32
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        ([16, 8, 8], sigma)
+    }
+
+    #[test]
+    fn plain_inference_equals_the_tensor_forward_used_in_training() -> Result<(), ModelError> {
+        let model = BrickModel::new(16, 9)?;
+        let (res, sigma) = scene_values();
+        let scene = Scene::of(res, &sigma);
+        let n = scene.occupied.len();
+        let codes = model.encode(&scene, res, &sigma, 32)?;
+        let rows = scene.encoder_rows(res, &sigma, 0..n);
+        let rows = Tensor::from_vec(rows, (n * LATENT, ENCODER_INPUT), &model.device)?;
+        let z = model.encode_rows(&rows)?.to_vec1::<f32>()?;
+        for (i, c) in codes.iter().enumerate() {
+            for k in 0..LATENT {
+                assert!((c.latent[k] - z[i * LATENT + k]).abs() < 1e-5);
+            }
+        }
+        let decoded = model.decode(&scene, &codes)?;
+        let numbers = Tensor::from_vec(z, n * LATENT, &model.device)?;
+        let log_scales: Vec<f32> = (0..n)
+            .flat_map(|i| std::iter::repeat_n(log_scale(scene.scales[i]), LATENT))
+            .collect();
+        let raw = model
+            .decode_rows(&numbers, &scene.decoder_gather(0..n), &log_scales)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        for i in 0..n {
+            for v in 0..VOXELS {
+                let p = SCATTER[v] as usize;
+                let row = (i * LATENT + p / 8) * DECODER_OUTPUT;
+                let expected = if raw[row + p % 8] > 0.0 {
+                    scene.scales[i] * sigmoid(raw[row + 8 + p % 8])
+                } else {
+                    0.0
+                };
+                let got = decoded[i * VOXELS + v];
+                assert!(
+                    (got - expected).abs() < 1e-4 * expected.max(1.0),
+                    "{got} vs {expected}"
+                );
+            }
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn save_load_round_trip() -> Result<(), ModelError> {
+        let model = BrickModel::new(8, 3)?;
+        let dir = std::env::temp_dir().join(format!("voxtau-brick-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        let path = dir.join("m.safetensors");
+        model.save(&path, &[])?;
+        let bytes = std::fs::read(&path).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        assert!(BrickModel::is_brick_model(&bytes));
+        assert!(!BrickModel::is_brick_model(b"not a file"));
+        let again = BrickModel::load(&path)?;
+        let (res, sigma) = scene_values();
+        let scene = Scene::of(res, &sigma);
+        let a = model.encode(&scene, res, &sigma, 8)?;
+        assert_eq!(a, again.encode(&scene, res, &sigma, 8)?);
+        assert_eq!(model.decode(&scene, &a)?, again.decode(&scene, &a)?);
+        // Truncated: a one-line error naming the file, not a panic.
+        std::fs::write(&path, &bytes[..bytes.len() / 2])
+            .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        let e = BrickModel::load(&path)
+            .err()
+            .expect("a truncated file fails");
+        assert!(
+            e.is_bad_input() && e.to_string().contains("m.safetensors"),
+            "{e}"
+        );
+        std::fs::remove_dir_all(&dir).ok();
+        Ok(())
+    }
+}

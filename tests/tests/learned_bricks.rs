@@ -1,0 +1,189 @@
+//! The committed learned brick model (`models/default.safetensors`, trained by
+//! `voxtau train-bricks --config configs/bricks.toml`) against the exact tracer and the
+//! non-learned linear code, on volumes it never saw.
+
+use compositor::{BrickCompositor, Compositor, Options};
+use ground_truth::{DVec3, DdaTracer, Ray, Skipping, ThroughputEstimator};
+use metrics::Scores;
+use neural_model::brick::{BrickModel, Scene, code_bytes};
+use neural_model::model::Model;
+use std::path::Path;
+use voxel_grid::random::SplitMix64;
+use voxel_grid::{Bounds, VoxelGrid};
+
+fn committed() -> BrickModel {
+    BrickModel::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/default.safetensors"))
+        .unwrap()
+}
+
+/// Rays from a sphere around the box towards random points inside it.
+fn rays(bounds: Bounds, count: usize, seed: u64) -> Vec<Ray> {
+    let mut rng = SplitMix64::new(seed);
+    let (lo, hi) = (bounds.min().as_dvec3(), bounds.max().as_dvec3());
+    let (c, r) = ((lo + hi) * 0.5, (hi - lo).length());
+    (0..count)
+        .map(|_| {
+            let u = DVec3::new(rng.next_f64(), rng.next_f64(), rng.next_f64());
+            let dir = (u - 0.5).normalize_or(DVec3::X);
+            let target =
+                lo + (hi - lo) * DVec3::new(rng.next_f64(), rng.next_f64(), rng.next_f64());
+            Ray::new(c + dir * r, target - (c + dir * r)).unwrap()
+        })
+        .collect()
+}
+
+/// wMAPE of τ over the rays the exact tracer finds occluded, and the M agreement over all rays.
+fn scores(grid: &VoxelGrid, estimate: &dyn ThroughputEstimator, rays: &[Ray]) -> (f64, f64) {
+    let exact = DdaTracer::with_options(grid, Skipping::None, None)
+        .unwrap()
+        .trace_rays(rays);
+    let got = estimate.trace(rays).unwrap();
+    let covered: Vec<usize> = (0..rays.len()).filter(|&i| exact[i].occluded).collect();
+    let a: Vec<f64> = covered.iter().map(|&i| exact[i].tau).collect();
+    let f: Vec<f64> = covered.iter().map(|&i| got[i].tau).collect();
+    let agree = (0..rays.len())
+        .filter(|&i| exact[i].occluded == got[i].occluded)
+        .count();
+    (
+        Scores::of(&a, &f).unwrap().wmape.unwrap(),
+        agree as f64 / rays.len() as f64,
+    )
+}
+
+/// A solid torus voxelised at voxel centres in a translated box, σ_t constant (never trained on:
+/// the corpus draws tori in brick windows with other radii and orientations).
+fn torus(res: usize, sigma: f32) -> VoxelGrid {
+    let bounds = Bounds::new([2.0, -1.0, 0.5].into(), [4.0, 1.0, 2.5].into()).unwrap();
+    VoxelGrid::from_fn([res; 3], bounds, |[x, y, z]| {
+        let p = [x, y, z].map(|i| (i as f64 + 0.5) / res as f64 - 0.5);
+        // Tilted about x by 0.4 rad.
+        let (c, s) = (0.4f64.cos(), 0.4f64.sin());
+        let (py, pz) = (c * p[1] - s * p[2], s * p[1] + c * p[2]);
+        let ring = (p[0] * p[0] + py * py).sqrt() - 0.27;
+        if ring * ring + pz * pz <= 0.1 * 0.1 {
+            sigma
+        } else {
+            0.0
+        }
+    })
+    .unwrap()
+}
+
+fn demo_options(grid: &VoxelGrid) -> Options {
+    Options {
+        brick_size: 8,
+        latent_bits: 8,
+        max_bytes: Some(grid.sigma_t().len() * 4 / 25),
+        out_of_domain: compositor::OutOfDomain::TraceExactly,
+    }
+}
+
+#[test]
+fn composited_tau_and_occlusion_of_held_out_volumes_are_close_to_exact() {
+    let model = committed();
+    let cloud = voxel_grid::generate::octave_cloud(64, 3.0, 0x4e1d).unwrap();
+    for (name, grid, bound) in [
+        ("multi-octave cloud", cloud, 0.02),
+        ("torus σ 30", torus(64, 30.0), 0.04),
+    ] {
+        let comp = BrickCompositor::new(&model, &grid, demo_options(&grid)).unwrap();
+        let stats = comp.stats();
+        assert!(
+            stats.representation_bytes * 25 <= stats.dense_bytes,
+            "{name}: {stats:?}"
+        );
+        let (wmape, agree) = scores(&grid, &comp, &rays(grid.bounds(), 4000, 11));
+        assert!(wmape <= bound, "{name}: wMAPE {wmape} > {bound}");
+        // Random rays from every direction graze the cloud's wisps far more than a view does.
+        assert!(agree >= 0.97, "{name}: M agreement {agree}");
+    }
+}
+
+#[test]
+fn the_learned_model_beats_the_linear_code_at_equal_bytes_on_held_out_bricks() {
+    let model = committed();
+    let linear = Model::linear_code().unwrap();
+    // Without refinement both store 64 numbers (8-bit) and one f32 per distinct brick.
+    let options = Options {
+        brick_size: 8,
+        latent_bits: 8,
+        max_bytes: None,
+        out_of_domain: compositor::OutOfDomain::Extrapolate,
+    };
+    let (mut learned_total, mut linear_total) = (0.0, 0.0);
+    for (seed, grid) in [
+        (1, torus(48, 12.0)),
+        (
+            2,
+            voxel_grid::generate::octave_cloud(48, 6.0, 0x77).unwrap(),
+        ),
+        (3, voxel_grid::generate::sphere(40, 20.0).unwrap()),
+    ] {
+        let rays = rays(grid.bounds(), 3000, seed);
+        let learned = BrickCompositor::new(&model, &grid, options).unwrap();
+        let code = Compositor::with_options(&linear, &grid, options).unwrap();
+        let (a, _) = scores(&grid, &learned, &rays);
+        let (b, _) = scores(&grid, &code, &rays);
+        assert!(a < b, "grid {seed}: learned {a} ≥ linear code {b}");
+        learned_total += a;
+        linear_total += b;
+    }
+    assert!(
+        learned_total < 0.8 * linear_total,
+        "learned {learned_total} vs linear {linear_total}"
+    );
+}
+
+#[test]
+fn bytes_are_the_index_plus_the_distinct_codes_plus_the_stored_sub_bricks() {
+    let model = committed();
+    let grid = voxel_grid::generate::octave_cloud(40, 4.0, 9).unwrap();
+    let edge = (grid.bounds().max().x - grid.bounds().min().x) as f64 / 40.0 * 8.0;
+    // The parts computed here: 5³ bricks, the occupied ones' codes, distinct (scale, numbers).
+    let local: Vec<f32> = grid
+        .sigma_t()
+        .iter()
+        .map(|&v| (v as f64 * edge) as f32)
+        .collect();
+    let scene = Scene::of([40; 3], &local);
+    let codes = model.encode(&scene, [40; 3], &local, 8).unwrap();
+    let mut distinct: Vec<(u32, Vec<u32>)> = codes
+        .iter()
+        .map(|c| {
+            (
+                c.scale.to_bits(),
+                c.latent.iter().map(|v| v.to_bits()).collect(),
+            )
+        })
+        .collect();
+    distinct.sort();
+    distinct.dedup();
+    let expected = 125 * 4 + distinct.len() * code_bytes(8);
+    assert_eq!(code_bytes(8), 64 + 4);
+    let plain = Options {
+        max_bytes: None,
+        ..demo_options(&grid)
+    };
+    let stats = BrickCompositor::new(&model, &grid, plain).unwrap().stats();
+    assert_eq!(stats.representation_bytes, expected);
+    assert_eq!(stats.unique_latents, distinct.len());
+    assert_eq!(stats.raw_bricks, 0);
+    // With a budget: every stored sub-brick costs 64 + 4 bytes and a stored brick's table 32; the
+    // total stays within the budget and grows only by whole parts.
+    let budget = expected + 3000;
+    let refined = BrickCompositor::new(
+        &model,
+        &grid,
+        Options {
+            max_bytes: Some(budget),
+            ..plain
+        },
+    )
+    .unwrap()
+    .stats();
+    assert!(refined.representation_bytes <= budget);
+    assert!(refined.raw_bricks > 0);
+    let extra = refined.representation_bytes - expected;
+    assert!(extra >= refined.raw_bricks * 32);
+    assert_eq!((extra - refined.raw_bricks * 32) % 68, 0, "{extra}");
+}
