@@ -138,25 +138,34 @@ impl Scene {
         slots: std::ops::Range<usize>,
     ) -> Vec<f32> {
         let mut rows = Vec::with_capacity(slots.len() * LATENT * ENCODER_INPUT);
+        // The brick and a one-voxel ring around it, divided by its scale (0 outside the grid).
+        const PAD: usize = BRICK + 2;
+        let mut around = [0.0f32; PAD * PAD * PAD];
         for i in slots {
             let b = self.brick_coords(self.occupied[i]);
             let s = self.scales[i];
+            for z in 0..PAD {
+                for y in 0..PAD {
+                    for x in 0..PAD {
+                        let v = [x, y, z];
+                        let g: [i64; 3] =
+                            std::array::from_fn(|a| (BRICK * b[a] + v[a]) as i64 - 1);
+                        let inside = (0..3).all(|a| g[a] >= 0 && (g[a] as usize) < res[a]);
+                        around[x + PAD * (y + PAD * z)] = if inside {
+                            let (gx, gy, gz) = (g[0] as usize, g[1] as usize, g[2] as usize);
+                            sigma[gx + res[0] * (gy + res[1] * gz)] / s
+                        } else {
+                            0.0
+                        };
+                    }
+                }
+            }
             for k in 0..LATENT {
                 let c = block_coords(k);
-                let first =
-                    std::array::from_fn::<i64, 3, _>(|a| (BRICK * b[a] + 2 * c[a]) as i64 - 1);
                 for dz in 0..4 {
                     for dy in 0..4 {
-                        for dx in 0..4 {
-                            let v = [first[0] + dx, first[1] + dy, first[2] + dz];
-                            let inside = (0..3).all(|a| v[a] >= 0 && (v[a] as usize) < res[a]);
-                            rows.push(if inside {
-                                let (x, y, z) = (v[0] as usize, v[1] as usize, v[2] as usize);
-                                sigma[x + res[0] * (y + res[1] * z)] / s
-                            } else {
-                                0.0
-                            });
-                        }
+                        let row = 2 * c[0] + PAD * (2 * c[1] + dy + PAD * (2 * c[2] + dz));
+                        rows.extend_from_slice(&around[row..row + 4]);
                     }
                 }
                 rows.push(log_scale(s));
@@ -493,14 +502,12 @@ impl BrickModel {
                         rows.push(ls);
                     }
                 }
-                let base: Vec<f32> = rows
-                    .chunks(DECODER_INPUT)
-                    .flat_map(|r| {
-                        (0..8).map(move |k| {
-                            logit((0..27).map(|n| r[n] * TRILINEAR[n * 8 + k]).sum::<f32>())
-                        })
-                    })
-                    .collect();
+                let mut base = Vec::with_capacity(rows.len() / DECODER_INPUT * 8);
+                for r in rows.chunks(DECODER_INPUT) {
+                    for taps in TRILINEAR_TAPS.iter() {
+                        base.push(logit(taps.iter().map(|&(n, w)| r[n] * w).sum::<f32>()));
+                    }
+                }
                 let mut raw = decoder.forward(rows, DECODER_INPUT);
                 for (row, b) in raw.chunks_mut(DECODER_OUTPUT).zip(base.chunks(8)) {
                     for k in 0..8 {
@@ -668,6 +675,18 @@ static TRILINEAR: LazyLock<Vec<f32>> = LazyLock::new(|| {
         }
     }
     a
+});
+
+/// [`TRILINEAR`] per sub-voxel as its eight non-zero taps `(neighbour, weight)`.
+static TRILINEAR_TAPS: LazyLock<Vec<Vec<(usize, f32)>>> = LazyLock::new(|| {
+    (0..8)
+        .map(|k| {
+            (0..27)
+                .map(|n| (n, TRILINEAR[n * 8 + k]))
+                .filter(|&(_, w)| w > 0.0)
+                .collect()
+        })
+        .collect()
 });
 
 /// `ln(z / (1 − z))` with z kept within [10⁻³, 1 − 10⁻³].
