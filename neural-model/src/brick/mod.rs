@@ -148,8 +148,7 @@ impl Scene {
                 for y in 0..PAD {
                     for x in 0..PAD {
                         let v = [x, y, z];
-                        let g: [i64; 3] =
-                            std::array::from_fn(|a| (BRICK * b[a] + v[a]) as i64 - 1);
+                        let g: [i64; 3] = std::array::from_fn(|a| (BRICK * b[a] + v[a]) as i64 - 1);
                         let inside = (0..3).all(|a| g[a] >= 0 && (g[a] as usize) < res[a]);
                         around[x + PAD * (y + PAD * z)] = if inside {
                             let (gx, gy, gz) = (g[0] as usize, g[1] as usize, g[2] as usize);
