@@ -261,6 +261,19 @@ fn trace_method_linear_uses_the_csv_columns_of_the_dda_and_is_exact_on_a_4_cube(
     let junk = write(&d, "junk.safetensors", b"nonsense");
     let o = run(&["--method", "neural", "--model", &junk], &neural);
     assert_bad_input(&o, &["junk.safetensors"]);
+    // The built-in brick model reads bricks of 8 only; a cube command refuses a brick model.
+    let o = run(&["--method", "neural", "--brick", "4"], &neural);
+    assert_bad_input(&o, &["bricks of 8", "--brick 4"]);
+    let brick_model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/default.safetensors");
+    let o = voxtau(&[
+        "bench",
+        "inference",
+        "--model",
+        brick_model.to_str().unwrap(),
+        "--queries",
+        "10",
+    ]);
+    assert_bad_input(&o, &["brick model", "default.safetensors"]);
 }
 
 /// wMAPE of the first CSV column of two `trace` outputs.

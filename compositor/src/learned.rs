@@ -107,6 +107,16 @@ impl BrickCompositor {
         }
         let edge = crate::cubic_voxel(grid)? * BRICK as f64;
         let res = grid.resolution();
+        // σ_local and the decoded grid beside the input, and a code and a decoded brick per
+        // occupied brick.
+        voxel_grid::budget::check(
+            format!(
+                "the learned brick representation of a {}×{}×{} grid",
+                res[0], res[1], res[2]
+            ),
+            res.iter().map(|&n| n as u128).product::<u128>() * 4 * 3,
+        )
+        .map_err(neural_model::model::ModelError::from)?;
         let local: Vec<f32> = grid
             .sigma_t()
             .iter()

@@ -37,6 +37,29 @@ fn palette(i: usize) -> RGBColor {
     COLOURS[i % COLOURS.len()]
 }
 
+/// The label of a log axis's key point: decades and their 2× and 5× only (`0.05`, `0.1`, `2e-4`),
+/// blank for the minor ticks between them, so labels never run into each other.
+fn log_tick_label(v: f64) -> String {
+    if !(v.is_finite() && v > 0.0) {
+        return String::new();
+    }
+    let decade = v.log10().floor();
+    let mantissa = v / 10f64.powf(decade);
+    let Some(m) = [1.0, 2.0, 5.0, 10.0]
+        .into_iter()
+        .find(|m| (mantissa - m).abs() < 1e-6 * m)
+    else {
+        return String::new();
+    };
+    let value = m * 10f64.powf(decade);
+    if (1e-3..1e4).contains(&value) {
+        let digits = (-(value.log10().floor()) as i32).max(0) as usize;
+        format!("{value:.digits$}")
+    } else {
+        format!("{value:.0e}")
+    }
+}
+
 /// Draws labelled points on log–log axes into any backend.
 fn draw_loglog<DB: DrawingBackend>(
     root: DrawingArea<DB, plotters::coord::Shift>,
@@ -69,8 +92,8 @@ where
         .configure_mesh()
         .x_desc(x_label)
         .y_desc(y_label)
-        .x_label_formatter(&|v| format!("{v:.3}"))
-        .y_label_formatter(&|v| format!("{v:.0e}"))
+        .x_label_formatter(&|v| log_tick_label(*v))
+        .y_label_formatter(&|v| log_tick_label(*v))
         .label_style(("sans-serif", 14))
         .axis_desc_style(("sans-serif", 16))
         .draw()
@@ -220,4 +243,23 @@ fn write_png(path: &Path, w: u32, h: u32, buffer: Vec<u8>) -> Result<()> {
     img.write_to(&mut bytes, image::ImageFormat::Png)?;
     write_atomically(path, |f| std::io::Write::write_all(f, bytes.get_ref()))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::log_tick_label;
+
+    #[test]
+    fn log_ticks_label_decades_and_their_doubles_and_fives_only() {
+        assert_eq!(log_tick_label(0.05), "0.05");
+        assert_eq!(log_tick_label(0.1), "0.1");
+        assert_eq!(log_tick_label(0.2), "0.2");
+        assert_eq!(log_tick_label(1.0), "1");
+        assert_eq!(log_tick_label(5000.0), "5000");
+        assert_eq!(log_tick_label(2e-4), "2e-4");
+        assert_eq!(log_tick_label(1e6), "1e6");
+        for minor in [0.06, 0.07, 0.08, 0.09, 0.3, 3.0, 0.0, -1.0, f64::NAN] {
+            assert_eq!(log_tick_label(minor), "", "{minor}");
+        }
+    }
 }
