@@ -1,6 +1,11 @@
 //! Neural throughput of big grids: split into bricks, encode each distinct brick once, walk every
 //! ray through the bricks it crosses and composite `τ = Π τ_b`, `M = any M_b`.
 //!
+//! Two representations composite here. The learned brick model ([`BrickCompositor`], the
+//! default) decodes every brick once into σ on its voxels and traces the decoded grid exactly, so
+//! it answers at the DDA's speed (module `learned`). A cube model or the linear code
+//! ([`Compositor`]) answers per (ray, brick) query, as below.
+//!
 //! The model answers for one small volume in its unit cube; a scene is many of them. The shape of
 //! this crate follows from skipping what a scene does not need:
 //! - **Empty bricks** are never encoded and cost a ray nothing (τ_b = 1); a ray that misses the
