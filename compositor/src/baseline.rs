@@ -9,6 +9,16 @@ use voxel_grid::VoxelGrid;
 /// Bricks of the stored baseline, coarse voxels per edge.
 const BRICK: usize = 8;
 
+/// `v` stored as 8 bits of `peak` (its brick's largest value), as read back: the nearest k/255 of
+/// it, and at least one step when positive, so occupancy survives storage.
+pub(crate) fn stored_8bit_value(v: f32, peak: f32) -> f32 {
+    if v > 0.0 {
+        (v / peak * 255.0).round().max(1.0) * (peak / 255.0)
+    } else {
+        0.0
+    }
+}
+
 /// `grid` as stored 8-bit bricks of 8³ (the values read back, every positive voxel at least one
 /// step of its brick's scale) and the bytes that takes: a u32 index per brick plus 512 bytes and
 /// an f32 scale per distinct occupied brick.
@@ -26,11 +36,7 @@ pub fn stored_8bit(grid: &VoxelGrid) -> (VoxelGrid, usize) {
         let [fx, fy, fz] = brick.first_voxel;
         for (j, &v) in brick.sigma_t.iter().enumerate() {
             let (x, y, z) = (fx + j % rx, fy + (j / rx) % ry, fz + j / (rx * ry));
-            sigma[x + res[0] * (y + res[1] * z)] = if v > 0.0 {
-                (v / peak * 255.0).round().max(1.0) * (peak / 255.0)
-            } else {
-                0.0
-            };
+            sigma[x + res[0] * (y + res[1] * z)] = stored_8bit_value(v, peak);
         }
     }
     let bytes = split.bricks.len() * 4 + distinct.contents.len() * (BRICK.pow(3) + 4);

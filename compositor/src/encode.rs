@@ -31,7 +31,7 @@ fn quantise(latents: &candle_core::Tensor) -> Result<candle_core::Tensor, ModelE
 }
 
 /// Sub-brick `k` (x fastest) of a brick of `s³` voxels (x fastest), `(s/2)³` voxels.
-fn sub_brick(sigma: &[f32], s: usize, k: usize) -> Vec<f32> {
+pub(crate) fn sub_brick(sigma: &[f32], s: usize, k: usize) -> Vec<f32> {
     let h = s / 2;
     let (ox, oy, oz) = ((k & 1) * h, ((k >> 1) & 1) * h, (k >> 2) * h);
     let mut out = Vec::with_capacity(h * h * h);

@@ -12,9 +12,10 @@
 //! plus a 32-byte table per brick that has any, for as long as the representation stays within
 //! the budget.
 
-use crate::encode::Distinct;
+use crate::baseline::stored_8bit_value;
+use crate::encode::{Distinct, sub_brick};
 use crate::{CompositorError, Options, Stats};
-use ground_truth::{DVec3, DdaTracer, Ray, Skipping, Throughput, ThroughputEstimator, TraceError};
+use ground_truth::{DdaTracer, Ray, Skipping, Throughput, ThroughputEstimator, TraceError};
 use neural_model::brick::{BRICK, BrickModel, Scene, VOXELS, code_bytes};
 use voxel_grid::VoxelGrid;
 
@@ -33,40 +34,9 @@ fn sub_brick_bytes(bits: u8) -> usize {
 /// chords through the 8³ voxels, brick edges — the probes that rank bricks for refinement.
 fn probe_lines() -> Vec<Vec<(u32, f64)>> {
     let mut r = voxel_grid::random::SplitMix64::new(0x9e0b);
-    let mut lines = Vec::new();
-    while lines.len() < 48 {
-        let z = 2.0 * r.next_f64() - 1.0;
-        let a = std::f64::consts::TAU * r.next_f64();
-        let s = (1.0 - z * z).max(0.0).sqrt();
-        let d = DVec3::new(s * a.cos(), s * a.sin(), z);
-        let u = d
-            .cross(if d.x.abs() < 0.9 { DVec3::X } else { DVec3::Y })
-            .normalize();
-        let v = d.cross(u);
-        let half = 0.5 * 3f64.sqrt();
-        let p = DVec3::splat(0.5)
-            + u * (half * (2.0 * r.next_f64() - 1.0))
-            + v * (half * (2.0 * r.next_f64() - 1.0));
-        let mut chords = Vec::new();
-        neural_model::lattice::chords(p - 2.0 * d, d, BRICK, &mut chords);
-        if !chords.is_empty() {
-            lines.push(chords);
-        }
-    }
-    lines
-}
-
-/// Sub-brick `k` (x fastest) of an 8³ brick, 4³ voxels.
-fn sub_brick(sigma: &[f32], k: usize) -> Vec<f32> {
-    let (ox, oy, oz) = ((k & 1) * 4, ((k >> 1) & 1) * 4, (k >> 2) * 4);
-    let mut out = Vec::with_capacity(64);
-    for z in 0..4 {
-        for y in 0..4 {
-            let row = ox + BRICK * (oy + y + BRICK * (oz + z));
-            out.extend_from_slice(&sigma[row..row + 4]);
-        }
-    }
-    out
+    (0..48)
+        .map(|_| neural_model::lattice::random_line(&mut r, BRICK))
+        .collect()
 }
 
 /// A brick of σ_local stored voxel by voxel at `bits`, as read back: 8 bits are `k/255` of its
@@ -76,16 +46,7 @@ fn stored_raw(sigma: &[f32], bits: u8) -> Vec<f32> {
         return sigma.to_vec();
     }
     let peak = sigma.iter().fold(0.0f32, |m, &v| m.max(v));
-    sigma
-        .iter()
-        .map(|&v| {
-            if v > 0.0 {
-                ((v / peak * 255.0).round().max(1.0)) * (peak / 255.0)
-            } else {
-                0.0
-            }
-        })
-        .collect()
+    sigma.iter().map(|&v| stored_8bit_value(v, peak)).collect()
 }
 
 impl BrickCompositor {
@@ -182,7 +143,7 @@ impl BrickCompositor {
             let mut subs = Distinct::default();
             let mut tabled = vec![false; n];
             for (_, i, k) in order {
-                let part = sub_brick(&sigma[i], k);
+                let part = sub_brick(&sigma[i], BRICK, k);
                 let occupied = part.iter().any(|&v| v != 0.0);
                 let new = occupied && subs.find(&part).is_none();
                 let cost = usize::from(new) * sub_brick_bytes(options.latent_bits)

@@ -9,6 +9,7 @@ use crate::{Ray, Throughput, ThroughputEstimator, TraceError, clip_with_reciproc
 use glam::DVec3;
 use rayon::prelude::*;
 use skip::{BrickBvh, BrickLevels, BrickOccupancy, Spans};
+use std::borrow::Cow;
 use voxel_grid::VoxelGrid;
 use walk::{Accumulator, RayFrame, walk_cells, walk_voxels};
 
@@ -63,7 +64,7 @@ const REBASE_DIAGONALS: f64 = 4.0;
 /// borrow the grid for as long as you trace.
 pub struct DdaTracer<'g> {
     /// Borrowed, or owned ([`DdaTracer::owning`]) by a representation that decodes into a grid.
-    grid: std::borrow::Cow<'g, VoxelGrid>,
+    grid: Cow<'g, VoxelGrid>,
     lo: DVec3,
     hi: DVec3,
     /// Voxel size, world units, and its reciprocal.
@@ -113,6 +114,25 @@ impl<'g> DdaTracer<'g> {
         skipping: Skipping,
         early_exit_below: Option<f64>,
     ) -> Result<Self, TraceError> {
+        Self::build(Cow::Borrowed(grid), skipping, early_exit_below)
+    }
+
+    /// [`DdaTracer::with_options`] on a grid it owns: for representations that decode into a
+    /// grid and trace it (the learned brick compositor).
+    pub fn owning(
+        grid: VoxelGrid,
+        skipping: Skipping,
+        early_exit_below: Option<f64>,
+    ) -> Result<DdaTracer<'static>, TraceError> {
+        DdaTracer::build(Cow::Owned(grid), skipping, early_exit_below)
+    }
+
+    /// The tracer of a borrowed or owned grid.
+    fn build(
+        grid: Cow<'g, VoxelGrid>,
+        skipping: Skipping,
+        early_exit_below: Option<f64>,
+    ) -> Result<Self, TraceError> {
         let stop_optical_depth = match early_exit_below {
             None => f64::INFINITY,
             Some(epsilon) if epsilon > 0.0 && epsilon < 1.0 => -epsilon.ln(),
@@ -123,10 +143,10 @@ impl<'g> DdaTracer<'g> {
             Skipping::None => SkipStructure::None,
             Skipping::Auto => {
                 let size = 8.min(largest);
-                if BrickOccupancy::new(grid, size).occupied_fraction() > 0.5 {
+                if BrickOccupancy::new(&grid, size).occupied_fraction() > 0.5 {
                     SkipStructure::None
                 } else {
-                    SkipStructure::Bvh(BrickBvh::build(grid, size)?)
+                    SkipStructure::Bvh(BrickBvh::build(&grid, size)?)
                 }
             }
             Skipping::BrickDda { brick_size } | Skipping::BrickBvh { brick_size }
@@ -137,20 +157,20 @@ impl<'g> DdaTracer<'g> {
             Skipping::BrickDda { brick_size } => {
                 let size = brick_size.min(largest);
                 SkipStructure::Dda(BrickLevels {
-                    fine: BrickOccupancy::new(grid, size),
+                    fine: BrickOccupancy::new(&grid, size),
                     // Four bricks per coarse cell, fewer where the grid is smaller than that.
-                    coarse: BrickOccupancy::new(grid, size * 4.min(largest.div_ceil(size))),
+                    coarse: BrickOccupancy::new(&grid, size * 4.min(largest.div_ceil(size))),
                 })
             }
             Skipping::BrickBvh { brick_size } => {
-                SkipStructure::Bvh(BrickBvh::build(grid, brick_size.min(largest))?)
+                SkipStructure::Bvh(BrickBvh::build(&grid, brick_size.min(largest))?)
             }
         };
-        let (lo, hi) = grid_box(grid);
+        let (lo, hi) = grid_box(&grid);
         let res = grid.resolution().map(|n| n as i64);
         let h = (hi - lo) / DVec3::new(res[0] as f64, res[1] as f64, res[2] as f64);
         Ok(Self {
-            grid: std::borrow::Cow::Borrowed(grid),
+            grid,
             lo,
             hi,
             h,
@@ -159,38 +179,6 @@ impl<'g> DdaTracer<'g> {
             skip,
             stop_optical_depth,
             rebase_distance: REBASE_DIAGONALS * (hi - lo).length(),
-        })
-    }
-
-    /// [`DdaTracer::with_options`] on a grid it owns: for representations that decode into a
-    /// grid and trace it (the learned brick compositor).
-    pub fn owning(
-        grid: VoxelGrid,
-        skipping: Skipping,
-        early_exit_below: Option<f64>,
-    ) -> Result<DdaTracer<'static>, TraceError> {
-        let borrowed = DdaTracer::with_options(&grid, skipping, early_exit_below)?;
-        let DdaTracer {
-            grid: _,
-            lo,
-            hi,
-            h,
-            inv_h,
-            res,
-            skip,
-            stop_optical_depth,
-            rebase_distance,
-        } = borrowed;
-        Ok(DdaTracer {
-            grid: std::borrow::Cow::Owned(grid),
-            lo,
-            hi,
-            h,
-            inv_h,
-            res,
-            skip,
-            stop_optical_depth,
-            rebase_distance,
         })
     }
 

@@ -37,6 +37,31 @@ pub fn chords(entry: DVec3, dir: DVec3, l: usize, out: &mut Vec<(u32, f64)>) {
     });
 }
 
+/// The chords through the `l³` lattice over `[0, 1]³` of a uniformly random line through the
+/// cube — isotropic direction, uniform over the cube's shadow perpendicular to it (the measure of
+/// lines that cross a convex body) — drawn again until it crosses a cell over a positive length.
+pub fn random_line(r: &mut voxel_grid::random::SplitMix64, l: usize) -> Vec<(u32, f64)> {
+    let mut out = Vec::new();
+    loop {
+        let z = 2.0 * r.next_f64() - 1.0;
+        let a = std::f64::consts::TAU * r.next_f64();
+        let s = (1.0 - z * z).max(0.0).sqrt();
+        let d = DVec3::new(s * a.cos(), s * a.sin(), z);
+        let u = d
+            .cross(if d.x.abs() < 0.9 { DVec3::X } else { DVec3::Y })
+            .normalize();
+        let v = d.cross(u);
+        let half = 0.5 * 3f64.sqrt();
+        let p = DVec3::splat(0.5)
+            + u * (half * (2.0 * r.next_f64() - 1.0))
+            + v * (half * (2.0 * r.next_f64() - 1.0));
+        chords(p - 2.0 * d, d, l, &mut out);
+        if !out.is_empty() {
+            return out;
+        }
+    }
+}
+
 /// `E[ℓ ℓᵀ]` (row-major, `l³ × l³`) over `samples` rays of the dataset's query distribution
 /// ([`crate::dataset::random_query`]) drawn from `seed`.
 pub fn ray_moment(l: usize, samples: usize, seed: u64) -> Vec<f64> {

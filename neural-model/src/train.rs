@@ -520,6 +520,53 @@ pub struct Progress {
     pub validation_l1: f64,
 }
 
+/// One optimiser step on `loss`: refuses a non-finite loss or gradient norm
+/// ([`TrainError::Diverged`]), clips the gradients to a global norm of `clip_norm` (candle has no
+/// clipping built in) and steps at `learning_rate`.
+pub(crate) fn clipped_step(
+    opt: &mut candle_nn::AdamW,
+    vars: &[Var],
+    loss: &Tensor,
+    clip_norm: f64,
+    learning_rate: f64,
+    step: usize,
+) -> Result<(), TrainError> {
+    let value = loss.to_scalar::<f32>()? as f64;
+    if !value.is_finite() {
+        return Err(TrainError::Diverged {
+            step,
+            what: "loss",
+            value,
+        });
+    }
+    let mut grads = loss.backward()?;
+    let mut norm2 = 0.0f64;
+    for v in vars {
+        if let Some(g) = grads.get(v.as_tensor()) {
+            norm2 += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+        }
+    }
+    let norm = norm2.sqrt();
+    if !norm.is_finite() {
+        return Err(TrainError::Diverged {
+            step,
+            what: "gradient norm",
+            value: norm,
+        });
+    }
+    if norm > clip_norm {
+        let scale = clip_norm / norm;
+        for v in vars {
+            if let Some(g) = grads.remove(v.as_tensor()) {
+                grads.insert(v.as_tensor(), g.affine(scale, 0.0)?);
+            }
+        }
+    }
+    opt.set_learning_rate(learning_rate);
+    opt.step(&grads)?;
+    Ok(())
+}
+
 /// Trains `model` from step `start` to `config.steps`. `report` sees each step's training L1;
 /// `checkpoint` is called every `checkpoint_every` steps and at the end with the validation L1.
 pub fn train(
@@ -597,40 +644,14 @@ pub fn train(
             .map(|_| rng.below(config.batch_volumes as u64) as u32)
             .collect();
         let (total, l1, _) = loss(model, &b, config, &children)?;
-        let value = total.to_scalar::<f32>()? as f64;
-        if !value.is_finite() {
-            return Err(TrainError::Diverged {
-                step,
-                what: "loss",
-                value,
-            });
-        }
-        let mut grads = total.backward()?;
-        // Global-norm clipping (candle has none built in).
-        let mut norm2 = 0.0f64;
-        for v in &vars {
-            if let Some(g) = grads.get(v.as_tensor()) {
-                norm2 += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
-            }
-        }
-        let norm = norm2.sqrt();
-        if !norm.is_finite() {
-            return Err(TrainError::Diverged {
-                step,
-                what: "gradient norm",
-                value: norm,
-            });
-        }
-        if norm > config.clip_norm {
-            let scale = config.clip_norm / norm;
-            for v in &vars {
-                if let Some(g) = grads.remove(v.as_tensor()) {
-                    grads.insert(v.as_tensor(), g.affine(scale, 0.0)?);
-                }
-            }
-        }
-        opt.set_learning_rate(config.learning_rate_at(step));
-        opt.step(&grads)?;
+        clipped_step(
+            &mut opt,
+            &vars,
+            &total,
+            config.clip_norm,
+            config.learning_rate_at(step),
+            step,
+        )?;
         report(step + 1, l1);
         last.train_l1 = l1;
         if (step + 1) % config.checkpoint_every == 0 || step + 1 == config.steps {

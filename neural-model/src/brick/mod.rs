@@ -601,30 +601,12 @@ impl BrickModel {
                 vars.len()
             )));
         }
-        for (name, var) in vars {
-            let tensor = stored
-                .get(&name)
-                .ok_or_else(|| bad(format!("tensor '{name}' is missing")))?;
-            if tensor.dims() != var.dims() {
-                return Err(bad(format!(
-                    "tensor '{name}' has shape {:?}, a brick model of width {hidden} needs {:?}",
-                    tensor.dims(),
-                    var.dims()
-                )));
-            }
-            let tensor = tensor.to_dtype(DType::F32)?;
-            let values = tensor.flatten_all()?.to_vec1::<f32>()?;
-            if let Some((i, v)) = values
-                .iter()
-                .enumerate()
-                .find(|(_, v)| !v.is_finite() || v.abs() > crate::model::MAX_WEIGHT)
-            {
-                return Err(bad(format!(
-                    "tensor '{name}' holds {v} at element {i}; every weight must be finite"
-                )));
-            }
-            var.set(&tensor)?;
-        }
+        crate::model::set_checked(
+            &stored,
+            vars,
+            &format!("a brick model of width {hidden} needs"),
+            &bad,
+        )?;
         Ok(model)
     }
 }

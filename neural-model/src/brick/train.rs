@@ -4,12 +4,10 @@
 
 use super::corpus::{self, WINDOW, WINDOW_VOXELS};
 use super::{BrickModel, DECODER_OUTPUT, ENCODER_INPUT, LATENT, SCATTER, Scene, VOXELS, log_scale};
-use crate::lattice::chords;
 use crate::model::ModelError;
 use crate::train::TrainError;
 use candle_core::{DType, Tensor};
 use candle_nn::Optimizer;
-use ground_truth::DVec3;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use voxel_grid::random::{SplitMix64, mix64};
@@ -286,30 +284,14 @@ fn log_uniform(r: &mut SplitMix64, [lo, hi]: [f64; 2]) -> f64 {
     (lo.ln() + (hi.ln() - lo.ln()) * r.next_f64()).exp()
 }
 
-/// A uniformly random line through a window (isotropic direction, uniform over its shadow): its
-/// chords through the window's 16³ voxels, lengths in brick edges (half the window's edge).
+/// A uniformly random line through a window ([`crate::lattice::random_line`] over its 16³
+/// voxels), lengths in brick edges (half the window's edge).
 pub fn random_line(r: &mut SplitMix64) -> Vec<(u32, f64)> {
-    let mut out = Vec::new();
-    loop {
-        let z = 2.0 * r.next_f64() - 1.0;
-        let a = std::f64::consts::TAU * r.next_f64();
-        let s = (1.0 - z * z).max(0.0).sqrt();
-        let d = DVec3::new(s * a.cos(), s * a.sin(), z);
-        let helper = if d.x.abs() < 0.9 { DVec3::X } else { DVec3::Y };
-        let u = d.cross(helper).normalize();
-        let v = d.cross(u);
-        let half = 0.5 * 3f64.sqrt();
-        let p = DVec3::splat(0.5)
-            + u * (half * (2.0 * r.next_f64() - 1.0))
-            + v * (half * (2.0 * r.next_f64() - 1.0));
-        chords(p - 2.0 * d, d, WINDOW, &mut out);
-        if !out.is_empty() {
-            for c in &mut out {
-                c.1 *= 2.0;
-            }
-            return out;
-        }
+    let mut line = crate::lattice::random_line(r, WINDOW);
+    for c in &mut line {
+        c.1 *= 2.0;
     }
+    line
 }
 
 /// One of the 48 symmetries of the cube applied to a window: axes permuted, then flipped.
@@ -552,39 +534,14 @@ pub fn train_bricks(
         let softplus = (l.relu()? + l.abs()?.neg()?.exp()?.affine(1.0, 1.0)?.log()?)?;
         let bce = (softplus - (occupied * l)?)?.mean_all()?;
         let total = (&wmape + bce.affine(config.occupancy_weight, 0.0)?)?;
-        let value = total.to_scalar::<f32>()? as f64;
-        if !value.is_finite() {
-            return Err(TrainError::Diverged {
-                step,
-                what: "loss",
-                value,
-            });
-        }
-        let mut grads = total.backward()?;
-        let mut norm2 = 0.0f64;
-        for v in &vars {
-            if let Some(g) = grads.get(v.as_tensor()) {
-                norm2 += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
-            }
-        }
-        let norm = norm2.sqrt();
-        if !norm.is_finite() {
-            return Err(TrainError::Diverged {
-                step,
-                what: "gradient norm",
-                value: norm,
-            });
-        }
-        if norm > config.clip_norm {
-            let k = config.clip_norm / norm;
-            for v in &vars {
-                if let Some(g) = grads.remove(v.as_tensor()) {
-                    grads.insert(v.as_tensor(), g.affine(k, 0.0)?);
-                }
-            }
-        }
-        opt.set_learning_rate(config.learning_rate_at(step));
-        opt.step(&grads)?;
+        crate::train::clipped_step(
+            &mut opt,
+            &vars,
+            &total,
+            config.clip_norm,
+            config.learning_rate_at(step),
+            step,
+        )?;
         if (step + 1) % config.report_every == 0 || step + 1 == config.steps {
             let decoded = validation.decoded(&model, 8)?;
             report(&BrickProgress {

@@ -76,30 +76,7 @@ impl Model {
         let model = Self::build(config).map_err(|e| bad(e.to_string()))?;
         let stored = candle_core::safetensors::load_buffer(bytes, &model.device)
             .map_err(|e| bad(e.to_string()))?;
-        for (name, var) in model.sorted_vars() {
-            let tensor = stored
-                .get(&name)
-                .ok_or_else(|| bad(format!("tensor '{name}' is missing")))?;
-            if tensor.dims() != var.dims() {
-                return Err(bad(format!(
-                    "tensor '{name}' has shape {:?}, the config needs {:?}",
-                    tensor.dims(),
-                    var.dims()
-                )));
-            }
-            let tensor = tensor.to_dtype(DType::F32)?;
-            let values = tensor.flatten_all()?.to_vec1::<f32>()?;
-            if let Some((i, v)) = values
-                .iter()
-                .enumerate()
-                .find(|(_, v)| !v.is_finite() || v.abs() > MAX_WEIGHT)
-            {
-                return Err(bad(format!(
-                    "tensor '{name}' holds {v} at element {i}; every weight must be finite, within ±{MAX_WEIGHT:e}"
-                )));
-            }
-            var.set(&tensor)?;
-        }
+        set_checked(&stored, model.sorted_vars(), "the config needs", &bad)?;
         if stored.len() != model.sorted_vars().len() {
             return Err(bad(format!(
                 "{} tensors stored, the config has {}",
@@ -109,4 +86,40 @@ impl Model {
         }
         Ok((model, info))
     }
+}
+
+/// Sets every variable from its stored tensor, checking that it is there, has the variable's
+/// shape (`needs` says who asks for it, as in "the config needs") and holds only finite weights
+/// within ±[`MAX_WEIGHT`]; `bad` makes the error that names the file.
+pub(crate) fn set_checked(
+    stored: &HashMap<String, Tensor>,
+    vars: Vec<(String, candle_core::Var)>,
+    needs: &str,
+    bad: &dyn Fn(String) -> ModelError,
+) -> Result<(), ModelError> {
+    for (name, var) in vars {
+        let tensor = stored
+            .get(&name)
+            .ok_or_else(|| bad(format!("tensor '{name}' is missing")))?;
+        if tensor.dims() != var.dims() {
+            return Err(bad(format!(
+                "tensor '{name}' has shape {:?}, {needs} {:?}",
+                tensor.dims(),
+                var.dims()
+            )));
+        }
+        let tensor = tensor.to_dtype(DType::F32)?;
+        let values = tensor.flatten_all()?.to_vec1::<f32>()?;
+        if let Some((i, v)) = values
+            .iter()
+            .enumerate()
+            .find(|(_, v)| !v.is_finite() || v.abs() > MAX_WEIGHT)
+        {
+            return Err(bad(format!(
+                "tensor '{name}' holds {v} at element {i}; every weight must be finite, within ±{MAX_WEIGHT:e}"
+            )));
+        }
+        var.set(&tensor)?;
+    }
+    Ok(())
 }

@@ -31,6 +31,7 @@ mod tests;
 
 pub use config::{Encoder, InputEncoding, ModelConfig, Readout};
 pub use error::ModelError;
+pub(crate) use file::set_checked;
 pub use layers::MAX_WEIGHT;
 use layers::*;
 
