@@ -1,14 +1,17 @@
-//! The learned brick model: a nonlinear autoencoder of 8³ bricks whose decoder writes σ on the
-//! brick's own voxels, read by exact ray walks — the compositor's default representation.
+//! The learned brick model: 8³ bricks stored as one number per 2×2×2 block and a learned decoder
+//! that writes σ on the brick's own voxels, read by exact ray walks — the compositor's default
+//! representation.
 //!
 //! Why this shape (measured in BENCHMARKS.md, "issue 14"):
-//! - **One byte per 2×2×2 block.** A brick of 8³ voxels is stored as 64 latent numbers (8-bit)
-//!   and one f32 σ scale: the bytes of the 4³ linear code. The linear code spends each number on
-//!   a block's (least-squares) mean, so a hard surface blurs across two voxels; here a learned
-//!   encoder (an MLP over the 4³ voxels around each block) chooses the number and a learned
-//!   decoder (an MLP over the 3³ neighbouring numbers) writes the block's eight voxels, so the
-//!   code can say *where* in the block the surface sits — 256 levels can name any occupancy of 8
-//!   voxels, and the neighbours say which way the surface runs.
+//! - **One byte per 2×2×2 block.** A brick of 8³ voxels is stored as 64 numbers (8-bit) and one
+//!   f32 σ scale: the bytes of the 4³ linear code. The default model's numbers are the blocks'
+//!   mean σ ([`Encoder::BlockMean`]): the code then holds each block's σ mass exactly (to 8
+//!   bits), which the compositor's occupancy masks put on the right voxels. A learned encoder
+//!   ([`Encoder::Learned`], an MLP over the 4³ voxels around each block) decodes better on its own
+//!   but loses that mass, and lost to block means once the compositor refines.
+//! - **A learned decoder over the neighbours.** An MLP over the 3³ neighbouring numbers (across
+//!   brick faces) writes the block's eight voxels, starting from trilinear interpolation and
+//!   learning where the surface or the wisp sits — the residual on top of the linear code.
 //! - **The decoder writes a field, not an answer per ray.** Its output is σ on the 8³ voxels
 //!   (an occupancy logit and a density per voxel: σ = scale × density where the logit is
 //!   positive, exactly zero elsewhere), so τ = exp(−ℓ·σ) along exact chords and M = "crosses a
@@ -16,10 +19,10 @@
 //!   decoded once per scene, not once per ray.
 //! - **Trained on what is measured.** The loss is the wMAPE of τ over random lines through
 //!   bricks of the corpus ([`corpus`]) at σ scales spanning optically thin to opaque (σ_local
-//!   0.02–100 per brick edge), with the latents rounded to 8 bits on the forward pass and the
-//!   occupancy gate hard on the forward pass (straight-through gradients), plus a small
-//!   occupancy cross-entropy; not a σ reconstruction error, which weighs every voxel alike.
-//! - **Scale apart.** Patterns are normalised to peak 1 and the scale enters both networks as
+//!   0.02–100 per brick edge), with the numbers at 8 bits and the occupancy gate hard on the
+//!   forward pass (straight-through gradients), plus a small occupancy cross-entropy; not a σ
+//!   reconstruction error, which weighs every voxel alike.
+//! - **Scale apart.** Patterns are normalised to peak 1 and the scale enters the networks as
 //!   `ln σ_scale`, so one model covers every optical thickness; there is no domain to leave.
 
 pub mod corpus;
@@ -30,6 +33,7 @@ use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{Linear, VarBuilder, VarMap, linear};
 use ndarray::{Array1, Array2};
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::Path;
 use std::sync::LazyLock;
@@ -50,6 +54,26 @@ const DECODER_INPUT: usize = 27 + 27 + 1;
 const DECODER_OUTPUT: usize = 16;
 /// `ln σ_scale` enters the networks divided by this.
 const LOG_SCALE_UNIT: f64 = 4.0;
+/// What the decoder writes on a scene's bricks (`n × 512`, slot order, voxels x fastest).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DecodedFields {
+    /// σ_local (1/brick edge) of each voxel were it occupied: `scale × density`, finite, > 0.
+    pub density: Vec<f32>,
+    /// Whether the decoder calls the voxel occupied (its occupancy logit is positive).
+    pub occupied: Vec<bool>,
+}
+
+impl DecodedFields {
+    /// σ_local where the decoder calls a voxel occupied, exactly 0 elsewhere.
+    pub fn gated(&self) -> Vec<f32> {
+        self.density
+            .iter()
+            .zip(&self.occupied)
+            .map(|(&d, &o)| if o { d } else { 0.0 })
+            .collect()
+    }
+}
+
 /// The file format tag.
 const FORMAT: &str = "voxtau-brick-model-1";
 
@@ -93,14 +117,25 @@ impl Scene {
     /// to whole bricks.
     pub fn of(res: [usize; 3], sigma: &[f32]) -> Self {
         let bricks = res.map(|n| n.div_ceil(BRICK));
-        let mut peak = vec![0.0f32; bricks.iter().product()];
-        for (i, &v) in sigma.iter().enumerate() {
-            if v > 0.0 {
-                let (x, y, z) = (i % res[0], (i / res[0]) % res[1], i / (res[0] * res[1]));
-                let b = x / BRICK + bricks[0] * (y / BRICK + bricks[1] * (z / BRICK));
-                peak[b] = peak[b].max(v);
-            }
-        }
+        // One layer of bricks at a time, in parallel.
+        let peak: Vec<f32> = (0..bricks[2])
+            .into_par_iter()
+            .flat_map_iter(|bz| {
+                let mut layer = vec![0.0f32; bricks[0] * bricks[1]];
+                for z in bz * BRICK..((bz + 1) * BRICK).min(res[2]) {
+                    for y in 0..res[1] {
+                        let row = &sigma[res[0] * (y + res[1] * z)..][..res[0]];
+                        for (x, &v) in row.iter().enumerate() {
+                            if v > 0.0 {
+                                let b = x / BRICK + bricks[0] * (y / BRICK);
+                                layer[b] = layer[b].max(v);
+                            }
+                        }
+                    }
+                }
+                layer
+            })
+            .collect();
         Self::from_scales(bricks, &peak)
     }
 
@@ -306,18 +341,41 @@ pub struct BrickCode {
     pub latent: [f32; LATENT],
 }
 
+/// What chooses a brick's 64 numbers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Encoder {
+    /// A learned MLP over the 4³ voxels around each block, starting from the block mean.
+    #[default]
+    Learned,
+    /// Each block's mean σ over the brick's scale (a positive mean at least one step): the
+    /// numbers of the linear code, so the code stores each block's σ mass and only the decoder
+    /// is learned.
+    BlockMean,
+}
+
+impl Encoder {
+    fn tag(self) -> &'static str {
+        match self {
+            Encoder::Learned => "learned",
+            Encoder::BlockMean => "block-mean",
+        }
+    }
+}
+
 /// The learned brick autoencoder and its variables.
 pub struct BrickModel {
     /// Width of the hidden layers of both networks.
     pub hidden: usize,
     vars: VarMap,
     device: Device,
-    encoder: Mlp3,
+    /// The learned encoder, or `None` when the numbers are block means.
+    encoder: Option<Mlp3>,
     decoder: Mlp3,
 }
 
 impl BrickModel {
-    fn build(hidden: usize) -> Result<Self, ModelError> {
+    fn build(hidden: usize, encoder: Encoder) -> Result<Self, ModelError> {
         if !(1..=1024).contains(&hidden) {
             return Err(ModelError::InvalidConfig {
                 field: "hidden",
@@ -328,7 +386,10 @@ impl BrickModel {
         let vars = VarMap::new();
         let device = Device::Cpu;
         let vb = VarBuilder::from_varmap(&vars, DType::F32, &device);
-        let encoder = Mlp3::new(ENCODER_INPUT, hidden, 1, vb.pp("encoder"))?;
+        let encoder = match encoder {
+            Encoder::Learned => Some(Mlp3::new(ENCODER_INPUT, hidden, 1, vb.pp("encoder"))?),
+            Encoder::BlockMean => None,
+        };
         let decoder = Mlp3::new(DECODER_INPUT, hidden, DECODER_OUTPUT, vb.pp("decoder"))?;
         Ok(Self {
             hidden,
@@ -342,8 +403,8 @@ impl BrickModel {
     /// A freshly initialised model, the same for the same `hidden` and `seed` everywhere: weights
     /// normal with variance 2/fan-in (drawn from a seeded generator in name order; candle's CPU
     /// generator cannot be seeded), biases zero.
-    pub fn new(hidden: usize, seed: u64) -> Result<Self, ModelError> {
-        let model = Self::build(hidden)?;
+    pub fn new(hidden: usize, encoder: Encoder, seed: u64) -> Result<Self, ModelError> {
+        let model = Self::build(hidden, encoder)?;
         let mut rng = voxel_grid::random::SplitMix64::new(seed);
         for (name, var) in model.sorted_vars() {
             let dims = var.dims().to_vec();
@@ -393,7 +454,22 @@ impl BrickModel {
     pub(crate) fn encode_rows(&self, rows: &Tensor) -> candle_core::Result<Tensor> {
         let own = Tensor::from_slice(&OWN_BLOCK, 8, &self.device)?;
         let mean = rows.index_select(&own, 1)?.mean_keepdim(1)?;
-        candle_nn::ops::sigmoid(&(self.encoder.forward(rows)? + logit_tensor(&mean)?)?)?.squeeze(1)
+        match &self.encoder {
+            Some(encoder) => {
+                candle_nn::ops::sigmoid(&(encoder.forward(rows)? + logit_tensor(&mean)?)?)?
+                    .squeeze(1)
+            }
+            None => mean.squeeze(1),
+        }
+    }
+
+    /// What chooses the numbers.
+    pub fn encoder(&self) -> Encoder {
+        if self.encoder.is_some() {
+            Encoder::Learned
+        } else {
+            Encoder::BlockMean
+        }
     }
 
     /// Decoder outputs `[m, 16]` (eight occupancy logits, eight density pre-activations per
@@ -441,25 +517,28 @@ impl BrickModel {
                 size: BRICK,
             });
         }
-        let encoder = self.encoder.plain()?;
+        let encoder = self.encoder.as_ref().map(Mlp3::plain).transpose()?;
         let n = scene.occupied.len();
         let codes = (0..n.div_ceil(CHUNK))
             .into_par_iter()
             .flat_map_iter(|c| {
                 let slots = c * CHUNK..((c + 1) * CHUNK).min(n);
                 let rows = scene.encoder_rows(res, sigma, slots.clone());
-                let base: Vec<f32> = rows
+                let mean: Vec<f32> = rows
                     .chunks(ENCODER_INPUT)
-                    .map(|r| logit(OWN_BLOCK.iter().map(|&i| r[i as usize]).sum::<f32>() / 8.0))
+                    .map(|r| OWN_BLOCK.iter().map(|&i| r[i as usize]).sum::<f32>() / 8.0)
                     .collect();
-                let z = encoder.forward(rows, ENCODER_INPUT);
+                let z = encoder.as_ref().map(|e| e.forward(rows, ENCODER_INPUT));
                 slots
                     .enumerate()
                     .map(|(j, i)| BrickCode {
                         scale: scene.scales[i],
                         latent: std::array::from_fn(|k| {
                             let r = j * LATENT + k;
-                            quantise(sigmoid(z[r] + base[r]), bits)
+                            match &z {
+                                Some(z) => quantise(sigmoid(z[r] + logit(mean[r])), bits),
+                                None => stored_mean(mean[r], bits),
+                            }
                         }),
                     })
                     .collect::<Vec<_>>()
@@ -472,6 +551,18 @@ impl BrickModel {
     /// 512`, slot order, voxels x fastest): `scale × density` where the occupancy logit is
     /// positive, exactly 0 elsewhere.
     pub fn decode(&self, scene: &Scene, codes: &[BrickCode]) -> Result<Vec<f32>, ModelError> {
+        Ok(self.decode_fields(scene, codes)?.gated())
+    }
+
+    /// The decoder's two fields on a scene's stored bricks (one code per slot; `n × 512`, slot
+    /// order, voxels x fastest): σ_local where a voxel is occupied, and whether the decoder
+    /// calls it occupied. [`BrickModel::decode`] is their product; an occupancy mask stored
+    /// beside the code replaces the second.
+    pub fn decode_fields(
+        &self,
+        scene: &Scene,
+        codes: &[BrickCode],
+    ) -> Result<DecodedFields, ModelError> {
         let n = scene.occupied.len();
         if codes.len() != n {
             return Err(ModelError::VolumeOutOfRange {
@@ -513,7 +604,8 @@ impl BrickModel {
                         row[8 + k] += b[k];
                     }
                 }
-                let mut fields = vec![0.0f32; slots.len() * VOXELS];
+                let mut density = vec![0.0f32; slots.len() * VOXELS];
+                let mut occupied = vec![false; slots.len() * VOXELS];
                 for (j, i) in slots.enumerate() {
                     let scale = codes[i].scale;
                     for v in 0..VOXELS {
@@ -527,13 +619,18 @@ impl BrickModel {
                                 logit,
                             });
                         }
-                        fields[j * VOXELS + v] = if logit > 0.0 { value } else { 0.0 };
+                        density[j * VOXELS + v] = value;
+                        occupied[j * VOXELS + v] = logit > 0.0;
                     }
                 }
-                Ok(fields)
+                Ok((density, occupied))
             })
             .collect::<Result<Vec<_>, ModelError>>()?;
-        Ok(chunks.concat())
+        let (density, occupied): (Vec<_>, Vec<_>) = chunks.into_iter().unzip();
+        Ok(DecodedFields {
+            density: density.concat(),
+            occupied: occupied.concat(),
+        })
     }
 
     /// Saves the weights to a safetensors file (tagged as a brick model), atomically.
@@ -542,6 +639,7 @@ impl BrickModel {
         let mut metadata = HashMap::from([
             ("format".to_owned(), FORMAT.to_owned()),
             ("hidden".to_owned(), self.hidden.to_string()),
+            ("encoder".to_owned(), self.encoder().tag().to_owned()),
         ]);
         for (k, v) in extra {
             metadata.insert((*k).to_owned(), v.clone());
@@ -590,7 +688,12 @@ impl BrickModel {
             .get("hidden")
             .and_then(|h| h.parse().ok())
             .ok_or_else(|| bad("no hidden width in its metadata".to_owned()))?;
-        let model = Self::build(hidden).map_err(|e| bad(e.to_string()))?;
+        let encoder = match info.get("encoder").map(String::as_str) {
+            None | Some("learned") => Encoder::Learned,
+            Some("block-mean") => Encoder::BlockMean,
+            Some(other) => return Err(bad(format!("unknown encoder {other:?} in its metadata"))),
+        };
+        let model = Self::build(hidden, encoder).map_err(|e| bad(e.to_string()))?;
         let stored = candle_core::safetensors::load_buffer(bytes, &model.device)
             .map_err(|e| bad(e.to_string()))?;
         let vars = model.sorted_vars();
@@ -608,6 +711,16 @@ impl BrickModel {
             &bad,
         )?;
         Ok(model)
+    }
+}
+
+/// A block's mean (over its brick's scale, in [0, 1]) as stored at `bits`: 8 rounds to the
+/// nearest k/255 and keeps a positive mean at least one step, so the block stays occupied.
+pub fn stored_mean(mean: f32, bits: u8) -> f32 {
+    if bits == 8 && mean > 0.0 {
+        quantise(mean, 8).max(1.0 / 255.0)
+    } else {
+        mean
     }
 }
 
@@ -781,7 +894,7 @@ mod tests {
 
     #[test]
     fn plain_inference_equals_the_tensor_forward_used_in_training() -> Result<(), ModelError> {
-        let model = BrickModel::new(16, 9)?;
+        let model = BrickModel::new(16, Encoder::Learned, 9)?;
         let (res, sigma) = scene_values();
         let scene = Scene::of(res, &sigma);
         let n = scene.occupied.len();
@@ -824,20 +937,43 @@ mod tests {
 
     #[test]
     fn save_load_round_trip() -> Result<(), ModelError> {
-        let model = BrickModel::new(8, 3)?;
         let dir = std::env::temp_dir().join(format!("voxtau-brick-{}", std::process::id()));
         std::fs::create_dir_all(&dir).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         let path = dir.join("m.safetensors");
-        model.save(&path, &[])?;
+        let (res, sigma) = scene_values();
+        let scene = Scene::of(res, &sigma);
+        for encoder in [Encoder::BlockMean, Encoder::Learned] {
+            let model = BrickModel::new(8, encoder, 3)?;
+            model.save(&path, &[])?;
+            let again = BrickModel::load(&path)?;
+            assert_eq!(again.encoder(), encoder);
+            assert_eq!(again.weight_bytes(), model.weight_bytes());
+            let a = model.encode(&scene, res, &sigma, 8)?;
+            assert_eq!(a, again.encode(&scene, res, &sigma, 8)?);
+            assert_eq!(model.decode(&scene, &a)?, again.decode(&scene, &a)?);
+        }
+        // Block-mean codes are each block's mean over the brick's peak, computed apart here.
+        let means = BrickModel::new(8, Encoder::BlockMean, 3)?.encode(&scene, res, &sigma, 32)?;
+        for (slot, code) in means.iter().enumerate() {
+            let b = scene.occupied[slot];
+            let nb = scene.bricks;
+            let at = [b % nb[0], (b / nb[0]) % nb[1], b / (nb[0] * nb[1])].map(|c| c * BRICK);
+            for (k, &number) in code.latent.iter().enumerate() {
+                let c = block_coords(k);
+                let mut sum = 0.0f32;
+                for s in 0..8 {
+                    let v = [0, 1, 2].map(|a| at[a] + 2 * c[a] + ((s >> a) & 1));
+                    if v.iter().zip(&res).all(|(x, n)| x < n) {
+                        sum += sigma[v[0] + res[0] * (v[1] + res[1] * v[2])];
+                    }
+                }
+                let expected = sum / 8.0 / code.scale;
+                assert!((number - expected).abs() < 1e-6, "{number} vs {expected}");
+            }
+        }
         let bytes = std::fs::read(&path).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         assert!(BrickModel::is_brick_model(&bytes));
         assert!(!BrickModel::is_brick_model(b"not a file"));
-        let again = BrickModel::load(&path)?;
-        let (res, sigma) = scene_values();
-        let scene = Scene::of(res, &sigma);
-        let a = model.encode(&scene, res, &sigma, 8)?;
-        assert_eq!(a, again.encode(&scene, res, &sigma, 8)?);
-        assert_eq!(model.decode(&scene, &a)?, again.decode(&scene, &a)?);
         // Truncated: a one-line error naming the file, not a panic.
         std::fs::write(&path, &bytes[..bytes.len() / 2])
             .map_err(|e| candle_core::Error::Msg(e.to_string()))?;

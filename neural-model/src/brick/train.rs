@@ -3,7 +3,10 @@
 //! faces), with 8-bit rounding of the latents and the hard occupancy gate on the forward pass.
 
 use super::corpus::{self, WINDOW, WINDOW_VOXELS};
-use super::{BrickModel, DECODER_OUTPUT, ENCODER_INPUT, LATENT, SCATTER, Scene, VOXELS, log_scale};
+use super::{
+    BrickModel, DECODER_OUTPUT, ENCODER_INPUT, Encoder, LATENT, SCATTER, Scene, VOXELS, log_scale,
+    stored_mean,
+};
 use crate::model::ModelError;
 use crate::train::TrainError;
 use candle_core::{DType, Tensor};
@@ -42,6 +45,10 @@ pub struct BrickTrainingConfig {
     pub report_every: usize,
     /// Seed of the corpus, the batches, the lines and the initial weights.
     pub seed: u64,
+    /// What chooses the numbers: a learned encoder (`"learned"`, the default) or each block's
+    /// mean (`"block-mean"`, only the decoder is trained).
+    #[serde(default)]
+    pub encoder: Encoder,
 }
 
 /// A brick config file: one `[brick_model]` table.
@@ -468,7 +475,7 @@ pub fn train_bricks(
     mut report: impl FnMut(&BrickProgress),
 ) -> Result<BrickModel, TrainError> {
     config.validate()?;
-    let model = BrickModel::new(config.hidden, config.seed)?;
+    let model = BrickModel::new(config.hidden, config.encoder, config.seed)?;
     let patterns = corpus::patterns(config.seed, config.corpus_windows);
     let validation = BrickSet::held_out(
         config.seed ^ VALIDATION_STREAM,
@@ -499,9 +506,21 @@ pub fn train_bricks(
             &device,
         )?;
         let z = model.encode_rows(&rows)?;
-        // 8-bit rounding on the forward pass, the identity on the backward one.
-        let rounded =
-            ((z.affine(255.0, 0.0)?.round()?.affine(1.0 / 255.0, 0.0)? - &z)?.detach() + &z)?;
+        let rounded = match model.encoder() {
+            // 8-bit rounding on the forward pass, the identity on the backward one.
+            Encoder::Learned => {
+                ((z.affine(255.0, 0.0)?.round()?.affine(1.0 / 255.0, 0.0)? - &z)?.detach() + &z)?
+            }
+            // The numbers as stored; nothing to learn upstream of them.
+            Encoder::BlockMean => {
+                let stored: Vec<f32> = z
+                    .to_vec1::<f32>()?
+                    .into_iter()
+                    .map(|m| stored_mean(m, 8))
+                    .collect();
+                Tensor::from_vec(stored, z.dims1()?, &device)?
+            }
+        };
         let out = model.decode_rows(&rounded, &batch.gather, &batch.log_scales)?;
         let out = out.reshape((total_slots * LATENT, DECODER_OUTPUT))?;
         let logits = out.narrow(1, 0, 8)?.contiguous()?.flatten_all()?;
@@ -610,35 +629,42 @@ mod tests {
 
     #[test]
     fn a_short_training_run_improves_on_the_untrained_model_and_is_deterministic() {
-        let config = BrickTrainingConfig {
-            hidden: 16,
-            steps: 80,
-            batch_windows: 8,
-            rays_per_window: 32,
-            learning_rate: 3e-3,
-            final_learning_rate: 1e-3,
-            warmup_steps: 10,
-            occupancy_weight: 0.05,
-            corpus_windows: 200,
-            scale_range: [0.1, 20.0],
-            clip_norm: 1.0,
-            report_every: 80,
-            seed: 4,
-        };
-        let held_out = BrickSet::held_out(1234, 24, 16, config.scale_range);
-        let untrained = BrickModel::new(config.hidden, config.seed).unwrap();
-        let before = held_out.wmape(&held_out.decoded(&untrained, 8).unwrap());
-        let mut reports = Vec::new();
-        let trained = train_bricks(&config, |p| reports.push(*p)).unwrap();
-        let after = held_out.wmape(&held_out.decoded(&trained, 8).unwrap());
-        assert!(after < 0.7 * before, "{after} vs untrained {before}");
-        assert_eq!(reports.len(), 1);
-        assert_eq!(reports[0].step, 80);
-        // The same config and seed give the same weights.
-        let again = train_bricks(&config, |_| {}).unwrap();
-        assert_eq!(
-            held_out.decoded(&trained, 32).unwrap(),
-            held_out.decoded(&again, 32).unwrap()
-        );
+        for encoder in [Encoder::Learned, Encoder::BlockMean] {
+            let config = BrickTrainingConfig {
+                hidden: 16,
+                steps: 80,
+                batch_windows: 8,
+                rays_per_window: 32,
+                learning_rate: 3e-3,
+                final_learning_rate: 1e-3,
+                warmup_steps: 10,
+                occupancy_weight: 0.05,
+                corpus_windows: 200,
+                scale_range: [0.1, 20.0],
+                clip_norm: 1.0,
+                report_every: 80,
+                seed: 4,
+                encoder,
+            };
+            let held_out = BrickSet::held_out(1234, 24, 16, config.scale_range);
+            let untrained = BrickModel::new(config.hidden, config.encoder, config.seed).unwrap();
+            let before = held_out.wmape(&held_out.decoded(&untrained, 8).unwrap());
+            let mut reports = Vec::new();
+            let trained = train_bricks(&config, |p| reports.push(*p)).unwrap();
+            assert_eq!(trained.encoder(), encoder);
+            let after = held_out.wmape(&held_out.decoded(&trained, 8).unwrap());
+            assert!(
+                after < 0.7 * before,
+                "{encoder:?}: {after} vs untrained {before}"
+            );
+            assert_eq!(reports.len(), 1);
+            assert_eq!(reports[0].step, 80);
+            // The same config and seed give the same weights.
+            let again = train_bricks(&config, |_| {}).unwrap();
+            assert_eq!(
+                held_out.decoded(&trained, 32).unwrap(),
+                held_out.decoded(&again, 32).unwrap()
+            );
+        }
     }
 }
