@@ -74,7 +74,7 @@ pub(crate) struct Distinct {
 }
 
 impl Distinct {
-    fn hash(content: &[f32]) -> u64 {
+    pub(crate) fn hash(content: &[f32]) -> u64 {
         voxel_grid::bricks::content_hash([content.len(), 1, 1], content)
     }
 
@@ -288,6 +288,10 @@ impl<'a> Compositor<'a> {
             exact_bricks: exact,
             split_bricks: splits.len(),
             raw_bricks: 0,
+            masked_octants: 0,
+            residual_octants: 0,
+            coarse_octants: 0,
+            stored_octants: 0,
             representation_bytes: unique * latent_bytes + index_bytes + splits.len() * 8 * 4,
             dense_bytes: res.iter().product::<usize>() * 4,
         };

@@ -115,9 +115,17 @@ pub struct Stats {
     pub exact_bricks: usize,
     /// Distinct bricks split into eight sub-bricks (within the byte budget).
     pub split_bricks: usize,
-    /// Distinct bricks stored voxel by voxel within the byte budget (the learned brick model's
+    /// Bricks refined within the byte budget, each with a table (the learned brick model's
     /// refinement, [`BrickCompositor`]).
     pub raw_bricks: usize,
+    /// Octant occupancy masks bought (8 bytes each).
+    pub masked_octants: usize,
+    /// Octant residuals over the decoder bought (mask, 4 bits per voxel, f32 range: 44 bytes).
+    pub residual_octants: usize,
+    /// Distinct octants stored voxel by voxel at 4 bits (36 bytes each).
+    pub coarse_octants: usize,
+    /// Distinct octants stored voxel by voxel at the latents' bits (68 bytes each at 8).
+    pub stored_octants: usize,
     /// Bytes of the representation: the unique latents (f32) plus the brick index (u32 per brick).
     pub representation_bytes: usize,
     /// Bytes of the dense grid (f32 per voxel).
@@ -199,6 +207,7 @@ pub mod baseline;
 mod encode;
 mod learned;
 mod query;
+mod refine;
 
 pub use learned::BrickCompositor;
 
