@@ -1,7 +1,7 @@
 //! `compare`: exact and neural renders of the same pixels, side by side with an error heat map,
 //! and a summary of error, time and size (see `shared::reports::compare`).
 
-use crate::shared::args::{DEFAULT_BRICK, ModelMethodArg, NeuralArgs, TracerArgs, parse_size};
+use crate::shared::args::{ModelMethodArg, NeuralArgs, TracerArgs, parse_size};
 use crate::shared::failure::{Result, bad_argument};
 use crate::shared::load::read_grid;
 use crate::shared::paths::check_distinct;
@@ -66,9 +66,12 @@ pub fn run(args: CompareArgs, ui: &Ui) -> Result<()> {
     check_distinct(&inputs, &outputs)?;
     let model = args.method.model(args.neural.model.as_deref())?;
     let grid = read_grid(&args.grid, args.bounds.as_deref())?;
-    let options = args
-        .neural
-        .options(args.neural.brick.unwrap_or(DEFAULT_BRICK));
+    let Some(brick) = args.neural.brick_size() else {
+        return Err(bad_argument(
+            "compare composites bricks: --brick whole is for trace and render",
+        ));
+    };
+    let options = args.neural.options(brick, &grid);
     let report = compare(
         &grid,
         &model,

@@ -210,9 +210,9 @@ fn trace_method_linear_uses_the_csv_columns_of_the_dda_and_is_exact_on_a_4_cube(
     };
     let o = run(&[], &exact);
     assert!(o.status.success(), "{}", stderr(&o));
-    // The linear code holds a 4³ grid exactly, M included.
+    // The linear code read as one volume holds a 4³ grid exactly, M included.
     let model = committed_model();
-    let o = run(&["--method", "linear"], &neural);
+    let o = run(&["--method", "linear", "--brick", "whole"], &neural);
     assert!(o.status.success(), "{}", stderr(&o));
     let (a, b) = (
         std::fs::read_to_string(&exact).unwrap(),
@@ -247,6 +247,8 @@ fn trace_method_linear_uses_the_csv_columns_of_the_dda_and_is_exact_on_a_4_cube(
         "neural",
         "--model",
         &model,
+        "--brick",
+        "whole",
     ]);
     assert_bad_input(&o, &["power of two", "3×3×3"]);
     // Without --model, --method neural reads the grid with the built-in learned brick model.
@@ -261,9 +263,41 @@ fn trace_method_linear_uses_the_csv_columns_of_the_dda_and_is_exact_on_a_4_cube(
     let junk = write(&d, "junk.safetensors", b"nonsense");
     let o = run(&["--method", "neural", "--model", &junk], &neural);
     assert_bad_input(&o, &["junk.safetensors"]);
+    // Without flags the neural methods composite at the demo's operating point: bricks of 8,
+    // 8-bit latents, within a 25th of the dense bytes (4³ × 4 / 25 = 10 here).
+    let explicit = d.join("explicit.csv");
+    for method in ["neural", "linear"] {
+        let o = run(&["--method", method], &neural);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let flags = ["--brick", "8", "--latent-bits", "8", "--max-bytes", "10"];
+        let o = run(&[&["--method", method][..], &flags].concat(), &explicit);
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert_eq!(
+            std::fs::read_to_string(&neural).unwrap(),
+            std::fs::read_to_string(&explicit).unwrap(),
+            "{method}"
+        );
+    }
     // The built-in brick model reads bricks of 8 only; a cube command refuses a brick model.
     let o = run(&["--method", "neural", "--brick", "4"], &neural);
     assert_bad_input(&o, &["bricks of 8", "--brick 4"]);
+    let o = run(&["--method", "neural", "--brick", "whole"], &neural);
+    assert_bad_input(&o, &["--brick whole", "bricks of 8"]);
+    let o = run(
+        &[
+            "--method",
+            "linear",
+            "--brick",
+            "whole",
+            "--latent-bits",
+            "8",
+        ],
+        &neural,
+    );
+    assert_bad_input(&o, &["--brick whole", "--latent-bits"]);
+    let o = run(&["--method", "neural", "--brick", "eight"], &neural);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("whole"), "{}", stderr(&o));
     let brick_model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/default.safetensors");
     let o = voxtau(&[
         "bench",
@@ -635,6 +669,8 @@ fn compare_writes_images_and_a_summary_and_is_exact_with_bricks_of_4() {
         "linear",
         "--brick",
         "4",
+        "--latent-bits",
+        "32",
         "--views",
         "2",
         "--size",
@@ -731,8 +767,10 @@ fn tsne_and_tradeoff_write_their_tables_and_plots() {
     let rows = rows.as_array().unwrap();
     // Eight DDA rows (skipping, downsampled as dense f32 and as 8-bit bricks, early exit), then
     // per brick configuration the learned brick model (bricks of 8 only) and the linear code:
-    // 4 (linear), 8 (both), the demo's (both).
-    assert_eq!(rows.len(), 13);
+    // 4 (linear), 8 (both), the demo's (both); then the learned model's block-mean control.
+    assert_eq!(rows.len(), 14);
+    assert_eq!(rows[13]["method"], "block-mean bricks (control)");
+    assert_eq!(rows[13]["weight_bytes"].as_u64(), Some(0));
     assert_eq!(rows[0]["scores"]["wmape"].as_f64(), Some(0.0));
     assert_eq!(rows[8]["method"], "linear code compositor (non-learned)");
     assert_eq!(rows[9]["method"], "neural compositor");

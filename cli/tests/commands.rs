@@ -161,7 +161,8 @@ fn trace_and_render_with_bricks_composite_the_models_answers() {
     let model = committed_model();
     let exact = DdaTracer::new(&grid).trace_rays(&rays);
     let out = d.join("o.csv");
-    // Bricks of 4 are within the linear code's exact range; the learned model is close there.
+    // Bricks of 4 with f32 latents are within the linear code's exact range; the learned model is
+    // close there.
     let actual: Vec<f64> = exact.iter().map(|t| t.tau).collect();
     for (method, bound) in [("linear", 1e-4), ("neural", 0.02)] {
         let mut args = vec![
@@ -176,6 +177,8 @@ fn trace_and_render_with_bricks_composite_the_models_answers() {
             method,
             "--brick",
             "4",
+            "--latent-bits",
+            "32",
         ];
         if method == "neural" {
             args.extend(["--model", model.as_str()]);

@@ -487,8 +487,10 @@ fn nonsense_models_configs_and_flags_are_refused() {
     // Flags that need another flag, and values out of range.
     for (args, mention) in [
         (vec!["--brick-size", "0"], "--brick-size"),
-        (vec!["--latent-bits", "8"], "--brick"),
-        (vec!["--max-bytes", "100"], "--brick"),
+        (vec!["--latent-bits", "8"], "--method"),
+        (vec!["--max-bytes", "100"], "--method"),
+        (vec!["--brick", "whole"], "--method"),
+        (vec!["--method", "linear", "--latent-bits", "4"], "4"),
         (vec!["--bounds", "0,0,0,1,1,1"], "--bounds"),
     ] {
         let mut all = vec!["trace", "--grid", &grid, "--rays", &rays, "--out", out_s];
@@ -580,6 +582,8 @@ fn exit_status_two_is_for_bad_input_and_messages_name_their_paths() {
         "neural",
         "--model",
         &committed_model(),
+        "--brick",
+        "whole",
     ]);
     assert_bad_input(&o, &["3×3×3"]);
     assert!(!stderr(&o).contains("configuration"), "{}", stderr(&o));

@@ -129,21 +129,25 @@ pub struct NeuralArgs {
     /// uses the built-in learned brick model (bricks of 8).
     #[arg(long)]
     pub model: Option<PathBuf>,
-    /// Split the grid into bricks of this many voxels per axis (a power of two) and composite
-    /// them; without it the whole grid is one volume (an N³ grid, N a power of two).
+    /// Composite the grid as bricks of this many voxels per axis (a power of two), or `whole`:
+    /// read it as one volume (an N³ grid, N a power of two; `voxtau train` models only).
+    /// Default 8, the demo's operating point: the built-in model's brick, where it is measured
+    /// (BENCHMARKS.md); `whole` costs accuracy on anything larger than the model's training cubes.
+    #[arg(long, value_parser = parse_brick)]
+    pub brick: Option<BrickArg>,
+    /// Bits per stored latent number, 32 or 8 (8: one f32 scale per brick). Default 8: a brick
+    /// of 8³ then takes 68 bytes against 2,048 dense; 32 is 4× the bytes for a little accuracy.
     #[arg(long)]
-    pub brick: Option<usize>,
-    /// Bits per stored latent number, 32 or 8 (8: one f32 scale per latent). Needs --brick.
-    #[arg(long, default_value_t = 32, requires = "brick")]
-    pub latent_bits: u8,
-    /// Split the most detailed bricks in eight while the representation stays within this many
-    /// bytes. Needs --brick.
-    #[arg(long, requires = "brick")]
+    pub latent_bits: Option<u8>,
+    /// Refine the worst-decoded bricks while the representation stays within this many bytes.
+    /// Default: a 25th of the dense grid (f32 per voxel), the demo's operating point; `0` stores
+    /// the codes alone (smallest, least accurate), larger budgets approach the exact answer.
+    #[arg(long)]
     pub max_bytes: Option<usize>,
     /// Bricks whose σ_t × edge exceeds the model's domain (16) are traced exactly (`exact`), split
     /// in eight when that brings them into the domain (`split`), or read by the model anyway
     /// (`extrapolate`). Needs --brick.
-    #[arg(long, value_enum, default_value = "exact", requires = "brick")]
+    #[arg(long, value_enum, default_value = "exact")]
     pub out_of_domain: OutOfDomainArg,
 }
 
@@ -164,13 +168,42 @@ impl OutOfDomainArg {
     }
 }
 
+/// `--brick`: a brick size, or the whole grid as one volume.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BrickArg {
+    Size(usize),
+    Whole,
+}
+
+fn parse_brick(text: &str) -> std::result::Result<BrickArg, String> {
+    if text == "whole" {
+        return Ok(BrickArg::Whole);
+    }
+    text.parse()
+        .map(BrickArg::Size)
+        .map_err(|_| format!("{text:?} is neither a brick size (a power of two) nor `whole`"))
+}
+
 impl NeuralArgs {
-    /// The compositor options for `brick`.
-    pub fn options(&self, brick: usize) -> compositor::Options {
+    /// The brick size to composite at, or `None` for `--brick whole`.
+    pub fn brick_size(&self) -> Option<usize> {
+        match self.brick {
+            None => Some(DEFAULT_BRICK),
+            Some(BrickArg::Size(s)) => Some(s),
+            Some(BrickArg::Whole) => None,
+        }
+    }
+
+    /// The compositor options for `brick` on `grid`: the flags given, the demo's operating point
+    /// for the rest.
+    pub fn options(&self, brick: usize, grid: &VoxelGrid) -> compositor::Options {
         compositor::Options {
             brick_size: brick,
-            latent_bits: self.latent_bits,
-            max_bytes: self.max_bytes,
+            latent_bits: self.latent_bits.unwrap_or(8),
+            max_bytes: Some(
+                self.max_bytes
+                    .unwrap_or(grid.sigma_t().len() * 4 / DEFAULT_COMPRESSION),
+            ),
             out_of_domain: self.out_of_domain.policy(),
         }
     }
@@ -208,23 +241,39 @@ impl MethodArgs {
         grid: &'a VoxelGrid,
         model: Option<&'a Representation>,
     ) -> Result<Box<dyn ThroughputEstimator + 'a>> {
-        Ok(match (self.method, self.neural.brick, model) {
+        Ok(match (self.method, self.neural.brick_size(), model) {
             (MethodArg::Neural | MethodArg::Linear, None, Some(Representation::Cube(model))) => {
+                if self.neural.latent_bits.is_some() || self.neural.max_bytes.is_some() {
+                    return Err(bad_argument(
+                        "--brick whole reads the grid as one volume: --latent-bits and --max-bytes apply to bricks",
+                    ));
+                }
                 Box::new(neural_model::estimator::NeuralVolume::new(model, grid)?)
             }
             // The brick model reads nothing but bricks of its own size.
-            (
-                MethodArg::Neural | MethodArg::Linear,
-                None,
-                Some(model @ Representation::Bricks(_)),
-            ) => Box::new(model.compositor(grid, self.neural.options(neural_model::brick::BRICK))?),
+            (MethodArg::Neural | MethodArg::Linear, None, Some(Representation::Bricks(_))) => {
+                return Err(bad_argument(format!(
+                    "--brick whole: the learned brick model reads bricks of {} only",
+                    neural_model::brick::BRICK
+                )));
+            }
             (MethodArg::Neural | MethodArg::Linear, Some(brick), Some(model)) => {
-                Box::new(model.compositor(grid, self.neural.options(brick))?)
+                Box::new(model.compositor(grid, self.neural.options(brick, grid))?)
             }
             (MethodArg::Neural | MethodArg::Linear, _, None) => {
                 return Err(bad_argument("--method neural needs --model M.safetensors"));
             }
-            (MethodArg::Dda, _, _) => Box::new(self.tracer.tracer(grid)?),
+            (MethodArg::Dda, _, _) => {
+                if self.neural.brick.is_some()
+                    || self.neural.latent_bits.is_some()
+                    || self.neural.max_bytes.is_some()
+                {
+                    return Err(bad_argument(
+                        "--brick, --latent-bits and --max-bytes set up --method neural or linear, not the exact tracer",
+                    ));
+                }
+                Box::new(self.tracer.tracer(grid)?)
+            }
         })
     }
 }

@@ -295,7 +295,7 @@ pub fn compare(
 /// The summary as Markdown.
 pub fn markdown(r: &CompareReport) -> String {
     let mut s = format!(
-        "# Exact vs neural throughput\n\nGrid {}×{}×{}, bricks of {} voxels: {} bricks, {} occupied, {} split in eight, {} also stored voxel by voxel, {} distinct latents of {}-bit numbers, {} traced exactly (outside the model's σ domain). Representation {} bytes against {} dense ({:.1}× smaller); encoding took {:.3} s. The decoder's weights are {} bytes more, shared by every volume: {} bytes with them on this one volume, {} with them amortised over 100.\n\nρ_c and wMAPE are over the pixels the volume covers (exact M = 1); PSNR, the largest error and M agreement over the whole image. Images: exact | neural | |error| (black 0 → yellow {HEAT_SCALE} and above; colour bar on the right).\n\n",
+        "# Exact vs neural throughput\n\nGrid {}×{}×{}, bricks of {} voxels: {} bricks, {} occupied, {} split in eight, {} refined ({} octant occupancy masks, {} octant residuals, {} octants stored at 4 bits, {} at the latents' bits), {} distinct latents of {}-bit numbers, {} traced exactly (outside the model's σ domain). Representation {} bytes against {} dense ({:.1}× smaller); encoding took {:.3} s. The decoder's weights are {} bytes more, shared by every volume: {} bytes with them on this one volume, {} with them amortised over 100.\n\nρ_c and wMAPE are over the pixels the volume covers (exact M = 1); PSNR, the largest error and M agreement over the whole image. Images: exact | neural | |error| (black 0 → yellow {HEAT_SCALE} and above; colour bar on the right).\n\n",
         r.grid_resolution[0],
         r.grid_resolution[1],
         r.grid_resolution[2],
@@ -304,6 +304,10 @@ pub fn markdown(r: &CompareReport) -> String {
         r.stats.occupied_bricks,
         r.stats.split_bricks,
         r.stats.raw_bricks,
+        r.stats.masked_octants,
+        r.stats.residual_octants,
+        r.stats.coarse_octants,
+        r.stats.stored_octants,
         r.stats.unique_latents,
         r.latent_bits,
         r.stats.exact_bricks,
@@ -509,6 +513,23 @@ pub fn tradeoff(
                 1e3 * encode
             ),
             (stats.representation_bytes, model.weight_bytes()),
+            &comp,
+        )?;
+    }
+    // The learned brick model's control: block means in its code's bytes, refined the same way.
+    let options = demo_options(grid);
+    if options.brick_size == neural_model::brick::BRICK {
+        let t = Instant::now();
+        let comp = compositor::BrickCompositor::block_mean(grid, options)?;
+        let encode = t.elapsed().as_secs_f64();
+        measure(
+            "block-mean bricks (control)",
+            format!(
+                "brick 8, 64 8-bit block means per brick, refined like the learned model within dense/{} (encoded in {:.0} ms)",
+                DEFAULT_COMPRESSION,
+                1e3 * encode
+            ),
+            (comp.stats().representation_bytes, 0),
             &comp,
         )?;
     }
