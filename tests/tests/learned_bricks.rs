@@ -99,6 +99,55 @@ fn composited_tau_and_occlusion_of_held_out_volumes_are_close_to_exact() {
     }
 }
 
+/// A hollow sphere one voxel thick (the voxels whose centre lies within half a voxel of radius
+/// 0.37 of the box), one σ_t: the case where one byte per 2×2×2 block cannot say which voxels
+/// are occupied.
+fn one_voxel_shell(res: usize, sigma: f32) -> VoxelGrid {
+    let bounds = Bounds::new([-1.0, 0.0, 0.0].into(), [1.0, 2.0, 2.0].into()).unwrap();
+    VoxelGrid::from_fn([res; 3], bounds, |[x, y, z]| {
+        let p = [x, y, z].map(|i| (i as f64 + 0.5) / res as f64 - 0.5);
+        let r = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+        if (r - 0.37).abs() * res as f64 <= 0.5 {
+            sigma
+        } else {
+            0.0
+        }
+    })
+    .unwrap()
+}
+
+#[test]
+fn on_a_one_voxel_shell_occupancy_masks_make_the_composite_nearly_exact() {
+    let model = committed();
+    let linear = Model::linear_code().unwrap();
+    // Opaque-ish (σ 30) and at dense/50: at dense/25 the whole sparse shell fits stored and
+    // every method is exact, which would test nothing.
+    let grid = one_voxel_shell(64, 30.0);
+    let rays = rays(grid.bounds(), 4000, 21);
+    let options = Options {
+        max_bytes: Some(grid.sigma_t().len() * 4 / 50),
+        ..demo_options(&grid)
+    };
+    let learned = BrickCompositor::new(&model, &grid, options).unwrap();
+    let control = BrickCompositor::block_mean(&grid, options).unwrap();
+    let code = Compositor::with_options(&linear, &grid, options).unwrap();
+    for c in [&learned, &control] {
+        assert!(c.stats().representation_bytes <= options.max_bytes.unwrap());
+        assert!(c.stats().masked_octants > 0, "{:?}", c.stats());
+    }
+    let (learned, learned_m) = scores(&grid, &learned, &rays);
+    let (control, _) = scores(&grid, &control, &rays);
+    let (code, _) = scores(&grid, &code, &rays);
+    // Block means store each block's σ mass exactly (to 8 bits); a mask puts it on the occupied
+    // voxels, so the control is exact but for the rounding of the means.
+    assert!(control < 0.01, "control {control}");
+    assert!(
+        learned <= 0.5 * code,
+        "learned {learned} vs linear code {code}"
+    );
+    assert!(learned_m >= 0.99, "M agreement {learned_m}");
+}
+
 #[test]
 fn the_learned_model_beats_the_linear_code_at_equal_bytes_on_held_out_bricks() {
     let model = committed();
@@ -168,8 +217,9 @@ fn bytes_are_the_index_plus_the_distinct_codes_plus_the_stored_sub_bricks() {
     assert_eq!(stats.representation_bytes, expected);
     assert_eq!(stats.unique_latents, distinct.len());
     assert_eq!(stats.raw_bricks, 0);
-    // With a budget: every stored sub-brick costs 64 + 4 bytes and a stored brick's table 32; the
-    // total stays within the budget and grows only by whole parts.
+    // With a budget: a refined brick's table costs 8·4 + 2 + 4 bytes, an octant's occupancy mask
+    // 64 bits, a distinct octant at 4 bits 32 + 4 bytes and at 8 bits 64 + 4; the total stays
+    // within the budget and is the sum of those parts.
     let budget = expected + 3000;
     let refined = BrickCompositor::new(
         &model,
@@ -183,7 +233,20 @@ fn bytes_are_the_index_plus_the_distinct_codes_plus_the_stored_sub_bricks() {
     .stats();
     assert!(refined.representation_bytes <= budget);
     assert!(refined.raw_bricks > 0);
-    let extra = refined.representation_bytes - expected;
-    assert!(extra >= refined.raw_bricks * 32);
-    assert_eq!((extra - refined.raw_bricks * 32) % 68, 0, "{extra}");
+    assert!(
+        refined.masked_octants
+            + refined.residual_octants
+            + refined.coarse_octants
+            + refined.stored_octants
+            > 0
+    );
+    assert_eq!(
+        refined.representation_bytes - expected,
+        refined.raw_bricks * 38
+            + refined.masked_octants * 8
+            + refined.residual_octants * 44
+            + refined.coarse_octants * 36
+            + refined.stored_octants * 68,
+        "{refined:?}"
+    );
 }
