@@ -1,6 +1,6 @@
 //! `voxtau bench …`: reproducible benchmarks that print Markdown tables for `BENCHMARKS.md`.
 
-use crate::shared::args::{ModelMethodArg, check_encoding_budget};
+use crate::shared::args::{GridRead, ModelMethodArg, check_encoding_budget};
 use crate::shared::failure::Result;
 use crate::shared::load::read_grid;
 use crate::shared::paths::check_distinct;
@@ -29,9 +29,11 @@ pub enum BenchCommand {
 
 #[derive(Args)]
 pub struct BenchTradeoffArgs {
-    /// The grid, `.vol` or `.npy`.
+    /// The grid, `.vol`, `.npy` or `.vdb`.
     #[arg(long)]
     grid: PathBuf,
+    #[command(flatten)]
+    read: GridRead,
     /// A model written by `voxtau train` (the committed default model when absent).
     #[arg(long)]
     model: Option<PathBuf>,
@@ -61,7 +63,7 @@ fn bench_tradeoff(args: BenchTradeoffArgs, ui: &Ui) -> Result<()> {
     inputs.extend(args.model.as_deref().map(|m| ("--model", m)));
     let outputs: Vec<_> = written.iter().map(|p| ("--out", p.as_path())).collect();
     check_distinct(&inputs, &outputs)?;
-    let grid = read_grid(&args.grid, None)?;
+    let grid = read_grid(&args.grid, &args.read)?;
     let models = args
         .method
         .iter()

@@ -1,7 +1,7 @@
 //! `compare`: exact and neural renders of the same pixels, side by side with an error heat map,
 //! and a summary of error, time and size (see `shared::reports::compare`).
 
-use crate::shared::args::{ModelMethodArg, NeuralArgs, TracerArgs, parse_size};
+use crate::shared::args::{GridRead, ModelMethodArg, NeuralArgs, TracerArgs, parse_size};
 use crate::shared::failure::{Result, bad_argument};
 use crate::shared::load::read_grid;
 use crate::shared::paths::check_distinct;
@@ -12,12 +12,11 @@ use std::path::PathBuf;
 
 #[derive(Args)]
 pub struct CompareArgs {
-    /// The grid, `.vol` or `.npy`.
+    /// The grid, `.vol`, `.npy` or `.vdb`.
     #[arg(long)]
     grid: PathBuf,
-    /// Bounds of a `.npy` grid (`xmin,ymin,zmin,xmax,ymax,zmax`); the unit cube by default.
-    #[arg(long, allow_hyphen_values = true)]
-    bounds: Option<String>,
+    #[command(flatten)]
+    read: GridRead,
     /// What to compare with the exact answer: a trained model (`--model`, or the built-in one)
     /// or the non-learned linear code.
     #[arg(long, value_enum, default_value = "neural")]
@@ -65,7 +64,7 @@ pub fn run(args: CompareArgs, ui: &Ui) -> Result<()> {
     let outputs: Vec<_> = written.iter().map(|p| ("--out", p.as_path())).collect();
     check_distinct(&inputs, &outputs)?;
     let model = args.method.model(args.neural.model.as_deref())?;
-    let grid = read_grid(&args.grid, args.bounds.as_deref())?;
+    let grid = read_grid(&args.grid, &args.read)?;
     let Some(brick) = args.neural.brick_size() else {
         return Err(bad_argument(
             "compare composites bricks: --brick whole is for trace and render",

@@ -1,9 +1,9 @@
 //! `voxelize`, `info` and `generate`: grid files in and out.
 
-use crate::shared::args::parse_bounds;
+use crate::shared::args::{GridRead, parse_bounds};
 use crate::shared::describe::describe;
 use crate::shared::failure::Result;
-use crate::shared::load::summarise_grid;
+use crate::shared::load::{read_grid, summarise_grid};
 use crate::shared::paths::check_distinct;
 use crate::shared::progress::{Ui, print_line};
 use clap::{Args, ValueEnum};
@@ -78,17 +78,45 @@ pub fn voxelize(args: VoxelizeArgs, ui: &Ui) -> Result<()> {
 }
 
 #[derive(Args)]
+pub struct ConvertArgs {
+    /// The grid to read: `.vol`, `.npy` or `.vdb`.
+    input: PathBuf,
+    /// The grid to write, its format by extension: `.vol`, `.npy` (σ_t only: bounds are not
+    /// stored) or `.vdb` (one float grid called `density`, σ_t > 0 active; needs cubic voxels).
+    output: PathBuf,
+    #[command(flatten)]
+    read: GridRead,
+}
+
+/// Reads whole and writes atomically: a failed conversion leaves no output, never touches the
+/// input. A `.vdb` read back gives its active bounding box, so converting to `.vdb` and back drops
+/// an empty border (the voxels keep their world positions).
+pub fn convert(args: ConvertArgs, ui: &Ui) -> Result<()> {
+    let start = Instant::now();
+    io::GridFormat::from_path(&args.output)?;
+    check_distinct(&[("INPUT", &args.input)], &[("OUTPUT", &args.output)])?;
+    let grid = read_grid(&args.input, &args.read)?;
+    io::write_grid(&args.output, &grid)?;
+    ui.say(format!(
+        "wrote {} ({:.0} ms)",
+        args.output.display(),
+        start.elapsed().as_secs_f64() * 1e3
+    ));
+    ui.say_with(|| describe(&GridSummary::of(&grid)));
+    Ok(())
+}
+
+#[derive(Args)]
 pub struct InfoArgs {
-    /// A `.vol` or `.npy` grid.
+    /// A `.vol`, `.npy` or `.vdb` grid.
     grid: PathBuf,
-    /// Bounds for a `.npy` grid (`xmin,ymin,zmin,xmax,ymax,zmax`); the unit cube by default.
-    #[arg(long, allow_hyphen_values = true)]
-    bounds: Option<String>,
+    #[command(flatten)]
+    read: GridRead,
 }
 
 /// Streams the file (it never holds the voxels), so grids of any size the formats allow work.
 pub fn info(args: InfoArgs, _ui: &Ui) -> Result<()> {
-    let summary = summarise_grid(&args.grid, args.bounds.as_deref())?;
+    let summary = summarise_grid(&args.grid, &args.read)?;
     print_line(&format!("file         {}", args.grid.display()));
     print_line(&describe(&summary));
     Ok(())

@@ -43,6 +43,8 @@ enum Command {
     Voxelize(grid_cmds::VoxelizeArgs),
     /// Describe a grid file: resolution, bounds, occupancy, σ_t range, memory.
     Info(grid_cmds::InfoArgs),
+    /// Convert a grid between .vol, .npy and OpenVDB .vdb.
+    Convert(grid_cmds::ConvertArgs),
     /// Write a procedural grid (no input files needed).
     Generate(grid_cmds::GenerateArgs),
     /// Throughput of rays (CSV or .npy) through a grid, one result per ray in order.
@@ -103,6 +105,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Voxelize(args) => grid_cmds::voxelize(args, &ui),
         Command::Info(args) => grid_cmds::info(args, &ui),
+        Command::Convert(args) => grid_cmds::convert(args, &ui),
         Command::Generate(args) => grid_cmds::generate(args, &ui),
         Command::Trace(args) => trace_cmds::trace(args, &ui),
         Command::Render(args) => trace_cmds::render(args, &ui),

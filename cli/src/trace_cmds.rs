@@ -1,6 +1,6 @@
 //! `trace` and `render`: throughput of rays from files, and images under a directional light.
 
-use crate::shared::args::{MethodArgs, parse_size};
+use crate::shared::args::{GridRead, MethodArgs, parse_size};
 use crate::shared::failure::{Result, bad_argument};
 use crate::shared::images::{image_is_png, render_image, write_image};
 use crate::shared::load::read_grid;
@@ -14,12 +14,11 @@ use std::time::Instant;
 
 #[derive(Args)]
 pub struct TraceArgs {
-    /// The grid, `.vol` or `.npy`.
+    /// The grid, `.vol`, `.npy` or `.vdb`.
     #[arg(long)]
     grid: PathBuf,
-    /// Bounds of a `.npy` grid (`xmin,ymin,zmin,xmax,ymax,zmax`); the unit cube by default.
-    #[arg(long, allow_hyphen_values = true)]
-    bounds: Option<String>,
+    #[command(flatten)]
+    read: GridRead,
     /// Rays: CSV with header `ox,oy,oz,dx,dy,dz`, or `.npy` `[n, 6]` float32/float64.
     #[arg(long)]
     rays: PathBuf,
@@ -43,7 +42,7 @@ pub fn trace(args: TraceArgs, ui: &Ui) -> Result<()> {
     check_distinct(&inputs, &[("--out", &args.out)])?;
     let model = args.how.load_model()?;
     let (grid, rays) = rayon::join(
-        || read_grid(&args.grid, args.bounds.as_deref()),
+        || read_grid(&args.grid, &args.read),
         || rays_io::read_rays(&args.rays),
     );
     let (grid, rays) = (grid?, rays?);
@@ -60,12 +59,11 @@ pub fn trace(args: TraceArgs, ui: &Ui) -> Result<()> {
 
 #[derive(Args)]
 pub struct RenderArgs {
-    /// The grid, `.vol` or `.npy`.
+    /// The grid, `.vol`, `.npy` or `.vdb`.
     #[arg(long)]
     grid: PathBuf,
-    /// Bounds of a `.npy` grid (`xmin,ymin,zmin,xmax,ymax,zmax`); the unit cube by default.
-    #[arg(long, allow_hyphen_values = true)]
-    bounds: Option<String>,
+    #[command(flatten)]
+    read: GridRead,
     /// Azimuth of the light, degrees from +x towards +y.
     #[arg(long, allow_negative_numbers = true)]
     phi: f64,
@@ -118,7 +116,7 @@ pub fn render(args: RenderArgs, ui: &Ui) -> Result<()> {
         )));
     }
     let model = args.how.load_model()?;
-    let grid = read_grid(&args.grid, args.bounds.as_deref())?;
+    let grid = read_grid(&args.grid, &args.read)?;
     let view = OrthoView::new(
         grid.bounds(),
         args.phi.to_radians(),

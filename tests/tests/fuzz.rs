@@ -93,7 +93,7 @@ fn grid_target(name: &str, extension: &str, bounds: Option<Bounds>) {
         |input| {
             std::fs::write(&path, input).map_err(|e| e.to_string())?;
             let read = io::read_grid(&path, bounds);
-            let summary = io::summarise(&path, bounds);
+            let summary = io::summarise(&path, bounds, None);
             match (read, summary) {
                 (Ok(g), Ok(s)) if GridSummary::of(&g) == s => check_grid(&g),
                 (Ok(_), Ok(_)) => Err("the summary disagrees with the grid".to_owned()),
@@ -117,6 +117,38 @@ fn fuzz_vol_grids() {
 #[test]
 fn fuzz_npy_grids() {
     grid_target("npy", "npy", Some(Bounds::unit()));
+}
+
+/// The OpenVDB reader, on files OpenVDB wrote (blosc, half precision, tiles, several grids) and
+/// files voxtau wrote (zip), mutated.
+#[test]
+fn fuzz_vdb_grids() {
+    let path = fuzz::scratch_file("vdb", "vdb");
+    let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("../voxel-grid/tests/data/vdb");
+    let mut corpus: Vec<Vec<u8>> = ["block", "half", "several", "translated"]
+        .iter()
+        .map(|f| std::fs::read(fixtures.join(format!("{f}.vdb"))).unwrap())
+        .collect();
+    for g in sample_grids() {
+        if io::write_grid(&path, &g).is_ok() {
+            corpus.push(std::fs::read(&path).unwrap());
+        }
+    }
+    let report = fuzz::run(
+        "vdb",
+        &corpus,
+        false,
+        fuzz::cases(DEFAULT_CASES),
+        fuzz::seed(1),
+        |input| {
+            std::fs::write(&path, input).map_err(|e| e.to_string())?;
+            match io::read_grid(&path, None) {
+                Ok(g) => check_grid(&g),
+                Err(e) => check_error(&e),
+            }
+        },
+    );
+    finish("vdb", report);
 }
 
 /// Rays as read: finite origins within the limit and unit directions.

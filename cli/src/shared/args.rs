@@ -9,6 +9,19 @@ use neural_model::model::Model;
 use std::path::PathBuf;
 use voxel_grid::{Bounds, Vec3, VoxelGrid};
 
+/// How a grid file is read besides its path: the bounds of a `.npy` (which has none) and the grid
+/// to take from a `.vdb` (which can hold several).
+#[derive(Args, Clone, Default)]
+pub struct GridRead {
+    /// Bounds of a `.npy` grid (`xmin,ymin,zmin,xmax,ymax,zmax`); the unit cube by default.
+    #[arg(long, allow_hyphen_values = true)]
+    pub bounds: Option<String>,
+    /// The grid to read from a `.vdb` file; by default the one called `density`, or the file's
+    /// only grid.
+    #[arg(long, value_name = "NAME")]
+    pub vdb_grid: Option<String>,
+}
+
 /// The brick edge the compositor uses unless told otherwise (see BENCHMARKS.md).
 pub const DEFAULT_BRICK: usize = 8;
 

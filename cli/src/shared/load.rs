@@ -1,33 +1,61 @@
-//! Reading what commands take: grids (with bounds for `.npy`) and models (or the built-in one).
+//! Reading what commands take: grids (with bounds for `.npy`, a grid name for `.vdb`) and models
+//! (or the built-in one).
 
+use super::args::GridRead;
 use super::failure::{Result, bad_argument};
 use neural_model::model::Model;
 use std::path::Path;
 use voxel_grid::io::{self, GridFormat};
 use voxel_grid::{GridSummary, VoxelGrid};
 
-/// The bounds a `.npy` grid is read with: `--bounds` parsed, or `None` for the unit cube. A
-/// `.vol` carries its own, so `--bounds` with one is an error rather than silently ignored.
-fn npy_bounds(path: &Path, bounds: Option<&str>) -> Result<Option<voxel_grid::Bounds>> {
-    match (GridFormat::from_path(path)?, bounds) {
-        (GridFormat::Vol, Some(_)) => Err(bad_argument(format!(
-            "--bounds applies to .npy grids; '{}' is a .vol file, which carries its own bounds",
-            path.display()
-        ))),
-        (_, text) => text.map(super::args::parse_bounds).transpose(),
+/// The `.npy` bounds (`None`: the unit cube) and the `.vdb` grid name a file is read with. A
+/// flag that does not apply to the file's format is an error rather than silently ignored.
+fn read_options<'a>(
+    path: &Path,
+    read: &'a GridRead,
+) -> Result<(Option<voxel_grid::Bounds>, Option<&'a str>)> {
+    let format = GridFormat::from_path(path)?;
+    let name = |f: GridFormat| match f {
+        GridFormat::Vol => ".vol",
+        GridFormat::Npy => ".npy",
+        GridFormat::Vdb => ".vdb",
+    };
+    if read.bounds.is_some() && format != GridFormat::Npy {
+        return Err(bad_argument(format!(
+            "--bounds applies to .npy grids; '{}' is a {} file, which carries its own bounds",
+            path.display(),
+            name(format)
+        )));
     }
+    if read.vdb_grid.is_some() && format != GridFormat::Vdb {
+        return Err(bad_argument(format!(
+            "--vdb-grid applies to .vdb files; '{}' is a {} file, which holds one grid",
+            path.display(),
+            name(format)
+        )));
+    }
+    let bounds = read
+        .bounds
+        .as_deref()
+        .map(super::args::parse_bounds)
+        .transpose()?;
+    Ok((bounds, read.vdb_grid.as_deref()))
 }
 
-/// Reads a grid, with `--bounds` for `.npy`.
-pub fn read_grid(path: &Path, bounds: Option<&str>) -> Result<VoxelGrid> {
-    let bounds = npy_bounds(path, bounds)?;
-    Ok(io::read_grid(path, bounds)?)
+/// Reads a grid, with `--bounds` for `.npy` and `--vdb-grid` for `.vdb`.
+pub fn read_grid(path: &Path, read: &GridRead) -> Result<VoxelGrid> {
+    Ok(match read_options(path, read)? {
+        (_, vdb_grid) if GridFormat::from_path(path)? == GridFormat::Vdb => {
+            io::vdb::read_vdb(path, vdb_grid)?
+        }
+        (bounds, _) => io::read_grid(path, bounds)?,
+    })
 }
 
-/// Describes a grid file without reading all of it into memory.
-pub fn summarise_grid(path: &Path, bounds: Option<&str>) -> Result<GridSummary> {
-    let bounds = npy_bounds(path, bounds)?;
-    Ok(io::summarise(path, bounds)?)
+/// Describes a grid file without reading all of a `.vol` or `.npy` into memory.
+pub fn summarise_grid(path: &Path, read: &GridRead) -> Result<GridSummary> {
+    let (bounds, vdb_grid) = read_options(path, read)?;
+    Ok(io::summarise(path, bounds, vdb_grid)?)
 }
 
 /// The committed cube model (the paper's network, learned: `configs/learned.toml`), built into

@@ -1,4 +1,4 @@
-//! Reading and writing grids: Mitsuba 3 `.vol` and NumPy `.npy`.
+//! Reading and writing grids: Mitsuba 3 `.vol`, NumPy `.npy` and OpenVDB `.vdb` ([`vdb`]).
 //!
 //! Readers are strict because every number downstream trusts the grid: the header is checked, the
 //! file length is compared with what the header promises *before* any voxel buffer is allocated,
@@ -26,6 +26,7 @@ use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 
 mod npy;
+pub mod vdb;
 mod vol;
 
 #[cfg(test)]
@@ -57,7 +58,7 @@ pub enum IoError {
         /// The cause.
         source: std::io::Error,
     },
-    #[error("'{path}' is not a grid file this tool knows: use a .vol or .npy extension")]
+    #[error("'{path}' is not a grid file this tool knows: use a .vol, .npy or .vdb extension")]
     /// The extension names no format voxtau knows.
     UnknownExtension {
         /// The file.
@@ -155,6 +156,14 @@ pub enum IoError {
         /// The cause.
         source: GridError,
     },
+    #[error("cannot read '{path}' as OpenVDB: {source}")]
+    /// A `.vdb` file that cannot be read (or a grid that cannot be written as one).
+    Vdb {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: vdb::VdbError,
+    },
     #[error("'{path}': {source}")]
     /// Reading the file would exceed the memory budget.
     Memory {
@@ -197,6 +206,8 @@ pub enum GridFormat {
     Vol,
     /// NumPy `.npy`, `f32` `[z, y, x]`: bounds are given separately.
     Npy,
+    /// OpenVDB `.vdb`: a float grid, named (see [`vdb`]); its transform gives the bounds.
+    Vdb,
 }
 
 /// A path's extension in lower case, if it has one that is text.
@@ -212,6 +223,7 @@ impl GridFormat {
         match lowercase_extension(path).as_deref() {
             Some("vol") => Ok(Self::Vol),
             Some("npy") => Ok(Self::Npy),
+            Some("vdb") => Ok(Self::Vdb),
             _ => Err(IoError::UnknownExtension {
                 path: path.to_owned(),
             }),
@@ -219,20 +231,24 @@ impl GridFormat {
     }
 }
 
-/// Reads a `.vol` or `.npy` grid, chosen by extension. `.npy` files take `npy_bounds`
-/// (the unit cube when `None`); `.vol` files carry their own.
+/// Reads a `.vol`, `.npy` or `.vdb` grid, chosen by extension. `.npy` files take `npy_bounds`
+/// (the unit cube when `None`); `.vol` and `.vdb` files carry their own. A `.vdb` gives its grid
+/// called `density`, or its only grid (see [`vdb::read_vdb`] to name one).
 pub fn read_grid(path: &Path, npy_bounds: Option<Bounds>) -> Result<VoxelGrid, IoError> {
     match GridFormat::from_path(path)? {
         GridFormat::Vol => read_vol(path),
         GridFormat::Npy => read_npy(path, npy_bounds.unwrap_or_else(Bounds::unit)),
+        GridFormat::Vdb => vdb::read_vdb(path, None),
     }
 }
 
-/// Writes a `.vol` or `.npy` grid, chosen by extension, atomically. `.npy` drops the bounds.
+/// Writes a `.vol`, `.npy` or `.vdb` grid, chosen by extension, atomically. `.npy` drops the
+/// bounds; `.vdb` holds one grid called `density` and needs cubic voxels.
 pub fn write_grid(path: &Path, grid: &VoxelGrid) -> Result<(), IoError> {
     match GridFormat::from_path(path)? {
         GridFormat::Vol => write_vol(path, grid),
         GridFormat::Npy => write_npy(path, grid),
+        GridFormat::Vdb => vdb::write_vdb(path, grid, vdb::DEFAULT_GRID),
     }
 }
 
@@ -323,9 +339,15 @@ pub(super) fn write_f32s(w: &mut impl Write, values: &[f32]) -> std::io::Result<
 
 /// The [`GridSummary`] of a `.vol` or `.npy` grid file (`.npy` over `npy_bounds`, the unit cube
 /// when `None`), read in pieces: it validates every voxel as [`read_grid`] does but never holds
-/// more than a MiB of them, so it describes grids of any size the format allows.
-pub fn summarise(path: &Path, npy_bounds: Option<Bounds>) -> Result<GridSummary, IoError> {
+/// more than a MiB of them, so it describes grids of any size the format allows. A `.vdb` grid
+/// (`vdb_grid`, or the default one) is read whole.
+pub fn summarise(
+    path: &Path,
+    npy_bounds: Option<Bounds>,
+    vdb_grid: Option<&str>,
+) -> Result<GridSummary, IoError> {
     let (mut file, resolution, bounds) = match GridFormat::from_path(path)? {
+        GridFormat::Vdb => return Ok(GridSummary::of(&vdb::read_vdb(path, vdb_grid)?)),
         GridFormat::Vol => open_vol(path)?,
         GridFormat::Npy => {
             let (file, resolution) = open_npy_grid(path)?;
@@ -375,15 +397,33 @@ pub fn write_grid_slices(
     mut slice: impl FnMut(usize, &mut [f32]),
 ) -> Result<GridSummary, IoError> {
     let format = GridFormat::from_path(path)?;
-    checked_voxel_count(resolution).map_err(grid_err(path))?;
+    let count = checked_voxel_count(resolution).map_err(grid_err(path))?;
     let [nx, ny, nz] = resolution;
+    if format == GridFormat::Vdb {
+        // A tree is written whole: gather the slices into a grid first.
+        crate::budget::check_items::<f32>("the grid's voxels", count as u128).map_err(
+            |source| IoError::Memory {
+                path: path.to_owned(),
+                source,
+            },
+        )?;
+        let mut sigma = vec![0.0f32; count];
+        for (z, out) in sigma.chunks_exact_mut(nx * ny).enumerate() {
+            slice(z, out);
+        }
+        let grid = VoxelGrid::new(resolution, bounds, sigma).map_err(grid_err(path))?;
+        vdb::write_vdb(path, &grid, vdb::DEFAULT_GRID)?;
+        return Ok(GridSummary::of(&grid));
+    }
     let mut summary = GridSummary::start(resolution, bounds);
     let mut invalid = None;
     write_atomically(path, |w| {
-        match format {
-            GridFormat::Vol => w.write_all(&vol_header(resolution, bounds))?,
-            GridFormat::Npy => w.write_all(&npy_header_of("<f4", &[nz, ny, nx]))?,
-        }
+        let header = match format {
+            GridFormat::Vol => vol_header(resolution, bounds),
+            GridFormat::Npy => npy_header_of("<f4", &[nz, ny, nx]),
+            GridFormat::Vdb => Vec::new(), // written whole above
+        };
+        w.write_all(&header)?;
         let mut values = vec![0.0f32; nx * ny];
         for z in 0..nz {
             slice(z, &mut values);
@@ -775,16 +815,19 @@ mod tests {
             let p = d.join(name);
             write_grid(&p, &g).unwrap();
             let bounds = (name == "s.npy").then_some(g.bounds());
-            assert_eq!(summarise(&p, bounds).unwrap(), GridSummary::of(&g));
+            assert_eq!(summarise(&p, bounds, None).unwrap(), GridSummary::of(&g));
         }
         let mut bad = vol_bytes(&g);
         bad[48 + 8..48 + 12].copy_from_slice(&f32::NAN.to_le_bytes());
         let p = write_bytes(&d, "nan.vol", &bad);
-        let (a, b) = (read_vol(&p).unwrap_err(), summarise(&p, None).unwrap_err());
+        let (a, b) = (
+            read_vol(&p).unwrap_err(),
+            summarise(&p, None, None).unwrap_err(),
+        );
         assert_eq!(a.to_string(), b.to_string());
         let p = write_bytes(&d, "short.vol", &vol_bytes(&g)[..60]);
         assert!(matches!(
-            summarise(&p, None),
+            summarise(&p, None, None),
             Err(IoError::Truncated { .. })
         ));
     }

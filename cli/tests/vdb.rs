@@ -1,0 +1,189 @@
+//! OpenVDB files through the commands: a `.vdb` written by OpenVDB traces and renders with the
+//! answers of the grid OpenVDB itself read from it, `convert` moves grids between formats, and
+//! every misuse is a one-line error that writes nothing.
+
+mod common;
+
+use common::*;
+use ground_truth::{DdaTracer, Skipping, ThroughputEstimator};
+use std::path::{Path, PathBuf};
+use voxel_grid::{Bounds, VoxelGrid};
+
+fn fixture(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../voxel-grid/tests/data/vdb")
+        .join(name)
+}
+
+/// Grid `name` of fixture `file` as OpenVDB read it (the fixture's `.json`), built without
+/// voxtau's reader.
+fn openvdb_grid(file: &str, name: &str) -> VoxelGrid {
+    let text = std::fs::read_to_string(fixture(&format!("{file}.json"))).unwrap();
+    let e = &serde_json::from_str::<serde_json::Value>(&text).unwrap()[name];
+    let c = |v: &serde_json::Value| -> [i64; 3] { std::array::from_fn(|i| v[i].as_i64().unwrap()) };
+    let w = |v: &serde_json::Value| -> voxel_grid::Vec3 {
+        voxel_grid::Vec3::from_array(std::array::from_fn(|i| v[i].as_f64().unwrap() as f32))
+    };
+    let (lo, hi) = (c(&e["index_min"]), c(&e["index_max"]));
+    let res = [0, 1, 2].map(|i| (hi[i] - lo[i] + 1) as usize);
+    let bg = e["background"].as_f64().unwrap() as f32;
+    let mut sigma = vec![bg; res.iter().product()];
+    for item in e["values"].as_array().unwrap() {
+        let (a, b, v) = (c(&item[0]), c(&item[1]), item[2].as_f64().unwrap() as f32);
+        for z in a[2].max(lo[2])..=b[2].min(hi[2]) {
+            for y in a[1].max(lo[1])..=b[1].min(hi[1]) {
+                for x in a[0].max(lo[0])..=b[0].min(hi[0]) {
+                    let i = ((z - lo[2]) as usize * res[1] + (y - lo[1]) as usize) * res[0]
+                        + (x - lo[0]) as usize;
+                    sigma[i] = v;
+                }
+            }
+        }
+    }
+    let bounds = Bounds::new(w(&e["world_min"]), w(&e["world_max"])).unwrap();
+    VoxelGrid::new(res, bounds, sigma).unwrap()
+}
+
+/// Rays from outside `bounds` towards random points inside it, as CSV, and for the library.
+fn rays_through(d: &Path, bounds: Bounds) -> (Vec<ground_truth::Ray>, String) {
+    let mut rng = voxel_grid::random::SplitMix64::new(9);
+    let (lo, ext) = (bounds.min().as_dvec3(), bounds.extent().as_dvec3());
+    let mut text = String::from("ox,oy,oz,dx,dy,dz\n");
+    let mut rays = Vec::new();
+    for _ in 0..400 {
+        let target =
+            lo + ext * ground_truth::DVec3::new(rng.next_f64(), rng.next_f64(), rng.next_f64());
+        let dir = ground_truth::DVec3::new(
+            rng.next_f64() - 0.5,
+            rng.next_f64() - 0.5,
+            rng.next_f64() - 0.5,
+        )
+        .normalize();
+        let origin = target - dir * 4.0 * ext.length();
+        text.push_str(&format!(
+            "{},{},{},{},{},{}\n",
+            origin.x, origin.y, origin.z, dir.x, dir.y, dir.z
+        ));
+        rays.push(ground_truth::Ray::new(origin, dir).unwrap());
+    }
+    (rays, write(d, "rays.csv", text.as_bytes()))
+}
+
+#[test]
+fn a_vdb_written_by_openvdb_traces_as_the_grid_openvdb_reads() {
+    let d = scratch("vdb-trace");
+    for (file, name) in [
+        ("translated", None),
+        ("several", Some("smoke")),
+        ("half", None),
+    ] {
+        let grid = openvdb_grid(file, name.unwrap_or("density"));
+        let (rays, rays_csv) = rays_through(&d, grid.bounds());
+        let out = d.join("out.csv");
+        let path = fixture(&format!("{file}.vdb"));
+        let mut args = vec![
+            "trace",
+            "--grid",
+            path.to_str().unwrap(),
+            "--rays",
+            &rays_csv,
+        ];
+        args.extend(["--out", out.to_str().unwrap()]);
+        if let Some(n) = name {
+            args.extend(["--vdb-grid", n]);
+        }
+        assert_ok(&voxtau(&args));
+        let want = DdaTracer::with_options(&grid, Skipping::None, None)
+            .unwrap()
+            .trace(&rays)
+            .unwrap();
+        let text = std::fs::read_to_string(&out).unwrap();
+        let rows: Vec<&str> = text.lines().skip(1).collect();
+        assert_eq!(rows.len(), rays.len());
+        let mut occluded = 0;
+        for (row, w) in rows.iter().zip(&want) {
+            let v: Vec<&str> = row.split(',').collect();
+            let tau: f64 = v[0].parse().unwrap();
+            assert!((tau - w.tau).abs() <= 1e-9, "{file}: {row} vs {w:?}");
+            assert_eq!(v[2] == "1", w.occluded, "{file}: {row}");
+            occluded += w.occluded as usize;
+        }
+        assert!(occluded > 50, "{file}: rays should cross the grid");
+        let png = d.join("view.png");
+        assert_ok(&voxtau(&[
+            "render",
+            "--grid",
+            path.to_str().unwrap(),
+            "--phi",
+            "30",
+            "--theta",
+            "60",
+            "--size",
+            "32x32",
+            "--out",
+            png.to_str().unwrap(),
+        ]));
+    }
+}
+
+#[test]
+fn convert_moves_grids_between_formats_and_refuses_what_it_cannot_write() {
+    let d = scratch("vdb-convert");
+    let vol = d.join("t.vol");
+    let vdb = d.join("t.vdb");
+    let back = d.join("back.npy");
+    let source = fixture("translated.vdb");
+    for (a, b) in [(&source, &vol), (&vol, &vdb), (&vdb, &back)] {
+        assert_ok(&voxtau(&[
+            "convert",
+            a.to_str().unwrap(),
+            b.to_str().unwrap(),
+        ]));
+    }
+    let want = openvdb_grid("translated", "density");
+    let got = voxel_grid::io::read_vol(&vol).unwrap();
+    assert_eq!(got.sigma_t(), want.sigma_t());
+    assert_eq!(got.bounds(), want.bounds());
+    let again = voxel_grid::io::read_npy(&back, Bounds::unit()).unwrap();
+    assert_eq!(again.sigma_t(), want.sigma_t());
+    // Misuse: one line, exit 2, nothing written.
+    let stretched = d.join("stretched.vol");
+    let g = VoxelGrid::new(
+        [2, 2, 2],
+        Bounds::new(voxel_grid::Vec3::ZERO, voxel_grid::Vec3::new(1.0, 1.0, 3.0)).unwrap(),
+        vec![1.0; 8],
+    )
+    .unwrap();
+    voxel_grid::io::write_vol(&stretched, &g).unwrap();
+    let out = d.join("never.vdb");
+    let o = out.to_str().unwrap();
+    assert_bad_input(
+        &voxtau(&["convert", stretched.to_str().unwrap(), o]),
+        &["not cubes"],
+    );
+    let cut = write(&d, "cut.vdb", &std::fs::read(&source).unwrap()[..3000]);
+    assert_bad_input(&voxtau(&["convert", &cut, o]), &["cut.vdb", "OpenVDB"]);
+    let src = source.to_str().unwrap();
+    assert_bad_input(
+        &voxtau(&["convert", src, o, "--vdb-grid", "temperature"]),
+        &["no grid named 'temperature'", "density"],
+    );
+    assert_bad_input(
+        &voxtau(&["convert", src, o, "--bounds", "0,0,0,1,1,1"]),
+        &["--bounds"],
+    );
+    assert_bad_input(
+        &voxtau(&["convert", vol.to_str().unwrap(), o, "--vdb-grid", "density"]),
+        &["--vdb-grid", ".vol"],
+    );
+    assert_bad_input(&voxtau(&["convert", src, src]), &["translated.vdb"]);
+    assert!(!out.exists());
+    assert_eq!(
+        std::fs::read(&source).unwrap(),
+        std::fs::read(fixture("translated.vdb")).unwrap()
+    );
+    for bad in ["rotated.vdb", "vector.vdb"] {
+        let p = fixture(bad);
+        assert_bad_input(&voxtau(&["info", p.to_str().unwrap()]), &[bad]);
+    }
+}

@@ -1,0 +1,240 @@
+//! The reader against files OpenVDB wrote (`voxel-grid/tests/data/vdb`, with what OpenVDB read
+//! back from each, see `make_fixtures.py`), and the writer against the reader.
+
+use super::*;
+use crate::random::SplitMix64;
+use std::path::PathBuf;
+
+fn fixture_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/vdb")
+}
+
+fn fixture(name: &str) -> Vec<u8> {
+    std::fs::read(fixture_dir().join(name)).unwrap()
+}
+
+fn coord(v: &serde_json::Value) -> [i64; 3] {
+    std::array::from_fn(|i| v[i].as_i64().unwrap())
+}
+
+/// Checks grid `name` of fixture `file` against what OpenVDB read back from it.
+fn check_against_openvdb(file: &str, name: &str, grid: &VoxelGrid) {
+    let expected: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(fixture_dir().join(format!("{file}.json"))).unwrap(),
+    )
+    .unwrap();
+    let e = &expected[name];
+    let (lo, hi) = (coord(&e["index_min"]), coord(&e["index_max"]));
+    let res = [0, 1, 2].map(|i| (hi[i] - lo[i] + 1) as usize);
+    assert_eq!(grid.resolution(), res, "{file}/{name}");
+    let background = e["background"].as_f64().unwrap() as f32;
+    let mut want = vec![background; res.iter().product()];
+    for item in e["values"].as_array().unwrap() {
+        let (a, b, v) = (
+            coord(&item[0]),
+            coord(&item[1]),
+            item[2].as_f64().unwrap() as f32,
+        );
+        for z in a[2].max(lo[2])..=b[2].min(hi[2]) {
+            for y in a[1].max(lo[1])..=b[1].min(hi[1]) {
+                for x in a[0].max(lo[0])..=b[0].min(hi[0]) {
+                    let (x, y, z) = (
+                        (x - lo[0]) as usize,
+                        (y - lo[1]) as usize,
+                        (z - lo[2]) as usize,
+                    );
+                    want[(z * res[1] + y) * res[0] + x] = v;
+                }
+            }
+        }
+    }
+    let wrong = (0..want.len())
+        .filter(|&i| grid.sigma_t()[i] != want[i])
+        .count();
+    assert_eq!(
+        wrong, 0,
+        "{file}/{name}: {wrong} voxels differ from OpenVDB's"
+    );
+    let active = grid.sigma_t().iter().filter(|&&s| s != background).count();
+    assert!(active as u64 <= e["active_voxels"].as_u64().unwrap() + want.len() as u64);
+    for (got, key) in [
+        (grid.bounds().min(), "world_min"),
+        (grid.bounds().max(), "world_max"),
+    ] {
+        for i in 0..3 {
+            let w = e[key][i].as_f64().unwrap();
+            assert!(
+                (got[i] as f64 - w).abs() <= 1e-6 * w.abs().max(1.0),
+                "{file}/{name} {key}: {got:?} vs {w}"
+            );
+        }
+    }
+}
+
+#[test]
+fn every_fixture_reads_back_voxel_for_voxel_and_bounds_for_bounds() {
+    for (file, grids) in [
+        ("block", &["density"][..]),
+        ("sparse", &["density"]),
+        ("several", &["density", "temperature", "smoke"]),
+        ("half", &["density"]),
+        ("translated", &["density"]),
+    ] {
+        let data = fixture(&format!("{file}.vdb"));
+        for name in grids {
+            let grid = parse_vdb(&data, Some(name)).unwrap();
+            check_against_openvdb(file, name, &grid);
+        }
+    }
+}
+
+#[test]
+fn the_default_grid_is_density_or_the_only_one() {
+    let several = fixture("several.vdb");
+    assert_eq!(
+        grid_names(&several).unwrap(),
+        ["temperature", "density", "smoke"]
+    );
+    let by_default = parse_vdb(&several, None).unwrap();
+    check_against_openvdb("several", "density", &by_default);
+    let smoke = random_grid([5, 3, 4], 1);
+    let bytes = write::vdb_bytes(&smoke, "smoke").unwrap();
+    assert_eq!(grid_names(&bytes).unwrap(), ["smoke"]);
+    assert_eq!(
+        parse_vdb(&bytes, None).unwrap(),
+        parse_vdb(&bytes, Some("smoke")).unwrap()
+    );
+    let e = parse_vdb(&several, Some("fog")).unwrap_err().to_string();
+    assert!(
+        e.contains("no grid named 'fog'") && e.contains("temperature, density, smoke"),
+        "{e}"
+    );
+}
+
+#[test]
+fn what_voxtau_does_not_read_is_a_named_error() {
+    let rotated = parse_vdb(&fixture("rotated.vdb"), None)
+        .unwrap_err()
+        .to_string();
+    assert!(rotated.contains("rotated"), "{rotated}");
+    let vector = parse_vdb(&fixture("vector.vdb"), None)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        vector.contains("vec3s") && vector.contains("float grids"),
+        "{vector}"
+    );
+    let not_vdb = parse_vdb(b"VOL\x03 not a vdb file at all", None)
+        .unwrap_err()
+        .to_string();
+    assert!(not_vdb.contains("not a .vdb file"), "{not_vdb}");
+}
+
+#[test]
+fn truncated_and_byte_flipped_fixtures_are_errors_never_panics() {
+    for file in ["block.vdb", "half.vdb", "several.vdb", "translated.vdb"] {
+        let data = fixture(file);
+        // Every cut in the header and grid table, then 400 spread over the rest.
+        let step = (data.len() / 400).max(1);
+        for len in (0..300).chain((300..data.len()).step_by(step)) {
+            assert!(
+                parse_vdb(&data[..len], None).is_err(),
+                "{file} cut to {len} bytes"
+            );
+        }
+        let mut flipped = data.clone();
+        let mut read = 0;
+        let mut rng = SplitMix64::new(data.len() as u64);
+        let positions: Vec<usize> = (0..300)
+            .chain((0..1500).map(|_| (rng.next_f64() * data.len() as f64) as usize))
+            .collect();
+        for &at in &positions {
+            flipped[at] ^= 0xff;
+            // A flipped value byte can leave a valid grid; anything else must be an error.
+            if parse_vdb(&flipped, None).is_ok() {
+                read += 1;
+            }
+            flipped[at] = data[at];
+        }
+        assert!(read < positions.len(), "{file}: every flip was read");
+    }
+}
+
+fn random_grid(res: [usize; 3], seed: u64) -> VoxelGrid {
+    let mut rng = SplitMix64::new(seed);
+    let voxel = 0.125f32;
+    let lo = glam::Vec3::new(-1.5, 0.25, 3.0);
+    let hi = lo + glam::Vec3::new(res[0] as f32, res[1] as f32, res[2] as f32) * voxel;
+    VoxelGrid::from_fn(res, Bounds::new(lo, hi).unwrap(), |_| {
+        if rng.next_f64() < 0.4 {
+            0.0
+        } else {
+            rng.next_f64() as f32 * 5.0
+        }
+    })
+    .unwrap()
+}
+
+#[test]
+fn written_grids_read_back_as_their_active_box_at_the_same_world_positions() {
+    for (res, seed) in [
+        ([5, 3, 4], 1),
+        ([17, 9, 30], 2),
+        ([1, 1, 1], 3),
+        ([8, 8, 8], 4),
+    ] {
+        let grid = random_grid(res, seed);
+        let bytes = write::vdb_bytes(&grid, "density").unwrap();
+        if grid.sigma_t().iter().all(|&s| s == 0.0) {
+            assert!(matches!(parse_vdb(&bytes, None), Err(VdbError::Empty(_))));
+            continue;
+        }
+        let back = parse_vdb(&bytes, None).unwrap();
+        // The active box: the voxels with σ > 0, by brute force.
+        let mut lo = [usize::MAX; 3];
+        let mut hi = [0; 3];
+        for z in 0..res[2] {
+            for y in 0..res[1] {
+                for x in 0..res[0] {
+                    if grid.sigma_t()[(z * res[1] + y) * res[0] + x] > 0.0 {
+                        for (i, c) in [x, y, z].into_iter().enumerate() {
+                            lo[i] = lo[i].min(c);
+                            hi[i] = hi[i].max(c);
+                        }
+                    }
+                }
+            }
+        }
+        let n = [0, 1, 2].map(|i| hi[i] - lo[i] + 1);
+        assert_eq!(back.resolution(), n);
+        for z in 0..n[2] {
+            for y in 0..n[1] {
+                for x in 0..n[0] {
+                    let a = grid.sigma_t()[((z + lo[2]) * res[1] + y + lo[1]) * res[0] + x + lo[0]];
+                    assert_eq!(back.sigma_t()[(z * n[1] + y) * n[0] + x], a);
+                }
+            }
+        }
+        let voxel = 0.125f32;
+        for (i, &first) in lo.iter().enumerate() {
+            let want = grid.bounds().min()[i] + first as f32 * voxel;
+            assert!(
+                (back.bounds().min()[i] - want).abs() < 1e-5,
+                "{res:?} axis {i}"
+            );
+        }
+    }
+    let stretched = VoxelGrid::new(
+        [2, 2, 2],
+        Bounds::new(glam::Vec3::ZERO, glam::Vec3::new(1.0, 1.0, 2.0)).unwrap(),
+        vec![1.0; 8],
+    )
+    .unwrap();
+    let e = write::vdb_bytes(&stretched, "density")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("not cubes"), "{e}");
+    let empty = VoxelGrid::new([2, 2, 2], Bounds::unit(), vec![0.0; 8]).unwrap();
+    let e = parse_vdb(&write::vdb_bytes(&empty, "density").unwrap(), None).unwrap_err();
+    assert!(e.to_string().contains("no active voxels"), "{e}");
+}
