@@ -10,8 +10,8 @@ use crate::shared::reports::{
     TRADEOFF_FILES, compare, compare_files, markdown, tradeoff, tradeoff_markdown, view_angles,
     write_tradeoff,
 };
-use crate::shared::representation::Representation;
 use clap::Args;
+use compositor::representation::Representation;
 use std::path::PathBuf;
 use voxel_grid::GridSummary;
 use voxel_grid::files::write_atomically;

@@ -76,6 +76,14 @@ pub enum CompositorError {
         /// The brick size given.
         brick_size: usize,
     },
+    #[error("cannot read model '{path}': {source}")]
+    /// A model file that cannot be read.
+    ReadModel {
+        /// The file.
+        path: std::path::PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
     #[error("the decoded grid is invalid: {0}")]
     /// The brick model decoded values a grid cannot hold (an internal failure).
     Decoded(String),
@@ -208,6 +216,7 @@ mod encode;
 mod learned;
 mod query;
 mod refine;
+pub mod representation;
 
 pub use learned::BrickCompositor;
 

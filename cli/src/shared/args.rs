@@ -2,8 +2,8 @@
 //! neural compositor), bounds and image sizes, and the defaults behind them.
 
 use super::failure::{Result, bad_argument};
-use super::representation::Representation;
 use clap::{Args, ValueEnum};
+use compositor::representation::Representation;
 use ground_truth::{DdaTracer, Skipping, ThroughputEstimator};
 use neural_model::model::Model;
 use std::path::PathBuf;
@@ -22,23 +22,7 @@ pub struct GridRead {
     pub vdb_grid: Option<String>,
 }
 
-/// The brick edge the compositor uses unless told otherwise (see BENCHMARKS.md).
-pub const DEFAULT_BRICK: usize = 8;
-
-/// How many times smaller than the dense grid the demo's representation is (see BENCHMARKS.md).
-pub const DEFAULT_COMPRESSION: usize = 25;
-
-/// The demo's operating point: bricks of [`DEFAULT_BRICK`], 8-bit latents, the most detailed
-/// bricks split while the representation stays [`DEFAULT_COMPRESSION`]× smaller than the dense
-/// grid.
-pub fn demo_options(grid: &VoxelGrid) -> compositor::Options {
-    compositor::Options {
-        brick_size: DEFAULT_BRICK,
-        latent_bits: 8,
-        max_bytes: Some(grid.sigma_t().len() * 4 / DEFAULT_COMPRESSION),
-        out_of_domain: compositor::OutOfDomain::TraceExactly,
-    }
-}
+pub use compositor::representation::{DEFAULT_BRICK, DEFAULT_COMPRESSION, demo_options};
 
 /// Checks that encoding `volumes` volumes of `n`³ voxels with `model` fits the memory budget (the
 /// σ_t, and g_w's first level of `latent` features per voxel, twice), naming `--sizes n`.
@@ -118,8 +102,8 @@ impl ModelMethodArg {
     /// the linear code.
     pub fn model(self, path: Option<&std::path::Path>) -> Result<Representation> {
         match (self, path) {
-            (ModelMethodArg::Neural, path) => Representation::load_or_builtin(path),
-            (ModelMethodArg::Linear, None) => Representation::linear(),
+            (ModelMethodArg::Neural, path) => Ok(Representation::load_or_builtin(path)?),
+            (ModelMethodArg::Linear, None) => Ok(Representation::linear()?),
             (ModelMethodArg::Linear, Some(_)) => Err(bad_argument(
                 "--method linear is derived from ray geometry and takes no --model",
             )),
@@ -215,7 +199,7 @@ impl NeuralArgs {
             latent_bits: self.latent_bits.unwrap_or(8),
             max_bytes: Some(
                 self.max_bytes
-                    .unwrap_or(grid.sigma_t().len() * 4 / DEFAULT_COMPRESSION),
+                    .unwrap_or_else(|| compositor::representation::default_max_bytes(grid)),
             ),
             out_of_domain: self.out_of_domain.policy(),
         }

@@ -12,4 +12,3 @@ pub mod paths;
 pub mod plots;
 pub mod progress;
 pub mod reports;
-pub mod representation;

@@ -5,7 +5,7 @@ use super::args::{DEFAULT_BRICK, DEFAULT_COMPRESSION, TracerArgs, demo_options};
 use super::failure::{Failure, Result, create_dir};
 use super::images::{HEAT_SCALE, Panel, render_image, write_image, write_panels};
 use super::progress::Ui;
-use super::representation::Representation;
+use compositor::representation::Representation;
 use ground_truth::render::{OrthoView, ThroughputImage};
 use ground_truth::{DdaTracer, Skipping};
 use metrics::Scores;

@@ -1,9 +1,9 @@
-//! What `--method neural` and `--method linear` read grids with: the learned brick model (the
-//! built-in default), a cube model of the paper's network (`voxtau train`), or the non-learned
-//! linear code — and the estimator each makes of a grid.
+//! What the CLI's `--method neural` and `--method linear` (and the Python module) read grids
+//! with: the learned brick model (the built-in default), a cube model of the paper's network
+//! (`voxtau train`), or the non-learned linear code — and the compositor each makes of a grid.
+//! One place, so every front end answers the same.
 
-use super::failure::Result;
-use compositor::{BrickCompositor, Compositor, Options, Stats};
+use crate::{BrickCompositor, Compositor, CompositorError, Options, Stats};
 use ground_truth::{Ray, Throughput, ThroughputEstimator, TraceError};
 use neural_model::brick::BrickModel;
 use neural_model::model::Model;
@@ -18,13 +18,38 @@ pub enum Representation {
     Bricks(BrickModel),
 }
 
-/// The committed brick model, built into the binary so the demo works anywhere.
-const BUILTIN_BRICKS: &[u8] = include_bytes!("../../../models/default.safetensors");
+/// The committed brick model, built into the library so the demo works anywhere.
+const BUILTIN_BRICKS: &[u8] = include_bytes!("../../models/default.safetensors");
+
+type Result<T> = std::result::Result<T, CompositorError>;
+
+/// The brick edge the compositor uses unless told otherwise (see BENCHMARKS.md).
+pub const DEFAULT_BRICK: usize = 8;
+
+/// How many times smaller than the dense grid the demo's representation is (see BENCHMARKS.md).
+pub const DEFAULT_COMPRESSION: usize = 25;
+
+/// The default byte budget for `grid`: [`DEFAULT_COMPRESSION`]× smaller than its dense `f32`
+/// voxels.
+pub fn default_max_bytes(grid: &VoxelGrid) -> usize {
+    grid.sigma_t().len() * 4 / DEFAULT_COMPRESSION
+}
+
+/// The demo's operating point: bricks of [`DEFAULT_BRICK`], 8-bit latents, the most detailed
+/// bricks refined while the representation stays within [`default_max_bytes`].
+pub fn demo_options(grid: &VoxelGrid) -> Options {
+    Options {
+        brick_size: DEFAULT_BRICK,
+        latent_bits: 8,
+        max_bytes: Some(default_max_bytes(grid)),
+        out_of_domain: crate::OutOfDomain::TraceExactly,
+    }
+}
 
 impl Representation {
     /// A model file of either kind (told apart by its format tag).
     pub fn load(path: &Path) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(|source| voxel_grid::io::IoError::Read {
+        let bytes = std::fs::read(path).map_err(|source| CompositorError::ReadModel {
             path: path.to_owned(),
             source,
         })?;

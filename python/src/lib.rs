@@ -1,0 +1,500 @@
+//! `import voxtau`: the libraries on NumPy arrays.
+//!
+//! A thin layer, like the CLI: every answer comes from the same library call the CLI makes
+//! (`voxel_grid` for files and voxelisation, `ground_truth` for exact tracing and rendering,
+//! `compositor::representation` for the neural compositor at the CLI's defaults), so the module
+//! and `voxtau` agree bit for bit. The GIL is released while the libraries work. Errors become
+//! `ValueError` when the input is at fault and `RuntimeError` otherwise, with the CLI's one-line
+//! message.
+
+use compositor::representation::{self, Composited, Representation};
+use compositor::{Options, OutOfDomain};
+use ground_truth::render::OrthoView;
+use ground_truth::{DVec3, DdaTracer, Ray, Skipping, Throughput, ThroughputEstimator};
+use numpy::ndarray::{Array2, Array3};
+use numpy::{IntoPyArray, PyArray2, PyArray3, PyReadonlyArray2, PyUntypedArrayMethods};
+use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::prelude::*;
+use std::path::PathBuf;
+use voxel_grid::io::{self, GridFormat};
+use voxel_grid::{Bounds, Vec3, VoxelGrid};
+
+/// The largest image edge, pixels (as the CLI's `--size`).
+const MAX_IMAGE_EDGE: usize = 16384;
+
+/// An error's message on one line, its causes joined by `: ` (as the CLI prints it).
+fn one_line(e: &(dyn std::error::Error + 'static)) -> String {
+    let mut line = String::new();
+    let mut cause = Some(e);
+    while let Some(c) = cause {
+        let text = c.to_string();
+        if !line.ends_with(&text) {
+            if !line.is_empty() {
+                line.push_str(": ");
+            }
+            line.push_str(&text);
+        }
+        cause = c.source();
+    }
+    line.replace(['\n', '\r'], " ")
+}
+
+/// Library errors, which say themselves whether the input is at fault.
+trait Classified: std::error::Error + 'static {
+    fn input_at_fault(&self) -> bool;
+}
+
+macro_rules! classified {
+    ($($t:ty),* $(,)?) => {
+        $(impl Classified for $t {
+            fn input_at_fault(&self) -> bool {
+                self.is_bad_input()
+            }
+        })*
+    };
+}
+
+classified!(
+    voxel_grid::GridError,
+    voxel_grid::io::IoError,
+    voxel_grid::voxelize::MeshError,
+    ground_truth::TraceError,
+    compositor::CompositorError,
+);
+
+/// A library error as a Python exception.
+fn py_err(e: impl Classified) -> PyErr {
+    let message = one_line(&e);
+    if e.input_at_fault() {
+        PyValueError::new_err(message)
+    } else {
+        PyRuntimeError::new_err(message)
+    }
+}
+
+fn bad(message: impl Into<String>) -> PyErr {
+    PyValueError::new_err(message.into())
+}
+
+/// Rays from an `(n, 6)` array of origins and directions (float64 or float32), as the CLI reads
+/// a rays file.
+fn rays_from(rays: &Bound<'_, PyAny>) -> PyResult<Vec<Ray>> {
+    let values: Vec<f64> = if let Ok(a) = rays.extract::<PyReadonlyArray2<'_, f64>>() {
+        check_rays_shape(a.shape())?;
+        a.as_array().iter().copied().collect()
+    } else if let Ok(a) = rays.extract::<PyReadonlyArray2<'_, f32>>() {
+        check_rays_shape(a.shape())?;
+        a.as_array().iter().map(|&v| v as f64).collect()
+    } else {
+        return Err(bad(
+            "rays must be an (n, 6) float64 or float32 array of ox, oy, oz, dx, dy, dz",
+        ));
+    };
+    values
+        .chunks_exact(6)
+        .enumerate()
+        .map(|(i, v)| {
+            Ray::new(DVec3::new(v[0], v[1], v[2]), DVec3::new(v[3], v[4], v[5]))
+                .map_err(|e| bad(format!("ray {i}: {}", one_line(&e))))
+        })
+        .collect()
+}
+
+fn check_rays_shape(shape: &[usize]) -> PyResult<()> {
+    if shape.len() != 2 || shape[1] != 6 {
+        return Err(bad(format!(
+            "rays must have shape (n, 6) (ox, oy, oz, dx, dy, dz); got {shape:?}"
+        )));
+    }
+    Ok(())
+}
+
+/// Results as an `(n, 3)` float64 array: τ, optical depth, occluded (0 or 1).
+fn results_array<'py>(py: Python<'py>, results: &[Throughput]) -> Bound<'py, PyArray2<f64>> {
+    let flat: Vec<f64> = results
+        .iter()
+        .flat_map(|r| [r.tau, r.optical_depth, r.occluded as u8 as f64])
+        .collect();
+    Array2::from_shape_vec((results.len(), 3), flat)
+        .expect("3 values per result")
+        .into_pyarray(py)
+}
+
+/// Traces `rays` (a Python array) with `estimator`, without the GIL.
+fn trace_with<'py>(
+    py: Python<'py>,
+    estimator: &(dyn ThroughputEstimator + Sync),
+    rays: &Bound<'py, PyAny>,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let rays = rays_from(rays)?;
+    let results = py
+        .allow_threads(|| estimator.trace(&rays))
+        .map_err(py_err)?;
+    Ok(results_array(py, &results))
+}
+
+/// Renders τ of an orthographic view with `estimator`, without the GIL: `(height, width)`
+/// float32, as `voxtau render` writes to EXR.
+#[allow(clippy::too_many_arguments)]
+fn render_with<'py>(
+    py: Python<'py>,
+    estimator: &(dyn ThroughputEstimator + Sync),
+    bounds: Bounds,
+    phi: f64,
+    theta: f64,
+    width: usize,
+    height: usize,
+    samples: usize,
+) -> PyResult<Bound<'py, PyArray2<f32>>> {
+    if !(phi.is_finite() && theta.is_finite()) {
+        return Err(bad(format!(
+            "angles phi {phi} and theta {theta} must be finite"
+        )));
+    }
+    if !(1..=MAX_IMAGE_EDGE).contains(&width) || !(1..=MAX_IMAGE_EDGE).contains(&height) {
+        return Err(bad(format!(
+            "image size {width}x{height}: both must be in 1..={MAX_IMAGE_EDGE}"
+        )));
+    }
+    if !(1..=16).contains(&samples) {
+        return Err(bad(format!("samples {samples} must lie in 1..=16")));
+    }
+    let view = OrthoView::new(bounds, phi.to_radians(), theta.to_radians(), width, height);
+    let image = py
+        .allow_threads(|| ground_truth::render::render(estimator, &view, samples))
+        .map_err(py_err)?;
+    Ok(Array2::from_shape_vec((height, width), image.tau)
+        .expect("one value per pixel")
+        .into_pyarray(py))
+}
+
+/// A σ_t grid: `(nz, ny, nx)` voxels of extinction (1/world units) over an axis-aligned box.
+#[pyclass(frozen, module = "voxtau")]
+struct Grid {
+    inner: VoxelGrid,
+}
+
+#[pymethods]
+impl Grid {
+    /// A grid from an `(nz, ny, nx)` float32 array of σ_t (finite, ≥ 0) over the box `lo`..`hi`
+    /// (world units; the unit cube by default).
+    #[new]
+    #[pyo3(signature = (sigma, lo = (0.0, 0.0, 0.0), hi = (1.0, 1.0, 1.0)))]
+    fn new(sigma: &Bound<'_, PyAny>, lo: (f32, f32, f32), hi: (f32, f32, f32)) -> PyResult<Self> {
+        let Ok(sigma) = sigma.extract::<numpy::PyReadonlyArray3<'_, f32>>() else {
+            return Err(bad("sigma must be an (nz, ny, nx) float32 array"));
+        };
+        let [nz, ny, nx]: [usize; 3] = sigma.shape().try_into().expect("three axes");
+        let values: Vec<f32> = sigma.as_array().iter().copied().collect();
+        let bounds = Bounds::new(Vec3::from(lo), Vec3::from(hi)).map_err(py_err)?;
+        let inner = VoxelGrid::new([nx, ny, nz], bounds, values).map_err(py_err)?;
+        Ok(Grid { inner })
+    }
+
+    /// σ_t as a new `(nz, ny, nx)` float32 array.
+    #[getter]
+    fn sigma<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray3<f32>> {
+        let [nx, ny, nz] = self.inner.resolution();
+        Array3::from_shape_vec((nz, ny, nx), self.inner.sigma_t().to_vec())
+            .expect("one value per voxel")
+            .into_pyarray(py)
+    }
+
+    /// Voxels along x, y, z.
+    #[getter]
+    fn resolution(&self) -> (usize, usize, usize) {
+        let [nx, ny, nz] = self.inner.resolution();
+        (nx, ny, nz)
+    }
+
+    /// The box's low corner, world units.
+    #[getter]
+    fn lo(&self) -> (f32, f32, f32) {
+        self.inner.bounds().min().into()
+    }
+
+    /// The box's high corner, world units.
+    #[getter]
+    fn hi(&self) -> (f32, f32, f32) {
+        self.inner.bounds().max().into()
+    }
+
+    /// Writes the grid (`.vol`, `.npy` or `.vdb` by extension), atomically.
+    fn write(&self, py: Python<'_>, path: PathBuf) -> PyResult<()> {
+        py.allow_threads(|| io::write_grid(&path, &self.inner))
+            .map_err(py_err)
+    }
+
+    /// Exact throughput of `rays` (`(n, 6)`: origin, direction): an `(n, 3)` float64 array of
+    /// τ, optical depth and occluded (0/1), the answers of `voxtau trace`.
+    fn trace<'py>(
+        &self,
+        py: Python<'py>,
+        rays: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let tracer = exact_tracer(&self.inner)?;
+        trace_with(py, &tracer, rays)
+    }
+
+    /// τ of an orthographic view under a directional light from (φ, θ) degrees, as
+    /// `voxtau render` computes it: a `(height, width)` float32 array.
+    #[pyo3(signature = (phi, theta, width, height, samples = 1))]
+    fn render<'py>(
+        &self,
+        py: Python<'py>,
+        phi: f64,
+        theta: f64,
+        width: usize,
+        height: usize,
+        samples: usize,
+    ) -> PyResult<Bound<'py, PyArray2<f32>>> {
+        let tracer = exact_tracer(&self.inner)?;
+        render_with(
+            py,
+            &tracer,
+            self.inner.bounds(),
+            phi,
+            theta,
+            width,
+            height,
+            samples,
+        )
+    }
+
+    fn __repr__(&self) -> String {
+        let b = self.inner.bounds();
+        format!(
+            "voxtau.Grid(resolution={:?}, lo={:?}, hi={:?})",
+            self.resolution(),
+            b.min().to_array(),
+            b.max().to_array()
+        )
+    }
+}
+
+/// The CLI's default exact tracer (empty-space skipping chosen by occupancy, no early exit).
+fn exact_tracer(grid: &VoxelGrid) -> PyResult<DdaTracer<'_>> {
+    DdaTracer::with_options(grid, Skipping::Auto, None).map_err(py_err)
+}
+
+/// Reads a grid file: `.vol`, `.npy` (over `bounds`, `(xmin, ymin, zmin, xmax, ymax, zmax)`, the
+/// unit cube by default) or `.vdb` (grid `vdb_grid`; by default `density`, or the only one).
+#[pyfunction]
+#[pyo3(signature = (path, bounds = None, vdb_grid = None))]
+fn read_grid(
+    py: Python<'_>,
+    path: PathBuf,
+    bounds: Option<(f32, f32, f32, f32, f32, f32)>,
+    vdb_grid: Option<String>,
+) -> PyResult<Grid> {
+    let format = GridFormat::from_path(&path).map_err(py_err)?;
+    if bounds.is_some() && format != GridFormat::Npy {
+        return Err(bad(format!(
+            "bounds apply to .npy grids; '{}' carries its own",
+            path.display()
+        )));
+    }
+    if vdb_grid.is_some() && format != GridFormat::Vdb {
+        return Err(bad(format!(
+            "vdb_grid applies to .vdb files; '{}' holds one grid",
+            path.display()
+        )));
+    }
+    let bounds = bounds
+        .map(|(a, b, c, d, e, f)| Bounds::new(Vec3::new(a, b, c), Vec3::new(d, e, f)))
+        .transpose()
+        .map_err(py_err)?;
+    let inner = py
+        .allow_threads(|| match format {
+            GridFormat::Vdb => io::vdb::read_vdb(&path, vdb_grid.as_deref()),
+            _ => io::read_grid(&path, bounds),
+        })
+        .map_err(py_err)?;
+    Ok(Grid { inner })
+}
+
+/// Voxelises an OBJ mesh as `voxtau voxelize` does: `res` voxels along its longest axis (or per
+/// axis of `bounds`), `mode` `"solid"` or `"surface"`, σ_t `sigma` in occupied voxels.
+#[pyfunction]
+#[pyo3(signature = (mesh_path, res, mode = "solid", sigma = 1.0, bounds = None))]
+fn voxelize(
+    py: Python<'_>,
+    mesh_path: PathBuf,
+    res: usize,
+    mode: &str,
+    sigma: f32,
+    bounds: Option<(f32, f32, f32, f32, f32, f32)>,
+) -> PyResult<Grid> {
+    use voxel_grid::voxelize::{Mode, Placement, SigmaT};
+    let mode = match mode {
+        "solid" => Mode::Solid,
+        "surface" => Mode::Surface,
+        other => {
+            return Err(bad(format!(
+                "mode {other:?} is neither \"solid\" nor \"surface\""
+            )));
+        }
+    };
+    let placement = match bounds {
+        Some((a, b, c, d, e, f)) => Placement::Explicit {
+            bounds: Bounds::new(Vec3::new(a, b, c), Vec3::new(d, e, f)).map_err(py_err)?,
+            resolution: [res; 3],
+        },
+        None => Placement::Fit { resolution: res },
+    };
+    let inner = py
+        .allow_threads(|| {
+            let mesh = voxel_grid::voxelize::load_obj(&mesh_path)?;
+            voxel_grid::voxelize::voxelize(&mesh, placement, mode, SigmaT::Constant(sigma))
+        })
+        .map_err(py_err)?;
+    Ok(Grid { inner })
+}
+
+/// What a compositor borrows: the grid and the representation.
+struct Owner {
+    grid: VoxelGrid,
+    model: Representation,
+}
+
+self_cell::self_cell!(
+    /// A built compositor beside the grid and model it reads.
+    struct Built {
+        owner: Owner,
+        #[covariant]
+        dependent: Composited,
+    }
+);
+
+/// The neural compositor (or the linear code) over a grid, at the CLI's defaults.
+#[pyclass(frozen, module = "voxtau")]
+struct Compositor {
+    built: Built,
+}
+
+#[pymethods]
+impl Compositor {
+    /// Encodes `grid` as `voxtau trace --method METHOD` does: `method` `"neural"` (the built-in
+    /// learned brick model, or `model`, a `.safetensors` file) or `"linear"` (the non-learned
+    /// code), bricks of `brick` voxels, `latent_bits` 8 or 32, refined within `max_bytes` (by
+    /// default a 25th of the dense grid), bricks outside the model's domain `"exact"`, `"split"`
+    /// or `"extrapolate"`.
+    #[new]
+    #[pyo3(signature = (grid, method = "neural", model = None, brick = representation::DEFAULT_BRICK, latent_bits = 8, max_bytes = None, out_of_domain = "exact"))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        py: Python<'_>,
+        grid: &Grid,
+        method: &str,
+        model: Option<PathBuf>,
+        brick: usize,
+        latent_bits: u8,
+        max_bytes: Option<usize>,
+        out_of_domain: &str,
+    ) -> PyResult<Self> {
+        let out_of_domain = match out_of_domain {
+            "exact" => OutOfDomain::TraceExactly,
+            "split" => OutOfDomain::Split,
+            "extrapolate" => OutOfDomain::Extrapolate,
+            other => {
+                return Err(bad(format!(
+                    "out_of_domain {other:?} is not \"exact\", \"split\" or \"extrapolate\""
+                )));
+            }
+        };
+        let options = Options {
+            brick_size: brick,
+            latent_bits,
+            max_bytes: Some(
+                max_bytes.unwrap_or_else(|| representation::default_max_bytes(&grid.inner)),
+            ),
+            out_of_domain,
+        };
+        let grid = grid.inner.clone();
+        let built = py.allow_threads(|| {
+            let model = match (method, model) {
+                ("neural", path) => Representation::load_or_builtin(path.as_deref()),
+                ("linear", None) => Representation::linear(),
+                ("linear", Some(_)) => {
+                    return Err(bad(
+                        "method \"linear\" is derived from ray geometry and takes no model",
+                    ));
+                }
+                (other, _) => {
+                    return Err(bad(format!(
+                        "method {other:?} is neither \"neural\" nor \"linear\""
+                    )));
+                }
+            }
+            .map_err(py_err)?;
+            Built::try_new(Owner { grid, model }, |o| {
+                o.model.compositor(&o.grid, options).map_err(py_err)
+            })
+        })?;
+        Ok(Compositor { built })
+    }
+
+    /// Throughput of `rays` through the representation: `(n, 3)` float64, τ, optical depth,
+    /// occluded (0/1), the answers of `voxtau trace --method neural|linear`.
+    fn trace<'py>(
+        &self,
+        py: Python<'py>,
+        rays: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        trace_with(py, self.built.borrow_dependent(), rays)
+    }
+
+    /// τ of an orthographic view, as [`Grid::render`], through the representation.
+    #[pyo3(signature = (phi, theta, width, height, samples = 1))]
+    fn render<'py>(
+        &self,
+        py: Python<'py>,
+        phi: f64,
+        theta: f64,
+        width: usize,
+        height: usize,
+        samples: usize,
+    ) -> PyResult<Bound<'py, PyArray2<f32>>> {
+        let bounds = self.built.borrow_owner().grid.bounds();
+        render_with(
+            py,
+            self.built.borrow_dependent(),
+            bounds,
+            phi,
+            theta,
+            width,
+            height,
+            samples,
+        )
+    }
+
+    /// What the representation holds: bricks, distinct latents, bytes (the representation's,
+    /// the dense grid's, the decoder weights').
+    #[getter]
+    fn stats(&self) -> std::collections::BTreeMap<&'static str, usize> {
+        let s = self.built.borrow_dependent().stats();
+        std::collections::BTreeMap::from([
+            ("bricks", s.bricks),
+            ("occupied_bricks", s.occupied_bricks),
+            ("unique_latents", s.unique_latents),
+            ("exact_bricks", s.exact_bricks),
+            ("representation_bytes", s.representation_bytes),
+            ("dense_bytes", s.dense_bytes),
+            (
+                "weight_bytes",
+                self.built.borrow_owner().model.weight_bytes(),
+            ),
+        ])
+    }
+}
+
+/// The voxtau module.
+#[pymodule]
+fn voxtau(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<Grid>()?;
+    m.add_class::<Compositor>()?;
+    m.add_function(wrap_pyfunction!(read_grid, m)?)?;
+    m.add_function(wrap_pyfunction!(voxelize, m)?)?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    Ok(())
+}

@@ -1,0 +1,170 @@
+"""The Python module against the CLI on the same inputs: the exact tracer bit for bit, the
+compositor and the renderer to the CLI's answers, and NumPy round trips through every format."""
+
+import os
+import shutil
+import subprocess
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import voxtau
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def cli() -> str:
+    """The voxtau binary: $VOXTAU_BIN, or one the workspace built."""
+    if os.environ.get("VOXTAU_BIN"):
+        return os.environ["VOXTAU_BIN"]
+    for profile in ("release", "debug"):
+        p = ROOT / "target" / profile / "voxtau"
+        if p.exists():
+            return str(p)
+    found = shutil.which("voxtau")
+    if found is None:
+        pytest.fail("no voxtau binary: build it with cargo or set VOXTAU_BIN")
+    return found
+
+
+def run(*args) -> None:
+    subprocess.run([cli(), "--quiet", *map(str, args)], check=True)
+
+
+def varied_sigma(shape, seed=1):
+    rng = np.random.default_rng(seed)
+    sigma = rng.uniform(0.0, 6.0, shape).astype(np.float32)
+    sigma[rng.uniform(size=shape) < 0.3] = 0.0
+    return sigma
+
+
+def rays_through(lo, hi, n=2000, seed=2):
+    rng = np.random.default_rng(seed)
+    lo, hi = np.array(lo, float), np.array(hi, float)
+    target = lo + (hi - lo) * rng.uniform(size=(n, 3))
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    origin = target - 3.0 * np.linalg.norm(hi - lo) * d
+    return np.hstack([origin, d])
+
+
+@pytest.fixture
+def grid():
+    return voxtau.Grid(varied_sigma((12, 10, 16)), lo=(-1.0, 0.5, 2.0), hi=(1.0, 1.75, 3.5))
+
+
+def test_exact_trace_is_bit_identical_to_the_cli(tmp_path, grid):
+    grid.write(tmp_path / "g.vol")
+    rays = rays_through(grid.lo, grid.hi)
+    np.save(tmp_path / "rays.npy", rays)
+    run("trace", "--grid", tmp_path / "g.vol", "--rays", tmp_path / "rays.npy",
+        "--out", tmp_path / "out.npy")
+    want = np.load(tmp_path / "out.npy")
+    got = grid.trace(rays)
+    assert got.shape == (len(rays), 3) and got.dtype == np.float64
+    assert np.array_equal(got, want)
+    # Beer-Lambert holds on the columns, and some rays cross the grid.
+    assert np.allclose(got[:, 0], np.exp(-got[:, 1]))
+    assert got[:, 2].sum() > 100
+    # float32 rays are read as the CLI reads a float32 .npy.
+    np.save(tmp_path / "rays32.npy", rays.astype(np.float32))
+    run("trace", "--grid", tmp_path / "g.vol", "--rays", tmp_path / "rays32.npy",
+        "--out", tmp_path / "out32.npy")
+    assert np.array_equal(grid.trace(rays.astype(np.float32)), np.load(tmp_path / "out32.npy"))
+
+
+def test_compositor_answers_as_the_cli(tmp_path):
+    grid = voxtau.Grid(varied_sigma((32, 32, 32), seed=5) * 0.5)
+    grid.write(tmp_path / "g.vol")
+    rays = rays_through(grid.lo, grid.hi, n=3000)
+    np.save(tmp_path / "rays.npy", rays)
+    for method, kwargs, flags in [
+        ("neural", {}, []),
+        ("neural", {"latent_bits": 32, "max_bytes": 0}, ["--latent-bits", "32", "--max-bytes", "0"]),
+        ("linear", {"brick": 4}, ["--brick", "4"]),
+    ]:
+        run("trace", "--grid", tmp_path / "g.vol", "--rays", tmp_path / "rays.npy",
+            "--out", tmp_path / "out.npy", "--method", method, *flags)
+        comp = voxtau.Compositor(grid, method=method, **kwargs)
+        assert np.array_equal(comp.trace(rays), np.load(tmp_path / "out.npy")), (method, kwargs)
+        stats = comp.stats
+        assert stats["dense_bytes"] == 32 ** 3 * 4 and stats["bricks"] > 0
+        assert 0 < stats["representation_bytes"] < stats["dense_bytes"]
+
+
+def test_render_matches_the_cli_exr(tmp_path, grid):
+    mi = pytest.importorskip("mitsuba")
+    mi.set_variant("scalar_rgb")
+    grid.write(tmp_path / "g.vol")
+    run("render", "--grid", tmp_path / "g.vol", "--phi", 30, "--theta", 60, "--size", "40x24",
+        "--out", tmp_path / "v.exr")
+    want = np.array(mi.Bitmap(str(tmp_path / "v.exr")), dtype=np.float32)
+    got = grid.render(30.0, 60.0, 40, 24)
+    assert got.shape == (24, 40)
+    assert np.array_equal(got, want.reshape(24, 40, -1)[:, :, 0])
+
+
+def test_voxelize_matches_the_cli(tmp_path):
+    mesh = tmp_path / "tetra.obj"
+    mesh.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n")
+    run("voxelize", "--mesh", mesh, "--res", 12, "--sigma", 2.5, "--out", tmp_path / "v.vol")
+    want = voxtau.read_grid(tmp_path / "v.vol")
+    got = voxtau.voxelize(mesh, 12, sigma=2.5)
+    assert np.array_equal(got.sigma, want.sigma)
+    assert (got.lo, got.hi) == (want.lo, want.hi)
+    assert got.sigma.max() == np.float32(2.5) and (got.sigma > 0).sum() > 20
+
+
+def test_numpy_round_trips_through_every_format(tmp_path):
+    sigma = varied_sigma((5, 6, 7), seed=9) + np.float32(0.25)  # all positive: no empty border
+    g = voxtau.Grid(sigma, lo=(0.0, 0.0, 0.0), hi=(1.75, 1.5, 1.25))
+    assert g.resolution == (7, 6, 5)
+    assert np.array_equal(g.sigma, sigma)
+    for name in ["g.vol", "g.npy", "g.vdb"]:
+        g.write(tmp_path / name)
+        bounds = (0.0, 0.0, 0.0, 1.75, 1.5, 1.25) if name.endswith(".npy") else None
+        back = voxtau.read_grid(tmp_path / name, bounds=bounds)
+        assert np.array_equal(back.sigma, sigma), name
+        assert np.allclose(back.lo, g.lo, atol=1e-6) and np.allclose(back.hi, g.hi, atol=1e-6)
+    fixture = ROOT / "voxel-grid" / "tests" / "data" / "vdb" / "several.vdb"
+    smoke = voxtau.read_grid(fixture, vdb_grid="smoke")
+    assert smoke.resolution == (2, 2, 9)
+
+
+def test_errors_are_python_exceptions_with_the_cli_message(tmp_path):
+    with pytest.raises(ValueError, match="float32"):
+        voxtau.Grid(np.zeros((2, 2), np.float32))
+    with pytest.raises(ValueError, match="sigma_t at voxel"):
+        voxtau.Grid(np.full((2, 2, 2), -1.0, np.float32))
+    g = voxtau.Grid(np.ones((2, 2, 2), np.float32))
+    with pytest.raises(ValueError, match=r"shape \(n, 6\)"):
+        g.trace(np.zeros((3, 5)))
+    with pytest.raises(ValueError, match="ray 1"):
+        g.trace(np.array([[0, 0, 0, 1, 0, 0], [0, 0, 0, 0, 0, 0]], float))
+    bad = tmp_path / "cut.vdb"
+    fixture = ROOT / "voxel-grid" / "tests" / "data" / "vdb" / "block.vdb"
+    bad.write_bytes(fixture.read_bytes()[:2000])
+    with pytest.raises(ValueError) as python_error:
+        voxtau.read_grid(bad)
+    out = subprocess.run([cli(), "info", str(bad)], capture_output=True, text=True)
+    assert out.returncode == 2
+    assert out.stderr.strip() == f"voxtau: error: {python_error.value}"
+    with pytest.raises(ValueError, match="no grid named 'fog'"):
+        voxtau.read_grid(fixture, vdb_grid="fog")
+    with pytest.raises(ValueError, match="neither"):
+        voxtau.Compositor(g, method="magic")
+
+
+def test_tracing_releases_the_gil():
+    g = voxtau.Grid(varied_sigma((64, 64, 64), seed=3))
+    rays = rays_through(g.lo, g.hi, n=400_000)
+    ticks = 0
+    worker = threading.Thread(target=g.trace, args=(rays,))
+    worker.start()
+    while worker.is_alive():
+        ticks += 1
+    worker.join()
+    # With the GIL held for the whole call, this loop could not run while the rays are traced.
+    assert ticks > 1000

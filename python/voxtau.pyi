@@ -1,0 +1,75 @@
+"""voxtau: exact and learned throughput of voxelised translucent media, on NumPy arrays."""
+
+from os import PathLike
+from typing import Dict, Optional, Tuple, Union
+
+import numpy as np
+import numpy.typing as npt
+
+__version__: str
+
+_Path = Union[str, PathLike]
+_Box = Tuple[float, float, float, float, float, float]
+_Rays = Union[npt.NDArray[np.float64], npt.NDArray[np.float32]]
+
+class Grid:
+    """A σ_t grid: (nz, ny, nx) voxels of extinction (1/world units) over an axis-aligned box."""
+
+    def __init__(
+        self,
+        sigma: npt.NDArray[np.float32],
+        lo: Tuple[float, float, float] = (0.0, 0.0, 0.0),
+        hi: Tuple[float, float, float] = (1.0, 1.0, 1.0),
+    ) -> None: ...
+    @property
+    def sigma(self) -> npt.NDArray[np.float32]:
+        """σ_t as a new (nz, ny, nx) float32 array."""
+    @property
+    def resolution(self) -> Tuple[int, int, int]:
+        """Voxels along x, y, z."""
+    @property
+    def lo(self) -> Tuple[float, float, float]: ...
+    @property
+    def hi(self) -> Tuple[float, float, float]: ...
+    def write(self, path: _Path) -> None:
+        """Writes .vol, .npy or .vdb (by extension), atomically."""
+    def trace(self, rays: _Rays) -> npt.NDArray[np.float64]:
+        """Exact throughput of (n, 6) rays: (n, 3) of τ, optical depth, occluded (0/1)."""
+    def render(
+        self, phi: float, theta: float, width: int, height: int, samples: int = 1
+    ) -> npt.NDArray[np.float32]:
+        """τ of an orthographic view under a light from (φ, θ) degrees: (height, width)."""
+
+class Compositor:
+    """The neural compositor (or the linear code) over a grid, at the CLI's defaults."""
+
+    def __init__(
+        self,
+        grid: Grid,
+        method: str = "neural",
+        model: Optional[_Path] = None,
+        brick: int = 8,
+        latent_bits: int = 8,
+        max_bytes: Optional[int] = None,
+        out_of_domain: str = "exact",
+    ) -> None: ...
+    def trace(self, rays: _Rays) -> npt.NDArray[np.float64]: ...
+    def render(
+        self, phi: float, theta: float, width: int, height: int, samples: int = 1
+    ) -> npt.NDArray[np.float32]: ...
+    @property
+    def stats(self) -> Dict[str, int]: ...
+
+def read_grid(
+    path: _Path, bounds: Optional[_Box] = None, vdb_grid: Optional[str] = None
+) -> Grid:
+    """Reads .vol, .npy (over bounds, the unit cube by default) or .vdb (grid vdb_grid)."""
+
+def voxelize(
+    mesh_path: _Path,
+    res: int,
+    mode: str = "solid",
+    sigma: float = 1.0,
+    bounds: Optional[_Box] = None,
+) -> Grid:
+    """Voxelises an OBJ mesh as `voxtau voxelize` does."""
