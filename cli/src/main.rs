@@ -13,6 +13,7 @@ mod compare_cmds;
 mod dataset_cmds;
 mod demo;
 mod eval_cmds;
+mod export_cmds;
 mod grid_cmds;
 mod shared;
 mod trace_cmds;
@@ -67,6 +68,9 @@ enum Command {
     /// Benchmarks; results are printed as a Markdown table.
     #[command(subcommand)]
     Bench(bench_cmds::BenchCommand),
+    /// Scenes for other renderers: `export mitsuba` writes a Mitsuba 3 scene of a grid.
+    #[command(subcommand)]
+    Export(export_cmds::ExportCommand),
     /// The main job on a built-in scene (a procedural cloud, or a voxelised mesh): exact and neural
     /// renders of three views with error heat maps, the run time against error table and plot, and
     /// a report beside the paper's figures.
@@ -114,6 +118,7 @@ fn main() -> ExitCode {
         Command::TrainBricks(args) => train_bricks_cmds::run(args, &ui),
         Command::Eval(args) => eval_cmds::run(args, &ui),
         Command::Bench(command) => bench_cmds::run(command, &ui),
+        Command::Export(command) => export_cmds::run(command, &ui),
         Command::Demo(args) => demo::run(args, &ui),
         Command::Compare(args) => compare_cmds::run(args, &ui),
         Command::Tsne(args) => tsne_cmds::run(args, &ui),

@@ -187,3 +187,52 @@ fn convert_moves_grids_between_formats_and_refuses_what_it_cannot_write() {
         assert_bad_input(&voxtau(&["info", p.to_str().unwrap()]), &[bad]);
     }
 }
+
+#[test]
+fn export_mitsuba_writes_the_scene_and_its_grid_and_refuses_bad_flags() {
+    let d = scratch("export-mitsuba");
+    let source = fixture("translated.vdb");
+    let src = source.to_str().unwrap();
+    let scene = d.join("scene.xml");
+    let s = scene.to_str().unwrap();
+    assert_ok(&voxtau(&["export", "mitsuba", "--grid", src, "--out", s]));
+    let xml = std::fs::read_to_string(&scene).unwrap();
+    for part in [
+        r#"type="heterogeneous""#,
+        r#"<string name="filename" value="scene.vol"/>"#,
+        r#"<string name="filter_type" value="nearest"/>"#,
+        r#"type="orthographic""#,
+        r#"type="directional""#,
+        r#"<integer name="width" value="512"/>"#,
+    ] {
+        assert!(xml.contains(part), "{part} missing from {xml}");
+    }
+    // The grid beside the scene is the grid OpenVDB reads from the fixture.
+    let written = voxel_grid::io::read_vol(&d.join("scene.vol")).unwrap();
+    let want = openvdb_grid("translated", "density");
+    assert_eq!(written.sigma_t(), want.sigma_t());
+    assert_eq!(written.bounds(), want.bounds());
+    let other = d.join("other.xml");
+    let o = other.to_str().unwrap();
+    for (flags, mention) in [
+        (&["--albedo", "1.5"][..], "--albedo"),
+        (&["--size", "0x3"], "image size"),
+        (&["--spp", "0"], "--spp"),
+        (&["--theta", "nan"], "finite"),
+    ] {
+        let mut args = vec!["export", "mitsuba", "--grid", src, "--out", o];
+        args.extend(flags);
+        assert_bad_input(&voxtau(&args), &[mention]);
+    }
+    let not_xml = d.join("scene.txt");
+    let n = not_xml.to_str().unwrap();
+    assert_bad_input(&voxtau(&["export", "mitsuba", "--grid", src, "--out", n]), &[".xml"]);
+    // The grid's .vol would overwrite the input.
+    let vol = d.join("in.vol");
+    std::fs::copy(d.join("scene.vol"), &vol).unwrap();
+    let clash = d.join("in.xml");
+    let v = vol.to_str().unwrap();
+    let c = clash.to_str().unwrap();
+    assert_bad_input(&voxtau(&["export", "mitsuba", "--grid", v, "--out", c]), &["in.vol"]);
+    assert!(!other.exists() && !clash.exists() && !not_xml.exists());
+}

@@ -36,6 +36,7 @@
 
 mod dda;
 pub mod lattice;
+pub mod mitsuba;
 pub mod rays_io;
 pub mod render;
 
