@@ -81,10 +81,11 @@ pub fn parse_size(text: &str) -> Result<(usize, usize)> {
 pub enum MethodArg {
     /// The exact voxel walk.
     Dda,
-    /// A trained model (`--model`): the whole grid as one volume, or bricks with `--brick`.
+    /// The learned model (built in, or `--model`), compositing bricks of 8 at 8 bits within a
+    /// 25th of the dense grid unless told otherwise (`--brick whole`: one volume).
     Neural,
-    /// The non-learned baseline: the least-squares 64-number linear code of each volume (or
-    /// brick, with `--brick`), read along each ray's exact chords; no `--model`.
+    /// The non-learned baseline: the least-squares 64-number linear code of each brick (the
+    /// same defaults), read along each ray's exact chords; no `--model`.
     Linear,
 }
 
