@@ -226,13 +226,19 @@ fn export_mitsuba_writes_the_scene_and_its_grid_and_refuses_bad_flags() {
     }
     let not_xml = d.join("scene.txt");
     let n = not_xml.to_str().unwrap();
-    assert_bad_input(&voxtau(&["export", "mitsuba", "--grid", src, "--out", n]), &[".xml"]);
+    assert_bad_input(
+        &voxtau(&["export", "mitsuba", "--grid", src, "--out", n]),
+        &[".xml"],
+    );
     // The grid's .vol would overwrite the input.
     let vol = d.join("in.vol");
     std::fs::copy(d.join("scene.vol"), &vol).unwrap();
     let clash = d.join("in.xml");
     let v = vol.to_str().unwrap();
     let c = clash.to_str().unwrap();
-    assert_bad_input(&voxtau(&["export", "mitsuba", "--grid", v, "--out", c]), &["in.vol"]);
+    assert_bad_input(
+        &voxtau(&["export", "mitsuba", "--grid", v, "--out", c]),
+        &["in.vol"],
+    );
     assert!(!other.exists() && !clash.exists() && !not_xml.exists());
 }

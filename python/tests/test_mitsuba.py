@@ -8,7 +8,8 @@ import pytest
 import voxtau
 from test_voxtau import ROOT, run, varied_sigma
 
-mi = pytest.importorskip("mitsuba")  # installed by .ci/run: never skipped there
+import mitsuba as mi  # installed by .ci/run beside the module: a missing Mitsuba fails, never skips
+
 mi.set_variant("scalar_rgb")
 
 CASES = [

@@ -95,7 +95,8 @@ def test_compositor_answers_as_the_cli(tmp_path):
 
 
 def test_render_matches_the_cli_exr(tmp_path, grid):
-    mi = pytest.importorskip("mitsuba")
+    import mitsuba as mi  # reads the EXR; installed by .ci/run
+
     mi.set_variant("scalar_rgb")
     grid.write(tmp_path / "g.vol")
     run("render", "--grid", tmp_path / "g.vol", "--phi", 30, "--theta", 60, "--size", "40x24",
