@@ -17,7 +17,7 @@ class Grid:
 
     def __init__(
         self,
-        sigma: npt.NDArray[np.float32],
+        sigma: Union[npt.NDArray[np.float32], npt.NDArray[np.float64]],
         lo: Tuple[float, float, float] = (0.0, 0.0, 0.0),
         hi: Tuple[float, float, float] = (1.0, 1.0, 1.0),
     ) -> None: ...

@@ -176,16 +176,24 @@ struct Grid {
 
 #[pymethods]
 impl Grid {
-    /// A grid from an `(nz, ny, nx)` float32 array of σ_t (finite, ≥ 0) over the box `lo`..`hi`
+    /// A grid from an `(nz, ny, nx)` float32 (or float64) array of σ_t (finite, ≥ 0) over the box `lo`..`hi`
     /// (world units; the unit cube by default).
     #[new]
     #[pyo3(signature = (sigma, lo = (0.0, 0.0, 0.0), hi = (1.0, 1.0, 1.0)))]
     fn new(sigma: &Bound<'_, PyAny>, lo: (f32, f32, f32), hi: (f32, f32, f32)) -> PyResult<Self> {
-        let Ok(sigma) = sigma.extract::<numpy::PyReadonlyArray3<'_, f32>>() else {
-            return Err(bad("sigma must be an (nz, ny, nx) float32 array"));
-        };
-        let [nz, ny, nx]: [usize; 3] = sigma.shape().try_into().expect("three axes");
-        let values: Vec<f32> = sigma.as_array().iter().copied().collect();
+        // float32 as stored; float64 rounded to it (as writing a .vol would).
+        let ([nz, ny, nx], values): ([usize; 3], Vec<f32>) =
+            if let Ok(a) = sigma.extract::<numpy::PyReadonlyArray3<'_, f32>>() {
+                let shape = a.shape().try_into().expect("three axes");
+                (shape, a.as_array().iter().copied().collect())
+            } else if let Ok(a) = sigma.extract::<numpy::PyReadonlyArray3<'_, f64>>() {
+                let shape = a.shape().try_into().expect("three axes");
+                (shape, a.as_array().iter().map(|&v| v as f32).collect())
+            } else {
+                return Err(bad(
+                    "sigma must be an (nz, ny, nx) float32 or float64 array",
+                ));
+            };
         let bounds = Bounds::new(Vec3::from(lo), Vec3::from(hi)).map_err(py_err)?;
         let inner = VoxelGrid::new([nx, ny, nz], bounds, values).map_err(py_err)?;
         Ok(Grid { inner })

@@ -123,6 +123,9 @@ def test_numpy_round_trips_through_every_format(tmp_path):
     g = voxtau.Grid(sigma, lo=(0.0, 0.0, 0.0), hi=(1.75, 1.5, 1.25))
     assert g.resolution == (7, 6, 5)
     assert np.array_equal(g.sigma, sigma)
+    # float64 and non-contiguous views are read in logical order, rounded to float32.
+    wide = voxtau.Grid(sigma.astype(np.float64).transpose(0, 1, 2)[:, :, ::-1])
+    assert np.array_equal(wide.sigma, sigma[:, :, ::-1])
     for name in ["g.vol", "g.npy", "g.vdb"]:
         g.write(tmp_path / name)
         bounds = (0.0, 0.0, 0.0, 1.75, 1.5, 1.25) if name.endswith(".npy") else None
@@ -137,6 +140,8 @@ def test_numpy_round_trips_through_every_format(tmp_path):
 def test_errors_are_python_exceptions_with_the_cli_message(tmp_path):
     with pytest.raises(ValueError, match="float32"):
         voxtau.Grid(np.zeros((2, 2), np.float32))
+    with pytest.raises(ValueError, match="float32"):
+        voxtau.Grid(np.zeros((2, 2, 2), np.int32))
     with pytest.raises(ValueError, match="sigma_t at voxel"):
         voxtau.Grid(np.full((2, 2, 2), -1.0, np.float32))
     g = voxtau.Grid(np.ones((2, 2, 2), np.float32))
