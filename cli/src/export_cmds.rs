@@ -1,6 +1,6 @@
 //! `export mitsuba`: a Mitsuba 3 scene of a grid under `voxtau render`'s view.
 
-use crate::shared::args::{GridRead, parse_size};
+use crate::shared::args::{GridRead, check_angles, parse_size};
 use crate::shared::failure::{Result, bad_argument};
 use crate::shared::load::read_grid;
 use crate::shared::paths::check_distinct;
@@ -52,12 +52,7 @@ pub fn run(command: ExportCommand, ui: &Ui) -> Result<()> {
 
 fn mitsuba(args: MitsubaArgs, ui: &Ui) -> Result<()> {
     let (width, height) = parse_size(&args.size)?;
-    if !(args.phi.is_finite() && args.theta.is_finite()) {
-        return Err(bad_argument(format!(
-            "angles phi {} and theta {} must be finite",
-            args.phi, args.theta
-        )));
-    }
+    check_angles(args.phi, args.theta)?;
     if !(0.0..=1.0).contains(&args.albedo) {
         return Err(bad_argument(format!(
             "--albedo {} must lie in 0..=1",

@@ -1,6 +1,6 @@
 //! `trace` and `render`: throughput of rays from files, and images under a directional light.
 
-use crate::shared::args::{GridRead, MethodArgs, parse_size};
+use crate::shared::args::{GridRead, MethodArgs, check_angles, parse_size};
 use crate::shared::failure::{Result, bad_argument};
 use crate::shared::images::{image_is_png, render_image, write_image};
 use crate::shared::load::read_grid;
@@ -103,12 +103,7 @@ pub fn render(args: RenderArgs, ui: &Ui) -> Result<()> {
     let mut inputs = vec![("--grid", args.grid.as_path())];
     inputs.extend(model_input(&args.how));
     check_distinct(&inputs, &outputs)?;
-    if !(args.phi.is_finite() && args.theta.is_finite()) {
-        return Err(bad_argument(format!(
-            "angles phi {} and theta {} must be finite",
-            args.phi, args.theta
-        )));
-    }
+    check_angles(args.phi, args.theta)?;
     if !(1..=16).contains(&args.samples) {
         return Err(bad_argument(format!(
             "--samples {} must lie in 1..=16",

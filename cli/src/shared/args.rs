@@ -59,6 +59,16 @@ pub fn parse_bounds(text: &str) -> Result<Bounds> {
 /// The largest image edge, pixels.
 pub const MAX_IMAGE_EDGE: usize = 16384;
 
+/// Light angles (degrees) must be finite numbers.
+pub fn check_angles(phi: f64, theta: f64) -> Result<()> {
+    if !(phi.is_finite() && theta.is_finite()) {
+        return Err(bad_argument(format!(
+            "angles phi {phi} and theta {theta} must be finite"
+        )));
+    }
+    Ok(())
+}
+
 /// Parses `WIDTHxHEIGHT`.
 pub fn parse_size(text: &str) -> Result<(usize, usize)> {
     let bad = || {
