@@ -313,10 +313,7 @@ fn read_grid(
         .transpose()
         .map_err(py_err)?;
     let inner = py
-        .allow_threads(|| match format {
-            GridFormat::Vdb => io::vdb::read_vdb(&path, vdb_grid.as_deref()),
-            _ => io::read_grid(&path, bounds),
-        })
+        .allow_threads(|| io::read_grid_named(&path, bounds, vdb_grid.as_deref()))
         .map_err(py_err)?;
     Ok(Grid { inner })
 }

@@ -44,12 +44,8 @@ fn read_options<'a>(
 
 /// Reads a grid, with `--bounds` for `.npy` and `--vdb-grid` for `.vdb`.
 pub fn read_grid(path: &Path, read: &GridRead) -> Result<VoxelGrid> {
-    Ok(match read_options(path, read)? {
-        (_, vdb_grid) if GridFormat::from_path(path)? == GridFormat::Vdb => {
-            io::vdb::read_vdb(path, vdb_grid)?
-        }
-        (bounds, _) => io::read_grid(path, bounds)?,
-    })
+    let (bounds, vdb_grid) = read_options(path, read)?;
+    Ok(io::read_grid_named(path, bounds, vdb_grid)?)
 }
 
 /// Describes a grid file without reading all of a `.vol` or `.npy` into memory.

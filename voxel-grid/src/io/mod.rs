@@ -235,10 +235,19 @@ impl GridFormat {
 /// (the unit cube when `None`); `.vol` and `.vdb` files carry their own. A `.vdb` gives its grid
 /// called `density`, or its only grid (see [`vdb::read_vdb`] to name one).
 pub fn read_grid(path: &Path, npy_bounds: Option<Bounds>) -> Result<VoxelGrid, IoError> {
+    read_grid_named(path, npy_bounds, None)
+}
+
+/// [`read_grid`], taking grid `vdb_grid` from a `.vdb` (`None`: as [`vdb::read_vdb`] chooses).
+pub fn read_grid_named(
+    path: &Path,
+    npy_bounds: Option<Bounds>,
+    vdb_grid: Option<&str>,
+) -> Result<VoxelGrid, IoError> {
     match GridFormat::from_path(path)? {
         GridFormat::Vol => read_vol(path),
         GridFormat::Npy => read_npy(path, npy_bounds.unwrap_or_else(Bounds::unit)),
-        GridFormat::Vdb => vdb::read_vdb(path, None),
+        GridFormat::Vdb => vdb::read_vdb(path, vdb_grid),
     }
 }
 
