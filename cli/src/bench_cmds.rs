@@ -49,6 +49,16 @@ pub struct BenchTradeoffArgs {
     /// Brick sizes for the neural compositor.
     #[arg(long, value_delimiter = ',', default_value = "4,8,16")]
     bricks: Vec<usize>,
+    /// How many times smaller than the dense grid (f32 per voxel) the refined brick rows are,
+    /// comma-separated: the learned model, the linear code and the block-mean control are each
+    /// measured at every budget (2 to 10000; 25 is the demo's operating point).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "25",
+        value_parser = clap::value_parser!(u32).range(2..=10000)
+    )]
+    compression: Vec<u32>,
     /// Output folder for `tradeoff.md` and `tradeoff.json`.
     #[arg(long)]
     out: PathBuf,
@@ -75,7 +85,15 @@ fn bench_tradeoff(args: BenchTradeoffArgs, ui: &Ui) -> Result<()> {
         })
         .collect::<Result<Vec<_>>>()?;
     let models: Vec<_> = models.iter().map(|(l, m)| (*l, m)).collect();
-    let rows = tradeoff(&grid, &models, &args.bricks, args.runs as usize, ui)?;
+    let compressions: Vec<usize> = args.compression.iter().map(|&c| c as usize).collect();
+    let rows = tradeoff(
+        &grid,
+        &models,
+        &args.bricks,
+        &compressions,
+        args.runs as usize,
+        ui,
+    )?;
     write_tradeoff(&args.out, &rows)?;
     print_line(&tradeoff_markdown(&rows));
     Ok(())

@@ -1,7 +1,7 @@
 //! `demo`: the main job on a built-in scene — exact and neural renders of three views with error
 //! heat maps, the run time against error table and plot, and a report beside the paper's figures.
 
-use crate::shared::args::{ModelMethodArg, TracerArgs, demo_options};
+use crate::shared::args::{DEFAULT_COMPRESSION, ModelMethodArg, TracerArgs, demo_options};
 use crate::shared::describe::describe;
 use crate::shared::failure::{Result, create_dir};
 use crate::shared::paths::check_distinct;
@@ -89,6 +89,7 @@ pub fn run(args: DemoArgs, ui: &Ui) -> Result<()> {
             (ModelMethodArg::Linear.label(), &linear),
         ],
         &[4, 8, 16],
+        &[DEFAULT_COMPRESSION],
         3,
         ui,
     )?;

@@ -756,6 +756,8 @@ fn tsne_and_tradeoff_write_their_tables_and_plots() {
         grid.to_str().unwrap(),
         "--bricks",
         "4,8",
+        "--compression",
+        "25,50",
         "--runs",
         "1",
         "--out",
@@ -767,10 +769,23 @@ fn tsne_and_tradeoff_write_their_tables_and_plots() {
     let rows = rows.as_array().unwrap();
     // Eight DDA rows (skipping, downsampled as dense f32 and as 8-bit bricks, early exit), then
     // per brick configuration the learned brick model (bricks of 8 only) and the linear code:
-    // 4 (linear), 8 (both), the demo's (both); then the learned model's block-mean control.
-    assert_eq!(rows.len(), 14);
-    assert_eq!(rows[13]["method"], "block-mean bricks (control)");
-    assert_eq!(rows[13]["weight_bytes"].as_u64(), Some(0));
+    // 4 (linear), 8 (both), refined within dense/25 and dense/50 (both); then the learned
+    // model's block-mean control at each budget.
+    assert_eq!(rows.len(), 17);
+    for (row, budget) in [
+        (11, "dense/25"),
+        (13, "dense/50"),
+        (15, "dense/25"),
+        (16, "dense/50"),
+    ] {
+        let parameters = rows[row]["parameters"].as_str().unwrap();
+        assert!(parameters.contains(budget), "{parameters}");
+        assert!(rows[row]["bytes"].as_u64().unwrap() <= 16 * 16 * 16 * 4 / 25);
+    }
+    for row in [15, 16] {
+        assert_eq!(rows[row]["method"], "block-mean bricks (control)");
+        assert_eq!(rows[row]["weight_bytes"].as_u64(), Some(0));
+    }
     assert_eq!(rows[0]["scores"]["wmape"].as_f64(), Some(0.0));
     assert_eq!(rows[8]["method"], "linear code compositor (non-learned)");
     assert_eq!(rows[9]["method"], "neural compositor");

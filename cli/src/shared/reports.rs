@@ -1,7 +1,7 @@
 //! The reports that `compare`, `bench tradeoff` and the demo write: exact and neural renders of
 //! the same pixels side by side, and run time against error of every method on one set of rays.
 
-use super::args::{DEFAULT_BRICK, DEFAULT_COMPRESSION, TracerArgs, demo_options};
+use super::args::{DEFAULT_BRICK, TracerArgs, demo_options};
 use super::failure::{Failure, Result, create_dir};
 use super::images::{HEAT_SCALE, Panel, render_image, write_image, write_panels};
 use super::progress::Ui;
@@ -408,6 +408,7 @@ pub fn tradeoff(
     grid: &VoxelGrid,
     models: &[(&str, &Representation)],
     bricks: &[usize],
+    compressions: &[usize],
     runs: usize,
     ui: &Ui,
 ) -> Result<Vec<TradeoffRow>> {
@@ -486,13 +487,12 @@ pub fn tradeoff(
         .iter()
         .map(|&b| (compositor::Options::new(b), format!("brick {b}")))
         .collect();
-    configs.push((
-        demo_options(grid),
-        format!(
-            "brick {}, 8-bit latents, split within dense/{}",
-            DEFAULT_BRICK, DEFAULT_COMPRESSION
-        ),
-    ));
+    for &compression in compressions {
+        configs.push((
+            refined_options(grid, compression),
+            format!("brick {DEFAULT_BRICK}, 8-bit latents, split within dense/{compression}"),
+        ));
+    }
     for ((options, name), (label, model)) in configs
         .iter()
         .flat_map(|c| models.iter().map(move |m| (c, m)))
@@ -517,16 +517,15 @@ pub fn tradeoff(
         )?;
     }
     // The learned brick model's control: block means in its code's bytes, refined the same way.
-    let options = demo_options(grid);
-    if options.brick_size == neural_model::brick::BRICK {
+    for &compression in compressions {
         let t = Instant::now();
-        let comp = compositor::BrickCompositor::block_mean(grid, options)?;
+        let comp =
+            compositor::BrickCompositor::block_mean(grid, refined_options(grid, compression))?;
         let encode = t.elapsed().as_secs_f64();
         measure(
             "block-mean bricks (control)",
             format!(
-                "brick 8, 64 8-bit block means per brick, refined like the learned model within dense/{} (encoded in {:.0} ms)",
-                DEFAULT_COMPRESSION,
+                "brick 8, 64 8-bit block means per brick, refined like the learned model within dense/{compression} (encoded in {:.0} ms)",
                 1e3 * encode
             ),
             (comp.stats().representation_bytes, 0),
@@ -534,6 +533,14 @@ pub fn tradeoff(
         )?;
     }
     Ok(rows)
+}
+
+/// The demo's operating point with the budget `compression`× smaller than the dense grid.
+fn refined_options(grid: &VoxelGrid, compression: usize) -> compositor::Options {
+    compositor::Options {
+        max_bytes: Some(grid.sigma_t().len() * 4 / compression),
+        ..demo_options(grid)
+    }
 }
 
 /// The files `write_tradeoff` writes into its folder.
