@@ -292,6 +292,7 @@ impl<'a> Compositor<'a> {
             residual_octants: 0,
             coarse_octants: 0,
             stored_octants: 0,
+            interpolated_octants: 0,
             representation_bytes: unique * latent_bytes + index_bytes + splits.len() * 8 * 4,
             dense_bytes: res.iter().product::<usize>() * 4,
         };

@@ -5,20 +5,26 @@
 //!
 //! The model reads blocks across brick faces (a brick's decoder sees its neighbours' numbers), so
 //! every occupied brick keeps its code; identical codes (a solid interior) are stored once.
+//! Where the model's code stores block means, each octant reads either the decoder's field or
+//! the block means interpolated (the decoder's starting point, mass kept per block), whichever
+//! its probe lines prefer — a byte of flags per occupied brick, counted: on smooth media the
+//! decoder is not better than the interpolation, and this keeps it from being worse.
 //! Within a byte budget ([`Options::max_bytes`]) the octants the model decodes worst are refined
 //! up a ladder of occupancy masks and 4- and 8-bit voxels ([`crate::refine`]), ranked by the τ
 //! error they remove per byte.
 //!
 //! [`BrickCompositor::block_mean`] is the control: the same bytes, the same refinement and the
-//! same tracing with each block's mean in place of the model's decoding, so the gap between the
-//! two is what the learning adds.
+//! same tracing with the block means interpolated trilinearly (the decoder's starting point, mass
+//! kept per block) in place of the model's decoding, so the gap between the two is what the
+//! learning adds.
 
 use crate::encode::Distinct;
 use crate::refine::Refinement;
 use crate::{CompositorError, Options, Stats};
 use ground_truth::{DdaTracer, Ray, Skipping, Throughput, ThroughputEstimator, TraceError};
 use neural_model::brick::{
-    BRICK, BrickCode, BrickModel, DecodedFields, Encoder, Scene, VOXELS, code_bytes, stored_mean,
+    BRICK, BrickCode, BrickModel, DecodedFields, Encoder, Scene, VOXELS, block_voxels, code_bytes,
+    conserve_block_mass, interpolated_fields, stored_mean,
 };
 use rayon::prelude::*;
 use voxel_grid::VoxelGrid;
@@ -34,7 +40,8 @@ enum Coder<'m> {
     /// The learned brick model.
     Learned(&'m BrickModel),
     /// The non-learned control at the same bytes: each 2×2×2 block's mean σ, stored like a
-    /// latent number (8 bits of the brick's scale), written on the block's eight voxels.
+    /// latent number (8 bits of the brick's scale), interpolated trilinearly (the decoder's
+    /// starting point) and scaled to the block's stored mass.
     BlockMean,
 }
 
@@ -87,13 +94,25 @@ impl BrickCompositor {
         let scene = Scene::of(res, &local);
         let n = scene.occupied.len();
         let truth = brick_values(&scene, res, &local);
-        let (codes, fields) = match coder {
+        let (codes, fields, flag_bytes, interpolated_octants) = match coder {
             Coder::Learned(model) => {
                 let codes = model.encode(&scene, res, &local, options.latent_bits)?;
-                let fields = model.decode_fields(&scene, &codes)?;
-                (codes, fields)
+                let decoded = model.decode_fields(&scene, &codes)?;
+                if model.encoder() == Encoder::BlockMean {
+                    // Each octant keeps the decoder's field or the interpolation it starts
+                    // from, whichever its probes prefer: a byte of flags per occupied brick.
+                    let (fields, chosen) =
+                        choose_fields(&truth, decoded, interpolated(&scene, &codes));
+                    (codes, fields, n, chosen)
+                } else {
+                    (codes, decoded, 0, 0)
+                }
             }
-            Coder::BlockMean => block_means(&scene, &truth, options.latent_bits),
+            Coder::BlockMean => {
+                let codes = block_means(&scene, &truth, options.latent_bits);
+                let fields = interpolated(&scene, &codes);
+                (codes, fields, 0, 0)
+            }
         };
         // Codes of block means store each block's σ mass: a masked octant spreads exactly that.
         let stores_means = match coder {
@@ -115,7 +134,7 @@ impl BrickCompositor {
         }
         let unique = distinct.contents.len();
         let bricks = scene.bricks.iter().product::<usize>();
-        let mut bytes = bricks * 4 + unique * code_bytes(options.latent_bits);
+        let mut bytes = bricks * 4 + unique * code_bytes(options.latent_bits) + flag_bytes;
         let (raw, bought, decoded) = match options.max_bytes {
             Some(budget) => {
                 let mut refinement =
@@ -162,6 +181,7 @@ impl BrickCompositor {
             residual_octants: bought.residuals,
             coarse_octants: bought.coarse,
             stored_octants: bought.stored,
+            interpolated_octants,
             representation_bytes: bytes,
             dense_bytes: res.iter().product::<usize>() * 4,
         };
@@ -199,38 +219,53 @@ fn brick_values(scene: &Scene, res: [usize; 3], local: &[f32]) -> Vec<f32> {
     truth
 }
 
-/// The block-mean control's codes and fields: per brick, each 2×2×2 block's mean σ_local over
-/// the brick's scale, stored at `bits` as the block-mean encoder stores it, written on the
-/// block's voxels (a mip-map level at voxel resolution).
-fn block_means(scene: &Scene, truth: &[f32], bits: u8) -> (Vec<BrickCode>, DecodedFields) {
-    let codes: Vec<BrickCode> = truth
+/// The control's codes: per brick, each 2×2×2 block's mean σ_local over the brick's scale,
+/// stored at `bits` as the block-mean encoder stores it.
+fn block_means(scene: &Scene, truth: &[f32], bits: u8) -> Vec<BrickCode> {
+    truth
         .par_chunks(VOXELS)
         .zip(&scene.scales)
         .map(|(brick, &scale)| BrickCode {
             scale,
             latent: std::array::from_fn(|k| {
-                let [bx, by, bz] = [k % 4, (k / 4) % 4, k / 16].map(|c| 2 * c);
-                let sum: f32 = (0..8)
-                    .map(|s| {
-                        let (x, y, z) = (bx + (s & 1), by + ((s >> 1) & 1), bz + (s >> 2));
-                        brick[x + BRICK * (y + BRICK * z)]
-                    })
-                    .sum();
+                let sum: f32 = block_voxels(k).iter().map(|&v| brick[v]).sum();
                 stored_mean(sum / 8.0 / scale, bits)
             }),
         })
-        .collect();
-    let density: Vec<f32> = codes
-        .iter()
-        .flat_map(|c| {
-            (0..VOXELS).map(|v| {
-                let (x, y, z) = (v % 8, (v / 8) % 8, v / 64);
-                c.scale * c.latent[x / 2 + 4 * (y / 2 + 4 * (z / 2))]
-            })
-        })
-        .collect();
-    let occupied = density.iter().map(|&d| d > 0.0).collect();
-    (codes, DecodedFields { density, occupied })
+        .collect()
+}
+
+/// Block means read without learning: interpolated trilinearly between the numbers (across
+/// brick faces, the decoder's starting point), then scaled so each block holds its stored mass
+/// (a mip-map level, filtered and mass-exact).
+fn interpolated(scene: &Scene, codes: &[BrickCode]) -> DecodedFields {
+    let mut fields = interpolated_fields(scene, codes);
+    conserve_block_mass(&mut fields, codes);
+    fields
+}
+
+/// Per octant, the interpolated fields where their probe τ error against `truth` is smaller and
+/// they flip M on no more probe lines, the decoder's elsewhere (both `n × 512`); and how many
+/// octants took the interpolation.
+fn choose_fields(
+    truth: &[f32],
+    decoded: DecodedFields,
+    interpolated: DecodedFields,
+) -> (DecodedFields, usize) {
+    let prefer = crate::refine::prefer_second(truth, &decoded, &interpolated);
+    let mut fields = decoded;
+    let mut chosen = 0;
+    for (i, octants) in prefer.iter().enumerate() {
+        for k in (0..8).filter(|&k| octants[k]) {
+            chosen += 1;
+            for j in 0..VOXELS / 8 {
+                let at = i * VOXELS + crate::refine::voxel_of(k, j);
+                fields.density[at] = interpolated.density[at];
+                fields.occupied[at] = interpolated.occupied[at];
+            }
+        }
+    }
+    (fields, chosen)
 }
 
 impl ThroughputEstimator for BrickCompositor {

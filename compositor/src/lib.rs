@@ -134,6 +134,9 @@ pub struct Stats {
     pub coarse_octants: usize,
     /// Distinct octants stored voxel by voxel at the latents' bits (68 bytes each at 8).
     pub stored_octants: usize,
+    /// Octants read as the block means interpolated rather than as the decoder writes them,
+    /// where the probes prefer it (the learned brick model; a byte of flags per occupied brick).
+    pub interpolated_octants: usize,
     /// Bytes of the representation: the unique latents (f32) plus the brick index (u32 per brick).
     pub representation_bytes: usize,
     /// Bytes of the dense grid (f32 per voxel).

@@ -140,7 +140,7 @@ fn probe_lines() -> Vec<Vec<(u32, f64)>> {
 }
 
 /// Brick voxel (x fastest) of voxel `j` of octant `k`.
-fn voxel_of(k: usize, j: usize) -> usize {
+pub(crate) fn voxel_of(k: usize, j: usize) -> usize {
     let (ox, oy, oz) = ((k & 1) * HALF, ((k >> 1) & 1) * HALF, (k >> 2) * HALF);
     ox + j % HALF + BRICK * (oy + (j / HALF) % HALF + BRICK * (oz + j / (HALF * HALF)))
 }
@@ -161,6 +161,49 @@ pub(crate) fn stored_octant(sigma: &[f32], bits: u8) -> Vec<f32> {
             } else {
                 0.0
             }
+        })
+        .collect()
+}
+
+/// Per octant of each brick, whether field `b` answers its probe lines better than field `a`
+/// against `truth` (all `n × 512`, σ_local; a field is its density where occupied): a smaller
+/// Σ|τ − τ̂| — the measure every rung is priced by — without flipping M on more lines.
+pub(crate) fn prefer_second(truth: &[f32], a: &DecodedFields, b: &DecodedFields) -> Vec<[bool; 8]> {
+    let lines: Vec<Vec<(usize, f32)>> = probe_lines()
+        .into_iter()
+        .map(|line| {
+            line.into_iter()
+                .map(|(c, l)| (c as usize, 0.5 * l as f32))
+                .collect()
+        })
+        .collect();
+    truth
+        .par_chunks(VOXELS)
+        .enumerate()
+        .map(|(i, truth)| {
+            let gated = |f: &DecodedFields, k: usize| -> [f32; OCTANT] {
+                std::array::from_fn(|j| {
+                    let v = i * VOXELS + voxel_of(k, j);
+                    if f.occupied[v] { f.density[v] } else { 0.0 }
+                })
+            };
+            std::array::from_fn(|k| {
+                let (t, fa, fb) = (octant(truth, k), gated(a, k), gated(b, k));
+                if fa == fb {
+                    return false;
+                }
+                let (mut error, mut flips) = ([0.0f64; 2], [0usize; 2]);
+                for line in &lines {
+                    let depth = |f: &[f32]| -> f32 { line.iter().map(|&(c, l)| l * f[c]).sum() };
+                    let hit = |f: &[f32]| line.iter().any(|&(c, _)| f[c] > 0.0);
+                    let (tau, m) = ((-depth(&t)).exp(), hit(&t));
+                    for (s, f) in [&fa, &fb].into_iter().enumerate() {
+                        error[s] += (tau - (-depth(f)).exp()).abs() as f64;
+                        flips[s] += usize::from(hit(f) != m);
+                    }
+                }
+                error[1] < error[0] && flips[1] <= flips[0]
+            })
         })
         .collect()
 }

@@ -207,7 +207,8 @@ fn bytes_are_the_index_plus_the_distinct_codes_plus_the_stored_sub_bricks() {
         .collect();
     distinct.sort();
     distinct.dedup();
-    let expected = 125 * 4 + distinct.len() * code_bytes(8);
+    // A byte of flags per occupied brick says which octants read the interpolated block means.
+    let expected = 125 * 4 + distinct.len() * code_bytes(8) + scene.occupied.len();
     assert_eq!(code_bytes(8), 64 + 4);
     let plain = Options {
         max_bytes: None,
@@ -249,4 +250,41 @@ fn bytes_are_the_index_plus_the_distinct_codes_plus_the_stored_sub_bricks() {
             + refined.stored_octants * 68,
         "{refined:?}"
     );
+}
+
+#[test]
+fn the_learned_model_beats_its_non_learned_control_where_bytes_are_scarce() {
+    let model = committed();
+    // Budgets where the ladder cannot store every octant (the torus is sparse: it fits whole
+    // at dense/40), so what the decoder writes counts.
+    let at = |grid: &VoxelGrid, compression: usize| Options {
+        max_bytes: Some(grid.sigma_t().len() * 4 / compression),
+        ..demo_options(grid)
+    };
+    let torus = torus(64, 30.0);
+    let cloud =
+        voxel_grid::generate::generate(voxel_grid::generate::Shape::Cloud, 64, 8.0, 0x33).unwrap();
+    for (name, grid, compression, ratio) in [
+        ("torus σ 30", &torus, 100, 0.8),
+        ("smooth cloud", &cloud, 40, 1.05),
+    ] {
+        let options = at(grid, compression);
+        let rays = rays(grid.bounds(), 4000, 5);
+        let learned = BrickCompositor::new(&model, grid, options).unwrap();
+        let control = BrickCompositor::block_mean(grid, options).unwrap();
+        for c in [&learned, &control] {
+            assert!(c.stats().representation_bytes <= options.max_bytes.unwrap());
+        }
+        let (a, _) = scores(grid, &learned, &rays);
+        let (b, _) = scores(grid, &control, &rays);
+        assert!(a <= ratio * b, "{name}: learned {a} vs control {b}");
+        if name == "smooth cloud" {
+            // Where the decoder is no better than the interpolation, octants read the latter.
+            assert!(
+                learned.stats().interpolated_octants > 0,
+                "{:?}",
+                learned.stats()
+            );
+        }
+    }
 }

@@ -22,6 +22,10 @@
 //!   0.02–100 per brick edge), with the numbers at 8 bits and the occupancy gate hard on the
 //!   forward pass (straight-through gradients), plus a small occupancy cross-entropy; not a σ
 //!   reconstruction error, which weighs every voxel alike.
+//! - **Interpolation beside it.** [`interpolated_fields`] is the decoder's starting point alone
+//!   (no learning) and [`conserve_block_mass`] scales a field to the masses block-mean codes
+//!   store: the compositor reads each octant from whichever of the two answers its probe lines
+//!   better, since on smooth media the decoder is no better than the interpolation.
 //! - **Scale apart.** Patterns are normalised to peak 1 and the scale enters the networks as
 //!   `ln σ_scale`, so one model covers every optical thickness; there is no domain to leave.
 
@@ -714,6 +718,100 @@ impl BrickModel {
     }
 }
 
+/// The decoder's starting point without the learning: each voxel's σ_local interpolated
+/// trilinearly between the numbers of its block and its neighbours (across brick faces, as the
+/// decoder reads them), occupied where positive — the non-learned control for the decoder.
+pub fn interpolated_fields(scene: &Scene, codes: &[BrickCode]) -> DecodedFields {
+    // Every block's σ_local on the block lattice (0 for empty bricks).
+    let dims = scene.bricks.map(|n| 4 * n);
+    let mut blocks = vec![0.0f32; dims.iter().product()];
+    for (i, code) in codes.iter().enumerate() {
+        let b = scene.brick_coords(scene.occupied[i]);
+        for (k, &number) in code.latent.iter().enumerate() {
+            let c = block_coords(k);
+            let g: [usize; 3] = std::array::from_fn(|a| 4 * b[a] + c[a]);
+            blocks[g[0] + dims[0] * (g[1] + dims[1] * g[2])] = number * code.scale;
+        }
+    }
+    // A voxel sits a quarter block from its block's centre: 3/4 of its block and 1/4 of the
+    // neighbour on its side, per axis (outside the lattice reads 0).
+    let taps = |g: usize, side: usize, n: usize| -> [(Option<usize>, f32); 2] {
+        let other = if side == 1 {
+            g.checked_add(1).filter(|&o| o < n)
+        } else {
+            g.checked_sub(1)
+        };
+        [(Some(g), 0.75), (other, 0.25)]
+    };
+    let density: Vec<f32> = (0..scene.occupied.len())
+        .into_par_iter()
+        .flat_map_iter(|i| {
+            let b = scene.brick_coords(scene.occupied[i]);
+            let blocks = &blocks;
+            (0..VOXELS).map(move |v| {
+                let p = [v % BRICK, (v / BRICK) % BRICK, v / (BRICK * BRICK)];
+                let [tx, ty, tz] =
+                    std::array::from_fn(|a| taps(4 * b[a] + p[a] / 2, p[a] % 2, dims[a]));
+                let mut sum = 0.0;
+                for (z, wz) in tz {
+                    let Some(z) = z else { continue };
+                    for (y, wy) in ty {
+                        let Some(y) = y else { continue };
+                        for (x, wx) in tx {
+                            let Some(x) = x else { continue };
+                            sum += wx * wy * wz * blocks[x + dims[0] * (y + dims[1] * z)];
+                        }
+                    }
+                }
+                sum
+            })
+        })
+        .collect();
+    let occupied = density.iter().map(|&d| d > 0.0).collect();
+    DecodedFields { density, occupied }
+}
+
+/// The voxels (x fastest in the 8³ brick) of block `k` (blocks x fastest in the 4³).
+pub fn block_voxels(k: usize) -> [usize; 8] {
+    let [bx, by, bz] = block_coords(k).map(|c| 2 * c);
+    std::array::from_fn(|s| {
+        (bx + (s & 1)) + BRICK * ((by + ((s >> 1) & 1)) + BRICK * (bz + (s >> 2)))
+    })
+}
+
+/// Scales each 2×2×2 block's decoded density so that the voxels called occupied hold the σ
+/// mass its code stores (8 × number × scale, for codes of block means): the decoder says where
+/// in the block σ sits, the code how much. A block with mass but no voxel called occupied is
+/// occupied whole (its density spread as decoded); a block of zero mass is emptied.
+pub fn conserve_block_mass(fields: &mut DecodedFields, codes: &[BrickCode]) {
+    fields
+        .density
+        .par_chunks_mut(VOXELS)
+        .zip(fields.occupied.par_chunks_mut(VOXELS))
+        .zip(codes.par_iter())
+        .for_each(|((density, occupied), code)| {
+            for (k, &number) in code.latent.iter().enumerate() {
+                let voxels = block_voxels(k);
+                let mass = 8.0 * number * code.scale;
+                if mass <= 0.0 {
+                    voxels.iter().for_each(|&v| occupied[v] = false);
+                    continue;
+                }
+                if voxels.iter().all(|&v| !occupied[v]) {
+                    voxels.iter().for_each(|&v| occupied[v] = true);
+                }
+                let held: f32 = voxels
+                    .iter()
+                    .filter(|&&v| occupied[v])
+                    .map(|&v| density[v])
+                    .sum();
+                if held > 0.0 && held.is_finite() {
+                    voxels.iter().for_each(|&v| density[v] *= mass / held);
+                }
+            }
+        });
+}
+
 /// A block's mean (over its brick's scale, in [0, 1]) as stored at `bits`: 8 rounds to the
 /// nearest k/255 and keeps a positive mean at least one step, so the block stays occupied.
 pub fn stored_mean(mean: f32, bits: u8) -> f32 {
@@ -864,6 +962,96 @@ mod tests {
                 [2, 2, 2]
             ]
         );
+    }
+
+    /// Random fields and block-mean codes for `n` bricks (some blocks empty, some with every
+    /// gate shut).
+    fn random_fields(n: usize, seed: u64) -> (DecodedFields, Vec<BrickCode>) {
+        let mut r = voxel_grid::random::SplitMix64::new(seed);
+        let codes: Vec<BrickCode> = (0..n)
+            .map(|_| BrickCode {
+                scale: (0.1 + 5.0 * r.next_f64()) as f32,
+                latent: std::array::from_fn(|_| {
+                    if r.next_f64() < 0.2 {
+                        0.0
+                    } else {
+                        r.next_f64() as f32
+                    }
+                }),
+            })
+            .collect();
+        let density = (0..n * VOXELS)
+            .map(|_| (0.01 + 3.0 * r.next_f64()) as f32)
+            .collect();
+        let occupied = (0..n * VOXELS).map(|_| r.next_f64() < 0.3).collect();
+        (DecodedFields { density, occupied }, codes)
+    }
+
+    #[test]
+    fn conserved_blocks_hold_their_stored_mass_in_the_decoded_proportions() {
+        let (before, codes) = random_fields(6, 3);
+        let mut after = before.clone();
+        conserve_block_mass(&mut after, &codes);
+        let (mut shut, mut empty) = (0, 0);
+        for (i, code) in codes.iter().enumerate() {
+            for k in 0..LATENT {
+                let voxels = block_voxels(k).map(|v| i * VOXELS + v);
+                let mass = 8.0 * code.latent[k] * code.scale;
+                let open: Vec<usize> = voxels
+                    .iter()
+                    .copied()
+                    .filter(|&v| after.occupied[v])
+                    .collect();
+                if mass == 0.0 {
+                    empty += 1;
+                    assert!(open.is_empty());
+                    continue;
+                }
+                if voxels.iter().all(|&v| !before.occupied[v]) {
+                    shut += 1;
+                    assert_eq!(open.len(), 8, "a shut block with mass opens whole");
+                } else {
+                    assert!(open.iter().all(|&v| before.occupied[v]));
+                }
+                let held: f32 = open.iter().map(|&v| after.density[v]).sum();
+                assert!((held - mass).abs() <= 1e-5 * mass, "{held} vs {mass}");
+                // One factor per block: the decoded proportions survive.
+                let ratio = after.density[open[0]] / before.density[open[0]];
+                for &v in &open {
+                    let r = after.density[v] / before.density[v];
+                    assert!((r - ratio).abs() <= 1e-5 * ratio);
+                }
+            }
+        }
+        assert!(shut > 0 && empty > 0, "both cases drawn: {shut}, {empty}");
+    }
+
+    #[test]
+    fn interpolated_fields_read_neighbours_across_faces_at_their_own_scale() {
+        // Bricks 0 and 1 along x hold the same σ_local 0.6 everywhere at different scales; the
+        // interpolation is 0.6 on every voxel not next to the lattice's outer faces, including
+        // those at the shared face.
+        let res = [16, 8, 8];
+        let scene = Scene::from_scales([2, 1, 1], &[1.0, 2.0]);
+        let codes = [1.0f32, 2.0].map(|scale| BrickCode {
+            scale,
+            latent: [0.6 / scale; LATENT],
+        });
+        let fields = interpolated_fields(&scene, &codes);
+        for (slot, at) in [(0usize, 0usize), (1, 8)] {
+            for v in 0..VOXELS {
+                let (x, y, z) = (at + v % 8, (v / 8) % 8, v / 64);
+                let inner = |c: usize, n: usize| c > 0 && c + 1 < n;
+                let got = fields.density[slot * VOXELS + v];
+                assert!(fields.occupied[slot * VOXELS + v]);
+                if inner(x, res[0]) && inner(y, res[1]) && inner(z, res[2]) {
+                    assert!((got - 0.6).abs() < 1e-6, "voxel ({x}, {y}, {z}): {got}");
+                } else {
+                    // Outside the lattice reads 0: the faces fade, to 0.6 × 0.75 per face.
+                    assert!(got < 0.6 && got >= 0.6 * 0.75f32.powi(3) - 1e-6, "{got}");
+                }
+            }
+        }
     }
 
     #[test]
