@@ -22,6 +22,8 @@ const HALF: usize = BRICK / 2;
 const OCTANT: usize = HALF * HALF * HALF;
 /// Probe lines per octant.
 const LINES: usize = 32;
+/// Of them, the lines that choose between two fields ([`prefer_second`]): every fourth.
+const CHOICE_LINES: usize = 8;
 /// Bytes of a refined brick's table: an id per octant (u32), two bytes of flags saying which
 /// octants have an occupancy mask and how each spreads σ, and the u32 offset of its masks.
 pub(crate) const TABLE_BYTES: usize = 8 * 4 + 2 + 4;
@@ -167,7 +169,9 @@ pub(crate) fn stored_octant(sigma: &[f32], bits: u8) -> Vec<f32> {
 
 /// Per octant of each brick, whether field `b` answers its probe lines better than field `a`
 /// against `truth` (all `n × 512`, σ_local; a field is its density where occupied): a smaller
-/// Σ|τ − τ̂| — the measure every rung is priced by — without flipping M on more lines.
+/// Σ|τ − τ̂| — the measure every rung is priced by — without flipping M on more lines. Every
+/// fourth probe line decides: the choice is made on every octant of the grid, and 8 lines cost a
+/// quarter of the time for the same choice on nearly all of them (BENCHMARKS.md).
 pub(crate) fn prefer_second(truth: &[f32], a: &DecodedFields, b: &DecodedFields) -> Vec<[bool; 8]> {
     let lines: Vec<Vec<(usize, f32)>> = probe_lines()
         .into_iter()
@@ -193,7 +197,7 @@ pub(crate) fn prefer_second(truth: &[f32], a: &DecodedFields, b: &DecodedFields)
                     return false;
                 }
                 let (mut error, mut flips) = ([0.0f64; 2], [0usize; 2]);
-                for line in &lines {
+                for line in lines.iter().step_by(LINES / CHOICE_LINES) {
                     let depth = |f: &[f32]| -> f32 { line.iter().map(|&(c, l)| l * f[c]).sum() };
                     let hit = |f: &[f32]| line.iter().any(|&(c, _)| f[c] > 0.0);
                     let (tau, m) = ((-depth(&t)).exp(), hit(&t));

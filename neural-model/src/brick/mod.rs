@@ -734,39 +734,37 @@ pub fn interpolated_fields(scene: &Scene, codes: &[BrickCode]) -> DecodedFields 
         }
     }
     // A voxel sits a quarter block from its block's centre: 3/4 of its block and 1/4 of the
-    // neighbour on its side, per axis (outside the lattice reads 0).
-    let taps = |g: usize, side: usize, n: usize| -> [(Option<usize>, f32); 2] {
-        let other = if side == 1 {
-            g.checked_add(1).filter(|&o| o < n)
-        } else {
-            g.checked_sub(1)
-        };
-        [(Some(g), 0.75), (other, 0.25)]
+    // neighbour on its side, per axis (outside the lattice reads 0, as a zero weight).
+    let taps = |g: usize, side: usize, n: usize| -> [(usize, f32); 2] {
+        match (side, g) {
+            (1, g) if g + 1 < n => [(g, 0.75), (g + 1, 0.25)],
+            (0, g) if g > 0 => [(g, 0.75), (g - 1, 0.25)],
+            _ => [(g, 0.75), (g, 0.0)],
+        }
     };
-    let density: Vec<f32> = (0..scene.occupied.len())
-        .into_par_iter()
-        .flat_map_iter(|i| {
-            let b = scene.brick_coords(scene.occupied[i]);
-            let blocks = &blocks;
-            (0..VOXELS).map(move |v| {
-                let p = [v % BRICK, (v / BRICK) % BRICK, v / (BRICK * BRICK)];
-                let [tx, ty, tz] =
-                    std::array::from_fn(|a| taps(4 * b[a] + p[a] / 2, p[a] % 2, dims[a]));
+    let mut density = vec![0.0f32; scene.occupied.len() * VOXELS];
+    density
+        .par_chunks_mut(VOXELS)
+        .zip(&scene.occupied)
+        .for_each(|(out, &brick)| {
+            let b = scene.brick_coords(brick);
+            let axis: [[[(usize, f32); 2]; BRICK]; 3] = std::array::from_fn(|a| {
+                std::array::from_fn(|p| taps(4 * b[a] + p / 2, p % 2, dims[a]))
+            });
+            for (v, value) in out.iter_mut().enumerate() {
+                let (x, y, z) = (v % BRICK, (v / BRICK) % BRICK, v / (BRICK * BRICK));
                 let mut sum = 0.0;
-                for (z, wz) in tz {
-                    let Some(z) = z else { continue };
-                    for (y, wy) in ty {
-                        let Some(y) = y else { continue };
-                        for (x, wx) in tx {
-                            let Some(x) = x else { continue };
-                            sum += wx * wy * wz * blocks[x + dims[0] * (y + dims[1] * z)];
+                for (gz, wz) in axis[2][z] {
+                    for (gy, wy) in axis[1][y] {
+                        let row = dims[0] * (gy + dims[1] * gz);
+                        for (gx, wx) in axis[0][x] {
+                            sum += wx * wy * wz * blocks[gx + row];
                         }
                     }
                 }
-                sum
-            })
-        })
-        .collect();
+                *value = sum;
+            }
+        });
     let occupied = density.iter().map(|&d| d > 0.0).collect();
     DecodedFields { density, occupied }
 }
