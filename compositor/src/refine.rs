@@ -141,6 +141,19 @@ fn probe_lines() -> Vec<Vec<(u32, f64)>> {
         .collect()
 }
 
+/// [`probe_lines`] as the pricing reads them: voxel indices, and chords in brick edges (half an
+/// octant edge), so a chord times σ_local (per brick edge) is optical depth.
+fn probe_chords() -> Vec<Vec<(usize, f32)>> {
+    probe_lines()
+        .into_iter()
+        .map(|line| {
+            line.into_iter()
+                .map(|(c, l)| (c as usize, 0.5 * l as f32))
+                .collect()
+        })
+        .collect()
+}
+
 /// Brick voxel (x fastest) of voxel `j` of octant `k`.
 pub(crate) fn voxel_of(k: usize, j: usize) -> usize {
     let (ox, oy, oz) = ((k & 1) * HALF, ((k >> 1) & 1) * HALF, (k >> 2) * HALF);
@@ -173,14 +186,7 @@ pub(crate) fn stored_octant(sigma: &[f32], bits: u8) -> Vec<f32> {
 /// fourth probe line decides: the choice is made on every octant of the grid, and 8 lines cost a
 /// quarter of the time for the same choice on nearly all of them (BENCHMARKS.md).
 pub(crate) fn prefer_second(truth: &[f32], a: &DecodedFields, b: &DecodedFields) -> Vec<[bool; 8]> {
-    let lines: Vec<Vec<(usize, f32)>> = probe_lines()
-        .into_iter()
-        .map(|line| {
-            line.into_iter()
-                .map(|(c, l)| (c as usize, 0.5 * l as f32))
-                .collect()
-        })
-        .collect();
+    let lines = probe_chords();
     truth
         .par_chunks(VOXELS)
         .enumerate()
@@ -331,15 +337,7 @@ impl<'a> Refinement<'a> {
     ) -> Self {
         let n = truth.len() / VOXELS;
         let decoded = fields.gated();
-        // Chords in octant edges, σ_local per brick edge: half a chord per unit of σ_local.
-        let lines: Vec<Vec<(usize, f32)>> = probe_lines()
-            .into_iter()
-            .map(|line| {
-                line.into_iter()
-                    .map(|(c, l)| (c as usize, 0.5 * l as f32))
-                    .collect()
-            })
-            .collect();
+        let lines = probe_chords();
         let priced: Vec<([Errors; 8], [Option<u64>; 8])> = (0..n)
             .into_par_iter()
             .map(|i| {
