@@ -225,8 +225,8 @@ fn sparse_balls(res: usize, seed: u64) -> VoxelGrid {
 /// Rays from a sphere around the box towards uniform random points inside it.
 pub fn random_rays(grid: &VoxelGrid, count: usize, seed: u64) -> Vec<Ray> {
     let mut rng = SplitMix64::new(seed);
-    let lo = grid.bounds().min().as_dvec3();
-    let ext = grid.bounds().extent().as_dvec3();
+    let lo = grid.bounds().min();
+    let ext = grid.bounds().extent();
     let centre = lo + ext * 0.5;
     let radius = ext.length();
     (0..count)

@@ -187,7 +187,7 @@ fn trace_method_linear_uses_the_csv_columns_of_the_dda_and_is_exact_on_a_4_cube(
     let d = scratch("trace-neural");
     // A 4³ grid of varied σ in a cubic box away from the origin, and rays that hit and miss.
     let sigma: Vec<f32> = (0..64).map(|i| ((i * 7) % 5) as f32 * 0.8).collect();
-    let bounds = voxel_grid::Bounds::new([1.0, 0.0, -2.0].into(), [3.0, 2.0, 0.0].into()).unwrap();
+    let bounds = voxel_grid::Bounds::new([1.0, 0.0, -2.0], [3.0, 2.0, 0.0]).unwrap();
     let g = voxel_grid::VoxelGrid::new([4; 3], bounds, sigma).unwrap();
     let grid = d.join("g.vol");
     voxel_grid::io::write_vol(&grid, &g).unwrap();

@@ -560,7 +560,7 @@ fn exit_status_two_is_for_bad_input_and_messages_name_their_paths() {
         "info",
         npy.to_str().unwrap(),
         "--bounds",
-        "-3e38,0,0,3e38,1,1",
+        "-1.7e308,0,0,1.7e308,1,1",
     ]);
     assert_bad_input(&o, &["overflows"]);
     // A grid the model cannot read as one volume is the grid's fault, not the model's.

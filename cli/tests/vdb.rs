@@ -47,7 +47,7 @@ fn openvdb_grid(file: &str, name: &str) -> VoxelGrid {
 /// Rays from outside `bounds` towards random points inside it, as CSV, and for the library.
 fn rays_through(d: &Path, bounds: Bounds) -> (Vec<ground_truth::Ray>, String) {
     let mut rng = voxel_grid::random::SplitMix64::new(9);
-    let (lo, ext) = (bounds.min().as_dvec3(), bounds.extent().as_dvec3());
+    let (lo, ext) = (bounds.min(), bounds.extent());
     let mut text = String::from("ox,oy,oz,dx,dy,dz\n");
     let mut rays = Vec::new();
     for _ in 0..400 {

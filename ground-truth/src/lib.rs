@@ -310,8 +310,8 @@ pub fn light_travel_direction(phi: f64, theta: f64) -> DVec3 {
 /// The grid's box in f64, world units.
 pub fn grid_box(grid: &VoxelGrid) -> (DVec3, DVec3) {
     (
-        grid.bounds().min().as_dvec3(),
-        grid.bounds().max().as_dvec3(),
+        grid.bounds().min(),
+        grid.bounds().max(),
     )
 }
 

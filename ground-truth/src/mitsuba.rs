@@ -44,8 +44,8 @@ pub fn scene_xml(bounds: Bounds, volume_file: &str, options: &SceneOptions) -> S
         options.theta_degrees.to_radians(),
     );
     let view = OrthoView::new(bounds, phi, theta, options.width, options.height);
-    let lo = bounds.min().as_dvec3();
-    let extent = bounds.extent().as_dvec3();
+    let lo = bounds.min();
+    let extent = bounds.extent();
     let centre = lo + extent * 0.5;
     // The film spans x ∈ [−1, 1] (and y ∈ [−1/aspect, 1/aspect]) in camera space.
     let half_width = view.right.length() * options.width as f64 * 0.5;

@@ -37,8 +37,8 @@ impl OrthoView {
         let reference = if d.z.abs() < 0.99 { DVec3::Z } else { DVec3::Y };
         let up = (reference - d * reference.dot(d)).normalize();
         let right = d.cross(up);
-        let lo = bounds.min().as_dvec3();
-        let hi = bounds.max().as_dvec3();
+        let lo = bounds.min();
+        let hi = bounds.max();
         let centre = (lo + hi) * 0.5;
         let (mut half_u, mut half_v) = (0.0f64, 0.0f64);
         for corner in 0..8 {

@@ -281,7 +281,7 @@ mod tests {
         let model = Model::new(config, 1).unwrap();
         let mut rng = SplitMix64::new(4);
         let sigma: Vec<f32> = (0..64).map(|_| 3.0 * rng.next_f64() as f32).collect();
-        let bounds = Bounds::new([-1.0, 2.0, 0.5].into(), [1.0, 4.0, 2.5].into()).unwrap();
+        let bounds = Bounds::new([-1.0, 2.0, 0.5], [1.0, 4.0, 2.5]).unwrap();
         let grid = VoxelGrid::new([4; 3], bounds, sigma).unwrap();
         let neural = NeuralVolume::new(&model, &grid).unwrap();
         let exact = DdaTracer::with_options(&grid, Skipping::None, None).unwrap();
@@ -325,7 +325,7 @@ mod tests {
         ));
         let flat = VoxelGrid::new(
             [4; 3],
-            Bounds::new([0.0; 3].into(), [1.0, 1.0, 2.0].into()).unwrap(),
+            Bounds::new([0.0; 3], [1.0, 1.0, 2.0]).unwrap(),
             vec![1.0; 64],
         )
         .unwrap();

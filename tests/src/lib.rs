@@ -100,8 +100,8 @@ pub fn plane_crossing_optical_depth(
     let scale = direction.abs().max_element();
     let d = direction / scale;
     let d = d / d.length();
-    let lo = grid.bounds().min().as_dvec3();
-    let hi = grid.bounds().max().as_dvec3();
+    let lo = grid.bounds().min();
+    let hi = grid.bounds().max();
     let res = grid.resolution();
     let h = (hi - lo) / DVec3::new(res[0] as f64, res[1] as f64, res[2] as f64);
     // Clip to the closed box (a zero component: inside exactly when the origin is).
@@ -203,7 +203,7 @@ pub fn tracer_agrees(
         1e-9 * voxel
     };
     let densest = grid.sigma_range().1 as f64;
-    let diagonal = grid.bounds().extent().as_dvec3().length();
+    let diagonal = grid.bounds().extent().length();
     if nudge * 2.0 >= diagonal {
         // So far away that its rounding alone moves the line by more than the box: any chord.
         for t in answers {

@@ -37,7 +37,7 @@ fn random_grid(res: [usize; 3], bounds: Bounds, fill: f64, sigma_max: f64, seed:
 /// Rays from a sphere around the box towards random points inside it (a few miss on purpose).
 fn rays(bounds: Bounds, count: usize, seed: u64) -> Vec<Ray> {
     let mut rng = SplitMix64::new(seed);
-    let (lo, hi) = (bounds.min().as_dvec3(), bounds.max().as_dvec3());
+    let (lo, hi) = (bounds.min(), bounds.max());
     let (c, r) = ((lo + hi) * 0.5, (hi - lo).length());
     (0..count)
         .map(|_| {
@@ -54,7 +54,7 @@ fn rays(bounds: Bounds, count: usize, seed: u64) -> Vec<Ray> {
 #[test]
 fn with_bricks_of_4_the_chord_model_composites_to_the_exact_answer() {
     let model = chord_model();
-    let bounds = Bounds::new([-1.0, 0.0, 2.0].into(), [1.0, 1.5, 3.0].into()).unwrap();
+    let bounds = Bounds::new([-1.0, 0.0, 2.0], [1.0, 1.5, 3.0]).unwrap();
     // 16×12×8 cubic voxels of edge 0.125, not a multiple of every brick size: padding is exercised.
     let grid = random_grid([16, 12, 8], bounds, 0.3, 20.0, 3);
     let exact = DdaTracer::with_options(&grid, Skipping::None, None).unwrap();
@@ -90,7 +90,7 @@ fn a_grid_that_fits_one_brick_equals_the_single_volume_model() {
 #[test]
 fn the_brick_walk_is_in_ray_order_and_splits_the_exact_answer() {
     let model = chord_model();
-    let bounds = Bounds::new([0.0; 3].into(), [2.0, 1.0, 1.5].into()).unwrap();
+    let bounds = Bounds::new([0.0; 3], [2.0, 1.0, 1.5]).unwrap();
     let grid = random_grid([32, 16, 24], bounds, 0.4, 5.0, 11);
     let exact = DdaTracer::with_options(&grid, Skipping::None, None).unwrap();
     let comp = Compositor::new(&model, &grid, 8).unwrap();
@@ -181,7 +181,7 @@ fn empty_bricks_are_never_queried_and_deduplication_changes_nothing() {
         let lo = [x0 as f32 / 32.0, 0.25, 0.25];
         VoxelGrid::new(
             [8; 3],
-            Bounds::new(lo.into(), [lo[0] + 0.25, 0.5, 0.5].into()).unwrap(),
+            Bounds::new(voxel_grid::Vec3::from(lo), voxel_grid::Vec3::new(lo[0] + 0.25, 0.5, 0.5)).unwrap(),
             sigma,
         )
         .unwrap()
@@ -225,7 +225,7 @@ fn bricks_outside_the_model_domain_are_traced_exactly_and_bad_settings_are_error
     ));
     let stretched = VoxelGrid::new(
         [4; 3],
-        Bounds::new([0.0; 3].into(), [1.0, 2.0, 1.0].into()).unwrap(),
+        Bounds::new([0.0; 3], [1.0, 2.0, 1.0]).unwrap(),
         vec![1.0; 64],
     )
     .unwrap();
@@ -242,7 +242,7 @@ fn splitting_within_a_budget_is_exact_when_unbounded_and_respects_the_budget_oth
     let model = chord_model();
     let grid = random_grid(
         [32, 16, 24],
-        Bounds::new([0.0; 3].into(), [2.0, 1.0, 1.5].into()).unwrap(),
+        Bounds::new([0.0; 3], [2.0, 1.0, 1.5]).unwrap(),
         0.3,
         10.0,
         31,

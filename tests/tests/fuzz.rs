@@ -565,8 +565,8 @@ fn fuzz_the_tracer_against_the_plane_crossing_integrator() {
                 }
             }
             let grid = &grids[g];
-            let diagonal = grid.bounds().extent().as_dvec3().length();
-            let far = r.origin().distance(grid.bounds().centre().as_dvec3()) > 1e6 * diagonal;
+            let diagonal = grid.bounds().extent().length();
+            let far = r.origin().distance(grid.bounds().centre()) > 1e6 * diagonal;
             if far {
                 // Beyond the reference's precision: bounded by the densest σ_t over the diagonal.
                 let densest = grid.sigma_range().1 as f64;

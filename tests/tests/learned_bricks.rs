@@ -19,7 +19,7 @@ fn committed() -> BrickModel {
 /// Rays from a sphere around the box towards random points inside it.
 fn rays(bounds: Bounds, count: usize, seed: u64) -> Vec<Ray> {
     let mut rng = SplitMix64::new(seed);
-    let (lo, hi) = (bounds.min().as_dvec3(), bounds.max().as_dvec3());
+    let (lo, hi) = (bounds.min(), bounds.max());
     let (c, r) = ((lo + hi) * 0.5, (hi - lo).length());
     (0..count)
         .map(|_| {
@@ -53,7 +53,7 @@ fn scores(grid: &VoxelGrid, estimate: &dyn ThroughputEstimator, rays: &[Ray]) ->
 /// A solid torus voxelised at voxel centres in a translated box, σ_t constant (never trained on:
 /// the corpus draws tori in brick windows with other radii and orientations).
 fn torus(res: usize, sigma: f32) -> VoxelGrid {
-    let bounds = Bounds::new([2.0, -1.0, 0.5].into(), [4.0, 1.0, 2.5].into()).unwrap();
+    let bounds = Bounds::new([2.0, -1.0, 0.5], [4.0, 1.0, 2.5]).unwrap();
     VoxelGrid::from_fn([res; 3], bounds, |[x, y, z]| {
         let p = [x, y, z].map(|i| (i as f64 + 0.5) / res as f64 - 0.5);
         // Tilted about x by 0.4 rad.
@@ -103,7 +103,7 @@ fn composited_tau_and_occlusion_of_held_out_volumes_are_close_to_exact() {
 /// 0.37 of the box), one σ_t: the case where one byte per 2×2×2 block cannot say which voxels
 /// are occupied.
 fn one_voxel_shell(res: usize, sigma: f32) -> VoxelGrid {
-    let bounds = Bounds::new([-1.0, 0.0, 0.0].into(), [1.0, 2.0, 2.0].into()).unwrap();
+    let bounds = Bounds::new([-1.0, 0.0, 0.0], [1.0, 2.0, 2.0]).unwrap();
     VoxelGrid::from_fn([res; 3], bounds, |[x, y, z]| {
         let p = [x, y, z].map(|i| (i as f64 + 0.5) / res as f64 - 0.5);
         let r = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();

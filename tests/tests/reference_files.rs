@@ -25,8 +25,8 @@ fn reference_vol_files_load_with_their_resolution_and_bounds() {
         assert_eq!(grid.resolution(), res, "{}", path.display());
         let min: [f32; 3] = std::array::from_fn(|a| le_f32(&bytes, 24 + 4 * a));
         let max: [f32; 3] = std::array::from_fn(|a| le_f32(&bytes, 36 + 4 * a));
-        assert_eq!(grid.bounds().min().to_array(), min);
-        assert_eq!(grid.bounds().max().to_array(), max);
+        assert_eq!(grid.bounds().min().as_vec3().to_array(), min);
+        assert_eq!(grid.bounds().max().as_vec3().to_array(), max);
         // Names like rand3_8x8x8 state the resolution.
         if let Some(dims) = stem.rsplit('_').next().filter(|d| d.contains('x')) {
             let named: Vec<usize> = dims.split('x').map(|n| n.parse().unwrap()).collect();

@@ -47,8 +47,8 @@ fn relative_rays() -> impl Strategy<Value = ([f64; 3], [f64; 3])> {
 }
 
 fn world_ray(grid: &VoxelGrid, rel: ([f64; 3], [f64; 3])) -> Option<Ray> {
-    let lo = grid.bounds().min().as_dvec3();
-    let ext = grid.bounds().extent().as_dvec3();
+    let lo = grid.bounds().min();
+    let ext = grid.bounds().extent();
     let a = lo + DVec3::from_array(rel.0) * ext;
     let b = lo + DVec3::from_array(rel.1) * ext;
     Ray::new(a, b - a).ok()
@@ -140,7 +140,7 @@ proptest! {
         let k = 2f32.powi(j) * fine;
         let Some(ray) = world_ray(&g, r) else { return Ok(()) };
         let b = g.bounds();
-        let scaled_box = Bounds::new(b.min() / k, b.max() / k).unwrap();
+        let scaled_box = Bounds::new((b.min() / k as f64).as_vec3(), (b.max() / k as f64).as_vec3()).unwrap();
         let scaled = VoxelGrid::new(g.resolution(), scaled_box, g.sigma_t().iter().map(|s| s * k).collect()).unwrap();
         let Some(scaled_ray) = world_ray(&scaled, r) else { return Ok(()) };
         let a = DdaTracer::new(&g).trace_ray(&ray);
@@ -205,8 +205,8 @@ proptest! {
 
     #[test]
     fn a_reversed_segment_has_the_same_tau(g in grids(), r in relative_rays()) {
-        let lo = g.bounds().min().as_dvec3();
-        let ext = g.bounds().extent().as_dvec3();
+        let lo = g.bounds().min();
+        let ext = g.bounds().extent();
         let a = lo + DVec3::from_array(r.0) * ext;
         let b = lo + DVec3::from_array(r.1) * ext;
         let len = (b - a).length();

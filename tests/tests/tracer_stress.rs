@@ -35,8 +35,8 @@ struct Case {
 /// far origins, and directions with extreme, subnormal or zero components.
 fn adversarial_rays(grid: &VoxelGrid, count: usize, seed: u64) -> Vec<Case> {
     let mut rng = SplitMix64::new(seed);
-    let lo = grid.bounds().min().as_dvec3();
-    let hi = grid.bounds().max().as_dvec3();
+    let lo = grid.bounds().min();
+    let hi = grid.bounds().max();
     let res = grid.resolution();
     let h = (hi - lo) / DVec3::new(res[0] as f64, res[1] as f64, res[2] as f64);
     let special = [

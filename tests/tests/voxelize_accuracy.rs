@@ -39,7 +39,6 @@ fn winding_agreement(mesh_rel: &str, res: usize, sample: Option<usize>) -> Optio
         .iter()
         .map(|&i| {
             grid.voxel_centre(unflatten(i, grid.resolution()))
-                .as_dvec3()
         })
         .collect();
     let w = winding_numbers(&mesh, &centres);

@@ -8,7 +8,7 @@
 //! hash — and must compare [`Brick::sigma_t`] on a hash match, since distinct bricks may collide.
 
 use crate::{Bounds, GridError, VoxelGrid};
-use glam::Vec3;
+use glam::DVec3;
 
 /// One sub-volume of a grid.
 #[derive(Debug, Clone, PartialEq)]
@@ -88,8 +88,6 @@ impl VoxelGrid {
         }
         let res = self.resolution();
         let per_axis = res.map(|n| n.div_ceil(brick_size));
-        let min = self.bounds().min();
-        let grid_max = self.bounds().max();
         let mut bricks = Vec::with_capacity(per_axis.iter().product());
         for bz in 0..per_axis[2] {
             for by in 0..per_axis[1] {
@@ -105,19 +103,12 @@ impl VoxelGrid {
                             sigma_t.extend_from_slice(&self.sigma_t()[row..row + brick_res[0]]);
                         }
                     }
-                    // Brick faces on the grid's own planes min + k·h, evaluated in f64 and rounded
-                    // once; the last brick ends exactly on the grid's max.
-                    let plane = |a: usize, k: usize| -> f32 {
-                        if k == res[a] {
-                            grid_max[a]
-                        } else {
-                            (min[a] as f64
-                                + k as f64 * (grid_max[a] as f64 - min[a] as f64) / res[a] as f64)
-                                as f32
-                        }
-                    };
-                    let lower = Vec3::from_array(std::array::from_fn(|a| plane(a, first[a])));
-                    let upper = Vec3::from_array(std::array::from_fn(|a| {
+                    // Brick faces on the grid's own voxel planes; the last brick ends exactly on
+                    // the grid's max.
+                    let bounds_of = self.bounds();
+                    let plane = |a: usize, k: usize| bounds_of.plane(a, k, res[a]);
+                    let lower = DVec3::from_array(std::array::from_fn(|a| plane(a, first[a])));
+                    let upper = DVec3::from_array(std::array::from_fn(|a| {
                         plane(a, first[a] + brick_res[a])
                     }));
                     let bounds = Bounds::new(lower, upper)?;
@@ -183,7 +174,7 @@ mod tests {
 
     #[test]
     fn split_tiles_the_grid_with_smaller_far_bricks() {
-        let b = Bounds::new(Vec3::ZERO, Vec3::new(5.0, 3.0, 2.0)).unwrap();
+        let b = Bounds::new(DVec3::ZERO, DVec3::new(5.0, 3.0, 2.0)).unwrap();
         let g = VoxelGrid::from_fn(
             [5, 3, 2],
             b,
@@ -195,8 +186,8 @@ mod tests {
         let last = bg.brick([2, 1, 0]);
         assert_eq!(last.resolution, [1, 1, 2]);
         assert_eq!(last.first_voxel, [4, 2, 0]);
-        assert_eq!(last.bounds.min(), Vec3::new(4.0, 2.0, 0.0));
-        assert_eq!(last.bounds.max(), Vec3::new(5.0, 3.0, 2.0));
+        assert_eq!(last.bounds.min(), DVec3::new(4.0, 2.0, 0.0));
+        assert_eq!(last.bounds.max(), DVec3::new(5.0, 3.0, 2.0));
         assert_eq!(last.sigma_t, vec![2.0, 3.0]);
         assert_eq!(last.max_sigma_t, 3.0);
         assert!(!last.is_empty);

@@ -36,7 +36,7 @@ pub mod morphology;
 pub mod random;
 pub mod voxelize;
 
-pub use glam::Vec3;
+pub use glam::{DVec3, Vec3};
 
 /// The largest number of voxels a grid may hold: 2³⁰ (a 1024³ grid, 4 GiB of σ_t).
 ///
@@ -71,19 +71,19 @@ pub enum GridError {
     /// Bounds that are not finite, or not increasing on some axis.
     InvalidBounds {
         /// The lower corner given.
-        min: [f32; 3],
+        min: [f64; 3],
         /// The upper corner given.
-        max: [f32; 3],
+        max: [f64; 3],
     },
     #[error(
-        "bounds min {min:?} max {max:?} span more than an f32 can hold: max − min overflows on some axis"
+        "bounds min {min:?} max {max:?} span more than a float can hold: max − min overflows on some axis"
     )]
-    /// Finite, increasing bounds whose extent overflows f32.
+    /// Finite, increasing bounds whose extent overflows.
     BoundsTooLarge {
         /// The lower corner given.
-        min: [f32; 3],
+        min: [f64; 3],
         /// The upper corner given.
-        max: [f32; 3],
+        max: [f64; 3],
     },
     #[error("sigma_t at voxel {voxel:?} is {value}; it must be finite and >= 0 (1/world units)")]
     /// A voxel's σ_t is negative or not finite.
@@ -124,16 +124,22 @@ impl GridError {
     }
 }
 
-/// An axis-aligned box in world units, finite with `max > min` on every axis.
+/// An axis-aligned box in world units, finite with `max > min` on every axis, in f64.
+///
+/// f64 because a grid far from the origin must keep its voxels the size it was given: an OpenVDB
+/// grid two million voxels from the origin has corners whose f32 rounding would distort a voxel
+/// of 0.1 into 0.0993. Formats whose headers are f32 (`.vol`) check on writing that nothing is lost.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Bounds {
-    min: Vec3,
-    max: Vec3,
+    min: DVec3,
+    max: DVec3,
 }
 
 impl Bounds {
-    /// A validated box: finite corners with `max > min` on every axis.
-    pub fn new(min: Vec3, max: Vec3) -> Result<Self, GridError> {
+    /// A validated box: finite corners with `max > min` on every axis (f32 corners, from a file
+    /// header or a mesh, widen exactly).
+    pub fn new(min: impl Into<DVec3>, max: impl Into<DVec3>) -> Result<Self, GridError> {
+        let (min, max) = (min.into(), max.into());
         let ok = min.is_finite() && max.is_finite() && max.cmpgt(min).all();
         if !ok {
             return Err(GridError::InvalidBounds {
@@ -154,29 +160,40 @@ impl Bounds {
     /// The unit cube `[0, 1]³`.
     pub fn unit() -> Self {
         Self {
-            min: Vec3::ZERO,
-            max: Vec3::ONE,
+            min: DVec3::ZERO,
+            max: DVec3::ONE,
         }
     }
 
     /// Lower corner, world units.
-    pub fn min(&self) -> Vec3 {
+    pub fn min(&self) -> DVec3 {
         self.min
     }
 
     /// Upper corner, world units.
-    pub fn max(&self) -> Vec3 {
+    pub fn max(&self) -> DVec3 {
         self.max
     }
 
     /// `max − min`, world units.
-    pub fn extent(&self) -> Vec3 {
+    pub fn extent(&self) -> DVec3 {
         self.max - self.min
     }
 
     /// The centre of the box, world units.
-    pub fn centre(&self) -> Vec3 {
+    pub fn centre(&self) -> DVec3 {
         (self.min + self.max) * 0.5
+    }
+
+    /// The coordinate of voxel plane `k` (0 ..= `n`) of axis `a` when the box holds `n` voxels
+    /// along it, as the exact tracer computes it: `min + k·h` with `h = (max − min)/n`, and `max`
+    /// exactly for `k = n`.
+    pub fn plane(&self, a: usize, k: usize, n: usize) -> f64 {
+        if k >= n {
+            return self.max[a];
+        }
+        let (lo, hi) = (self.min[a], self.max[a]);
+        lo + k as f64 * ((hi - lo) / n as f64)
     }
 }
 
@@ -363,16 +380,16 @@ impl VoxelGrid {
     }
 
     /// Edge lengths of one voxel, world units.
-    pub fn voxel_size(&self) -> Vec3 {
+    pub fn voxel_size(&self) -> DVec3 {
         self.bounds.extent() / self.resolution_vec()
     }
 
     /// The resolution as a float vector.
-    pub fn resolution_vec(&self) -> Vec3 {
-        Vec3::new(
-            self.resolution[0] as f32,
-            self.resolution[1] as f32,
-            self.resolution[2] as f32,
+    pub fn resolution_vec(&self) -> DVec3 {
+        DVec3::new(
+            self.resolution[0] as f64,
+            self.resolution[1] as f64,
+            self.resolution[2] as f64,
         )
     }
 
@@ -394,16 +411,16 @@ impl VoxelGrid {
     }
 
     /// The world box of voxel `[ix, iy, iz]`.
-    pub fn voxel_bounds(&self, voxel: [usize; 3]) -> (Vec3, Vec3) {
+    pub fn voxel_bounds(&self, voxel: [usize; 3]) -> (DVec3, DVec3) {
         let h = self.voxel_size();
-        let lo = Vec3::new(voxel[0] as f32, voxel[1] as f32, voxel[2] as f32);
+        let lo = DVec3::new(voxel[0] as f64, voxel[1] as f64, voxel[2] as f64);
         (self.bounds.min + lo * h, self.bounds.min + (lo + 1.0) * h)
     }
 
     /// The world position of the centre of voxel `[ix, iy, iz]`.
-    pub fn voxel_centre(&self, voxel: [usize; 3]) -> Vec3 {
+    pub fn voxel_centre(&self, voxel: [usize; 3]) -> DVec3 {
         let h = self.voxel_size();
-        let c = Vec3::new(voxel[0] as f32, voxel[1] as f32, voxel[2] as f32) + 0.5;
+        let c = DVec3::new(voxel[0] as f64, voxel[1] as f64, voxel[2] as f64) + 0.5;
         self.bounds.min + c * h
     }
 
@@ -499,9 +516,9 @@ mod tests {
             })
         ));
         for (min, max) in [
-            (Vec3::ZERO, Vec3::new(1.0, 0.0, 1.0)),
-            (Vec3::ONE, Vec3::ZERO),
-            (Vec3::ZERO, Vec3::new(f32::NAN, 1.0, 1.0)),
+            (DVec3::ZERO, DVec3::new(1.0, 0.0, 1.0)),
+            (DVec3::ONE, DVec3::ZERO),
+            (DVec3::ZERO, DVec3::new(f64::NAN, 1.0, 1.0)),
         ] {
             assert!(matches!(
                 Bounds::new(min, max),
@@ -509,14 +526,14 @@ mod tests {
             ));
         }
         // Finite and ordered, but the extent overflows: its own message, not "must be finite".
-        let e = Bounds::new(Vec3::splat(-3e38), Vec3::splat(3e38)).unwrap_err();
+        let e = Bounds::new(DVec3::splat(-1.7e308), DVec3::splat(1.7e308)).unwrap_err();
         assert!(matches!(e, GridError::BoundsTooLarge { .. }), "{e}");
         assert!(e.to_string().contains("overflows"), "{e}");
     }
 
     #[test]
     fn layout_is_x_fastest_and_voxel_boxes_tile_the_bounds() {
-        let b = Bounds::new(Vec3::new(-1.0, 0.0, 2.0), Vec3::new(1.0, 3.0, 6.0)).unwrap();
+        let b = Bounds::new(DVec3::new(-1.0, 0.0, 2.0), DVec3::new(1.0, 3.0, 6.0)).unwrap();
         let g =
             VoxelGrid::from_fn([2, 3, 4], b, |[x, y, z]| (x + 10 * y + 100 * z) as f32).unwrap();
         assert_eq!(g.sigma_t()[1], 1.0);
@@ -524,12 +541,12 @@ mod tests {
         assert_eq!(g.sigma_t()[6], 100.0);
         assert_eq!(g.sigma_at([1, 2, 3]), 321.0);
         assert_eq!(unflatten(g.index([1, 2, 3]), [2, 3, 4]), [1, 2, 3]);
-        assert_eq!(g.voxel_size(), Vec3::ONE);
+        assert_eq!(g.voxel_size(), DVec3::ONE);
         assert_eq!(
             g.voxel_bounds([1, 2, 3]),
-            (Vec3::new(0.0, 2.0, 5.0), b.max())
+            (DVec3::new(0.0, 2.0, 5.0), b.max())
         );
-        assert_eq!(g.voxel_centre([0, 0, 0]), Vec3::new(-0.5, 0.5, 2.5));
+        assert_eq!(g.voxel_centre([0, 0, 0]), DVec3::new(-0.5, 0.5, 2.5));
     }
 
     #[test]

@@ -8,7 +8,7 @@
 //! conservative bound (a majorant) for skipping and early termination.
 
 use crate::{Bounds, VoxelGrid};
-use glam::Vec3;
+use glam::DVec3;
 
 /// How 2×2×2 fine voxels become one coarse voxel.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -26,11 +26,11 @@ impl VoxelGrid {
         let coarse = res.map(|n| n.div_ceil(2));
         let h = self.voxel_size();
         let min = self.bounds().min();
-        let max = Vec3::from_array(std::array::from_fn(|a| {
+        let max = DVec3::from_array(std::array::from_fn(|a| {
             if res[a].is_multiple_of(2) {
                 self.bounds().max()[a]
             } else {
-                min[a] + (2 * coarse[a]) as f32 * h[a]
+                min[a] + (2 * coarse[a]) as f64 * h[a]
             }
         }));
         let bounds = Bounds::new(min, max).expect("growing a valid box keeps it valid");
@@ -76,11 +76,11 @@ mod tests {
 
     #[test]
     fn odd_grids_grow_the_box_and_conserve_the_sigma_integral() {
-        let b = Bounds::new(Vec3::ZERO, Vec3::new(3.0, 1.0, 1.0)).unwrap();
+        let b = Bounds::new(DVec3::ZERO, DVec3::new(3.0, 1.0, 1.0)).unwrap();
         let g = VoxelGrid::from_fn([3, 1, 1], b, |[x, _, _]| [1.0, 2.0, 4.0][x]).unwrap();
         let m = g.downsample2(Reduction::Mean);
         assert_eq!(m.resolution(), [2, 1, 1]);
-        assert_eq!(m.bounds().max(), Vec3::new(4.0, 2.0, 2.0));
+        assert_eq!(m.bounds().max(), DVec3::new(4.0, 2.0, 2.0));
         let fine_integral: f32 = g.sigma_t().iter().sum::<f32>() * 1.0;
         let coarse_integral: f32 = m.sigma_t().iter().sum::<f32>() * 8.0;
         assert_eq!(fine_integral, coarse_integral);

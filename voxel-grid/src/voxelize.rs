@@ -294,7 +294,9 @@ impl Placement {
                 checked_voxel_count(res)?;
                 let centre = (lo + hi) * 0.5;
                 let half = glam::DVec3::from_array(res.map(|n| n as f64)) * h * 0.5;
-                let bounds = Bounds::new((centre - half).as_vec3(), (centre + half).as_vec3())?;
+                // Rounded to f32 corners, so the grid is the one its `.vol` file holds.
+                let bounds =
+                    Bounds::new((centre - half).as_vec3(), (centre + half).as_vec3())?;
                 Ok((res, bounds))
             }
         }
@@ -419,8 +421,8 @@ struct GridGeometry {
 
 impl GridGeometry {
     fn new(res: [usize; 3], bounds: Bounds) -> Self {
-        let min = bounds.min().as_dvec3().to_array();
-        let max = bounds.max().as_dvec3().to_array();
+        let min = bounds.min().to_array();
+        let max = bounds.max().to_array();
         Self {
             res,
             min,
@@ -941,9 +943,9 @@ mod tests {
         let mesh = box_mesh(Vec3::new(0.0, 0.0, 0.0), Vec3::new(2.0, 1.0, 0.3));
         let (res, b) = Placement::Fit { resolution: 10 }.resolve(&mesh).unwrap();
         assert_eq!(res, [10, 5, 2]);
-        let h = b.extent() / Vec3::new(10.0, 5.0, 2.0);
-        assert!((h - Vec3::splat(0.2)).abs().max_element() < 1e-6);
-        assert!((b.centre() - Vec3::new(1.0, 0.5, 0.15)).abs().max_element() < 1e-6);
+        let h = b.extent() / glam::DVec3::new(10.0, 5.0, 2.0);
+        assert!((h - glam::DVec3::splat(0.2)).abs().max_element() < 1e-6);
+        assert!((b.centre() - glam::DVec3::new(1.0, 0.5, 0.15)).abs().max_element() < 1e-6);
     }
 
     #[test]

@@ -6,7 +6,7 @@ use voxel_grid::GridSummary;
 pub fn describe(s: &GridSummary) -> String {
     let [nx, ny, nz] = s.resolution;
     let b = s.bounds;
-    let h = b.extent() / voxel_grid::Vec3::new(nx as f32, ny as f32, nz as f32);
+    let h = b.extent() / voxel_grid::DVec3::new(nx as f64, ny as f64, nz as f64);
     let (lo, hi) = s.sigma_range;
     let occupied_range = match s.occupied_range {
         Some((a, b)) => format!("{a:e} .. {b:e}"),

@@ -173,7 +173,7 @@ impl BrickBvh {
         let occupied = occ.occupied.iter().filter(|&&o| o).count() as u128;
         voxel_grid::budget::check("the brick BVH", occupied * BVH_BYTES_PER_BOX)?;
         let (lo, hi) = grid_box(grid);
-        let h = (hi - lo) / grid.resolution_vec().as_dvec3();
+        let h = (hi - lo) / grid.resolution_vec();
         let to_local = 1.0 / (hi - lo).length();
         let res = grid.resolution().map(|n| n as i64);
         // Plane of brick boundary `k` on axis `a`, from the same formula as the walk's planes.

@@ -37,7 +37,10 @@ pub use npy::{
 };
 use npy::{npy_header_of, open_npy_grid};
 use vol::open_vol;
-pub use vol::{VOL_HEADER_BYTES, read_vol, vol_bytes, vol_header, write_vol};
+pub use vol::{
+    VOL_HEADER_BYTES, VOL_VOXEL_SIZE_TOLERANCE, read_vol, vol_bounds, vol_bytes, vol_header,
+    write_vol,
+};
 
 /// Errors from reading or writing grid files. Each names the file.
 #[derive(Debug, thiserror::Error)]
@@ -163,6 +166,20 @@ pub enum IoError {
         path: PathBuf,
         /// The cause.
         source: vdb::VdbError,
+    },
+    #[error(
+        "'{path}' cannot hold this grid exactly: a .vol header stores its bounds as f32, which would make the voxels {stored:e} instead of {voxel_size:e} world units along {axis}; write a .vdb or .vtx instead"
+    )]
+    /// Bounds an f32 header cannot hold without changing the voxel size.
+    Precision {
+        /// The file.
+        path: PathBuf,
+        /// The axis whose voxel size would change.
+        axis: &'static str,
+        /// The voxel size, world units.
+        voxel_size: f64,
+        /// The voxel size the f32 corners would give.
+        stored: f64,
     },
     #[error("'{path}': {source}")]
     /// Reading the file would exceed the memory budget.
@@ -424,14 +441,14 @@ pub fn write_grid_slices(
         vdb::write_vdb(path, &grid, vdb::DEFAULT_GRID)?;
         return Ok(GridSummary::of(&grid));
     }
+    let header = match format {
+        GridFormat::Vol => vol_header(resolution, vol_bounds(path, resolution, bounds)?),
+        GridFormat::Npy => npy_header_of("<f4", &[nz, ny, nx]),
+        GridFormat::Vdb => Vec::new(), // written whole above
+    };
     let mut summary = GridSummary::start(resolution, bounds);
     let mut invalid = None;
     write_atomically(path, |w| {
-        let header = match format {
-            GridFormat::Vol => vol_header(resolution, bounds),
-            GridFormat::Npy => npy_header_of("<f4", &[nz, ny, nx]),
-            GridFormat::Vdb => Vec::new(), // written whole above
-        };
         w.write_all(&header)?;
         let mut values = vec![0.0f32; nx * ny];
         for z in 0..nz {
@@ -464,7 +481,7 @@ pub fn write_grid_slices(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use glam::Vec3;
+    use glam::DVec3;
 
     fn tmp_dir(name: &str) -> PathBuf {
         let d = std::env::temp_dir().join(format!("voxel-grid-io-{name}-{}", std::process::id()));
@@ -473,7 +490,7 @@ mod tests {
     }
 
     fn sample_grid() -> VoxelGrid {
-        let b = Bounds::new(Vec3::new(-1.0, 2.0, 0.5), Vec3::new(3.0, 2.5, 0.75)).unwrap();
+        let b = Bounds::new(DVec3::new(-1.0, 2.0, 0.5), DVec3::new(3.0, 2.5, 0.75)).unwrap();
         VoxelGrid::from_fn([3, 2, 5], b, |[x, y, z]| {
             (x as f32) * 0.5 + y as f32 * 1e-3 + z as f32 * 7.0
         })
@@ -844,7 +861,7 @@ mod tests {
     #[test]
     fn slices_write_the_grid_that_from_fn_builds() {
         let d = tmp_dir("slices");
-        let b = Bounds::new(Vec3::new(-1.0, 0.0, 2.0), Vec3::new(2.0, 1.0, 4.0)).unwrap();
+        let b = Bounds::new(DVec3::new(-1.0, 0.0, 2.0), DVec3::new(2.0, 1.0, 4.0)).unwrap();
         let f = |[x, y, z]: [usize; 3]| (x * 100 + y * 10 + z) as f32;
         let want = VoxelGrid::from_fn([3, 4, 5], b, f).unwrap();
         for name in ["w.vol", "w.npy"] {

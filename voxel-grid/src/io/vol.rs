@@ -107,8 +107,39 @@ pub(super) fn open_vol(path: &Path) -> Result<(File, [usize; 3], Bounds), IoErro
     Ok((file, resolution, bounds))
 }
 
-/// The 48-byte `.vol` header of a grid of `resolution` over `bounds`.
-pub fn vol_header(resolution: [usize; 3], bounds: Bounds) -> Vec<u8> {
+/// The largest relative change of a voxel's size that rounding the bounds to the `.vol` header's
+/// f32 may make.
+pub const VOL_VOXEL_SIZE_TOLERANCE: f64 = 1e-6;
+
+/// The bounds as the `.vol` header's f32 corners, or the error naming the axis whose voxel size
+/// f32 cannot hold to [`VOL_VOXEL_SIZE_TOLERANCE`] (a grid far from the origin, say).
+pub fn vol_bounds(
+    path: &Path,
+    resolution: [usize; 3],
+    bounds: Bounds,
+) -> Result<(Vec3, Vec3), IoError> {
+    let (min, max) = (bounds.min().as_vec3(), bounds.max().as_vec3());
+    for a in 0..3 {
+        let n = resolution[a] as f64;
+        let exact = bounds.extent()[a] / n;
+        let stored = (max[a] as f64 - min[a] as f64) / n;
+        let relative = (stored - exact).abs() / exact;
+        // Not `>`: a NaN or infinite f32 extent must refuse too.
+        if !(relative <= VOL_VOXEL_SIZE_TOLERANCE) || !min.is_finite() || !max.is_finite() {
+            return Err(IoError::Precision {
+                path: path.to_owned(),
+                axis: ["x", "y", "z"][a],
+                voxel_size: exact,
+                stored,
+            });
+        }
+    }
+    Ok((min, max))
+}
+
+/// The 48-byte `.vol` header of a grid of `resolution` whose corners are `min`, `max` (f32, as
+/// [`vol_bounds`] gives them).
+pub fn vol_header(resolution: [usize; 3], (min, max): (Vec3, Vec3)) -> Vec<u8> {
     let mut out = Vec::with_capacity(VOL_HEADER_BYTES as usize);
     out.extend_from_slice(b"VOL");
     out.push(3);
@@ -118,20 +149,17 @@ pub fn vol_header(resolution: [usize; 3], bounds: Bounds) -> Vec<u8> {
         out.extend_from_slice(&(n as i32).to_le_bytes());
     }
     out.extend_from_slice(&1i32.to_le_bytes());
-    for v in bounds
-        .min()
-        .to_array()
-        .into_iter()
-        .chain(bounds.max().to_array())
-    {
+    for v in min.to_array().into_iter().chain(max.to_array()) {
         out.extend_from_slice(&v.to_le_bytes());
     }
     out
 }
 
-/// The `.vol` bytes of a grid (for tests and small grids; [`write_vol`] streams).
+/// The `.vol` bytes of a grid (for tests and small grids; [`write_vol`] streams), with its
+/// bounds rounded to f32 whatever they lose.
 pub fn vol_bytes(grid: &VoxelGrid) -> Vec<u8> {
-    let mut out = vol_header(grid.resolution(), grid.bounds());
+    let b = grid.bounds();
+    let mut out = vol_header(grid.resolution(), (b.min().as_vec3(), b.max().as_vec3()));
     for s in grid.sigma_t() {
         out.extend_from_slice(&s.to_le_bytes());
     }
@@ -139,9 +167,13 @@ pub fn vol_bytes(grid: &VoxelGrid) -> Vec<u8> {
 }
 
 /// Writes a Mitsuba 3 `.vol` grid (float32, one channel), atomically, streaming the voxels.
+///
+/// Refuses, before writing anything, a grid whose voxel size the f32 header cannot hold
+/// ([`vol_bounds`]).
 pub fn write_vol(path: &Path, grid: &VoxelGrid) -> Result<(), IoError> {
+    let corners = vol_bounds(path, grid.resolution(), grid.bounds())?;
     Ok(write_atomically(path, |w| {
-        w.write_all(&vol_header(grid.resolution(), grid.bounds()))?;
+        w.write_all(&vol_header(grid.resolution(), corners))?;
         write_f32s(w, grid.sigma_t())
     })?)
 }

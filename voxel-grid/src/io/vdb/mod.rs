@@ -22,7 +22,7 @@ mod write;
 
 pub use write::write_vdb;
 
-use crate::{Bounds, VoxelGrid};
+use crate::{Bounds, DVec3, VoxelGrid};
 use std::path::Path;
 
 /// OpenVDB's magic number, the file's first 8 bytes (little-endian `i64`).
@@ -704,14 +704,14 @@ fn dense(
             }
         }
     }
-    let world = |i: usize, c: f64| (c * voxel_size + translation[i]) as f32;
+    let world = |i: usize, c: f64| c * voxel_size + translation[i];
     let min = [0, 1, 2].map(|i| world(i, lo[i] as f64 - 0.5));
     let max = [0, 1, 2].map(|i| world(i, hi[i] as f64 + 0.5));
     let invalid = |source| VdbError::InvalidGrid {
         name: name.into(),
         source,
     };
-    let bounds = Bounds::new(min.into(), max.into()).map_err(invalid)?;
+    let bounds = Bounds::new(DVec3::from(min), DVec3::from(max)).map_err(invalid)?;
     VoxelGrid::new(res, bounds, sigma).map_err(invalid)
 }
 

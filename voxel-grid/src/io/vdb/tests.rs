@@ -163,8 +163,8 @@ fn truncated_and_byte_flipped_fixtures_are_errors_never_panics() {
 fn random_grid(res: [usize; 3], seed: u64) -> VoxelGrid {
     let mut rng = SplitMix64::new(seed);
     let voxel = 0.125f32;
-    let lo = glam::Vec3::new(-1.5, 0.25, 3.0);
-    let hi = lo + glam::Vec3::new(res[0] as f32, res[1] as f32, res[2] as f32) * voxel;
+    let lo = glam::DVec3::new(-1.5, 0.25, 3.0);
+    let hi = lo + glam::DVec3::new(res[0] as f64, res[1] as f64, res[2] as f64) * voxel as f64;
     VoxelGrid::from_fn(res, Bounds::new(lo, hi).unwrap(), |_| {
         if rng.next_f64() < 0.4 {
             0.0
@@ -217,7 +217,7 @@ fn written_grids_read_back_as_their_active_box_at_the_same_world_positions() {
         }
         let voxel = 0.125f32;
         for (i, &first) in lo.iter().enumerate() {
-            let want = grid.bounds().min()[i] + first as f32 * voxel;
+            let want = grid.bounds().min()[i] + first as f64 * voxel as f64;
             assert!(
                 (back.bounds().min()[i] - want).abs() < 1e-5,
                 "{res:?} axis {i}"
@@ -226,7 +226,7 @@ fn written_grids_read_back_as_their_active_box_at_the_same_world_positions() {
     }
     let stretched = VoxelGrid::new(
         [2, 2, 2],
-        Bounds::new(glam::Vec3::ZERO, glam::Vec3::new(1.0, 1.0, 2.0)).unwrap(),
+        Bounds::new(glam::DVec3::ZERO, glam::DVec3::new(1.0, 1.0, 2.0)).unwrap(),
         vec![1.0; 8],
     )
     .unwrap();
