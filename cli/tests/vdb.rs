@@ -21,8 +21,8 @@ fn openvdb_grid(file: &str, name: &str) -> VoxelGrid {
     let text = std::fs::read_to_string(fixture(&format!("{file}.json"))).unwrap();
     let e = &serde_json::from_str::<serde_json::Value>(&text).unwrap()[name];
     let c = |v: &serde_json::Value| -> [i64; 3] { std::array::from_fn(|i| v[i].as_i64().unwrap()) };
-    let w = |v: &serde_json::Value| -> voxel_grid::Vec3 {
-        voxel_grid::Vec3::from_array(std::array::from_fn(|i| v[i].as_f64().unwrap() as f32))
+    let w = |v: &serde_json::Value| -> voxel_grid::DVec3 {
+        voxel_grid::DVec3::from_array(std::array::from_fn(|i| v[i].as_f64().unwrap()))
     };
     let (lo, hi) = (c(&e["index_min"]), c(&e["index_max"]));
     let res = [0, 1, 2].map(|i| (hi[i] - lo[i] + 1) as usize);
@@ -42,6 +42,11 @@ fn openvdb_grid(file: &str, name: &str) -> VoxelGrid {
     }
     let bounds = Bounds::new(w(&e["world_min"]), w(&e["world_max"])).unwrap();
     VoxelGrid::new(res, bounds, sigma).unwrap()
+}
+
+/// Bounds as a `.vol` header (f32) holds them.
+fn in_f32(b: Bounds) -> Bounds {
+    Bounds::new(b.min().as_vec3(), b.max().as_vec3()).unwrap()
 }
 
 /// Rays from outside `bounds` towards random points inside it, as CSV, and for the library.
@@ -143,7 +148,7 @@ fn convert_moves_grids_between_formats_and_refuses_what_it_cannot_write() {
     let want = openvdb_grid("translated", "density");
     let got = voxel_grid::io::read_vol(&vol).unwrap();
     assert_eq!(got.sigma_t(), want.sigma_t());
-    assert_eq!(got.bounds(), want.bounds());
+    assert_eq!(got.bounds(), in_f32(want.bounds()));
     let again = voxel_grid::io::read_npy(&back, Bounds::unit()).unwrap();
     assert_eq!(again.sigma_t(), want.sigma_t());
     // Misuse: one line, exit 2, nothing written.
@@ -211,7 +216,7 @@ fn export_mitsuba_writes_the_scene_and_its_grid_and_refuses_bad_flags() {
     let written = voxel_grid::io::read_vol(&d.join("scene.vol")).unwrap();
     let want = openvdb_grid("translated", "density");
     assert_eq!(written.sigma_t(), want.sigma_t());
-    assert_eq!(written.bounds(), want.bounds());
+    assert_eq!(written.bounds(), in_f32(want.bounds()));
     let other = d.join("other.xml");
     let o = other.to_str().unwrap();
     for (flags, mention) in [

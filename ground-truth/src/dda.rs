@@ -2,25 +2,43 @@
 //! dispatch between the one-ray walk and the SIMD lanes.
 //!
 //! The pieces live in submodules, one job each: [`walk`] (the voxel and brick walks and their
-//! numerics), [`skip`] (brick occupancy, the BVH's spans), [`wide_bvh`] (the BVH itself) and
-//! `lanes` (the same voxel walk, several rays per vector).
+//! numerics), [`exact`] (error-free arithmetic for cells and far entries), [`store`] (where σ_t
+//! is read: one trait over dense, sparse and cached voxels), [`skip`] (brick occupancy, the BVH's
+//! spans), [`wide_bvh`] (the BVH itself) and `lanes` (the same voxel walk, several rays per
+//! vector).
+//!
+//! **Every ray is walked from its entry point.** Where a ray enters the box is found in
+//! double-double arithmetic from its origin and its direction as given, when the origin is more
+//! than a few box diagonals away (in plain f64 otherwise, where that is already as exact); the
+//! walk then runs in the grid's own coordinates from there. So the answer of a ray does not
+//! depend on how far away it starts: a ray from 10¹⁵ box diagonals away gives the optical depth
+//! of the same line started at the box, to a few units in the last place.
+//!
+//! **The voxel a point lies in is decided exactly**, against the planes
+//! `lo + k·(hi − lo)/n` in exact arithmetic (`exact::exact_cell`), so a ray running along an
+//! axis within half an ulp of a voxel plane reads the voxel it is really in.
 
-use crate::{Ray, Throughput, ThroughputEstimator, TraceError, clip_with_reciprocal, grid_box};
+use crate::{Ray, Throughput, ThroughputEstimator, TraceError};
+use exact::{Dd, exact_cell};
 use glam::DVec3;
 use rayon::prelude::*;
 use skip::{BrickBvh, BrickLevels, BrickOccupancy, Spans};
 use std::borrow::Cow;
 use voxel_grid::VoxelGrid;
-use walk::{Accumulator, RayFrame, walk_cells, walk_voxels};
+use walk::{Accumulator, RayFrame, SLIVER, walk_cells, walk_voxels};
 
+mod exact;
 #[cfg(target_arch = "x86_64")]
 mod lanes;
 mod skip;
+mod store;
 mod walk;
 mod wide_bvh;
 
+pub use store::{Dense, DenseCursor, VoxelStore};
+
 /// How a tracer skips empty space.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Skipping {
     /// Chosen from the fraction of 8³ bricks that hold medium, as the benchmarks found best
     /// (see `BENCHMARKS.md`): over a half, [`Skipping::None`] (nothing to skip; finding the span
@@ -56,17 +74,29 @@ enum SkipStructure {
     Bvh(BrickBvh),
 }
 
-/// A ray whose origin is further than this many grid diagonals from where it enters the grid is
-/// walked from its entry point instead (see [`DdaTracer::enter`]).
-const REBASE_DIAGONALS: f64 = 4.0;
+/// A ray whose origin is further than this many grid diagonals from where it enters the grid
+/// has its entry computed in double-double arithmetic (see the module docs).
+const FAR_DIAGONALS: f64 = 4.0;
 
-/// The exact tracer over one grid. Cheap to build (one pass over the grid for the brick flags);
-/// borrow the grid for as long as you trace.
-pub struct DdaTracer<'g> {
-    /// Borrowed, or owned ([`DdaTracer::owning`]) by a representation that decodes into a grid.
-    grid: Cow<'g, VoxelGrid>,
+/// The exact tracer over the voxels of a [`VoxelStore`]. Cheap to build (one pass over the
+/// occupancy for the skipping structure).
+///
+/// **Accuracy.** For a ray whose origin lies within four box diagonals of where it enters, the
+/// optical depth is the exact integral along the ray to a few units in the last place (the
+/// entry point and each crossing rounded once, in grid coordinates). A ray from further away,
+/// at distance `D` from its entry, has its entry computed in double-double, which holds it to
+/// about `2⁻¹⁰⁴·D`: the optical depth's relative error is then at most a few units in the last
+/// place plus `2⁻⁹⁶·D / h`, with `h` the smallest voxel edge — f64-exact up to `D ≈ 10¹⁶` voxels,
+/// 10⁻⁹ relative at `D ≈ 10²³` voxels (`tests/tests/tracer_exactness.rs` checks this bound
+/// against exact rational arithmetic from 2 to 10²² box diagonals). Whether a ray passing within
+/// `2⁻⁵⁰·D` of the box's edge hits it at all is decided in f64.
+pub struct Tracer<S> {
+    store: S,
+    /// The world box.
     lo: DVec3,
     hi: DVec3,
+    /// `hi − lo`, world units.
+    extent: DVec3,
     /// Voxel size, world units, and its reciprocal.
     h: DVec3,
     inv_h: DVec3,
@@ -74,20 +104,16 @@ pub struct DdaTracer<'g> {
     skip: SkipStructure,
     /// Stop once the optical depth exceeds this (infinite: never).
     stop_optical_depth: f64,
-    /// Origins further than this from the entry point (world units) are moved to it.
-    rebase_distance: f64,
+    /// Pieces of a walk at most this long count nothing ([`SLIVER`] of the diagonal).
+    sliver: f64,
+    /// The box's diagonal, world units.
+    diagonal: f64,
 }
 
-/// A ray as it is walked: possibly moved to its entry point, with the reciprocal of its direction
-/// and the part `[t0, t1]` inside the grid's box.
-struct Entry {
-    ray: Ray,
-    inv: DVec3,
-    t0: f64,
-    t1: f64,
-}
+/// The exact tracer over a dense grid, borrowed or owned.
+pub type DdaTracer<'g> = Tracer<Dense<'g>>;
 
-impl<'g> DdaTracer<'g> {
+impl<'g> Tracer<Dense<'g>> {
     /// An exact tracer with the default skipping ([`Skipping::default`]) and no early exit.
     ///
     /// # Panics
@@ -114,7 +140,7 @@ impl<'g> DdaTracer<'g> {
         skipping: Skipping,
         early_exit_below: Option<f64>,
     ) -> Result<Self, TraceError> {
-        Self::build(Cow::Borrowed(grid), skipping, early_exit_below)
+        Tracer::build(Dense(Cow::Borrowed(grid)), skipping, early_exit_below)
     }
 
     /// [`DdaTracer::with_options`] on a grid it owns: for representations that decode into a
@@ -124,12 +150,19 @@ impl<'g> DdaTracer<'g> {
         skipping: Skipping,
         early_exit_below: Option<f64>,
     ) -> Result<DdaTracer<'static>, TraceError> {
-        DdaTracer::build(Cow::Owned(grid), skipping, early_exit_below)
+        Tracer::build(Dense(Cow::Owned(grid)), skipping, early_exit_below)
     }
 
-    /// The tracer of a borrowed or owned grid.
-    fn build(
-        grid: Cow<'g, VoxelGrid>,
+    /// The grid being traced.
+    pub fn grid(&self) -> &VoxelGrid {
+        &self.store.0
+    }
+}
+
+impl<S: VoxelStore> Tracer<S> {
+    /// The exact tracer over `store` (see [`DdaTracer::with_options`] for the options and errors).
+    pub fn build(
+        store: S,
         skipping: Skipping,
         early_exit_below: Option<f64>,
     ) -> Result<Self, TraceError> {
@@ -138,15 +171,23 @@ impl<'g> DdaTracer<'g> {
             Some(epsilon) if epsilon > 0.0 && epsilon < 1.0 => -epsilon.ln(),
             Some(epsilon) => return Err(TraceError::InvalidEpsilon { epsilon }),
         };
-        let largest = grid.resolution().into_iter().max().unwrap_or(1);
+        let resolution = store.resolution();
+        let largest = resolution.into_iter().max().unwrap_or(1);
+        let bounds = store.bounds();
+        let (lo, hi) = (bounds.min(), bounds.max());
+        let res = resolution.map(|n| n as i64);
+        let extent = hi - lo;
+        let h = extent / DVec3::new(res[0] as f64, res[1] as f64, res[2] as f64);
+        let diagonal = extent.length();
+        let occupancy = |size: usize| BrickOccupancy::new(&store, size);
         let skip = match skipping {
             Skipping::None => SkipStructure::None,
             Skipping::Auto => {
-                let size = 8.min(largest);
-                if BrickOccupancy::new(&grid, size).occupied_fraction() > 0.5 {
+                let occ = occupancy(8.min(largest));
+                if occ.occupied_fraction() > 0.5 {
                     SkipStructure::None
                 } else {
-                    SkipStructure::Bvh(BrickBvh::build(&grid, size)?)
+                    SkipStructure::Bvh(BrickBvh::build(occ, resolution, h)?)
                 }
             }
             Skipping::BrickDda { brick_size } | Skipping::BrickBvh { brick_size }
@@ -157,153 +198,235 @@ impl<'g> DdaTracer<'g> {
             Skipping::BrickDda { brick_size } => {
                 let size = brick_size.min(largest);
                 SkipStructure::Dda(BrickLevels {
-                    fine: BrickOccupancy::new(&grid, size),
+                    fine: occupancy(size),
                     // Four bricks per coarse cell, fewer where the grid is smaller than that.
-                    coarse: BrickOccupancy::new(&grid, size * 4.min(largest.div_ceil(size))),
+                    coarse: occupancy(size * 4.min(largest.div_ceil(size))),
                 })
             }
-            Skipping::BrickBvh { brick_size } => {
-                SkipStructure::Bvh(BrickBvh::build(&grid, brick_size.min(largest))?)
-            }
+            Skipping::BrickBvh { brick_size } => SkipStructure::Bvh(BrickBvh::build(
+                occupancy(brick_size.min(largest)),
+                resolution,
+                h,
+            )?),
         };
-        let (lo, hi) = grid_box(&grid);
-        let res = grid.resolution().map(|n| n as i64);
-        let h = (hi - lo) / DVec3::new(res[0] as f64, res[1] as f64, res[2] as f64);
         Ok(Self {
-            grid,
+            store,
             lo,
             hi,
+            extent,
             h,
             inv_h: h.recip(),
             res,
             skip,
             stop_optical_depth,
-            rebase_distance: REBASE_DIAGONALS * (hi - lo).length(),
+            sliver: SLIVER * diagonal,
+            diagonal,
         })
     }
 
-    /// The grid being traced.
-    pub fn grid(&self) -> &VoxelGrid {
-        &self.grid
+    /// The voxels being traced.
+    pub fn store(&self) -> &S {
+        &self.store
     }
 
-    /// Flat-index strides of the three axes (x fastest).
-    #[inline(always)]
-    fn strides(&self) -> [i64; 3] {
-        [1, self.res[0], self.res[0] * self.res[1]]
-    }
-
-    /// The whole voxel range.
-    #[inline(always)]
-    fn full_range(&self) -> [(i64, i64); 3] {
-        self.res.map(|n| (0, n - 1))
-    }
-
-    /// Where `ray` crosses the grid's box, or `None` when it misses.
+    /// Where `ray` enters the grid, or `None` when it misses.
     ///
-    /// A far origin makes every time along the ray large, and lengths are then differences of
-    /// large numbers (an origin 1e16 box sizes away would leave nothing of a voxel). Such rays are
-    /// moved to where they enter the box: the coordinate of the face they enter through is set
-    /// exactly, the others are the f64 entry point clamped to the box, so a ray along an axis
-    /// keeps its exact answer however far its origin, and a slanted one is displaced only by the
-    /// rounding its direction already carries. Only the optical depth and occlusion are reported,
-    /// which do not depend on where the ray starts before the box.
+    /// The plain f64 slab test finds whether and where; an origin within [`FAR_DIAGONALS`] of
+    /// its entry point takes the entry from it (`(o − lo) + u·t₀`, the entry face's coordinate
+    /// set exactly), a further one recomputes it in double-double from the direction as given
+    /// (see the module docs). Either way the walk starts at the entry point, `t = 0`, in grid
+    /// coordinates.
     #[inline(always)]
     fn enter(&self, ray: &Ray) -> Option<Entry> {
-        let inv = ray.direction().recip();
-        let (t0, t1) = clip_with_reciprocal(ray, inv, self.lo, self.hi)?;
-        if t0 <= self.rebase_distance {
-            return Some(Entry {
-                ray: *ray,
-                inv,
-                t0,
-                t1,
-            });
-        }
-        let mut entry_axis = 0;
-        let mut latest = f64::NEG_INFINITY;
+        let u = ray.direction();
+        let inv = u.recip();
+        // The slab test (as `crate::clip_with_reciprocal`), noting the axis of the entry face.
+        let (mut t0, mut t1) = (0.0f64, ray.t_max());
+        let mut entry_axis = None;
         for a in 0..3 {
-            let (near, _) = crate::slab_times(ray, inv, self.lo, self.hi, a);
-            if near > latest {
-                (entry_axis, latest) = (a, near);
+            let (near, far) = crate::slab_times(ray, inv, self.lo, self.hi, a);
+            if near > t0 {
+                (t0, entry_axis) = (near, Some(a));
+            }
+            t1 = t1.min(far);
+        }
+        if t0 > t1 {
+            return None;
+        }
+        let o = ray.origin();
+        let (origin, far, t_exit) = if t0 <= FAR_DIAGONALS * self.diagonal {
+            // (o − lo) + u·t₀: the difference is exact for a box near the origin's coordinates,
+            // so the position keeps the precision of the box, not of its place in the world.
+            let origin: [f64; 3] = std::array::from_fn(|a| match entry_axis {
+                Some(e) if e == a && u[a] > 0.0 => 0.0,
+                Some(e) if e == a => self.extent[a],
+                _ => ((o[a] - self.lo[a]) + u[a] * t0).clamp(0.0, self.extent[a]),
+            });
+            (origin, None, t1 - t0)
+        } else {
+            let (local, t_exit, axis) = self.far_entry(ray)?;
+            entry_axis = Some(axis);
+            let origin = std::array::from_fn(|a| local[a].value().clamp(0.0, self.extent[a]));
+            (origin, Some(local), t_exit)
+        };
+        Some(Entry {
+            origin,
+            dir: u.to_array(),
+            inv: inv.to_array(),
+            t_exit,
+            entry_axis,
+            ray_origin: o,
+            t0,
+            far,
+        })
+    }
+
+    /// The frame of the walks of a ray entering at `e`: the voxel it enters, decided exactly,
+    /// and its plane times.
+    #[inline(always)]
+    fn frame(&self, e: &Entry) -> RayFrame {
+        let mut cell = [0i64; 3];
+        let mut ahead = [None; 3];
+        for a in 0..3 {
+            let n = self.res[a];
+            cell[a] = match e.entry_axis {
+                Some(axis) if axis == a => {
+                    if e.dir[a] > 0.0 {
+                        0
+                    } else {
+                        n - 1
+                    }
+                }
+                // The exact grid coordinate, only where the rounded one is too near a plane.
+                _ => match self.cell_of(a, e.origin[a]) {
+                    Some(k) => k,
+                    None => {
+                        let x = match e.far {
+                            Some(local) => local[a],
+                            None => {
+                                Dd::diff(e.ray_origin[a], self.lo[a]).add(Dd::prod(e.dir[a], e.t0))
+                            }
+                        };
+                        let k = exact_cell(x, self.lo[a], self.hi[a], n, e.dir[a] < 0.0);
+                        // The plane ahead is as near as rounding: its distance, exactly.
+                        if e.dir[a] != 0.0 {
+                            let next = if e.dir[a] > 0.0 { k + 1 } else { k };
+                            let plane = Dd::diff(self.hi[a], self.lo[a])
+                                .mul(next as f64)
+                                .div(n as f64);
+                            ahead[a] = Some(plane.sub(x).value().abs());
+                        }
+                        k
+                    }
+                },
+            };
+        }
+        RayFrame::new(self, e.origin, cell, e.dir, e.inv, ahead)
+    }
+
+    /// The entry face of axis `a` for a ray moving along `u` on it, in grid coordinates: 0 or the
+    /// extent `hi − lo` (exactly, as a double-double).
+    #[inline(always)]
+    fn face(&self, a: usize, u: f64) -> Dd {
+        if u > 0.0 {
+            Dd::ZERO
+        } else {
+            Dd::diff(self.hi[a], self.lo[a])
+        }
+    }
+
+    /// The cell along axis `a` of the grid coordinate `local` (relative to the box's lower
+    /// corner, rounded) where it is far enough from every plane for rounding not to matter;
+    /// `None` where it is not, and the cell must be decided exactly.
+    #[inline(always)]
+    fn cell_of(&self, a: usize, local: f64) -> Option<i64> {
+        let n = self.res[a];
+        let cells = local * self.inv_h[a];
+        // `cells` is in [0, n] (`local` is clamped to the box): the cast truncates, which is
+        // the floor, without a library call.
+        let k = cells as i64;
+        let fraction = cells - k as f64;
+        // Rounding error of `cells`, in cells: of x, of the extent behind `h` and of the
+        // product, with room to spare.
+        let error = 8.0 * f64::EPSILON * (cells + 1.0);
+        (fraction > error && fraction < 1.0 - error && k < n).then_some(k)
+    }
+
+    /// The entry point (grid coordinates), the length inside the grid and the axis of the entry
+    /// face of a ray from far away, in double-double from its origin and its direction as given
+    /// (see the module docs); `None` when, computed so, it misses.
+    #[cold]
+    fn far_entry(&self, ray: &Ray) -> Option<([Dd; 3], f64, usize)> {
+        let (given, _) = ray.given_direction();
+        let o = ray.origin();
+        // Scaled by a power of two (exact) so the largest component is about 1: parameters are
+        // then distances, far from overflow.
+        let largest = given.abs().max_element();
+        // In two factors, each a finite power of two, for directions down to the subnormals
+        // (2¹⁰⁷⁴ alone overflows).
+        let exponent = -(largest.log2().floor() as i32);
+        let d = given * 2f64.powi(exponent / 2) * 2f64.powi(exponent - exponent / 2);
+        let length = d.length();
+        let mut near = Dd::ZERO;
+        let mut entry_axis = None;
+        let mut far = if ray.t_max().is_finite() {
+            Dd::from(ray.t_max()).div(length)
+        } else {
+            Dd::from(f64::INFINITY)
+        };
+        for a in 0..3 {
+            if d[a] == 0.0 {
+                continue;
+            }
+            let (first, second) = if d[a] > 0.0 {
+                (self.lo[a], self.hi[a])
+            } else {
+                (self.hi[a], self.lo[a])
+            };
+            let s_near = Dd::diff(first, o[a]).div(d[a]);
+            let s_far = Dd::diff(second, o[a]).div(d[a]);
+            if near.lt(s_near) {
+                (near, entry_axis) = (s_near, Some(a));
+            }
+            if s_far.lt(far) {
+                far = s_far;
             }
         }
-        let u = ray.direction();
-        let mut origin = ray.at(t0).clamp(self.lo, self.hi);
-        origin[entry_axis] = if u[entry_axis] > 0.0 {
-            self.lo[entry_axis]
-        } else {
-            self.hi[entry_axis]
-        };
-        let moved = Ray::from_parts(origin, u, ray.t_max() - t0);
-        let (t0, t1) = clip_with_reciprocal(&moved, inv, self.lo, self.hi)?;
-        Some(Entry {
-            ray: moved,
-            inv,
-            t0,
-            t1,
-        })
+        let entry_axis = entry_axis?;
+        if far.lt(near) || !near.hi.is_finite() {
+            return None;
+        }
+        let point = std::array::from_fn(|a| {
+            if a == entry_axis {
+                return self.face(a, d[a]);
+            }
+            Dd::diff(o[a], self.lo[a]).add(near.mul(d[a]))
+        });
+        let t_exit = far.sub(near).value() * length;
+        Some((point, t_exit.clamp(0.0, self.diagonal), entry_axis))
     }
 
     /// Traces one ray.
     pub fn trace_ray(&self, ray: &Ray) -> Throughput {
-        let Some(Entry { ray, inv, t0, t1 }) = self.enter(ray) else {
+        let Some(entry) = self.enter(ray) else {
             return Throughput::CLEAR;
         };
-        let f = RayFrame::new(self, &ray, inv);
         let mut acc = Accumulator::default();
-        let full = self.full_range();
+        let t1 = entry.t_exit;
         match &self.skip {
             SkipStructure::None | SkipStructure::Bvh(_) => {
                 // The spans the lanes walk, in the same order.
                 let mut spans = Spans::new();
-                self.spans_within(&ray, inv, t0, t1, &mut spans);
+                self.spans_within(&entry, &mut spans);
+                let f = self.frame(&entry);
                 for &(s0, s1) in spans.as_slice() {
-                    if !walk_voxels(self, &f, s0, s1, full, &mut acc) {
+                    if !walk_voxels(self, &f, s0, s1, &mut acc) {
                         break;
                     }
                 }
             }
             SkipStructure::Dda(levels) => {
-                // Walk coarse cells, then the bricks of occupied coarse cells, and walk voxels
-                // over each run of consecutive occupied bricks in one go (a dense grid is one run).
-                let (fine, coarse) = (&levels.fine, &levels.coarse);
-                let ratio = coarse.size / fine.size;
-                let mut run: Option<f64> = None;
-                let mut going = true;
-                walk_cells(
-                    self,
-                    &f,
-                    coarse.size,
-                    coarse.range(),
-                    t0,
-                    t1,
-                    |cb, c_in, c_out| {
-                        if !coarse.is_occupied(cb) {
-                            if let Some(start) = run.take() {
-                                going = walk_voxels(self, &f, start, c_in, full, &mut acc);
-                            }
-                            return going;
-                        }
-                        let range = std::array::from_fn(|a| {
-                            (
-                                cb[a] * ratio,
-                                ((cb[a] + 1) * ratio).min(fine.per_axis[a]) - 1,
-                            )
-                        });
-                        walk_cells(self, &f, fine.size, range, c_in, c_out, |b, b_in, _| {
-                            if fine.is_occupied(b) {
-                                run.get_or_insert(b_in);
-                            } else if let Some(start) = run.take() {
-                                going = walk_voxels(self, &f, start, b_in, full, &mut acc);
-                            }
-                            going
-                        })
-                    },
-                );
-                if going && let Some(start) = run {
-                    walk_voxels(self, &f, start, t1, full, &mut acc);
-                }
+                self.walk_brick_runs(levels, &self.frame(&entry), t1, &mut acc)
             }
         }
         Throughput {
@@ -316,52 +439,91 @@ impl<'g> DdaTracer<'g> {
         }
     }
 
-    /// The ray as walked, its direction's reciprocal and its spans (see
-    /// [`DdaTracer::spans_within`]); `None` when there is
-    /// nothing to walk.
-    #[inline(always)]
-    fn spans(&self, ray: &Ray, spans: &mut Spans) -> Option<(Ray, DVec3)> {
-        spans.len = 0;
-        let Entry { ray, inv, t0, t1 } = self.enter(ray)?;
-        self.spans_within(&ray, inv, t0, t1, spans);
-        (spans.len > 0).then_some((ray, inv))
-    }
-
-    /// The spans to walk of the part `[t0, t1]` of `ray` inside the box: all of it, or (BVH)
-    /// where it crosses occupied bricks. The brick walk finds its runs as it goes and has none.
-    #[inline(always)]
-    fn spans_within(&self, ray: &Ray, inv: DVec3, t0: f64, t1: f64, spans: &mut Spans) {
-        match &self.skip {
-            SkipStructure::Bvh(bricks) => bricks.spans(ray, inv, t0, t1, spans),
-            _ => spans.push(t0, t1, 0.0),
+    /// The brick walk: coarse cells, then the bricks of occupied coarse cells, and one voxel
+    /// walk over each run of occupied bricks. A run's walk starts and ends inside the empty
+    /// cells around it (halfway through, where they are longer than a sliver), so its pieces in
+    /// occupied voxels are the ones every other walk of the ray computes.
+    fn walk_brick_runs(&self, levels: &BrickLevels, f: &RayFrame, t1: f64, acc: &mut Accumulator) {
+        let (fine, coarse) = (&levels.fine, &levels.coarse);
+        let ratio = coarse.size / fine.size;
+        let mut runs = Runs {
+            run: None,
+            empty_at: 0.0,
+            going: true,
+        };
+        walk_cells(
+            self,
+            f,
+            coarse.size,
+            coarse.range(),
+            0.0,
+            t1,
+            |cb, c_in, c_out| {
+                if !coarse.is_occupied(cb) {
+                    return runs.empty(self, f, c_in, c_out, acc);
+                }
+                let range = std::array::from_fn(|a| {
+                    (
+                        cb[a] * ratio,
+                        ((cb[a] + 1) * ratio).min(fine.per_axis[a]) - 1,
+                    )
+                });
+                walk_cells(self, f, fine.size, range, c_in, c_out, |b, b_in, b_out| {
+                    if fine.is_occupied(b) {
+                        runs.occupied(b_out - b_in > self.sliver);
+                        true
+                    } else {
+                        runs.empty(self, f, b_in, b_out, acc)
+                    }
+                })
+            },
+        );
+        if runs.going
+            && let Some(start) = runs.run
+        {
+            walk_voxels(self, f, start, t1, acc);
         }
     }
-}
 
-impl ThroughputEstimator for DdaTracer<'_> {
-    fn trace(&self, rays: &[Ray]) -> Result<Vec<Throughput>, TraceError> {
-        Ok(self.trace_rays(rays))
+    /// The spans to walk of the ray inside the box: all of it, or (BVH) where it crosses
+    /// occupied bricks. The brick walk finds its runs as it goes and has none.
+    #[inline(always)]
+    fn spans_within(&self, e: &Entry, spans: &mut Spans) {
+        spans.len = 0;
+        match &self.skip {
+            SkipStructure::Bvh(bricks) => bricks.spans(e.origin, e.dir, e.t_exit, spans),
+            _ => spans.push(0.0, e.t_exit, 0.0),
+        }
     }
-}
 
-impl DdaTracer<'_> {
+    /// The ray's frame and spans (see [`Tracer::spans_within`]); `None` when there is nothing to
+    /// walk.
+    #[inline(always)]
+    fn spans(&self, ray: &Ray, spans: &mut Spans) -> Option<RayFrame> {
+        spans.len = 0;
+        let entry = self.enter(ray)?;
+        self.spans_within(&entry, spans);
+        (spans.len > 0).then(|| self.frame(&entry))
+    }
+
+    /// Whether batches walk in SIMD lanes: not with the brick walk, which finds its runs as it
+    /// goes and stays scalar.
+    fn uses_lanes(&self) -> bool {
+        !matches!(self.skip, SkipStructure::Dda(_))
+    }
+
     /// Throughput of each ray, in parallel, in input order (infallible).
     pub fn trace_rays(&self, rays: &[Ray]) -> Vec<Throughput> {
-        // The lanes walk each ray's spans (`DdaTracer::spans`) — exactly what `trace_ray` walks
-        // for these two structures. The brick walk finds its runs as it goes and stays scalar.
-        if let SkipStructure::Dda(_) = self.skip {
-            return self.trace_each(rays);
-        }
-        #[cfg(target_arch = "x86_64")]
-        if lanes::available() {
+        if self.uses_lanes() {
             let mut out = vec![Throughput::CLEAR; rays.len()];
             const CHUNK: usize = 2048;
-            rays.par_chunks(CHUNK)
+            let all_lanes = rays
+                .par_chunks(CHUNK)
                 .zip(out.par_chunks_mut(CHUNK))
-                .for_each(|(rays, out)| {
-                    lanes::trace(self, rays, out);
-                });
-            return out;
+                .all(|(rays, out)| S::trace_lanes(self, rays, out));
+            if all_lanes {
+                return out;
+            }
         }
         self.trace_each(rays)
     }
@@ -375,6 +537,66 @@ impl DdaTracer<'_> {
     }
 }
 
+/// Where a ray enters the grid ([`Tracer::enter`]): the entry point in grid coordinates, the
+/// unit direction and its reciprocal, the length inside the grid, the axis of the entry face
+/// (none for an origin inside), and what the exact entry point is computed from.
+struct Entry {
+    origin: [f64; 3],
+    dir: [f64; 3],
+    inv: [f64; 3],
+    t_exit: f64,
+    entry_axis: Option<usize>,
+    /// The ray's origin and its distance to the entry point (near entries), or the entry point
+    /// in double-double (far ones).
+    ray_origin: DVec3,
+    t0: f64,
+    far: Option<[Dd; 3]>,
+}
+
+/// The brick walk's runs of occupied bricks: where the current run's voxel walk starts, and the
+/// middle of the last empty cell longer than a sliver (where the next run's walk would start).
+struct Runs {
+    run: Option<f64>,
+    empty_at: f64,
+    going: bool,
+}
+
+impl Runs {
+    /// An empty cell crossed over `[t_in, t_out]`: a run in progress is walked to its middle.
+    /// Returns whether to go on (false once early exit stopped the ray).
+    fn empty<S: VoxelStore>(
+        &mut self,
+        tracer: &Tracer<S>,
+        f: &RayFrame,
+        t_in: f64,
+        t_out: f64,
+        acc: &mut Accumulator,
+    ) -> bool {
+        if t_out - t_in <= tracer.sliver {
+            return true;
+        }
+        let middle = 0.5 * (t_in + t_out);
+        self.empty_at = middle;
+        if let Some(start) = self.run.take() {
+            self.going = walk_voxels(tracer, f, start, middle, acc);
+        }
+        self.going
+    }
+
+    /// An occupied brick: starts a run unless one is in progress, or the ray only touches the
+    /// brick (crossing it over a sliver, which counts nothing).
+    fn occupied(&mut self, crossed: bool) {
+        if crossed && self.run.is_none() {
+            self.run = Some(self.empty_at);
+        }
+    }
+}
+
+impl<S: VoxelStore> ThroughputEstimator for Tracer<S> {
+    fn trace(&self, rays: &[Ray]) -> Result<Vec<Throughput>, TraceError> {
+        Ok(self.trace_rays(rays))
+    }
+}
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -382,6 +604,11 @@ mod tests {
 
     fn ray(o: [f64; 3], d: [f64; 3]) -> Ray {
         Ray::new(DVec3::from_array(o), DVec3::from_array(d)).unwrap()
+    }
+
+    /// What a ray's answer is, without the count of steps it took.
+    fn answer(t: &Throughput) -> (u64, u64, bool) {
+        (t.tau.to_bits(), t.optical_depth.to_bits(), t.occluded)
     }
 
     fn all_modes(grid: &VoxelGrid) -> Vec<DdaTracer<'_>> {
@@ -540,30 +767,27 @@ mod tests {
                 Skipping::None,
                 Skipping::BrickBvh { brick_size: 2 },
                 Skipping::BrickBvh { brick_size: 1 },
+                Skipping::BrickDda { brick_size: 2 },
+                Skipping::BrickDda { brick_size: 1 },
             ] {
                 for early_exit in [None, Some(0.05)] {
                     let t = DdaTracer::with_options(grid, skipping, early_exit).unwrap();
                     let batch = t.trace_rays(&rays);
                     // The four-lane kernel too, where the CPU would pick eight.
                     #[cfg(target_arch = "x86_64")]
-                    {
+                    if t.uses_lanes() {
                         let mut four = vec![Throughput::CLEAR; rays.len()];
                         if lanes::trace_four(&t, &rays, &mut four) {
-                            assert_eq!(four, batch, "{skipping:?}: four lanes");
+                            for (i, (a, b)) in four.iter().zip(&batch).enumerate() {
+                                assert_eq!(a, b, "{skipping:?}: four lanes, ray {i}");
+                            }
                         }
                     }
                     for ((r, got), want) in rays.iter().zip(&batch).zip(&reference) {
                         assert_eq!(*got, t.trace_ray(r), "{skipping:?} {r:?}");
-                        // Skipping empty space changes nothing but rounding.
+                        // Skipping empty space changes nothing at all, not even rounding.
                         if early_exit.is_none() {
-                            let tolerance = 1e-12 * want.optical_depth.max(1.0);
-                            assert!(
-                                (got.optical_depth - want.optical_depth).abs() <= tolerance,
-                                "{skipping:?} {r:?}: {} vs {}",
-                                got.optical_depth,
-                                want.optical_depth
-                            );
-                            assert_eq!(got.occluded, want.occluded);
+                            assert_eq!(answer(got), answer(want), "{skipping:?} {r:?}");
                         }
                     }
                 }
@@ -584,7 +808,7 @@ mod tests {
             let b = Bounds::new(Vec3::splat(lo), Vec3::splat(lo + edge)).unwrap();
             let g = VoxelGrid::from_fn([4, 4, 4], b, |v| if v == [0, 0, 0] { 7.0 } else { 0.0 })
                 .unwrap();
-            let (glo, ghi) = grid_box(&g);
+            let (glo, ghi) = crate::grid_box(&g);
             let h = (ghi.x - glo.x) / 4.0;
             // Along +x at height and depth inside voxel (0, 0, 0): crosses it over length h.
             let along = ray(
@@ -746,14 +970,7 @@ mod tests {
             for mode in modes {
                 let t = DdaTracer::with_options(&g, mode, None).unwrap();
                 for (got, (want, r)) in t.trace_rays(&rays).iter().zip(want.iter().zip(&rays)) {
-                    assert_eq!(got.occluded, want.occluded, "{mode:?} {r:?}");
-                    let tolerance = 1e-12 * want.optical_depth;
-                    assert!(
-                        (got.optical_depth - want.optical_depth).abs() <= tolerance,
-                        "{mode:?} {r:?}: {} vs {}",
-                        got.optical_depth,
-                        want.optical_depth
-                    );
+                    assert_eq!(answer(got), answer(want), "{mode:?} {r:?}");
                 }
             }
         }

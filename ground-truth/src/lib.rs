@@ -6,12 +6,20 @@
 //! with σ_t > 0 over a positive length (`occluded`).
 //!
 //! Why it is shaped like this:
-//! - **f64 throughout, crossings never accumulated.** The time at which the ray meets the `n`-th
-//!   voxel plane along an axis is computed afresh as `b + n·g` (first crossing `b`, spacing `g`,
-//!   each rounded once), so its error stays an ulp or two of `t` however many voxels the ray
-//!   crosses (an f32 `t += Δt` loses ~1e-4 relative optical depth over long, nearly axis-aligned
-//!   rays). Brick walks use `(min_a − o_a)/u_a + k·h_a/u_a`; where the two levels meet, every walk
-//!   clamps its pieces to the interval it was given, so they tile the ray with no gap or overlap.
+//! - **f64 throughout, crossings never accumulated.** A ray is walked from where it enters the
+//!   grid, in the grid's own coordinates; the time at which it meets the `n`-th voxel plane
+//!   ahead along an axis is `b + n·g` (first crossing `b`, spacing `g`, each rounded once per
+//!   ray), so its error stays an ulp or two however many voxels the ray crosses (an f32
+//!   `t += Δt` loses ~1e-4 relative optical depth over long, nearly axis-aligned rays).
+//! - **One answer, whatever skips empty space.** The plane times are a function of the ray alone,
+//!   optical depth is summed per run of equal σ_t (a constant region is one exact product), and
+//!   every skipping structure starts and ends its walks in empty space: every mode, and every
+//!   voxel store ([`VoxelStore`]: dense, sparse, a cache of decoded bricks), gives bit-identical
+//!   answers for the same voxels.
+//! - **Exact where rounding would decide.** The voxel a point lies in is decided against the
+//!   planes `lo + k·(hi − lo)/n` in exact arithmetic; a ray from far away has its entry found in
+//!   double-double from the origin and the direction as given, so its answer is the near ray's
+//!   (the bound is in [`DdaTracer`]'s docs and tested).
 //! - **Robust corner cases.** Zero and negative-zero direction components never cross a plane
 //!   (their plane times are +∞, and `-0.0` is treated as `0.0`); a point exactly on a plane belongs
 //!   to the voxel the ray is moving into; origins inside the box, on faces, edges or corners, and
@@ -40,7 +48,7 @@ pub mod mitsuba;
 pub mod rays_io;
 pub mod render;
 
-pub use dda::{DdaTracer, Skipping};
+pub use dda::{DdaTracer, Dense, DenseCursor, Skipping, Tracer, VoxelStore};
 pub use glam::DVec3;
 
 use voxel_grid::VoxelGrid;
@@ -131,10 +139,17 @@ impl TraceError {
 pub const MAX_ORIGIN: f64 = 1e300;
 
 /// A validated ray: `origin + t·direction` with `direction` of unit length, `0 ≤ t ≤ t_max`.
+///
+/// The direction as given is kept too: where a ray from far away enters a grid is computed from
+/// it and the origin exactly (the unit direction's rounding would move a ray from 10¹⁵ box sizes
+/// away by a tenth of the box).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Ray {
     origin: DVec3,
     direction: DVec3,
+    /// The direction as given (`-0.0` as `0.0`) and its length.
+    given: DVec3,
+    given_length: f64,
     t_max: f64,
 }
 
@@ -171,25 +186,23 @@ impl Ray {
             return Err(TraceError::ZeroDirection);
         }
         let scaled = direction / scale;
+        let scaled_length = scaled.length();
         // `+ 0.0` turns -0.0 into +0.0, so zero components have one sign.
-        let unit = scaled / scaled.length() + DVec3::ZERO;
+        let unit = scaled / scaled_length + DVec3::ZERO;
         Ok(Self {
             origin,
             direction: unit,
+            given: direction + DVec3::ZERO,
+            // Finite unless the direction's length overflows f64 (components near 1e308).
+            given_length: scale * scaled_length,
             t_max,
         })
     }
 
-    /// A ray from parts already validated: a finite origin within [`MAX_ORIGIN`], a unit
-    /// direction without negative zeros, `t_max ≥ 0`.
-    pub(crate) fn from_parts(origin: DVec3, direction: DVec3, t_max: f64) -> Self {
-        debug_assert!(origin.is_finite() && origin.abs().max_element() <= MAX_ORIGIN);
-        debug_assert!((direction.length() - 1.0).abs() < 1e-12 && t_max >= 0.0);
-        Self {
-            origin,
-            direction,
-            t_max,
-        }
+    /// The direction as given (not normalised), and its length (possibly infinite for
+    /// components near f64's range).
+    pub(crate) fn given_direction(&self) -> (DVec3, f64) {
+        (self.given, self.given_length)
     }
 
     /// The origin, world units.
@@ -309,10 +322,7 @@ pub fn light_travel_direction(phi: f64, theta: f64) -> DVec3 {
 
 /// The grid's box in f64, world units.
 pub fn grid_box(grid: &VoxelGrid) -> (DVec3, DVec3) {
-    (
-        grid.bounds().min(),
-        grid.bounds().max(),
-    )
+    (grid.bounds().min(), grid.bounds().max())
 }
 
 #[cfg(test)]

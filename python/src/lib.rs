@@ -17,7 +17,7 @@ use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use std::path::PathBuf;
 use voxel_grid::io::{self, GridFormat};
-use voxel_grid::{Bounds, Vec3, VoxelGrid};
+use voxel_grid::{Bounds, VoxelGrid};
 
 /// The largest image edge, pixels (as the CLI's `--size`).
 const MAX_IMAGE_EDGE: usize = 16384;
@@ -180,7 +180,7 @@ impl Grid {
     /// (world units; the unit cube by default).
     #[new]
     #[pyo3(signature = (sigma, lo = (0.0, 0.0, 0.0), hi = (1.0, 1.0, 1.0)))]
-    fn new(sigma: &Bound<'_, PyAny>, lo: (f32, f32, f32), hi: (f32, f32, f32)) -> PyResult<Self> {
+    fn new(sigma: &Bound<'_, PyAny>, lo: (f64, f64, f64), hi: (f64, f64, f64)) -> PyResult<Self> {
         // float32 as stored; float64 rounded to it (as writing a .vol would).
         let ([nz, ny, nx], values): ([usize; 3], Vec<f32>) =
             if let Ok(a) = sigma.extract::<numpy::PyReadonlyArray3<'_, f32>>() {
@@ -194,7 +194,7 @@ impl Grid {
                     "sigma must be an (nz, ny, nx) float32 or float64 array",
                 ));
             };
-        let bounds = Bounds::new(Vec3::from(lo), Vec3::from(hi)).map_err(py_err)?;
+        let bounds = Bounds::new(DVec3::from(lo), DVec3::from(hi)).map_err(py_err)?;
         let inner = VoxelGrid::new([nx, ny, nz], bounds, values).map_err(py_err)?;
         Ok(Grid { inner })
     }
@@ -217,13 +217,13 @@ impl Grid {
 
     /// The box's low corner, world units.
     #[getter]
-    fn lo(&self) -> (f32, f32, f32) {
+    fn lo(&self) -> (f64, f64, f64) {
         self.inner.bounds().min().into()
     }
 
     /// The box's high corner, world units.
     #[getter]
-    fn hi(&self) -> (f32, f32, f32) {
+    fn hi(&self) -> (f64, f64, f64) {
         self.inner.bounds().max().into()
     }
 
@@ -292,7 +292,7 @@ fn exact_tracer(grid: &VoxelGrid) -> PyResult<DdaTracer<'_>> {
 fn read_grid(
     py: Python<'_>,
     path: PathBuf,
-    bounds: Option<(f32, f32, f32, f32, f32, f32)>,
+    bounds: Option<(f64, f64, f64, f64, f64, f64)>,
     vdb_grid: Option<String>,
 ) -> PyResult<Grid> {
     let format = GridFormat::from_path(&path).map_err(py_err)?;
@@ -309,7 +309,7 @@ fn read_grid(
         )));
     }
     let bounds = bounds
-        .map(|(a, b, c, d, e, f)| Bounds::new(Vec3::new(a, b, c), Vec3::new(d, e, f)))
+        .map(|(a, b, c, d, e, f)| Bounds::new([a, b, c], [d, e, f]))
         .transpose()
         .map_err(py_err)?;
     let inner = py
@@ -328,7 +328,7 @@ fn voxelize(
     res: usize,
     mode: &str,
     sigma: f32,
-    bounds: Option<(f32, f32, f32, f32, f32, f32)>,
+    bounds: Option<(f64, f64, f64, f64, f64, f64)>,
 ) -> PyResult<Grid> {
     use voxel_grid::voxelize::{Mode, Placement, SigmaT};
     let mode = match mode {
@@ -342,7 +342,7 @@ fn voxelize(
     };
     let placement = match bounds {
         Some((a, b, c, d, e, f)) => Placement::Explicit {
-            bounds: Bounds::new(Vec3::new(a, b, c), Vec3::new(d, e, f)).map_err(py_err)?,
+            bounds: Bounds::new([a, b, c], [d, e, f]).map_err(py_err)?,
             resolution: [res; 3],
         },
         None => Placement::Fit { resolution: res },

@@ -4,6 +4,7 @@
 #![forbid(unsafe_code)]
 
 pub mod fuzz;
+pub mod rational;
 
 use glam::DVec3;
 use rayon::prelude::*;
@@ -196,7 +197,7 @@ pub fn tracer_agrees(
         plane_crossing_optical_depth(grid, reference.origin(), direction, t_max);
     // Along an axis a far origin is moved to the box exactly (see `DdaTracer`): no displacement.
     let along_axis = direction.to_array().iter().filter(|&&c| c != 0.0).count() == 1;
-    let voxel = grid.voxel_size().min_element() as f64;
+    let voxel = grid.voxel_size().min_element();
     let nudge = if far && !along_axis {
         (64.0 * f64::EPSILON * traced.origin().abs().max_element()).max(1e-9 * voxel)
     } else {

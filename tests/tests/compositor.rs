@@ -181,7 +181,11 @@ fn empty_bricks_are_never_queried_and_deduplication_changes_nothing() {
         let lo = [x0 as f32 / 32.0, 0.25, 0.25];
         VoxelGrid::new(
             [8; 3],
-            Bounds::new(voxel_grid::Vec3::from(lo), voxel_grid::Vec3::new(lo[0] + 0.25, 0.5, 0.5)).unwrap(),
+            Bounds::new(
+                voxel_grid::Vec3::from(lo),
+                voxel_grid::Vec3::new(lo[0] + 0.25, 0.5, 0.5),
+            )
+            .unwrap(),
             sigma,
         )
         .unwrap()

@@ -100,7 +100,7 @@ proptest! {
     #[test]
     fn mean_downsampling_conserves_the_sigma_integral(g in grids()) {
         let coarse = g.downsample2(voxel_grid::lod::Reduction::Mean);
-        let volume = |v: &VoxelGrid| v.voxel_size().x as f64 * v.voxel_size().y as f64 * v.voxel_size().z as f64;
+        let volume = |v: &VoxelGrid| v.voxel_size().x * v.voxel_size().y * v.voxel_size().z;
         let fine: f64 = g.sigma_t().iter().map(|&s| s as f64).sum::<f64>() * volume(&g);
         let coarse_sum: f64 = coarse.sigma_t().iter().map(|&s| s as f64).sum::<f64>() * volume(&coarse);
         prop_assert!((fine - coarse_sum).abs() <= 1e-4 * fine.max(1e-6), "{} vs {}", fine, coarse_sum);

@@ -99,8 +99,8 @@ impl Tweak {
         let mut direction = ray.direction();
         if let Some((a, k)) = self.on_plane {
             let res = grid.resolution()[a];
-            let lo = grid.bounds().min()[a] as f64;
-            let h = grid.voxel_size()[a] as f64;
+            let lo = grid.bounds().min()[a];
+            let h = grid.voxel_size()[a];
             origin[a] = lo + (k as usize % (res + 1)) as f64 * h;
         }
         if let Some((a, v)) = self.component {
@@ -152,7 +152,7 @@ proptest! {
         let (tolerance, slack) = if fine == 1.0 {
             (1e-12, 0.0)
         } else {
-            (1e-4, g.sigma_range().1 as f64 * b.extent().length() as f64 * 1e-6)
+            (1e-4, g.sigma_range().1 as f64 * b.extent().length() * 1e-6)
         };
         prop_assert!(
             (a.optical_depth - s.optical_depth).abs()
@@ -176,7 +176,7 @@ proptest! {
         let Some(ray) = world_ray(&g, r) else { return Ok(()) };
         let tracer = DdaTracer::new(&g);
         let whole = tracer.trace_ray(&ray);
-        let s = split * 3.0 * g.bounds().extent().length() as f64;
+        let s = split * 3.0 * g.bounds().extent().length();
         let first = Ray::with_t_max(ray.origin(), ray.direction(), s).unwrap();
         let rest = Ray::new(ray.at(s), ray.direction()).unwrap();
         let (a, b) = (tracer.trace_ray(&first), tracer.trace_ray(&rest));

@@ -37,9 +37,7 @@ fn winding_agreement(mesh_rel: &str, res: usize, sample: Option<usize>) -> Optio
     };
     let centres: Vec<DVec3> = indices
         .iter()
-        .map(|&i| {
-            grid.voxel_centre(unflatten(i, grid.resolution()))
-        })
+        .map(|&i| grid.voxel_centre(unflatten(i, grid.resolution())))
         .collect();
     let w = winding_numbers(&mesh, &centres);
     let agree = indices

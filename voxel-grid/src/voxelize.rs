@@ -295,8 +295,7 @@ impl Placement {
                 let centre = (lo + hi) * 0.5;
                 let half = glam::DVec3::from_array(res.map(|n| n as f64)) * h * 0.5;
                 // Rounded to f32 corners, so the grid is the one its `.vol` file holds.
-                let bounds =
-                    Bounds::new((centre - half).as_vec3(), (centre + half).as_vec3())?;
+                let bounds = Bounds::new((centre - half).as_vec3(), (centre + half).as_vec3())?;
                 Ok((res, bounds))
             }
         }
@@ -945,7 +944,12 @@ mod tests {
         assert_eq!(res, [10, 5, 2]);
         let h = b.extent() / glam::DVec3::new(10.0, 5.0, 2.0);
         assert!((h - glam::DVec3::splat(0.2)).abs().max_element() < 1e-6);
-        assert!((b.centre() - glam::DVec3::new(1.0, 0.5, 0.15)).abs().max_element() < 1e-6);
+        assert!(
+            (b.centre() - glam::DVec3::new(1.0, 0.5, 0.15))
+                .abs()
+                .max_element()
+                < 1e-6
+        );
     }
 
     #[test]

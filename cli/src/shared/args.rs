@@ -7,7 +7,7 @@ use compositor::representation::Representation;
 use ground_truth::{DdaTracer, Skipping, ThroughputEstimator};
 use neural_model::model::Model;
 use std::path::PathBuf;
-use voxel_grid::{Bounds, Vec3, VoxelGrid};
+use voxel_grid::{Bounds, VoxelGrid};
 
 /// How a grid file is read besides its path: the bounds of a `.npy` (which has none) and the grid
 /// to take from a `.vdb` (which can hold several).
@@ -39,9 +39,9 @@ pub fn check_encoding_budget(model: &Model, volumes: usize, n: usize) -> Result<
 
 /// Parses `x0,y0,z0,x1,y1,z1` into bounds.
 pub fn parse_bounds(text: &str) -> Result<Bounds> {
-    let values: Vec<f32> = text
+    let values: Vec<f64> = text
         .split(',')
-        .map(|v| v.trim().parse::<f32>())
+        .map(|v| v.trim().parse::<f64>())
         .collect::<Result<_, _>>()
         .map_err(|_| {
             bad_argument(format!(
@@ -53,7 +53,7 @@ pub fn parse_bounds(text: &str) -> Result<Bounds> {
             "bounds '{text}' need six numbers: xmin,ymin,zmin,xmax,ymax,zmax"
         )));
     };
-    Ok(Bounds::new(Vec3::new(x0, y0, z0), Vec3::new(x1, y1, z1))?)
+    Ok(Bounds::new([x0, y0, z0], [x1, y1, z1])?)
 }
 
 /// The largest image edge, pixels.

@@ -11,18 +11,19 @@
 //! loop differs between the two widths.
 //!
 //! Every lane computes exactly what the scalar walk computes — the same plane times `b + n·g`
-//! (a multiply and an add, not fused), the same comparisons, minima and order of sums — so the
-//! paths agree bit for bit (tested), and the index bound of the scalar walk holds here too: a lane
-//! stops at the first plane that leaves the grid, so its voxel index never leaves it (the argument
-//! is at `walk::start_voxel_walk`; debug builds, which the tests use, check every gather's index).
+//! (a multiply and an add, not fused), the same comparisons, minima, runs of equal σ_t and order
+//! of sums — so the paths agree bit for bit (tested), and the index bound of the scalar walk
+//! holds here too: a lane stops at the first plane that leaves the grid, so its voxel index never
+//! leaves it (the argument is at `walk::start_voxel_walk`; debug builds, which the tests use,
+//! check every gather's index).
 
 // The SIMD kernel: the one place (with the BVH's node test) where voxtau uses `unsafe`, each
 // block stating its invariant.
 #![allow(unsafe_code)]
 
-use super::DdaTracer;
 use super::skip::Spans;
 use super::walk::{RayFrame, VoxelWalk, start_voxel_walk};
+use super::{Dense, Tracer};
 use crate::{Ray, Throughput};
 use std::arch::x86_64::*;
 
@@ -43,13 +44,17 @@ struct Spill<const L: usize> {
     n: [[f64; L]; 3],
     t: [f64; L],
     t_end: [f64; L],
-    sliver: [f64; L],
     od: [f64; L],
+    /// The run in progress: its σ_t and where it began.
+    run_sigma: [f64; L],
+    run_start: [f64; L],
     voxel: [i64; L],
     stride: [[i64; L]; 3],
     ray: [usize; L],
     /// Voxels visited in the lane's finished spans of its ray.
     visited: [u32; L],
+    /// Planes crossed when the current span began (the visits are the steps since).
+    n_start: [f64; L],
 }
 
 impl<const L: usize> Spill<L> {
@@ -60,17 +65,20 @@ impl<const L: usize> Spill<L> {
             n: [[0.0; L]; 3],
             t: [0.0; L],
             t_end: [0.0; L],
-            sliver: [0.0; L],
             od: [0.0; L],
+            run_sigma: [0.0; L],
+            run_start: [0.0; L],
             voxel: [0; L],
             stride: [[0; L]; 3],
             ray: [NO_RAY; L],
             visited: [0; L],
+            n_start: [0.0; L],
         }
     }
 
     /// An inert lane: no plane is ever crossed (+∞), its end time is NaN so it never reports done
-    /// (`∞ ≥ NaN` is false), its steps have length 0 and its index stays at voxel 0.
+    /// (`∞ ≥ NaN` is false), its steps have length 0, its run never changes (σ 0, and a piece of
+    /// length 0 is no longer than a sliver) and its index stays at voxel 0.
     fn clear_lane(&mut self, l: usize) {
         for a in 0..3 {
             self.base[a][l] = f64::INFINITY;
@@ -80,39 +88,44 @@ impl<const L: usize> Spill<L> {
         }
         self.t[l] = 0.0;
         self.t_end[l] = f64::NAN;
-        self.sliver[l] = 0.0;
         self.od[l] = 0.0;
+        self.run_sigma[l] = 0.0;
+        self.run_start[l] = 0.0;
         self.voxel[l] = 0;
         self.ray[l] = NO_RAY;
+        self.n_start[l] = 0.0;
     }
 
     /// Starts lane `l` on span `[t0, t1]` of the ray with frame `f`, keeping its optical depth.
     #[inline(always)]
-    fn start_span(&mut self, tracer: &DdaTracer<'_>, l: usize, f: &RayFrame, (t0, t1): (f64, f64)) {
-        let axis_stride = tracer.strides();
-        let VoxelWalk {
-            base,
-            gap,
-            voxel,
-            t_end,
-            sliver,
-        } = start_voxel_walk(tracer, f, t0, t1, tracer.full_range());
+    fn start_span(
+        &mut self,
+        tracer: &Tracer<Dense<'_>>,
+        l: usize,
+        f: &RayFrame,
+        (t0, t1): (f64, f64),
+    ) {
+        let [nx, ny, _] = tracer.res;
+        let axis_stride = [1, nx, nx * ny];
+        let VoxelWalk { n, voxel, t_end } = start_voxel_walk(tracer, f, t0, t1);
         for a in 0..3 {
-            self.base[a][l] = base[a];
-            self.gap[a][l] = gap[a];
-            self.n[a][l] = 0.0;
+            self.base[a][l] = f.base[a];
+            self.gap[a][l] = f.gap[a];
+            self.n[a][l] = n[a];
             self.stride[a][l] = f.step[a] * axis_stride[a];
         }
+        self.n_start[l] = n[0] + n[1] + n[2];
         self.t[l] = t0;
         self.t_end[l] = t_end;
-        self.sliver[l] = sliver;
+        self.run_sigma[l] = 0.0;
+        self.run_start[l] = t0;
         self.voxel[l] = voxel[0] + voxel[1] * axis_stride[1] + voxel[2] * axis_stride[2];
     }
 }
 
 /// Traces `rays` into `out` in the lanes, if this CPU has AVX2; `false` (and `out` untouched)
 /// otherwise. The safe face of [`trace_spans`].
-pub(super) fn trace(tracer: &DdaTracer<'_>, rays: &[Ray], out: &mut [Throughput]) -> bool {
+pub(super) fn trace(tracer: &Tracer<Dense<'_>>, rays: &[Ray], out: &mut [Throughput]) -> bool {
     if !available() {
         return false;
     }
@@ -129,7 +142,7 @@ pub(super) fn trace(tracer: &DdaTracer<'_>, rays: &[Ray], out: &mut [Throughput]
 
 /// [`trace`] on four lanes whatever the CPU, so tests cover both widths; `false` without AVX2.
 #[cfg(test)]
-pub(super) fn trace_four(tracer: &DdaTracer<'_>, rays: &[Ray], out: &mut [Throughput]) -> bool {
+pub(super) fn trace_four(tracer: &Tracer<Dense<'_>>, rays: &[Ray], out: &mut [Throughput]) -> bool {
     if !available() {
         return false;
     }
@@ -153,7 +166,7 @@ pub(super) fn trace_four(tracer: &DdaTracer<'_>, rays: &[Ray], out: &mut [Throug
 /// # Safety
 /// The CPU must have AVX2 ([`available`]).
 unsafe fn trace_spans<const EARLY_EXIT: bool>(
-    tracer: &DdaTracer<'_>,
+    tracer: &Tracer<Dense<'_>>,
     rays: &[Ray],
     out: &mut [Throughput],
 ) {
@@ -169,22 +182,32 @@ unsafe fn trace_spans<const EARLY_EXIT: bool>(
 }
 
 #[target_feature(enable = "avx2")]
-fn trace_4<const EARLY_EXIT: bool>(tracer: &DdaTracer<'_>, rays: &[Ray], out: &mut [Throughput]) {
-    let sigma = tracer.grid.sigma_t();
+fn trace_4<const EARLY_EXIT: bool>(
+    tracer: &Tracer<Dense<'_>>,
+    rays: &[Ray],
+    out: &mut [Throughput],
+) {
+    let sigma = tracer.store.0.sigma_t();
     let stop = tracer.stop_optical_depth;
+    let sliver = tracer.sliver;
     // The closure inherits this function's target features.
     drive::<4>(tracer, rays, out, |spill| {
-        walk_4::<EARLY_EXIT>(spill, sigma, stop)
+        walk_4::<EARLY_EXIT>(spill, sigma, stop, sliver)
     });
 }
 
 #[target_feature(enable = "avx512f")]
-fn trace_8<const EARLY_EXIT: bool>(tracer: &DdaTracer<'_>, rays: &[Ray], out: &mut [Throughput]) {
-    let sigma = tracer.grid.sigma_t();
+fn trace_8<const EARLY_EXIT: bool>(
+    tracer: &Tracer<Dense<'_>>,
+    rays: &[Ray],
+    out: &mut [Throughput],
+) {
+    let sigma = tracer.store.0.sigma_t();
     let stop = tracer.stop_optical_depth;
+    let sliver = tracer.sliver;
     // The closure inherits this function's target features.
     drive::<8>(tracer, rays, out, |spill| {
-        walk_8::<EARLY_EXIT>(spill, sigma, stop)
+        walk_8::<EARLY_EXIT>(spill, sigma, stop, sliver)
     });
 }
 
@@ -193,7 +216,7 @@ fn trace_8<const EARLY_EXIT: bool>(tracer: &DdaTracer<'_>, rays: &[Ray], out: &m
 /// helpers, into each width's entry point, so all of it is compiled for that width's features.
 #[inline(always)]
 fn drive<const L: usize>(
-    tracer: &DdaTracer<'_>,
+    tracer: &Tracer<Dense<'_>>,
     rays: &[Ray],
     out: &mut [Throughput],
     mut walk: impl FnMut(&mut Spill<L>) -> u32,
@@ -218,9 +241,12 @@ fn drive<const L: usize>(
             }
             let spill = &mut lanes.spill;
             // Every step but the last advanced exactly one axis, and the last one too (its
-            // advance is discarded), so the voxels visited are the sum of the counts.
-            spill.visited[l] += (spill.n[0][l] + spill.n[1][l] + spill.n[2][l]) as u32;
-            let od = spill.od[l];
+            // advance is discarded), so the voxels visited are the steps since the span began.
+            spill.visited[l] +=
+                (spill.n[0][l] + spill.n[1][l] + spill.n[2][l] - spill.n_start[l]) as u32;
+            // The run in progress ends with the span, as in the one-ray walk.
+            let od = spill.od[l] + spill.run_sigma[l] * (spill.t[l] - spill.run_start[l]);
+            spill.od[l] = od;
             let next = lanes.next_span[l];
             if od <= stop
                 && next < lanes.spans[l].len
@@ -258,15 +284,21 @@ impl<const L: usize> Lanes<L> {
     /// Loads the next ray with something to walk into lane `l` (the others are answered on the
     /// spot), or clears the lane when none is left.
     #[inline(always)]
-    fn refill(&mut self, tracer: &DdaTracer<'_>, rays: &[Ray], out: &mut [Throughput], l: usize) {
+    fn refill(
+        &mut self,
+        tracer: &Tracer<Dense<'_>>,
+        rays: &[Ray],
+        out: &mut [Throughput],
+        l: usize,
+    ) {
         while self.next_ray < rays.len() {
             let id = self.next_ray;
             self.next_ray += 1;
-            let Some((ray, inv)) = tracer.spans(&rays[id], &mut self.spans[l]) else {
+            let Some(frame) = tracer.spans(&rays[id], &mut self.spans[l]) else {
                 out[id] = Throughput::CLEAR;
                 continue;
             };
-            let f = self.frames[l].insert(RayFrame::new(tracer, &ray, inv));
+            let f = self.frames[l].insert(frame);
             self.spill.start_span(tracer, l, f, self.spans[l].list[0]);
             self.next_span[l] = 1;
             self.spill.od[l] = 0.0;
@@ -282,10 +314,16 @@ impl<const L: usize> Lanes<L> {
 /// The vector loop, four lanes: steps every lane until one finishes its span (or passes `stop`
 /// with `EARLY_EXIT`), stores the state back and returns the finished lanes' mask.
 #[target_feature(enable = "avx2")]
-fn walk_4<const EARLY_EXIT: bool>(spill: &mut Spill<4>, sigma: &[f32], stop: f64) -> u32 {
+fn walk_4<const EARLY_EXIT: bool>(
+    spill: &mut Spill<4>,
+    sigma: &[f32],
+    stop: f64,
+    sliver: f64,
+) -> u32 {
     let one = _mm256_set1_pd(1.0);
     let all = _mm256_castsi256_pd(_mm256_set1_epi64x(-1));
     let stop_v = _mm256_set1_pd(stop);
+    let sliver = _mm256_set1_pd(sliver);
     // SAFETY: every row of `Spill` is 32 bytes at a 32-byte boundary (the struct is 64-byte
     // aligned, rows are whole multiples of 32 bytes), so aligned 256-bit loads are in bounds.
     let load = |p: &[f64; 4]| unsafe { _mm256_load_pd(p.as_ptr()) };
@@ -297,8 +335,9 @@ fn walk_4<const EARLY_EXIT: bool>(spill: &mut Spill<4>, sigma: &[f32], stop: f64
     let [sx, sy, sz] = spill.stride.each_ref().map(load_i);
     let mut t = load(&spill.t);
     let t_end = load(&spill.t_end);
-    let sliver = load(&spill.sliver);
     let mut od = load(&spill.od);
+    let mut run_sigma = load(&spill.run_sigma);
+    let mut run_start = load(&spill.run_start);
     let mut voxel = load_i(&spill.voxel);
     let done = loop {
         let tx = _mm256_add_pd(_mm256_mul_pd(nx, gx), bx);
@@ -318,15 +357,25 @@ fn walk_4<const EARLY_EXIT: bool>(spill: &mut Spill<4>, sigma: &[f32], stop: f64
         }
         // SAFETY: every live lane's index lies in the grid (`start_voxel_walk` spells out why);
         // an inert lane's is 0.
-        let s = unsafe { _mm256_i64gather_ps::<4>(sigma.as_ptr(), voxel) };
-        // Pieces shorter than a sliver count nothing (see `walk.rs`).
+        let s = _mm256_cvtps_pd(unsafe { _mm256_i64gather_ps::<4>(sigma.as_ptr(), voxel) });
+        // A piece longer than a sliver in a voxel of another σ_t ends the run (see `walk.rs`);
+        // elsewhere `od + 0`, which is `od`.
         let length = _mm256_sub_pd(end, t);
-        let kept = _mm256_cmp_pd::<_CMP_GT_OQ>(length, sliver);
-        let term = _mm256_mul_pd(_mm256_cvtps_pd(s), length);
-        od = _mm256_add_pd(od, _mm256_and_pd(term, kept));
+        let change = _mm256_and_pd(
+            _mm256_cmp_pd::<_CMP_GT_OQ>(length, sliver),
+            _mm256_cmp_pd::<_CMP_NEQ_OQ>(s, run_sigma),
+        );
+        let term = _mm256_mul_pd(run_sigma, _mm256_sub_pd(t, run_start));
+        od = _mm256_add_pd(od, _mm256_and_pd(term, change));
+        run_sigma = _mm256_blendv_pd(run_sigma, s, change);
+        run_start = _mm256_blendv_pd(run_start, t, change);
         let mut done = _mm256_cmp_pd::<_CMP_GE_OQ>(tmin, t_end);
         if EARLY_EXIT {
-            done = _mm256_or_pd(done, _mm256_cmp_pd::<_CMP_GT_OQ>(od, stop_v));
+            let pending = _mm256_mul_pd(run_sigma, _mm256_sub_pd(end, run_start));
+            done = _mm256_or_pd(
+                done,
+                _mm256_cmp_pd::<_CMP_GT_OQ>(_mm256_add_pd(od, pending), stop_v),
+            );
         }
         t = end;
         nx = _mm256_add_pd(nx, _mm256_and_pd(mx, one));
@@ -352,6 +401,8 @@ fn walk_4<const EARLY_EXIT: bool>(spill: &mut Spill<4>, sigma: &[f32], stop: f64
         }
         _mm256_store_pd(spill.t.as_mut_ptr(), t);
         _mm256_store_pd(spill.od.as_mut_ptr(), od);
+        _mm256_store_pd(spill.run_sigma.as_mut_ptr(), run_sigma);
+        _mm256_store_pd(spill.run_start.as_mut_ptr(), run_start);
         _mm256_store_si256(spill.voxel.as_mut_ptr().cast(), voxel);
     }
     done
@@ -359,9 +410,15 @@ fn walk_4<const EARLY_EXIT: bool>(spill: &mut Spill<4>, sigma: &[f32], stop: f64
 
 /// [`walk_4`] with eight lanes, the axis choice in mask registers.
 #[target_feature(enable = "avx512f")]
-fn walk_8<const EARLY_EXIT: bool>(spill: &mut Spill<8>, sigma: &[f32], stop: f64) -> u32 {
+fn walk_8<const EARLY_EXIT: bool>(
+    spill: &mut Spill<8>,
+    sigma: &[f32],
+    stop: f64,
+    sliver: f64,
+) -> u32 {
     let one = _mm512_set1_pd(1.0);
     let stop_v = _mm512_set1_pd(stop);
+    let sliver = _mm512_set1_pd(sliver);
     // SAFETY: every row of `Spill` is 64 bytes at a 64-byte boundary (the struct is 64-byte
     // aligned), so aligned 512-bit loads are in bounds.
     let load = |p: &[f64; 8]| unsafe { _mm512_load_pd(p.as_ptr()) };
@@ -373,8 +430,9 @@ fn walk_8<const EARLY_EXIT: bool>(spill: &mut Spill<8>, sigma: &[f32], stop: f64
     let [sx, sy, sz] = spill.stride.each_ref().map(load_i);
     let mut t = load(&spill.t);
     let t_end = load(&spill.t_end);
-    let sliver = load(&spill.sliver);
     let mut od = load(&spill.od);
+    let mut run_sigma = load(&spill.run_sigma);
+    let mut run_start = load(&spill.run_start);
     let mut voxel = load_i(&spill.voxel);
     let done = loop {
         let tx = _mm512_add_pd(_mm512_mul_pd(nx, gx), bx);
@@ -394,15 +452,19 @@ fn walk_8<const EARLY_EXIT: bool>(spill: &mut Spill<8>, sigma: &[f32], stop: f64
         }
         // SAFETY: every live lane's index lies in the grid (`start_voxel_walk` spells out why);
         // an inert lane's is 0.
-        let s = unsafe { _mm512_i64gather_ps::<4>(voxel, sigma.as_ptr()) };
-        // Pieces shorter than a sliver count nothing (see `walk.rs`).
+        let s = _mm512_cvtps_pd(unsafe { _mm512_i64gather_ps::<4>(voxel, sigma.as_ptr()) });
+        // A piece longer than a sliver in a voxel of another σ_t ends the run (see `walk.rs`).
         let length = _mm512_sub_pd(end, t);
-        let kept = _mm512_cmp_pd_mask::<_CMP_GT_OQ>(length, sliver);
-        let term = _mm512_mul_pd(_mm512_cvtps_pd(s), length);
-        od = _mm512_mask_add_pd(od, kept, od, term);
+        let change = _mm512_cmp_pd_mask::<_CMP_GT_OQ>(length, sliver)
+            & _mm512_cmp_pd_mask::<_CMP_NEQ_OQ>(s, run_sigma);
+        let term = _mm512_mul_pd(run_sigma, _mm512_sub_pd(t, run_start));
+        od = _mm512_mask_add_pd(od, change, od, term);
+        run_sigma = _mm512_mask_mov_pd(run_sigma, change, s);
+        run_start = _mm512_mask_mov_pd(run_start, change, t);
         let mut done = _mm512_cmp_pd_mask::<_CMP_GE_OQ>(tmin, t_end);
         if EARLY_EXIT {
-            done |= _mm512_cmp_pd_mask::<_CMP_GT_OQ>(od, stop_v);
+            let pending = _mm512_mul_pd(run_sigma, _mm512_sub_pd(end, run_start));
+            done |= _mm512_cmp_pd_mask::<_CMP_GT_OQ>(_mm512_add_pd(od, pending), stop_v);
         }
         t = end;
         nx = _mm512_mask_add_pd(nx, mx, nx, one);
@@ -422,6 +484,8 @@ fn walk_8<const EARLY_EXIT: bool>(spill: &mut Spill<8>, sigma: &[f32], stop: f64
         }
         _mm512_store_pd(spill.t.as_mut_ptr(), t);
         _mm512_store_pd(spill.od.as_mut_ptr(), od);
+        _mm512_store_pd(spill.run_sigma.as_mut_ptr(), run_sigma);
+        _mm512_store_pd(spill.run_start.as_mut_ptr(), run_start);
         _mm512_store_epi64(spill.voxel.as_mut_ptr(), voxel);
     }
     done

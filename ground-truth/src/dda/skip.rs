@@ -5,11 +5,11 @@
 //! which finds runs of occupied bricks as it goes, and an eight-wide BVH over boxes of occupied
 //! bricks ([`super::wide_bvh`]), which hands each ray a few spans to walk in the SIMD lanes.
 
+use super::VoxelStore;
 use super::wide_bvh::{WideBvh, WideRay};
-use crate::{Ray, TraceError, clip_with_reciprocal, grid_box};
+use crate::TraceError;
 use arrayvec::ArrayVec;
 use glam::{DVec3, Vec3A};
-use voxel_grid::VoxelGrid;
 
 /// Which bricks hold medium.
 pub(super) struct BrickOccupancy {
@@ -30,26 +30,12 @@ impl BrickOccupancy {
     }
 
     /// The occupancy of bricks of `size` voxels (1 ..= the grid's largest resolution).
-    pub(super) fn new(grid: &VoxelGrid, size: usize) -> Self {
-        let res = grid.resolution();
-        let per_axis = res.map(|n| n.div_ceil(size));
-        let mut occupied = vec![false; per_axis.iter().product()];
-        let sigma = grid.sigma_t();
-        for z in 0..res[2] {
-            for y in 0..res[1] {
-                let row = &sigma[(z * res[1] + y) * res[0]..][..res[0]];
-                let base = ((z / size) * per_axis[1] + y / size) * per_axis[0];
-                for (bx, piece) in row.chunks(size).enumerate() {
-                    if piece.iter().any(|&s| s > 0.0) {
-                        occupied[base + bx] = true;
-                    }
-                }
-            }
-        }
+    pub(super) fn new(store: &impl VoxelStore, size: usize) -> Self {
+        let per_axis = store.resolution().map(|n| n.div_ceil(size));
         Self {
             size: size as i64,
             per_axis: per_axis.map(|n| n as i64),
-            occupied,
+            occupied: store.occupied_bricks(size),
         }
     }
 
@@ -71,11 +57,16 @@ pub(super) struct BrickBvh {
     /// Gaps between boxes shorter than this (one brick's longest edge, world units) are walked
     /// rather than skipped.
     merge_gap: f64,
-    /// World box (exact, f64) of each BVH primitive: a block of whole occupied bricks.
+    /// How much earlier a span starts, and later it ends, than the ray's crossing of its box
+    /// (world units: half the shortest voxel edge), so it starts and ends inside empty voxels,
+    /// where every walk of the ray agrees (see `walk`: that keeps the answers bit-identical).
+    margin: f64,
+    /// How much each box is grown before the exact clip (grid coordinates): 64 ulps of the
+    /// diagonal.
+    slack: f64,
+    /// Box (f64, grid coordinates) of each BVH primitive: a block of whole occupied bricks.
     boxes: Vec<(DVec3, DVec3)>,
-    /// The grid's lower corner, world units.
-    lo: DVec3,
-    /// BVH coordinates are `(world − grid min) · to_local`: one over the grid's diagonal.
+    /// BVH coordinates are grid coordinates times `to_local`: one over the grid's diagonal.
     to_local: f64,
 }
 
@@ -166,18 +157,21 @@ fn merge_bricks(occ: &BrickOccupancy) -> Vec<([i64; 3], [i64; 3])> {
 }
 
 impl BrickBvh {
-    /// The BVH over boxes of occupied bricks of `size` voxels, or an error when, at the worst
-    /// (no two bricks merge), it could need more memory than the budget allows.
-    pub(super) fn build(grid: &VoxelGrid, size: usize) -> Result<Self, TraceError> {
-        let occ = BrickOccupancy::new(grid, size);
+    /// The BVH over boxes of the occupied bricks `occ` of a grid of `resolution` voxels of size
+    /// `h` (world units), or an error when, at the worst (no two bricks merge), it could need
+    /// more memory than the budget allows.
+    pub(super) fn build(
+        occ: BrickOccupancy,
+        resolution: [usize; 3],
+        h: DVec3,
+    ) -> Result<Self, TraceError> {
         let occupied = occ.occupied.iter().filter(|&&o| o).count() as u128;
         voxel_grid::budget::check("the brick BVH", occupied * BVH_BYTES_PER_BOX)?;
-        let (lo, hi) = grid_box(grid);
-        let h = (hi - lo) / grid.resolution_vec();
-        let to_local = 1.0 / (hi - lo).length();
-        let res = grid.resolution().map(|n| n as i64);
+        let res = resolution.map(|n| n as i64);
+        let extent = DVec3::from_array(std::array::from_fn(|a| res[a] as f64 * h[a]));
+        let to_local = 1.0 / extent.length();
         // Plane of brick boundary `k` on axis `a`, from the same formula as the walk's planes.
-        let plane = |a: usize, k: i64| lo[a] + (k * occ.size).min(res[a]) as f64 * h[a];
+        let plane = |a: usize, k: i64| (k * occ.size).min(res[a]) as f64 * h[a];
         let boxes: Vec<(DVec3, DVec3)> = merge_bricks(&occ)
             .into_iter()
             .map(|(first, last)| {
@@ -187,14 +181,14 @@ impl BrickBvh {
                 )
             })
             .collect();
-        // Box-local and scaled, grown so f32 rounding never loses a box (see `spans`); the exact
-        // f64 clip decides what is walked.
+        // Scaled, and grown so f32 rounding never loses a box (see `spans`); the exact f64 clip
+        // decides what is walked.
         let bvh_boxes: Vec<obvhs::aabb::Aabb> = boxes
             .iter()
             .map(|&(bmin, bmax)| {
                 obvhs::aabb::Aabb::new(
-                    Vec3A::from(((bmin - lo) * to_local - BVH_BOX_GROWTH).as_vec3()),
-                    Vec3A::from(((bmax - lo) * to_local + BVH_BOX_GROWTH).as_vec3()),
+                    Vec3A::from((bmin * to_local - BVH_BOX_GROWTH).as_vec3()),
+                    Vec3A::from((bmax * to_local + BVH_BOX_GROWTH).as_vec3()),
                 )
             })
             .collect();
@@ -202,28 +196,33 @@ impl BrickBvh {
         Ok(BrickBvh {
             bvh,
             merge_gap: occ.size as f64 * h.max_element(),
+            margin: 0.5 * h.min_element(),
+            slack: 64.0 * f64::EPSILON * extent.length(),
             boxes,
-            lo,
             to_local,
         })
     }
 
-    /// The parts of `[t0, t1]` where the ray crosses boxes of occupied bricks, as [`Spans`]
-    /// (none when it meets none). The f32 BVH proposes boxes; each is confirmed and clipped with
-    /// the exact f64 slab test.
+    /// The parts of the ray entering at `origin` (grid coordinates) along `dir`, inside the grid
+    /// for `[0, t_exit]`, where it crosses boxes of
+    /// occupied bricks, as [`Spans`] (none when it meets none). The f32 BVH proposes boxes; each
+    /// is confirmed and clipped with the exact f64 slab test.
     ///
-    /// The BVH lives in box-local coordinates scaled to a unit diagonal, with the BVH ray starting
-    /// at the entry point, so its f32 rounding (~6e-8) is relative to the grid — whatever its size
+    /// The BVH lives in grid coordinates scaled to a unit diagonal, with the BVH ray starting at
+    /// the entry point, so its f32 rounding (~6e-8) is relative to the grid — whatever its size
     /// or position — and far below the [`BVH_BOX_GROWTH`] its boxes are grown by: rounding can add
-    /// candidates but never lose one. `inv` is the reciprocal of the ray's direction.
+    /// candidates but never lose one.
     #[inline(always)]
-    pub(super) fn spans(&self, ray: &Ray, inv: DVec3, t0: f64, t1: f64, spans: &mut Spans) {
+    pub(super) fn spans(&self, origin: [f64; 3], dir: [f64; 3], t_exit: f64, spans: &mut Spans) {
         if self.boxes.is_empty() {
             return;
         }
-        let entry = (ray.at(t0) - self.lo) * self.to_local;
+        let (t0, t1) = (0.0, t_exit);
+        let origin = DVec3::from_array(origin);
+        let dir = DVec3::from_array(dir);
+        let inv = dir.recip();
         let bvh_ray = WideRay::new(
-            entry.as_vec3().to_array(),
+            (origin * self.to_local).as_vec3().to_array(),
             inv.as_vec3().to_array(),
             ((t1 - t0) * self.to_local + 2.0 * BVH_BOX_GROWTH) as f32,
         );
@@ -235,8 +234,11 @@ impl BrickBvh {
         let (mut first, mut last) = (f64::INFINITY, f64::NEG_INFINITY);
         self.bvh.for_each_hit(&bvh_ray, |id| {
             let (blo, bhi) = self.boxes[id];
-            if let Some((s0, s1)) = clip_with_reciprocal(ray, inv, blo, bhi) {
-                let (s0, s1) = (s0.max(t0), s1.min(t1));
+            // Grown by far more than rounding, so a ray on a box's face (or within an ulp of
+            // it, where only exact arithmetic knows the side) is never left out.
+            let (blo, bhi) = (blo - self.slack, bhi + self.slack);
+            if let Some((s0, s1)) = clip_line(origin, dir, inv, blo, bhi) {
+                let (s0, s1) = ((s0 - self.margin).max(t0), (s1 + self.margin).min(t1));
                 if s0 <= s1 {
                     first = first.min(s0);
                     last = last.max(s1);
@@ -260,4 +262,29 @@ impl BrickBvh {
             spans.push(s0, s1, self.merge_gap);
         }
     }
+}
+
+/// Where the line `origin + t·dir` (any `t`) lies in the closed box `[lo, hi]`, or `None` when
+/// it misses; `inv` is `1/dir` (±∞ for zero components, which constrain nothing when the origin
+/// lies in their slab; subnormal components are divided out instead, as `crate::slab_times`
+/// does).
+#[inline(always)]
+fn clip_line(origin: DVec3, dir: DVec3, inv: DVec3, lo: DVec3, hi: DVec3) -> Option<(f64, f64)> {
+    let mut t0 = f64::NEG_INFINITY;
+    let mut t1 = f64::INFINITY;
+    for a in 0..3 {
+        let (first, second) = if inv[a] < 0.0 {
+            (hi[a], lo[a])
+        } else {
+            (lo[a], hi[a])
+        };
+        let (near, far) = if inv[a].is_finite() {
+            ((first - origin[a]) * inv[a], (second - origin[a]) * inv[a])
+        } else {
+            ((first - origin[a]) / dir[a], (second - origin[a]) / dir[a])
+        };
+        t0 = t0.max(near);
+        t1 = t1.min(far);
+    }
+    (t0 <= t1).then_some((t0, t1))
 }

@@ -124,8 +124,9 @@ pub fn vol_bounds(
         let exact = bounds.extent()[a] / n;
         let stored = (max[a] as f64 - min[a] as f64) / n;
         let relative = (stored - exact).abs() / exact;
-        // Not `>`: a NaN or infinite f32 extent must refuse too.
-        if !(relative <= VOL_VOXEL_SIZE_TOLERANCE) || !min.is_finite() || !max.is_finite() {
+        // A NaN or infinite f32 extent must refuse too.
+        let holds = relative <= VOL_VOXEL_SIZE_TOLERANCE && min.is_finite() && max.is_finite();
+        if !holds {
             return Err(IoError::Precision {
                 path: path.to_owned(),
                 axis: ["x", "y", "z"][a],

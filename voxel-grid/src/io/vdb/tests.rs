@@ -64,7 +64,7 @@ fn check_against_openvdb(file: &str, name: &str, grid: &VoxelGrid) {
         for i in 0..3 {
             let w = e[key][i].as_f64().unwrap();
             assert!(
-                (got[i] as f64 - w).abs() <= 1e-6 * w.abs().max(1.0),
+                (got[i] - w).abs() <= 1e-6 * w.abs().max(1.0),
                 "{file}/{name} {key}: {got:?} vs {w}"
             );
         }

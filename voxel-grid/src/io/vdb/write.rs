@@ -63,7 +63,7 @@ pub(crate) fn vdb_bytes(grid: &VoxelGrid, name: &str) -> Result<Vec<u8>, VdbErro
     let [nx, ny, nz] = grid.resolution();
     let bounds = grid.bounds();
     let (lo, hi) = (bounds.min(), bounds.max());
-    let size = [0, 1, 2].map(|i| (hi[i] as f64 - lo[i] as f64) / grid.resolution()[i] as f64);
+    let size = [0, 1, 2].map(|i| (hi[i] - lo[i]) / grid.resolution()[i] as f64);
     if size
         .iter()
         .any(|&s| (s - size[0]).abs() > CUBIC_TOLERANCE * size[0])
@@ -139,7 +139,7 @@ pub(crate) fn vdb_bytes(grid: &VoxelGrid, name: &str) -> Result<Vec<u8>, VdbErro
         put_string(&mut g, value);
     }
     put_string(&mut g, "UniformScaleTranslateMap");
-    let translation = [0, 1, 2].map(|i| lo[i] as f64 + 0.5 * voxel);
+    let translation = [0, 1, 2].map(|i| lo[i] + 0.5 * voxel);
     for v in [
         translation,
         [voxel; 3],

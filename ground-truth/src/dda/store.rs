@@ -1,0 +1,116 @@
+//! Where the walk reads σ_t: one trait over every way voxels are held.
+//!
+//! The walk's arithmetic (where each plane is crossed, what each piece of the ray adds) never
+//! depends on how the voxels are stored, only on their values; a store answers "σ_t of the voxel
+//! the walk is in", moving one voxel along an axis at a time. So a dense grid, a sparse grid of
+//! bricks and a compact file read through a cache of decoded bricks give bit-identical answers
+//! when they hold the same voxels, by construction.
+
+use super::Tracer;
+use crate::{Ray, Throughput};
+use std::borrow::Cow;
+use voxel_grid::{Bounds, VoxelGrid};
+
+/// Voxels the exact tracer can walk: their lattice and box, σ_t at a cursor, and which bricks
+/// hold medium (for empty-space skipping).
+pub trait VoxelStore: Sync {
+    /// A walk's place in the store, moved one voxel along one axis at a time.
+    type Cursor: Copy;
+
+    /// Voxels along x, y, z.
+    fn resolution(&self) -> [usize; 3];
+
+    /// The world box.
+    fn bounds(&self) -> Bounds;
+
+    /// The cursor at `voxel` (inside the lattice) for a walk moving by `step` (−1, 0 or 1) along
+    /// each axis.
+    fn cursor(&self, voxel: [i64; 3], step: [i64; 3]) -> Self::Cursor;
+
+    /// Moves the cursor one voxel along `axis`, in its walk's direction. The walk never moves it
+    /// out of the lattice.
+    fn advance(&self, cursor: &mut Self::Cursor, axis: usize);
+
+    /// σ_t (1/world units) of the cursor's voxel.
+    fn sigma(&self, cursor: &Self::Cursor) -> f32;
+
+    /// Per brick of `size`³ voxels (x fastest, the last bricks of each axis cut by the
+    /// lattice), whether some voxel in it has σ_t > 0.
+    fn occupied_bricks(&self, size: usize) -> Vec<bool>;
+
+    /// Traces `rays` into `out` with a SIMD walk, if the store has one and the CPU can run it;
+    /// false (and `out` untouched) otherwise. It must compute exactly what the one-ray walk does.
+    fn trace_lanes(_tracer: &Tracer<Self>, _rays: &[Ray], _out: &mut [Throughput]) -> bool
+    where
+        Self: Sized,
+    {
+        false
+    }
+}
+
+/// A dense grid, borrowed or owned, as a [`VoxelStore`]: the cursor is the flat index.
+pub struct Dense<'g>(pub Cow<'g, VoxelGrid>);
+
+/// The flat index of a dense walk and its signed step per axis.
+#[derive(Clone, Copy)]
+pub struct DenseCursor {
+    pub(super) index: usize,
+    pub(super) stride: [usize; 3],
+}
+
+impl VoxelStore for Dense<'_> {
+    type Cursor = DenseCursor;
+
+    fn resolution(&self) -> [usize; 3] {
+        self.0.resolution()
+    }
+
+    fn bounds(&self) -> Bounds {
+        self.0.bounds()
+    }
+
+    #[inline(always)]
+    fn cursor(&self, voxel: [i64; 3], step: [i64; 3]) -> DenseCursor {
+        let [nx, ny, _] = self.0.resolution().map(|n| n as i64);
+        let strides = [1, nx, nx * ny];
+        DenseCursor {
+            index: (voxel[0] + voxel[1] * strides[1] + voxel[2] * strides[2]) as usize,
+            // Two's complement: adding a "negative" usize with wrapping moves the index down.
+            stride: std::array::from_fn(|a| (step[a] * strides[a]) as usize),
+        }
+    }
+
+    #[inline(always)]
+    fn advance(&self, cursor: &mut DenseCursor, axis: usize) {
+        cursor.index = cursor.index.wrapping_add(cursor.stride[axis]);
+    }
+
+    #[inline(always)]
+    fn sigma(&self, cursor: &DenseCursor) -> f32 {
+        self.0.sigma_t()[cursor.index]
+    }
+
+    fn occupied_bricks(&self, size: usize) -> Vec<bool> {
+        let res = self.0.resolution();
+        let per_axis = res.map(|n| n.div_ceil(size));
+        let mut occupied = vec![false; per_axis.iter().product()];
+        let sigma = self.0.sigma_t();
+        for z in 0..res[2] {
+            for y in 0..res[1] {
+                let row = &sigma[(z * res[1] + y) * res[0]..][..res[0]];
+                let base = ((z / size) * per_axis[1] + y / size) * per_axis[0];
+                for (bx, piece) in row.chunks(size).enumerate() {
+                    if piece.iter().any(|&s| s > 0.0) {
+                        occupied[base + bx] = true;
+                    }
+                }
+            }
+        }
+        occupied
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    fn trace_lanes(tracer: &Tracer<Self>, rays: &[Ray], out: &mut [Throughput]) -> bool {
+        super::lanes::trace(tracer, rays, out)
+    }
+}
