@@ -35,7 +35,7 @@ mod store;
 mod walk;
 mod wide_bvh;
 
-pub use store::{Dense, DenseCursor, VoxelStore};
+pub use store::{BrickCursor, BrickTable, Dense, DenseCursor, VoxelStore};
 
 /// How a tracer skips empty space.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -48,7 +48,9 @@ pub mod mitsuba;
 pub mod rays_io;
 pub mod render;
 
-pub use dda::{DdaTracer, Dense, DenseCursor, Skipping, Tracer, VoxelStore};
+pub use dda::{
+    BrickCursor, BrickTable, DdaTracer, Dense, DenseCursor, Skipping, Tracer, VoxelStore,
+};
 pub use glam::DVec3;
 
 use voxel_grid::VoxelGrid;

@@ -21,7 +21,9 @@
 //! - [`generate`]: seeded procedural shapes that need no files;
 //! - [`bricks`]: sub-volumes with content hashes, for sharing identical bricks;
 //! - [`morphology`]: dilate / erode / open / close of the occupancy;
-//! - [`lod`]: downsampling by two for levels of detail.
+//! - [`lod`]: downsampling by two for levels of detail;
+//! - [`sparse`]: grids that hold only their occupied 8³ bricks, for volumes whose box is far
+//!   bigger than their medium.
 
 #![deny(missing_docs)]
 #![forbid(unsafe_code)]
@@ -34,6 +36,7 @@ pub mod io;
 pub mod lod;
 pub mod morphology;
 pub mod random;
+pub mod sparse;
 pub mod voxelize;
 
 pub use glam::{DVec3, Vec3};
@@ -249,6 +252,16 @@ impl GridSummary {
                 self.occupied += 1;
                 let (lo, hi) = self.occupied_range.unwrap_or((s, s));
                 self.occupied_range = Some((lo.min(s), hi.max(s)));
+            }
+        }
+    }
+
+    /// Adds `count` voxels of the same valid σ_t.
+    pub fn add_repeated(&mut self, value: f32, count: usize) {
+        if count > 0 {
+            self.add(&[value]);
+            if value > 0.0 {
+                self.occupied += count - 1;
             }
         }
     }

@@ -22,8 +22,9 @@
 #![allow(unsafe_code)]
 
 use super::skip::Spans;
+use super::store::BrickTable;
 use super::walk::{RayFrame, VoxelWalk, start_voxel_walk};
-use super::{Dense, Tracer};
+use super::{Dense, Tracer, VoxelStore};
 use crate::{Ray, Throughput};
 use std::arch::x86_64::*;
 
@@ -48,8 +49,11 @@ struct Spill<const L: usize> {
     /// The run in progress: its σ_t and where it began.
     run_sigma: [f64; L],
     run_start: [f64; L],
+    /// Dense grids: the flat index and its stride per axis (signed by the step).
     voxel: [i64; L],
     stride: [[i64; L]; 3],
+    /// Brick tables: the voxel's coordinates plus the phase (`stride` holds the steps).
+    at: [[i64; L]; 3],
     ray: [usize; L],
     /// Voxels visited in the lane's finished spans of its ray.
     visited: [u32; L],
@@ -70,6 +74,7 @@ impl<const L: usize> Spill<L> {
             run_start: [0.0; L],
             voxel: [0; L],
             stride: [[0; L]; 3],
+            at: [[0; L]; 3],
             ray: [NO_RAY; L],
             visited: [0; L],
             n_start: [0.0; L],
@@ -85,6 +90,7 @@ impl<const L: usize> Spill<L> {
             self.gap[a][l] = 0.0;
             self.n[a][l] = 0.0;
             self.stride[a][l] = 0;
+            self.at[a][l] = 0;
         }
         self.t[l] = 0.0;
         self.t_end[l] = f64::NAN;
@@ -98,28 +104,70 @@ impl<const L: usize> Spill<L> {
 
     /// Starts lane `l` on span `[t0, t1]` of the ray with frame `f`, keeping its optical depth.
     #[inline(always)]
-    fn start_span(
+    fn start_span<S: LaneStore>(
         &mut self,
-        tracer: &Tracer<Dense<'_>>,
+        tracer: &Tracer<S>,
         l: usize,
         f: &RayFrame,
         (t0, t1): (f64, f64),
     ) {
-        let [nx, ny, _] = tracer.res;
-        let axis_stride = [1, nx, nx * ny];
         let VoxelWalk { n, voxel, t_end } = start_voxel_walk(tracer, f, t0, t1);
-        for a in 0..3 {
+        for (a, &crossed) in n.iter().enumerate() {
             self.base[a][l] = f.base[a];
             self.gap[a][l] = f.gap[a];
-            self.n[a][l] = n[a];
-            self.stride[a][l] = f.step[a] * axis_stride[a];
+            self.n[a][l] = crossed;
         }
+        tracer.store.place(self, l, voxel, f.step);
         self.n_start[l] = n[0] + n[1] + n[2];
         self.t[l] = t0;
         self.t_end[l] = t_end;
         self.run_sigma[l] = 0.0;
         self.run_start[l] = t0;
-        self.voxel[l] = voxel[0] + voxel[1] * axis_stride[1] + voxel[2] * axis_stride[2];
+    }
+}
+
+/// How a store's walk keeps its place in the lanes.
+trait LaneStore: VoxelStore {
+    /// Puts lane `l` at `voxel`, moving by `step` along each axis.
+    fn place<const L: usize>(
+        &self,
+        spill: &mut Spill<L>,
+        l: usize,
+        voxel: [i64; 3],
+        step: [i64; 3],
+    );
+}
+
+impl LaneStore for Dense<'_> {
+    fn place<const L: usize>(
+        &self,
+        spill: &mut Spill<L>,
+        l: usize,
+        voxel: [i64; 3],
+        step: [i64; 3],
+    ) {
+        let [nx, ny, _] = self.0.resolution().map(|n| n as i64);
+        let axis_stride = [1, nx, nx * ny];
+        for a in 0..3 {
+            spill.stride[a][l] = step[a] * axis_stride[a];
+        }
+        spill.voxel[l] = voxel[0] + voxel[1] * axis_stride[1] + voxel[2] * axis_stride[2];
+    }
+}
+
+impl<T: BrickTable> LaneStore for T {
+    fn place<const L: usize>(
+        &self,
+        spill: &mut Spill<L>,
+        l: usize,
+        voxel: [i64; 3],
+        step: [i64; 3],
+    ) {
+        let phase = self.phase();
+        for a in 0..3 {
+            spill.stride[a][l] = step[a];
+            spill.at[a][l] = voxel[a] + phase[a] as i64;
+        }
     }
 }
 
@@ -191,7 +239,7 @@ fn trace_4<const EARLY_EXIT: bool>(
     let stop = tracer.stop_optical_depth;
     let sliver = tracer.sliver;
     // The closure inherits this function's target features.
-    drive::<4>(tracer, rays, out, |spill| {
+    drive::<4, _>(tracer, rays, out, |spill| {
         walk_4::<EARLY_EXIT>(spill, sigma, stop, sliver)
     });
 }
@@ -206,7 +254,7 @@ fn trace_8<const EARLY_EXIT: bool>(
     let stop = tracer.stop_optical_depth;
     let sliver = tracer.sliver;
     // The closure inherits this function's target features.
-    drive::<8>(tracer, rays, out, |spill| {
+    drive::<8, _>(tracer, rays, out, |spill| {
         walk_8::<EARLY_EXIT>(spill, sigma, stop, sliver)
     });
 }
@@ -215,8 +263,8 @@ fn trace_8<const EARLY_EXIT: bool>(
 /// that finished their span) and writes results, until every ray is done. Inlined, with its
 /// helpers, into each width's entry point, so all of it is compiled for that width's features.
 #[inline(always)]
-fn drive<const L: usize>(
-    tracer: &Tracer<Dense<'_>>,
+fn drive<const L: usize, S: LaneStore>(
+    tracer: &Tracer<S>,
     rays: &[Ray],
     out: &mut [Throughput],
     mut walk: impl FnMut(&mut Spill<L>) -> u32,
@@ -284,9 +332,9 @@ impl<const L: usize> Lanes<L> {
     /// Loads the next ray with something to walk into lane `l` (the others are answered on the
     /// spot), or clears the lane when none is left.
     #[inline(always)]
-    fn refill(
+    fn refill<S: LaneStore>(
         &mut self,
-        tracer: &Tracer<Dense<'_>>,
+        tracer: &Tracer<S>,
         rays: &[Ray],
         out: &mut [Throughput],
         l: usize,
@@ -357,7 +405,7 @@ fn walk_4<const EARLY_EXIT: bool>(
         }
         // SAFETY: every live lane's index lies in the grid (`start_voxel_walk` spells out why);
         // an inert lane's is 0.
-        let s = _mm256_cvtps_pd(unsafe { _mm256_i64gather_ps::<4>(sigma.as_ptr(), voxel) });
+        let s = _mm256_cvtps_pd(f32_lanes(unsafe { load_4(sigma, voxel_lanes_4(voxel)) }));
         // A piece longer than a sliver in a voxel of another σ_t ends the run (see `walk.rs`);
         // elsewhere `od + 0`, which is `od`.
         let length = _mm256_sub_pd(end, t);
@@ -489,6 +537,197 @@ fn walk_8<const EARLY_EXIT: bool>(
         _mm512_store_epi64(spill.voxel.as_mut_ptr(), voxel);
     }
     done
+}
+
+/// Traces `rays` through a brick table into `out` in four AVX2 lanes, if this CPU has AVX2;
+/// `false` (and `out` untouched) otherwise.
+pub(super) fn trace_bricks<T: BrickTable>(
+    tracer: &Tracer<T>,
+    rays: &[Ray],
+    out: &mut [Throughput],
+) -> bool {
+    if !available() {
+        return false;
+    }
+    // SAFETY: AVX2 checked just above.
+    unsafe {
+        if tracer.stop_optical_depth.is_finite() {
+            trace_bricks_4::<true, T>(tracer, rays, out)
+        } else {
+            trace_bricks_4::<false, T>(tracer, rays, out)
+        }
+    }
+    true
+}
+
+/// The brick table as the lanes read it.
+struct TableView<'a> {
+    table: &'a [u32],
+    pool: &'a [f32],
+    /// Bricks along x, and along x times along y.
+    row: i64,
+    slab: i64,
+}
+
+#[target_feature(enable = "avx2")]
+fn trace_bricks_4<const EARLY_EXIT: bool, T: BrickTable>(
+    tracer: &Tracer<T>,
+    rays: &[Ray],
+    out: &mut [Throughput],
+) {
+    let [nx, ny, _] = tracer.store.bricks_per_axis().map(|n| n as i64);
+    let view = TableView {
+        table: tracer.store.table(),
+        pool: tracer.store.pool(),
+        row: nx,
+        slab: nx * ny,
+    };
+    let stop = tracer.stop_optical_depth;
+    let sliver = tracer.sliver;
+    // The closure inherits this function's target features.
+    drive::<4, T>(tracer, rays, out, |spill| {
+        walk_bricks_4::<EARLY_EXIT>(spill, &view, stop, sliver)
+    });
+}
+
+/// [`walk_4`] over a brick table: the same times, runs and steps, with each voxel read through
+/// its brick's slot (two gathers) from the lane's coordinates.
+#[target_feature(enable = "avx2")]
+fn walk_bricks_4<const EARLY_EXIT: bool>(
+    spill: &mut Spill<4>,
+    view: &TableView<'_>,
+    stop: f64,
+    sliver: f64,
+) -> u32 {
+    let one = _mm256_set1_pd(1.0);
+    let all = _mm256_castsi256_pd(_mm256_set1_epi64x(-1));
+    let stop_v = _mm256_set1_pd(stop);
+    let sliver = _mm256_set1_pd(sliver);
+    let seven = _mm256_set1_epi64x(7);
+    let row = _mm256_set1_epi64x(view.row);
+    let slab = _mm256_set1_epi64x(view.slab);
+    // SAFETY: every row of `Spill` is 32 bytes at a 32-byte boundary (the struct is 64-byte
+    // aligned, rows are whole multiples of 32 bytes), so aligned 256-bit loads are in bounds.
+    let load = |p: &[f64; 4]| unsafe { _mm256_load_pd(p.as_ptr()) };
+    // SAFETY: as for `load`.
+    let load_i = |p: &[i64; 4]| unsafe { _mm256_load_si256(p.as_ptr().cast()) };
+    let [bx, by, bz] = spill.base.each_ref().map(load);
+    let [gx, gy, gz] = spill.gap.each_ref().map(load);
+    let [mut nx, mut ny, mut nz] = spill.n.each_ref().map(load);
+    let [sx, sy, sz] = spill.stride.each_ref().map(load_i);
+    let [mut ax, mut ay, mut az] = spill.at.each_ref().map(load_i);
+    let mut t = load(&spill.t);
+    let t_end = load(&spill.t_end);
+    let mut od = load(&spill.od);
+    let mut run_sigma = load(&spill.run_sigma);
+    let mut run_start = load(&spill.run_start);
+    let done = loop {
+        let tx = _mm256_add_pd(_mm256_mul_pd(nx, gx), bx);
+        let ty = _mm256_add_pd(_mm256_mul_pd(ny, gy), by);
+        let tz = _mm256_add_pd(_mm256_mul_pd(nz, gz), bz);
+        let le_xy = _mm256_cmp_pd::<_CMP_LE_OQ>(tx, ty);
+        let le_xz = _mm256_cmp_pd::<_CMP_LE_OQ>(tx, tz);
+        let le_yz = _mm256_cmp_pd::<_CMP_LE_OQ>(ty, tz);
+        let mx = _mm256_and_pd(le_xy, le_xz);
+        let my = _mm256_andnot_pd(le_xy, le_yz);
+        let mz = _mm256_andnot_pd(_mm256_or_pd(mx, my), all);
+        let tmin = _mm256_min_pd(_mm256_min_pd(tx, ty), tz);
+        let end = _mm256_max_pd(_mm256_min_pd(tmin, t_end), t);
+        // The brick (z/8·slab + y/8·row + x/8; coordinates are ≥ 0 and below 2³², so the
+        // 32-bit multiplies are exact) and the voxel in it.
+        let brick = _mm256_add_epi64(
+            _mm256_add_epi64(
+                _mm256_mul_epu32(_mm256_srli_epi64::<3>(az), slab),
+                _mm256_mul_epu32(_mm256_srli_epi64::<3>(ay), row),
+            ),
+            _mm256_srli_epi64::<3>(ax),
+        );
+        let local = _mm256_or_si256(
+            _mm256_or_si256(
+                _mm256_slli_epi64::<6>(_mm256_and_si256(az, seven)),
+                _mm256_slli_epi64::<3>(_mm256_and_si256(ay, seven)),
+            ),
+            _mm256_and_si256(ax, seven),
+        );
+        if cfg!(debug_assertions) {
+            check_gather_index(voxel_lanes_4(brick), view.table.len());
+        }
+        let slot = {
+            // SAFETY: every live lane's voxel lies in the grid (`start_voxel_walk` spells out
+            // why), so its brick lies in the lattice the table covers; an inert lane's is brick 0.
+            let [a, b, c, d] = unsafe { load_4(view.table, voxel_lanes_4(brick)) };
+            _mm_set_epi32(d as i32, c as i32, b as i32, a as i32)
+        };
+        let index = _mm256_or_si256(_mm256_slli_epi64::<9>(_mm256_cvtepu32_epi64(slot)), local);
+        if cfg!(debug_assertions) {
+            check_gather_index(voxel_lanes_4(index), view.pool.len());
+        }
+        // SAFETY: a slot in the table is a whole brick of the pool (`BrickTable::table`), and
+        // `local` is below 512.
+        let s = _mm256_cvtps_pd(f32_lanes(unsafe {
+            load_4(view.pool, voxel_lanes_4(index))
+        }));
+        let length = _mm256_sub_pd(end, t);
+        let change = _mm256_and_pd(
+            _mm256_cmp_pd::<_CMP_GT_OQ>(length, sliver),
+            _mm256_cmp_pd::<_CMP_NEQ_OQ>(s, run_sigma),
+        );
+        let term = _mm256_mul_pd(run_sigma, _mm256_sub_pd(t, run_start));
+        od = _mm256_add_pd(od, _mm256_and_pd(term, change));
+        run_sigma = _mm256_blendv_pd(run_sigma, s, change);
+        run_start = _mm256_blendv_pd(run_start, t, change);
+        let mut done = _mm256_cmp_pd::<_CMP_GE_OQ>(tmin, t_end);
+        if EARLY_EXIT {
+            let pending = _mm256_mul_pd(run_sigma, _mm256_sub_pd(end, run_start));
+            done = _mm256_or_pd(
+                done,
+                _mm256_cmp_pd::<_CMP_GT_OQ>(_mm256_add_pd(od, pending), stop_v),
+            );
+        }
+        t = end;
+        nx = _mm256_add_pd(nx, _mm256_and_pd(mx, one));
+        ny = _mm256_add_pd(ny, _mm256_and_pd(my, one));
+        nz = _mm256_add_pd(nz, _mm256_and_pd(mz, one));
+        ax = _mm256_add_epi64(ax, _mm256_and_si256(_mm256_castpd_si256(mx), sx));
+        ay = _mm256_add_epi64(ay, _mm256_and_si256(_mm256_castpd_si256(my), sy));
+        az = _mm256_add_epi64(az, _mm256_and_si256(_mm256_castpd_si256(mz), sz));
+        let done = _mm256_movemask_pd(done);
+        if done != 0 {
+            break done as u32;
+        }
+    };
+    // SAFETY: as for the loads.
+    unsafe {
+        for (dst, v) in spill.n.iter_mut().zip([nx, ny, nz]) {
+            _mm256_store_pd(dst.as_mut_ptr(), v);
+        }
+        for (dst, v) in spill.at.iter_mut().zip([ax, ay, az]) {
+            _mm256_store_si256(dst.as_mut_ptr().cast(), v);
+        }
+        _mm256_store_pd(spill.t.as_mut_ptr(), t);
+        _mm256_store_pd(spill.od.as_mut_ptr(), od);
+        _mm256_store_pd(spill.run_sigma.as_mut_ptr(), run_sigma);
+        _mm256_store_pd(spill.run_start.as_mut_ptr(), run_start);
+    }
+    done
+}
+
+/// The four values at the indices `lanes` of `values`, read one by one: on the AVX2 CPUs this
+/// runs on (AMD Zen 2), four loads beat a four-lane gather, which is microcoded there
+/// (`BENCHMARKS.md`, the exact tracer).
+///
+/// # Safety
+/// Every lane must be an index into `values`.
+#[inline(always)]
+unsafe fn load_4<T: Copy>(values: &[T], lanes: [i64; 4]) -> [T; 4] {
+    // SAFETY: the caller's contract: each index is in bounds.
+    lanes.map(|i| unsafe { *values.get_unchecked(i as usize) })
+}
+
+/// Four floats as a vector, lane `i` from `values[i]`.
+#[target_feature(enable = "avx2")]
+fn f32_lanes([a, b, c, d]: [f32; 4]) -> __m128 {
+    _mm_set_ps(d, c, b, a)
 }
 
 /// The four lanes of an index vector.

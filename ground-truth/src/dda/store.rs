@@ -114,3 +114,148 @@ impl VoxelStore for Dense<'_> {
         super::lanes::trace(tracer, rays, out)
     }
 }
+
+/// Voxels held as bricks of 8³ behind a flat table (a sparse grid, or a cache of decoded bricks):
+/// a walk reads a voxel with two loads, the brick's slot in the table and the voxel in the slot,
+/// which the SIMD lanes do as two gathers. Every such store is a [`VoxelStore`].
+pub trait BrickTable: Sync {
+    /// Voxels along x, y, z.
+    fn resolution(&self) -> [usize; 3];
+    /// The world box.
+    fn bounds(&self) -> Bounds;
+    /// Where voxel 0 sits in its brick, per axis (0 ..= 7).
+    fn phase(&self) -> [usize; 3];
+    /// Bricks along x, y, z.
+    fn bricks_per_axis(&self) -> [usize; 3];
+    /// Per brick (x fastest), its slot; every slot a walk can reach must be in the pool.
+    fn table(&self) -> &[u32];
+    /// 512 voxels per slot (x fastest within the brick).
+    fn pool(&self) -> &[f32];
+}
+
+impl BrickTable for voxel_grid::sparse::SparseGrid {
+    fn resolution(&self) -> [usize; 3] {
+        self.resolution()
+    }
+    fn bounds(&self) -> Bounds {
+        self.bounds()
+    }
+    fn phase(&self) -> [usize; 3] {
+        self.phase()
+    }
+    fn bricks_per_axis(&self) -> [usize; 3] {
+        self.bricks_per_axis()
+    }
+    fn table(&self) -> &[u32] {
+        self.table()
+    }
+    fn pool(&self) -> &[f32] {
+        self.pool()
+    }
+}
+
+impl<T: BrickTable + ?Sized> BrickTable for &T {
+    fn resolution(&self) -> [usize; 3] {
+        (**self).resolution()
+    }
+    fn bounds(&self) -> Bounds {
+        (**self).bounds()
+    }
+    fn phase(&self) -> [usize; 3] {
+        (**self).phase()
+    }
+    fn bricks_per_axis(&self) -> [usize; 3] {
+        (**self).bricks_per_axis()
+    }
+    fn table(&self) -> &[u32] {
+        (**self).table()
+    }
+    fn pool(&self) -> &[f32] {
+        (**self).pool()
+    }
+}
+
+/// A walk's place in a [`BrickTable`]: the voxel's coordinates plus the phase, and the step.
+#[derive(Clone, Copy)]
+pub struct BrickCursor {
+    pub(super) at: [i64; 3],
+    pub(super) step: [i64; 3],
+}
+
+impl<T: BrickTable> VoxelStore for T {
+    type Cursor = BrickCursor;
+
+    fn resolution(&self) -> [usize; 3] {
+        BrickTable::resolution(self)
+    }
+
+    fn bounds(&self) -> Bounds {
+        BrickTable::bounds(self)
+    }
+
+    #[inline(always)]
+    fn cursor(&self, voxel: [i64; 3], step: [i64; 3]) -> BrickCursor {
+        let phase = self.phase();
+        BrickCursor {
+            at: std::array::from_fn(|a| voxel[a] + phase[a] as i64),
+            step,
+        }
+    }
+
+    #[inline(always)]
+    fn advance(&self, cursor: &mut BrickCursor, axis: usize) {
+        cursor.at[axis] += cursor.step[axis];
+    }
+
+    #[inline(always)]
+    fn sigma(&self, cursor: &BrickCursor) -> f32 {
+        let [nx, ny, _] = self.bricks_per_axis();
+        let [x, y, z] = cursor.at.map(|c| c as usize);
+        let brick = ((z >> 3) * ny + (y >> 3)) * nx + (x >> 3);
+        let local = ((z & 7) << 6) | ((y & 7) << 3) | (x & 7);
+        self.pool()[((self.table()[brick] as usize) << 9) | local]
+    }
+
+    fn occupied_bricks(&self, size: usize) -> Vec<bool> {
+        let res = BrickTable::resolution(self);
+        let phase = self.phase();
+        let per_axis = res.map(|n| n.div_ceil(size));
+        let mut occupied = vec![false; per_axis.iter().product()];
+        let [nx, ny, nz] = self.bricks_per_axis();
+        let (table, pool) = (self.table(), self.pool());
+        for bz in 0..nz {
+            for by in 0..ny {
+                for bx in 0..nx {
+                    let slot = table[(bz * ny + by) * nx + bx] as usize;
+                    if slot == 0 {
+                        continue;
+                    }
+                    let voxels = &pool[slot << 9..][..512];
+                    let b = [bx, by, bz];
+                    let range: [std::ops::Range<usize>; 3] = std::array::from_fn(|a| {
+                        (b[a] * 8).saturating_sub(phase[a])..((b[a] + 1) * 8 - phase[a]).min(res[a])
+                    });
+                    for z in range[2].clone() {
+                        for y in range[1].clone() {
+                            for x in range[0].clone() {
+                                let p = [x + phase[0], y + phase[1], z + phase[2]];
+                                let local = ((p[2] & 7) << 6) | ((p[1] & 7) << 3) | (p[0] & 7);
+                                if voxels[local] > 0.0 {
+                                    let s = [x / size, y / size, z / size];
+                                    occupied[(s[2] * per_axis[1] + s[1]) * per_axis[0] + s[0]] =
+                                        true;
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        occupied
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    fn trace_lanes(tracer: &Tracer<Self>, rays: &[Ray], out: &mut [Throughput]) -> bool {
+        super::lanes::trace_bricks(tracer, rays, out)
+    }
+}

@@ -1,0 +1,127 @@
+//! Sparse grids against dense ones: the same voxels give bit-identical answers, whatever holds
+//! them, with random occupancy, constant tiles and rays.
+
+use ground_truth::{DVec3, Ray, Skipping, Throughput, Tracer};
+use proptest::prelude::*;
+use voxel_grid::random::SplitMix64;
+use voxel_grid::sparse::{BRICK_VOXELS, SparseBuilder, SparseGrid};
+use voxel_grid::{Bounds, Vec3};
+
+/// A sparse grid of `res` voxels over a box that is not dyadic: random bricks (a fraction
+/// `fill` of them, each with empty voxels), constant tiles (boxes of voxels, some cut by the
+/// grid's edge or not on brick boundaries), at lattice phase `phase`.
+fn sparse_grid(
+    res: [usize; 3],
+    phase: [usize; 3],
+    fill: f64,
+    tiles: usize,
+    seed: u64,
+) -> SparseGrid {
+    let mut rng = SplitMix64::new(seed);
+    let lo = Vec3::new(-0.3, 0.7, 1.1);
+    let hi = lo + Vec3::new(res[0] as f32, res[1] as f32, res[2] as f32) * 0.137;
+    let mut b = SparseBuilder::new(res, Bounds::new(lo, hi).unwrap(), phase).unwrap();
+    let [nx, ny, nz] = b.bricks_per_axis();
+    for bz in 0..nz {
+        for by in 0..ny {
+            for bx in 0..nx {
+                if rng.next_f64() >= fill {
+                    continue;
+                }
+                let mut values = [0.0f32; BRICK_VOXELS];
+                for v in values.iter_mut() {
+                    if rng.next_f64() < 0.6 {
+                        *v = (0.2 + 3.0 * rng.next_f64()) as f32;
+                    }
+                }
+                b.insert([bx, by, bz], &values).unwrap();
+            }
+        }
+    }
+    for _ in 0..tiles {
+        let region = std::array::from_fn(|a| {
+            let start = rng.below(res[a] as u64) as usize;
+            start..start + 1 + rng.below(res[a] as u64 + 8) as usize
+        });
+        b.fill(region, [1.5f32, 0.75, 4.0][rng.below(3) as usize])
+            .unwrap();
+    }
+    b.finish()
+}
+
+fn rays(grid: &SparseGrid, count: usize, seed: u64) -> Vec<Ray> {
+    let mut rng = SplitMix64::new(seed);
+    let (lo, ext) = (grid.bounds().min(), grid.bounds().extent());
+    (0..count)
+        .filter_map(|i| {
+            let p = |rng: &mut SplitMix64| {
+                lo + ext
+                    * DVec3::new(
+                        rng.next_f64() * 1.4 - 0.2,
+                        rng.next_f64() * 1.4 - 0.2,
+                        rng.next_f64() * 1.4 - 0.2,
+                    )
+            };
+            let (o, target) = (p(&mut rng), p(&mut rng));
+            let mut d = target - o;
+            if i % 5 == 0 {
+                d = DVec3::ZERO;
+                d[i % 3] = if i % 2 == 0 { 1.0 } else { -1.0 };
+            }
+            Ray::new(o, d).ok()
+        })
+        .collect()
+}
+
+fn answer(t: &Throughput) -> (u64, u64, bool) {
+    (t.tau.to_bits(), t.optical_depth.to_bits(), t.occluded)
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(40))]
+
+    #[test]
+    fn sparse_and_dense_answers_are_bit_identical(
+        res in prop::array::uniform3(1usize..40),
+        phase in prop::array::uniform3(0usize..8),
+        fill in 0.0f64..0.9,
+        tiles in 0usize..4,
+        seed in any::<u64>(),
+    ) {
+        let sparse = sparse_grid(res, phase, fill, tiles, seed);
+        let dense = sparse.to_dense().unwrap();
+        let rays = rays(&sparse, 600, seed ^ 1);
+        for skipping in [Skipping::Auto, Skipping::None, Skipping::BrickBvh { brick_size: 8 }, Skipping::BrickBvh { brick_size: 3 }, Skipping::BrickDda { brick_size: 8 }] {
+            let d = Tracer::build(ground_truth::Dense(std::borrow::Cow::Borrowed(&dense)), skipping, None).unwrap();
+            let s = Tracer::build(&sparse, skipping, None).unwrap();
+            let want = d.trace_rays(&rays);
+            let got = s.trace_rays(&rays);
+            for (i, r) in rays.iter().enumerate() {
+                prop_assert_eq!(answer(&got[i]), answer(&want[i]), "{:?} ray {}: {:?}", skipping, i, r);
+                prop_assert_eq!(answer(&s.trace_ray(r)), answer(&want[i]), "{:?} one ray {}", skipping, i);
+            }
+        }
+    }
+}
+
+/// One constant tile over the whole of a 4096³ box (an OpenVDB root tile): no voxels stored,
+/// and a ray through it is σ times its length.
+#[test]
+fn a_tile_over_a_huge_box_holds_no_voxels_and_traces_exactly() {
+    let n = 1024;
+    let bounds = Bounds::new(Vec3::ZERO, Vec3::splat(n as f32)).unwrap();
+    let mut b = SparseBuilder::new([n; 3], bounds, [0; 3]).unwrap();
+    b.fill([0..n, 0..n, 0..n], 0.5).unwrap();
+    let grid = b.finish();
+    assert_eq!(grid.voxel_bricks(), 0);
+    assert!(grid.pool().len() <= 2 * BRICK_VOXELS);
+    let t = Tracer::build(&grid, Skipping::Auto, None).unwrap();
+    let ray = Ray::new(DVec3::new(-5.0, 100.25, 7.5), DVec3::new(1.0, 0.5, 0.25)).unwrap();
+    let (t0, t1) = ground_truth::clip_to_box(&ray, DVec3::ZERO, DVec3::splat(n as f64)).unwrap();
+    let got = t.trace_rays(&[ray])[0];
+    let want = 0.5 * (t1 - t0);
+    assert!(
+        (got.optical_depth - want).abs() <= 1e-12 * want,
+        "{got:?} vs {want}"
+    );
+}
