@@ -1,0 +1,383 @@
+//! Entropy coding for the compact file: constriction's range coder under adaptive binary
+//! models, and the binarisations of integers built on them.
+//!
+//! Every symbol of the file is a bit coded under an adaptive probability ([`Bit`]: two
+//! estimators, a fast and a slow one, averaged, as in context-mixing coders), chosen by a context
+//! the coder computes from what was already decoded. Integers are binarised as a zero flag, a sign
+//! and an exponent (unary, each position its own adaptive bit), then the mantissa (its top bits
+//! adaptive, the rest at one half). The coder also prices bits without coding them
+//! ([`Bit::cost`]), which is how the encoder compares ways of coding a brick.
+//!
+//! Decoding garbage never panics: the range decoder reports invalid data as an error, and every
+//! decoded integer is bounded by its binarisation.
+
+use constriction::stream::model::{DecoderModel, EncoderModel, EntropyModel};
+use constriction::stream::queue::{DefaultRangeDecoder, DefaultRangeEncoder};
+use constriction::stream::{Decode, Encode};
+use std::num::NonZeroU32;
+use std::sync::LazyLock;
+
+/// Probabilities are 16-bit fixed point.
+const PRECISION: usize = 16;
+const ONE: u32 = 1 << PRECISION;
+/// The probability of a one is kept within [2⁻¹², 1 − 2⁻¹²]: no symbol ever costs more than 12
+/// bits, and none has probability 0 or 1.
+const MIN_P: u32 = ONE >> 12;
+
+/// The model constriction codes one bit with: `P(1) = one / 2¹⁶`.
+#[derive(Clone, Copy)]
+struct BitProbability {
+    one: u32,
+}
+
+impl EntropyModel<PRECISION> for BitProbability {
+    type Symbol = bool;
+    type Probability = u32;
+}
+
+impl EncoderModel<PRECISION> for BitProbability {
+    fn left_cumulative_and_probability(
+        &self,
+        symbol: impl std::borrow::Borrow<bool>,
+    ) -> Option<(u32, NonZeroU32)> {
+        let zero = ONE - self.one;
+        Some(if *symbol.borrow() {
+            (zero, NonZeroU32::new(self.one).expect("kept above 0"))
+        } else {
+            (0, NonZeroU32::new(zero).expect("kept below 1"))
+        })
+    }
+}
+
+impl DecoderModel<PRECISION> for BitProbability {
+    fn quantile_function(&self, quantile: u32) -> (bool, u32, NonZeroU32) {
+        let zero = ONE - self.one;
+        if quantile < zero {
+            (false, 0, NonZeroU32::new(zero).expect("kept below 1"))
+        } else {
+            (true, zero, NonZeroU32::new(self.one).expect("kept above 0"))
+        }
+    }
+}
+
+/// `−log₂ p` for `p = (i + 0.5) / 4096`, bits: the price of a bit.
+static COST: LazyLock<Vec<f32>> = LazyLock::new(|| {
+    (0..4096)
+        .map(|i| -((i as f64 + 0.5) / 4096.0).log2() as f32)
+        .collect()
+});
+
+/// An adaptive probability of a one: the mean of a fast and a slow running estimate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Bit {
+    fast: u16,
+    slow: u16,
+}
+
+impl Default for Bit {
+    fn default() -> Self {
+        Bit {
+            fast: 1 << 15,
+            slow: 1 << 15,
+        }
+    }
+}
+
+impl Bit {
+    /// A model starting at probability `p` of a one (clamped to the coder's range).
+    pub(crate) fn with_probability(p: f64) -> Bit {
+        let v = (p.clamp(0.0, 1.0) * 65535.0).round() as u16;
+        Bit { fast: v, slow: v }
+    }
+
+    fn probability(self) -> BitProbability {
+        let one = (self.fast as u32 + self.slow as u32) >> 1;
+        BitProbability {
+            one: one.clamp(MIN_P, ONE - MIN_P),
+        }
+    }
+
+    fn update(&mut self, bit: bool) {
+        let target: i32 = if bit { 65535 } else { 0 };
+        let (f, s) = (self.fast as i32, self.slow as i32);
+        self.fast = (f + ((target - f) >> 4)) as u16;
+        self.slow = (s + ((target - s) >> 7)) as u16;
+    }
+
+    /// Bits it would cost to code `bit` now.
+    pub(crate) fn cost(self, bit: bool) -> f32 {
+        let one = self.probability().one;
+        let p = if bit { one } else { ONE - one };
+        COST[(p >> 4) as usize]
+    }
+}
+
+/// Why a stream could not be decoded: it is not what the encoder wrote.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("the coded data is invalid")]
+pub(crate) struct InvalidData;
+
+/// A range encoder writing bits under [`Bit`] models.
+pub(crate) struct Encoder {
+    coder: DefaultRangeEncoder,
+}
+
+impl Encoder {
+    pub(crate) fn new() -> Self {
+        Encoder {
+            coder: DefaultRangeEncoder::new(),
+        }
+    }
+
+    /// Codes `bit` under `model`, then adapts the model.
+    #[inline]
+    pub(crate) fn bit(&mut self, model: &mut Bit, bit: bool) {
+        self.coder
+            .encode_symbol(bit, model.probability())
+            .expect("a bit model gives every symbol a probability");
+        model.update(bit);
+    }
+
+    /// Codes `bit` at probability one half.
+    #[inline]
+    pub(crate) fn raw(&mut self, bit: bool) {
+        self.coder
+            .encode_symbol(bit, BitProbability { one: ONE / 2 })
+            .expect("a bit model gives every symbol a probability");
+    }
+
+    /// The coded bytes (little-endian words).
+    pub(crate) fn finish(self) -> Vec<u8> {
+        let words = self
+            .coder
+            .into_compressed()
+            .expect("a vector never fails to grow");
+        words.iter().flat_map(|w| w.to_le_bytes()).collect()
+    }
+}
+
+/// A range decoder reading bits under [`Bit`] models.
+pub(crate) struct Decoder {
+    coder: DefaultRangeDecoder,
+}
+
+impl Decoder {
+    /// A decoder of `bytes` (whole words; a stream whose length is not a multiple of four is
+    /// invalid).
+    pub(crate) fn new(bytes: &[u8]) -> Result<Self, InvalidData> {
+        if !bytes.len().is_multiple_of(4) {
+            return Err(InvalidData);
+        }
+        let words: Vec<u32> = bytes
+            .chunks_exact(4)
+            .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        Ok(Decoder {
+            coder: DefaultRangeDecoder::from_compressed(words).map_err(|_| InvalidData)?,
+        })
+    }
+
+    #[inline]
+    pub(crate) fn bit(&mut self, model: &mut Bit) -> Result<bool, InvalidData> {
+        let bit = self
+            .coder
+            .decode_symbol(model.probability())
+            .map_err(|_| InvalidData)?;
+        model.update(bit);
+        Ok(bit)
+    }
+
+    #[inline]
+    pub(crate) fn raw(&mut self) -> Result<bool, InvalidData> {
+        self.coder
+            .decode_symbol(BitProbability { one: ONE / 2 })
+            .map_err(|_| InvalidData)
+    }
+}
+
+/// Exponents an integer's magnitude may have: `|v| < 2³⁹`.
+const MAX_EXPONENT: usize = 40;
+/// Mantissa bits below the leading one that are coded adaptively; the rest are raw.
+const MODELLED_MANTISSA: usize = 2;
+
+/// The models of one signed integer stream under `contexts` contexts: per context a zero flag,
+/// a sign and the unary exponent; per exponent the top mantissa bits.
+#[derive(Clone)]
+pub(crate) struct IntegerModel {
+    contexts: usize,
+    zero: Vec<Bit>,
+    sign: Vec<Bit>,
+    exponent: Vec<Bit>,
+    mantissa: Vec<Bit>,
+}
+
+impl IntegerModel {
+    pub(crate) fn new(contexts: usize) -> Self {
+        IntegerModel {
+            contexts,
+            zero: vec![Bit::default(); contexts],
+            sign: vec![Bit::default(); contexts],
+            exponent: vec![Bit::default(); contexts * MAX_EXPONENT],
+            mantissa: vec![Bit::default(); (MAX_EXPONENT + 1) * (1 << MODELLED_MANTISSA)],
+        }
+    }
+
+    /// Codes `v` (`|v| < 2³⁹`) in context `ctx`.
+    pub(crate) fn encode(&mut self, e: &mut Encoder, ctx: usize, v: i64) {
+        debug_assert!(ctx < self.contexts && v.unsigned_abs() < 1 << (MAX_EXPONENT - 1));
+        e.bit(&mut self.zero[ctx], v == 0);
+        if v == 0 {
+            return;
+        }
+        e.bit(&mut self.sign[ctx], v < 0);
+        let m = v.unsigned_abs();
+        let k = 63 - m.leading_zeros() as usize;
+        // The exponent in unary, capped (the cap needs no terminating zero).
+        for i in 0..k {
+            e.bit(&mut self.exponent[ctx * MAX_EXPONENT + i], true);
+        }
+        if k < MAX_EXPONENT - 1 {
+            e.bit(&mut self.exponent[ctx * MAX_EXPONENT + k], false);
+        }
+        self.encode_mantissa(e, k, m);
+    }
+
+    fn encode_mantissa(&mut self, e: &mut Encoder, k: usize, m: u64) {
+        let mut node = 1usize;
+        for bit in (0..k).rev() {
+            let b = (m >> bit) & 1 == 1;
+            let depth = k - 1 - bit;
+            if depth < MODELLED_MANTISSA {
+                e.bit(&mut self.mantissa[k * (1 << MODELLED_MANTISSA) + node], b);
+                node = 2 * node + b as usize;
+            } else {
+                e.raw(b);
+            }
+        }
+    }
+
+    pub(crate) fn decode(&mut self, d: &mut Decoder, ctx: usize) -> Result<i64, InvalidData> {
+        if d.bit(&mut self.zero[ctx])? {
+            return Ok(0);
+        }
+        let negative = d.bit(&mut self.sign[ctx])?;
+        let mut k = 0;
+        while k < MAX_EXPONENT - 1 && d.bit(&mut self.exponent[ctx * MAX_EXPONENT + k])? {
+            k += 1;
+        }
+        let mut m: u64 = 1;
+        let mut node = 1usize;
+        for depth in 0..k {
+            let b = if depth < MODELLED_MANTISSA {
+                let b = d.bit(&mut self.mantissa[k * (1 << MODELLED_MANTISSA) + node])?;
+                node = 2 * node + b as usize;
+                b
+            } else {
+                d.raw()?
+            };
+            m = (m << 1) | b as u64;
+        }
+        let v = m as i64;
+        Ok(if negative { -v } else { v })
+    }
+
+    /// Bits it would cost to code `v` in context `ctx` now (the models unchanged).
+    pub(crate) fn cost(&self, ctx: usize, v: i64) -> f32 {
+        let mut bits = self.zero[ctx].cost(v == 0);
+        if v == 0 {
+            return bits;
+        }
+        bits += self.sign[ctx].cost(v < 0);
+        let m = v.unsigned_abs();
+        let k = 63 - m.leading_zeros() as usize;
+        for i in 0..(k + 1).min(MAX_EXPONENT - 1) {
+            bits += self.exponent[ctx * MAX_EXPONENT + i].cost(i < k);
+        }
+        let mut node = 1usize;
+        for bit in (0..k).rev() {
+            let b = (m >> bit) & 1 == 1;
+            let depth = k - 1 - bit;
+            if depth < MODELLED_MANTISSA {
+                bits += self.mantissa[k * (1 << MODELLED_MANTISSA) + node].cost(b);
+                node = 2 * node + b as usize;
+            } else {
+                bits += 1.0;
+            }
+        }
+        bits
+    }
+}
+
+/// The context of a magnitude for [`IntegerModel`]s: 0 for 0, then one per doubling, capped.
+pub(crate) fn magnitude_context(m: u64, contexts: usize) -> usize {
+    ((64 - m.leading_zeros()) as usize).min(contexts - 1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bits_and_integers_round_trip_and_cost_what_they_say() {
+        let mut rng = voxel_grid::random::SplitMix64::new(3);
+        let values: Vec<i64> = (0..20_000)
+            .map(|i| match i % 4 {
+                0 => 0,
+                1 => (rng.below(9) as i64) - 4,
+                2 => (rng.next_f64() * 1e6) as i64 - 500_000,
+                _ => ((rng.next_f64() - 0.5) * 1e12) as i64,
+            })
+            .collect();
+        let bits: Vec<bool> = (0..20_000)
+            .map(|i| rng.next_f64() < 0.05 + (i % 3) as f64 * 0.4)
+            .collect();
+        let mut e = Encoder::new();
+        let (mut ints, mut flags) = (IntegerModel::new(8), vec![Bit::default(); 3]);
+        let mut priced = 0.0f64;
+        for (i, (&v, &b)) in values.iter().zip(&bits).enumerate() {
+            priced += ints.cost(i % 8, v) as f64 + flags[i % 3].cost(b) as f64;
+            ints.encode(&mut e, i % 8, v);
+            e.bit(&mut flags[i % 3], b);
+            e.raw(i % 5 == 0);
+            priced += 1.0;
+        }
+        let bytes = e.finish();
+        // The prices are the code lengths, to within the coder's rounding.
+        let coded = bytes.len() as f64 * 8.0;
+        assert!(
+            (coded - priced).abs() < 0.01 * priced + 64.0,
+            "{coded} vs {priced}"
+        );
+        let mut d = Decoder::new(&bytes).unwrap();
+        let (mut ints, mut flags) = (IntegerModel::new(8), vec![Bit::default(); 3]);
+        for (i, (&v, &b)) in values.iter().zip(&bits).enumerate() {
+            assert_eq!(ints.decode(&mut d, i % 8).unwrap(), v, "value {i}");
+            assert_eq!(d.bit(&mut flags[i % 3]).unwrap(), b, "bit {i}");
+            assert_eq!(d.raw().unwrap(), i % 5 == 0);
+        }
+    }
+
+    #[test]
+    fn skewed_bits_cost_little_and_garbage_never_panics() {
+        let mut e = Encoder::new();
+        let mut m = Bit::default();
+        for i in 0..100_000 {
+            e.bit(&mut m, i % 100 == 0);
+        }
+        // ~0.08 bits each (the entropy of p = 0.01), plus adaptation.
+        assert!(e.finish().len() < 1300);
+        let mut rng = voxel_grid::random::SplitMix64::new(1);
+        for len in [0usize, 4, 8, 64, 1000] {
+            let garbage: Vec<u8> = (0..len).map(|_| rng.below(256) as u8).collect();
+            if let Ok(mut d) = Decoder::new(&garbage) {
+                let mut ints = IntegerModel::new(4);
+                for i in 0..2000 {
+                    if ints.decode(&mut d, i % 4).is_err() {
+                        break;
+                    }
+                }
+            }
+        }
+        assert!(Decoder::new(&[1, 2, 3]).is_err());
+    }
+}

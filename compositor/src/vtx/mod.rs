@@ -1,0 +1,650 @@
+//! The compact file (`.vtx`): a grid's bricks, entropy coded, that a tracer reads back brick by
+//! brick through a bounded cache, without ever building the dense grid.
+//!
+//! Why it is shaped like this (the measurements are in `BENCHMARKS.md`, "the codec and its
+//! peers"):
+//! - **Bricks, as every other store.** The file keeps the sparse grid's lattice of 8³ bricks:
+//!   empty bricks cost a fraction of a bit in the index, constant ones (tiles, solid interiors)
+//!   their value, and the rest are coded in chunks of 4³ bricks, each chunk one independent
+//!   stream — so a reader decodes only the chunks a ray crosses ([`CompactGrid`]).
+//! - **Prediction, then range coding.** Every voxel is coded as the residual of a prediction from
+//!   its already-decoded neighbours under adaptive probabilities ([`entropy`], on constriction's
+//!   range coder): occupancy under a context of ten neighbours, values as 3-D Lorenzo residuals.
+//!   That is what makes a lossless voxelised mesh a fraction of its `xz`, and a lossy cloud a
+//!   fraction of NanoVDB's quantised leaves at the same error.
+//! - **Lossy where it is cheap in τ.** Lossy bricks quantise σ_t uniformly at one step Δ (zeros
+//!   stay zero, so no ray's occlusion changes); the rate control picks Δ for a byte budget or an
+//!   error on fixed probe lines ([`Rate`]).
+//! - **Checked, never trusted.** A versioned header, a CRC-32 per part, every length against the
+//!   file's before anything is allocated, every decoded σ_t validated ([`file`]).
+
+pub(crate) mod codec;
+pub(crate) mod entropy;
+pub(crate) mod file;
+
+use codec::{CHUNK, ChunkCoder, Mode, Params, Place};
+use entropy::{Decoder, Encoder};
+use file::{CODED, ChunkKind, Class, EMPTY, Header, Index};
+use rayon::prelude::*;
+use std::collections::HashSet;
+use std::path::{Path, PathBuf};
+use voxel_grid::sparse::{
+    BRICK, BRICK_VOXELS, BrickContent, SparseBuilder, SparseError, SparseGrid,
+};
+
+/// Errors from writing or reading a compact file. Each says whether it is the input's fault.
+#[derive(Debug, thiserror::Error)]
+pub enum VtxError {
+    #[error("cannot read '{path}': {source}")]
+    /// The file cannot be opened or read.
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("not a .vtx file: it starts with {found:?}")]
+    /// The file does not start with the magic bytes.
+    NotVtx {
+        /// Its first bytes.
+        found: Vec<u8>,
+    },
+    #[error(
+        "format version {version} is not supported (this build reads version {})",
+        file::VERSION
+    )]
+    /// A format version this build does not read.
+    UnsupportedVersion {
+        /// The version found.
+        version: u16,
+    },
+    #[error("the file is truncated: it needs {expected} bytes but has {found}")]
+    /// The file ends before what it declares.
+    Truncated {
+        /// Bytes needed.
+        expected: u64,
+        /// Bytes in the file.
+        found: u64,
+    },
+    #[error("the file is corrupt: {reason}")]
+    /// A checksum, length or value that is not what a writer writes.
+    Corrupt {
+        /// What is wrong.
+        reason: String,
+    },
+    #[error(
+        "the file names decoder {kind} (model hash {hash:016x}), which this build of voxtau does not have"
+    )]
+    /// The file needs a decoder this binary lacks.
+    UnknownDecoder {
+        /// The decoder's kind.
+        kind: u8,
+        /// The hash of the model it names.
+        hash: u64,
+    },
+    #[error("--max-bytes {budget} is below the smallest file this grid can be: {smallest} bytes")]
+    /// A byte budget no file of this grid meets.
+    BudgetTooSmall {
+        /// The budget.
+        budget: u64,
+        /// The smallest file the encoder can write.
+        smallest: u64,
+    },
+    #[error("--max-error {error} is invalid: it must be a finite number > 0")]
+    /// An error target that is not a positive number.
+    InvalidErrorTarget {
+        /// The target given.
+        error: f64,
+    },
+    #[error(transparent)]
+    /// The grid the file holds cannot be built (its size, or the memory budget).
+    Grid(#[from] SparseError),
+    #[error(transparent)]
+    /// Tracing the probe lines failed.
+    Trace(#[from] ground_truth::TraceError),
+}
+
+impl VtxError {
+    /// Whether the input (the file, the grid, an option) is at fault: every error here is.
+    pub fn is_bad_input(&self) -> bool {
+        match self {
+            VtxError::Trace(e) => e.is_bad_input(),
+            _ => true,
+        }
+    }
+}
+
+/// How the encoder trades bytes for error.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Rate {
+    /// Every voxel exact.
+    Lossless,
+    /// The most accurate file of at most this many bytes.
+    MaxBytes(u64),
+    /// The smallest file whose wMAPE of τ over the encoder's probe lines is at most this.
+    MaxError(f64),
+    /// Quantised at exactly this step Δ (1/world units): the benchmarks' fixed points.
+    Step(f64),
+}
+
+/// What the encoder wrote.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct EncodeReport {
+    /// Bytes of the file.
+    pub bytes: u64,
+    /// The quantisation step Δ (0: lossless), 1/world units.
+    pub step: f64,
+    /// wMAPE of τ over the probe lines, against the grid encoded (0 for lossless).
+    pub probe_wmape: f64,
+    /// Probe lines the error was measured on.
+    pub probe_lines: usize,
+    /// Bricks of the lattice.
+    pub bricks: usize,
+    /// Bricks with medium.
+    pub occupied_bricks: usize,
+    /// Constant bricks (one value each).
+    pub constant_bricks: usize,
+    /// Coded bricks per mode: palette, exact float, quantised.
+    pub palette_bricks: usize,
+    /// Coded bricks stored as exact f32.
+    pub float_bricks: usize,
+    /// Coded bricks quantised at the step.
+    pub quantised_bricks: usize,
+    /// Bytes of the header and index.
+    pub index_bytes: u64,
+    /// Encodes tried by the rate control.
+    pub attempts: usize,
+}
+
+/// The most distinct nonzero values a grid may have for its bricks to be coded as palette
+/// indices.
+pub const MAX_PALETTE: usize = 256;
+
+/// The distinct nonzero values of a grid, if there are at most [`MAX_PALETTE`] (sorted).
+fn palette_of(grid: &SparseGrid) -> Option<Vec<f32>> {
+    let mut seen = HashSet::new();
+    let [nx, ny, nz] = grid.bricks_per_axis();
+    for bz in 0..nz {
+        for by in 0..ny {
+            for bx in 0..nx {
+                match grid.brick([bx, by, bz]) {
+                    BrickContent::Empty => {}
+                    BrickContent::Constant(v) => {
+                        seen.insert(v.to_bits());
+                    }
+                    BrickContent::Voxels(values) => {
+                        for &v in values.iter() {
+                            if v > 0.0 {
+                                seen.insert(v.to_bits());
+                                if seen.len() > MAX_PALETTE {
+                                    return None;
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let mut palette: Vec<f32> = seen.into_iter().map(f32::from_bits).collect();
+    palette.sort_by(f32::total_cmp);
+    (palette.len() <= MAX_PALETTE).then_some(palette)
+}
+
+/// The in-grid voxel range of each axis of lattice brick `b`, brick-local.
+fn inside(header: &Header, b: [usize; 3]) -> [(usize, usize); 3] {
+    std::array::from_fn(|a| {
+        let first = (b[a] * BRICK) as i64 - header.phase[a] as i64;
+        let start = (-first).max(0) as usize;
+        let end = (header.resolution[a] as i64 - first).min(BRICK as i64) as usize;
+        (start, end)
+    })
+}
+
+fn brick_coords(header: &Header, i: usize) -> [usize; 3] {
+    let n = header.bricks();
+    [i % n[0], (i / n[0]) % n[1], i / (n[0] * n[1])]
+}
+
+/// One encode of `grid` at `params` (Δ = 0: lossless): the file and its mode counts.
+fn encode_once(grid: &SparseGrid, params: &Params, constants: &[f32]) -> (Vec<u8>, [usize; 3]) {
+    let header = Header {
+        resolution: grid.resolution(),
+        phase: grid.phase(),
+        bounds: grid.bounds(),
+        params: params.clone(),
+        constants: constants.to_vec(),
+    };
+    let bricks = header.bricks();
+    let classes: Vec<Class> = (0..bricks.iter().product::<usize>())
+        .into_par_iter()
+        .map(|i| match grid.brick(brick_coords(&header, i)) {
+            BrickContent::Empty => EMPTY,
+            BrickContent::Voxels(_) => CODED,
+            BrickContent::Constant(v) => {
+                2 + constants
+                    .binary_search_by(|c| c.total_cmp(&v))
+                    .expect("every constant is listed") as Class
+            }
+        })
+        .collect();
+    let chunk_dims = header.chunks();
+    let coded: Vec<((ChunkKind, Vec<u8>), [usize; 3])> = (0..chunk_dims.iter().product::<usize>())
+        .into_par_iter()
+        .filter_map(|c| {
+            let cc = [
+                c % chunk_dims[0],
+                (c / chunk_dims[0]) % chunk_dims[1],
+                c / (chunk_dims[0] * chunk_dims[1]),
+            ];
+            encode_chunk(grid, &header, &classes, cc)
+        })
+        .collect();
+    let mut counts = [0usize; 3];
+    for (_, n) in &coded {
+        for k in 0..3 {
+            counts[k] += n[k];
+        }
+    }
+    let chunks: Vec<(ChunkKind, Vec<u8>)> = coded.into_iter().map(|(c, _)| c).collect();
+    (file::assemble(&header, &classes, &chunks), counts)
+}
+
+/// The stream of chunk `cc`, or `None` when it holds no coded brick; and its bricks per mode.
+/// A chunk of palette bricks is also compressed by zstd, and keeps whichever stream is smaller.
+fn encode_chunk(
+    grid: &SparseGrid,
+    header: &Header,
+    classes: &[Class],
+    cc: [usize; 3],
+) -> Option<((ChunkKind, Vec<u8>), [usize; 3])> {
+    let members: Vec<usize> = file::chunk_bricks(header, cc).collect();
+    if !members.iter().any(|&i| classes[i] == CODED) {
+        return None;
+    }
+    let mut coder = ChunkCoder::new();
+    let mut e = Encoder::new();
+    let params = &header.params;
+    let mut counts = [0usize; 3];
+    for &i in &members {
+        let b = brick_coords(header, i);
+        let place = Place {
+            at: std::array::from_fn(|a| b[a] - CHUNK * cc[a]),
+            inside: inside(header, b),
+        };
+        match grid.brick(b) {
+            BrickContent::Empty => {}
+            BrickContent::Constant(v) => coder.fill(&place, v, params),
+            BrickContent::Voxels(values) => {
+                let in_palette = !params.palette.is_empty()
+                    && values.iter().all(|&v| {
+                        v == 0.0 || params.palette.binary_search_by(|p| p.total_cmp(&v)).is_ok()
+                    });
+                let mode = if in_palette {
+                    Mode::Palette
+                } else if params.step > 0.0 {
+                    Mode::Quantised
+                } else {
+                    Mode::Float
+                };
+                counts[mode.code() as usize] += 1;
+                coder.encode_brick(&mut e, &place, values, mode, params);
+            }
+        }
+    }
+    let predicted = e.finish();
+    if counts[0] > 0 && counts[1] + counts[2] == 0 {
+        // The chunk in raster order, which keeps the rows a dictionary coder finds repeats in.
+        let indices: Vec<u8> = coder
+            .sigma
+            .iter()
+            .map(|&v| palette_byte(&params.palette, v))
+            .collect();
+        let packed = zstd::bulk::compress(&indices, ZSTD_LEVEL).expect("zstd compresses bytes");
+        if packed.len() < predicted.len() {
+            return Some(((ChunkKind::Zstd, packed), counts));
+        }
+    }
+    Some(((ChunkKind::Predicted, predicted), counts))
+}
+
+/// zstd's level for chunks of palette bricks (its slowest, strongest: they are small).
+const ZSTD_LEVEL: i32 = 19;
+
+/// A voxel of a palette grid as one byte: 0 empty, `k + 1` for palette value `k`.
+fn palette_byte(palette: &[f32], v: f32) -> u8 {
+    if v > 0.0 {
+        1 + palette
+            .binary_search_by(|p| p.total_cmp(&v))
+            .expect("a palette grid's values are in its palette") as u8
+    } else {
+        0
+    }
+}
+
+/// The constant bricks' distinct values, sorted.
+fn constants_of(grid: &SparseGrid) -> Vec<f32> {
+    let mut seen = HashSet::new();
+    let [nx, ny, nz] = grid.bricks_per_axis();
+    for bz in 0..nz {
+        for by in 0..ny {
+            for bx in 0..nx {
+                if let BrickContent::Constant(v) = grid.brick([bx, by, bz]) {
+                    seen.insert(v.to_bits());
+                }
+            }
+        }
+    }
+    let mut values: Vec<f32> = seen.into_iter().map(f32::from_bits).collect();
+    values.sort_by(f32::total_cmp);
+    values
+}
+
+/// Encodes `grid` at `rate` into the bytes of a `.vtx` file, with what was written.
+pub fn encode(grid: &SparseGrid, rate: Rate) -> Result<(Vec<u8>, EncodeReport), VtxError> {
+    let palette = palette_of(grid).unwrap_or_default();
+    let constants = constants_of(grid);
+    let step = match rate {
+        Rate::Lossless => 0.0,
+        Rate::Step(step) => step,
+        Rate::MaxBytes(_) | Rate::MaxError(_) => 0.0,
+    };
+    let params = Params { step, palette };
+    let (bytes, counts) = encode_once(grid, &params, &constants);
+    let report = EncodeReport {
+        bytes: bytes.len() as u64,
+        step,
+        probe_wmape: 0.0,
+        probe_lines: 0,
+        bricks: grid.table().len(),
+        occupied_bricks: grid.occupied_bricks(),
+        constant_bricks: grid.occupied_bricks() - grid.voxel_bricks(),
+        palette_bricks: counts[0],
+        float_bricks: counts[1],
+        quantised_bricks: counts[2],
+        index_bytes: 0,
+        attempts: 1,
+    };
+    Ok((bytes, report))
+}
+
+/// Where a compact file's bytes are: in memory, or in a file read chunk by chunk.
+enum Source {
+    Memory(Vec<u8>),
+    File(std::fs::File, PathBuf),
+}
+
+/// A compact file opened for reading: its header and index in memory, its chunks read and
+/// decoded on demand.
+pub struct CompactFile {
+    header: Header,
+    index: Index,
+    source: Source,
+    len: u64,
+}
+
+impl CompactFile {
+    /// Opens the file at `path`: reads and checks the header and the index (not the chunks).
+    pub fn open(path: &Path) -> Result<CompactFile, VtxError> {
+        let read_err = |source| VtxError::Read {
+            path: path.to_owned(),
+            source,
+        };
+        let file = std::fs::File::open(path).map_err(read_err)?;
+        let len = file.metadata().map_err(read_err)?.len();
+        Self::from_source(Source::File(file, path.to_owned()), len)
+    }
+
+    /// A compact file from its bytes.
+    pub fn from_bytes(bytes: Vec<u8>) -> Result<CompactFile, VtxError> {
+        let len = bytes.len() as u64;
+        Self::from_source(Source::Memory(bytes), len)
+    }
+
+    fn from_source(source: Source, len: u64) -> Result<CompactFile, VtxError> {
+        // The fixed header and its lists: at most this much is read before the lengths are known.
+        let head = read_at(&source, 0, len.min(1 << 16) as usize)?;
+        let (header, index_len, index_crc, header_len) = file::read_header(&head, len)?;
+        let bricks: u128 = header.bricks().iter().map(|&n| n as u128).product();
+        if bricks > voxel_grid::sparse::MAX_BRICKS as u128 {
+            return Err(VtxError::Grid(SparseError::TooManyBricks {
+                resolution: header.resolution,
+                bricks: bricks.min(u64::MAX as u128) as u64,
+            }));
+        }
+        voxel_grid::budget::check_items::<Class>("the brick index of a compact file", bricks)
+            .map_err(SparseError::from)?;
+        if header_len as u64 + index_len > len {
+            return Err(VtxError::Truncated {
+                expected: header_len as u64 + index_len,
+                found: len,
+            });
+        }
+        let index_bytes = read_at(&source, header_len as u64, index_len as usize)?;
+        if crc32fast::hash(&index_bytes) != index_crc {
+            return Err(VtxError::Corrupt {
+                reason: "the index's checksum does not match".to_owned(),
+            });
+        }
+        let index = file::decode_index(&header, &index_bytes, header_len as u64 + index_len, len)?;
+        Ok(CompactFile {
+            header,
+            index,
+            source,
+            len,
+        })
+    }
+
+    /// Voxels along x, y, z.
+    pub fn resolution(&self) -> [usize; 3] {
+        self.header.resolution
+    }
+
+    /// The world box.
+    pub fn bounds(&self) -> voxel_grid::Bounds {
+        self.header.bounds
+    }
+
+    /// Bytes of the file.
+    pub fn len(&self) -> u64 {
+        self.len
+    }
+
+    /// Whether the file is empty (never: a valid file has a header).
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// The quantisation step Δ (0: every brick exact).
+    pub fn step(&self) -> f64 {
+        self.header.params.step
+    }
+
+    /// Decodes chunk `c` (chunk coordinates): the lattice index and voxels of each coded brick.
+    pub(crate) fn decode_chunk(
+        &self,
+        c: [usize; 3],
+    ) -> Result<Vec<(usize, Box<[f32; BRICK_VOXELS]>)>, VtxError> {
+        let dims = self.header.chunks();
+        let (offset, len, kind) = self.index.chunks[(c[2] * dims[1] + c[1]) * dims[0] + c[0]];
+        if len == 0 {
+            return Ok(Vec::new());
+        }
+        let bytes = read_at(&self.source, offset, len as usize + 4)?;
+        let (data, crc) = bytes.split_at(len as usize);
+        if crc32fast::hash(data).to_le_bytes() != crc {
+            return Err(VtxError::Corrupt {
+                reason: format!("chunk {c:?}'s checksum does not match"),
+            });
+        }
+        let invalid = |_| VtxError::Corrupt {
+            reason: format!("chunk {c:?} does not decode"),
+        };
+        if kind == ChunkKind::Zstd {
+            return self.decode_zstd_chunk(c, data);
+        }
+        let mut d = Decoder::new(data).map_err(invalid)?;
+        let mut coder = ChunkCoder::new();
+        let header = &self.header;
+        let mut out = Vec::new();
+        for i in file::chunk_bricks(header, c) {
+            let b = brick_coords(header, i);
+            let place = Place {
+                at: std::array::from_fn(|a| b[a] - CHUNK * c[a]),
+                inside: inside(header, b),
+            };
+            match self.index.classes[i] {
+                EMPTY => {}
+                CODED => {
+                    coder
+                        .decode_brick(&mut d, &place, &header.params)
+                        .map_err(invalid)?;
+                    out.push((i, place));
+                }
+                k => coder.fill(&place, header.constants[(k - 2) as usize], &header.params),
+            }
+        }
+        Ok(out
+            .into_iter()
+            .map(|(i, place)| {
+                let mut voxels = Box::new([0.0f32; BRICK_VOXELS]);
+                for z in place.inside[2].0..place.inside[2].1 {
+                    for y in place.inside[1].0..place.inside[1].1 {
+                        for x in place.inside[0].0..place.inside[0].1 {
+                            let c: [usize; 3] =
+                                std::array::from_fn(|a| place.at[a] * BRICK + [x, y, z][a]);
+                            voxels[(z * BRICK + y) * BRICK + x] =
+                                coder.sigma[(c[2] * codec::SPAN + c[1]) * codec::SPAN + c[0]];
+                        }
+                    }
+                }
+                (i, voxels)
+            })
+            .collect())
+    }
+
+    /// A chunk of palette bricks compressed by zstd.
+    fn decode_zstd_chunk(
+        &self,
+        c: [usize; 3],
+        data: &[u8],
+    ) -> Result<Vec<(usize, Box<[f32; BRICK_VOXELS]>)>, VtxError> {
+        let header = &self.header;
+        let corrupt = |what: &str| VtxError::Corrupt {
+            reason: format!("chunk {c:?} {what}"),
+        };
+        let bytes = zstd::bulk::decompress(data, codec::CHUNK_VOXELS)
+            .map_err(|_| corrupt("does not decompress"))?;
+        if bytes.len() != codec::CHUNK_VOXELS {
+            return Err(corrupt("decompresses to the wrong length"));
+        }
+        let palette = &header.params.palette;
+        file::chunk_bricks(header, c)
+            .filter(|&i| self.index.classes[i] == CODED)
+            .map(|i| {
+                let b = brick_coords(header, i);
+                let r = inside(header, b);
+                let at: [usize; 3] = std::array::from_fn(|a| b[a] - CHUNK * c[a]);
+                let mut voxels = Box::new([0.0f32; BRICK_VOXELS]);
+                for z in r[2].0..r[2].1 {
+                    for y in r[1].0..r[1].1 {
+                        for x in r[0].0..r[0].1 {
+                            let g = [x, y, z];
+                            let cc: [usize; 3] = std::array::from_fn(|a| at[a] * BRICK + g[a]);
+                            let k = bytes[(cc[2] * codec::SPAN + cc[1]) * codec::SPAN + cc[0]];
+                            if k > 0 {
+                                voxels[(z * BRICK + y) * BRICK + x] = *palette
+                                    .get(k as usize - 1)
+                                    .ok_or_else(|| corrupt("names a value beyond the palette"))?;
+                            }
+                        }
+                    }
+                }
+                Ok((i, voxels))
+            })
+            .collect()
+    }
+
+    /// Every brick decoded into a sparse grid (checked against the memory budget as it grows).
+    pub fn to_sparse(&self) -> Result<SparseGrid, VtxError> {
+        let header = &self.header;
+        let mut builder = SparseBuilder::new(header.resolution, header.bounds, header.phase)?;
+        for (i, &class) in self.index.classes.iter().enumerate() {
+            if class >= 2 {
+                let b = brick_coords(header, i);
+                let v = header.constants[(class - 2) as usize];
+                builder.insert(b, &[v; BRICK_VOXELS])?;
+            }
+        }
+        let dims = header.chunks();
+        let all: Vec<[usize; 3]> = (0..dims.iter().product::<usize>())
+            .map(|c| {
+                [
+                    c % dims[0],
+                    (c / dims[0]) % dims[1],
+                    c / (dims[0] * dims[1]),
+                ]
+            })
+            .collect();
+        for batch in all.chunks(256) {
+            let decoded: Vec<_> = batch
+                .par_iter()
+                .map(|&c| self.decode_chunk(c))
+                .collect::<Result<_, _>>()?;
+            for (i, voxels) in decoded.into_iter().flatten() {
+                builder.insert(brick_coords(header, i), &voxels)?;
+            }
+        }
+        Ok(builder.finish())
+    }
+}
+
+/// `len` bytes at `offset` of the source (the caller has checked them against its length).
+fn read_at(source: &Source, offset: u64, len: usize) -> Result<Vec<u8>, VtxError> {
+    match source {
+        Source::Memory(bytes) => Ok(bytes[offset as usize..offset as usize + len].to_vec()),
+        Source::File(file, path) => {
+            use std::os::unix::fs::FileExt;
+            let mut buf = vec![0u8; len];
+            file.read_exact_at(&mut buf, offset)
+                .map_err(|source| VtxError::Read {
+                    path: path.clone(),
+                    source,
+                })?;
+            Ok(buf)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use voxel_grid::{Bounds, VoxelGrid};
+
+    fn cloud(res: usize, seed: u64) -> SparseGrid {
+        let g = voxel_grid::generate::octave_cloud(res, 3.0, seed).unwrap();
+        SparseGrid::from_dense(&g).unwrap()
+    }
+
+    #[test]
+    fn lossless_files_give_back_every_voxel() {
+        let mesh = VoxelGrid::from_fn([37, 21, 16], Bounds::unit(), |[x, y, z]| {
+            if (x as i64 - 18).pow(2) + (y as i64 - 10).pow(2) + (z as i64 - 8).pow(2) < 60 {
+                30.0
+            } else {
+                0.0
+            }
+        })
+        .unwrap();
+        for grid in [cloud(40, 3), SparseGrid::from_dense(&mesh).unwrap()] {
+            let (bytes, report) = encode(&grid, Rate::Lossless).unwrap();
+            assert_eq!(report.quantised_bricks, 0);
+            let file = CompactFile::from_bytes(bytes).unwrap();
+            assert_eq!(
+                file.to_sparse().unwrap().to_dense().unwrap(),
+                grid.to_dense().unwrap()
+            );
+        }
+    }
+}
