@@ -229,6 +229,13 @@ impl<S: VoxelStore> Tracer<S> {
         &self.store
     }
 
+    /// The voxels being traced, to change between traces (a cache loading bricks). The skipping
+    /// structure was built from [`VoxelStore::occupied_bricks`] and is kept: a change must not
+    /// put medium in a brick that said it had none.
+    pub fn store_mut(&mut self) -> &mut S {
+        &mut self.store
+    }
+
     /// Where `ray` enters the grid, or `None` when it misses.
     ///
     /// The plain f64 slab test finds whether and where; an origin within [`FAR_DIAGONALS`] of
@@ -504,6 +511,23 @@ impl<S: VoxelStore> Tracer<S> {
         let entry = self.enter(ray)?;
         self.spans_within(&entry, spans);
         (spans.len > 0).then(|| self.frame(&entry))
+    }
+
+    /// Calls `visit` with every cell of `cell`³ voxels (aligned at voxel 0) that `ray` crosses
+    /// inside the grid, in ray order, from the same plane times the voxel walk uses (so no cell
+    /// whose voxels the walk reads over a positive length is left out): what a cache of bricks
+    /// loads before a ray is traced.
+    pub fn cells_crossed(&self, ray: &Ray, cell: usize, mut visit: impl FnMut([usize; 3])) {
+        let Some(entry) = self.enter(ray) else {
+            return;
+        };
+        let f = self.frame(&entry);
+        let cell = cell.max(1) as i64;
+        let range = self.res.map(|n| (0, (n - 1) / cell));
+        walk_cells(self, &f, cell, range, 0.0, entry.t_exit, |c, _, _| {
+            visit(c.map(|v| v as usize));
+            true
+        });
     }
 
     /// Whether batches walk in SIMD lanes: not with the brick walk, which finds its runs as it

@@ -18,9 +18,12 @@
 //! - **Checked, never trusted.** A versioned header, a CRC-32 per part, every length against the
 //!   file's before anything is allocated, every decoded σ_t validated ([`file`]).
 
+mod cache;
 pub(crate) mod codec;
 pub(crate) mod entropy;
 pub(crate) mod file;
+
+pub use cache::CompactGrid;
 
 use codec::{CHUNK, ChunkCoder, Mode, Params, Place};
 use entropy::{Decoder, Encoder};
@@ -91,6 +94,22 @@ pub enum VtxError {
         /// The smallest file the encoder can write.
         smallest: u64,
     },
+    #[error(
+        "a cache of {cache_bytes} bytes is too small: a ray can cross {minimum} bytes of decoded bricks (raise --cache-bytes)"
+    )]
+    /// A brick cache smaller than what one ray needs.
+    CacheTooSmall {
+        /// The cache asked for.
+        cache_bytes: u64,
+        /// What one ray can need.
+        minimum: u64,
+    },
+    #[error("quantisation step {step} is invalid: it must be a finite number > 0")]
+    /// A quantisation step that is not a positive number.
+    InvalidStep {
+        /// The step given.
+        step: f64,
+    },
     #[error("--max-error {error} is invalid: it must be a finite number > 0")]
     /// An error target that is not a positive number.
     InvalidErrorTarget {
@@ -151,8 +170,6 @@ pub struct EncodeReport {
     pub float_bricks: usize,
     /// Coded bricks quantised at the step.
     pub quantised_bricks: usize,
-    /// Bytes of the header and index.
-    pub index_bytes: u64,
     /// Encodes tried by the rate control.
     pub attempts: usize,
 }
@@ -341,32 +358,256 @@ fn constants_of(grid: &SparseGrid) -> Vec<f32> {
     values
 }
 
+/// Probe lines the rate control measures τ on.
+pub const PROBE_LINES: usize = 8192;
+
+/// The probe lines of a grid's box: from a sphere around it (twice its half-diagonal) towards
+/// uniform random points inside, seeded, so every encode of a grid measures the same lines.
+pub fn probe_lines(bounds: voxel_grid::Bounds, count: usize) -> Vec<ground_truth::Ray> {
+    let mut rng = voxel_grid::random::SplitMix64::new(0x7078_7072_6f62);
+    let (lo, ext) = (bounds.min(), bounds.extent());
+    let centre = bounds.centre();
+    let radius = ext.length();
+    let mut rays = Vec::with_capacity(count);
+    while rays.len() < count {
+        let u = ground_truth::DVec3::new(
+            rng.next_f64() - 0.5,
+            rng.next_f64() - 0.5,
+            rng.next_f64() - 0.5,
+        );
+        if u.length() < 1e-3 {
+            continue;
+        }
+        let origin = centre + u.normalize() * radius;
+        let target =
+            lo + ext * ground_truth::DVec3::new(rng.next_f64(), rng.next_f64(), rng.next_f64());
+        if let Ok(ray) = ground_truth::Ray::new(origin, target - origin) {
+            rays.push(ray);
+        }
+    }
+    rays
+}
+
+/// The wMAPE of τ of `got` against `want` over the rays either calls occluded.
+pub fn tau_wmape(want: &[ground_truth::Throughput], got: &[ground_truth::Throughput]) -> f64 {
+    let (mut error, mut total) = (0.0f64, 0.0f64);
+    for (a, b) in want.iter().zip(got) {
+        if a.occluded || b.occluded {
+            error += (a.tau - b.tau).abs();
+            total += a.tau;
+        }
+    }
+    if total > 0.0 { error / total } else { 0.0 }
+}
+
+/// The exact τ of the probe lines through `grid`.
+fn probe_truth(
+    grid: &SparseGrid,
+) -> Result<(Vec<ground_truth::Ray>, Vec<ground_truth::Throughput>), VtxError> {
+    let rays = probe_lines(grid.bounds(), PROBE_LINES);
+    let tracer = ground_truth::Tracer::build(grid, ground_truth::Skipping::Auto, None)?;
+    let want = tracer.trace_rays(&rays);
+    Ok((rays, want))
+}
+
+/// The wMAPE of τ over the probe lines of the file `bytes` against `want`, read back through a
+/// cache as a reader would.
+fn probe_error(
+    bytes: &[u8],
+    rays: &[ground_truth::Ray],
+    want: &[ground_truth::Throughput],
+) -> Result<f64, VtxError> {
+    let file = CompactFile::from_bytes(bytes.to_vec())?;
+    let cache = (voxel_grid::budget::limit() / 8).max(CompactGrid::minimum_cache_bytes(&file));
+    let grid = CompactGrid::new(file, cache)?;
+    Ok(tau_wmape(want, &grid.trace(rays)?))
+}
+
+/// One encode's file, its step and its counts.
+struct Attempt {
+    bytes: Vec<u8>,
+    step: f64,
+    counts: [usize; 3],
+}
+
 /// Encodes `grid` at `rate` into the bytes of a `.vtx` file, with what was written.
+///
+/// The rate control: lossless bricks where the grid has few distinct values (a palette, exact
+/// and cheap whatever the rate), the others quantised at one step Δ. For a byte budget, the
+/// smallest Δ whose file fits (a lossless file if one does); for an error target, the largest Δ
+/// whose wMAPE of τ over [`PROBE_LINES`] probe lines is within it. Both search Δ on a log scale,
+/// doubling or halving to bracket the target and then bisecting, each try a whole encode.
 pub fn encode(grid: &SparseGrid, rate: Rate) -> Result<(Vec<u8>, EncodeReport), VtxError> {
     let palette = palette_of(grid).unwrap_or_default();
     let constants = constants_of(grid);
-    let step = match rate {
-        Rate::Lossless => 0.0,
-        Rate::Step(step) => step,
-        Rate::MaxBytes(_) | Rate::MaxError(_) => 0.0,
+    let attempt = |step: f64| -> Attempt {
+        let params = Params {
+            step,
+            palette: palette.clone(),
+        };
+        let (bytes, counts) = encode_once(grid, &params, &constants);
+        Attempt {
+            bytes,
+            step,
+            counts,
+        }
     };
-    let params = Params { step, palette };
-    let (bytes, counts) = encode_once(grid, &params, &constants);
+    let lossless = attempt(0.0);
+    // A grid all of whose coded bricks are palette bricks is exact whatever the step.
+    let quantisable = lossless.counts[1] > 0;
+    let peak = match grid.summary().occupied_range {
+        Some((_, hi)) => hi as f64,
+        None => 1.0,
+    };
+    // Beyond this step every occupied voxel is quantised to one step: nothing smaller exists.
+    let coarsest = 4.0 * peak;
+    let mut attempts = 1;
+    let mut probe = None;
+    let chosen = match rate {
+        Rate::Lossless => lossless,
+        Rate::Step(step) => {
+            if !(step > 0.0 && step.is_finite()) {
+                return Err(VtxError::InvalidStep { step });
+            }
+            attempts += 1;
+            attempt(step)
+        }
+        Rate::MaxBytes(budget) => {
+            if lossless.bytes.len() as u64 <= budget || !quantisable {
+                if lossless.bytes.len() as u64 > budget {
+                    return Err(VtxError::BudgetTooSmall {
+                        budget,
+                        smallest: lossless.bytes.len() as u64,
+                    });
+                }
+                lossless
+            } else {
+                let fits = |a: &Attempt| a.bytes.len() as u64 <= budget;
+                let smallest = attempt(coarsest);
+                attempts += 1;
+                if !fits(&smallest) {
+                    return Err(VtxError::BudgetTooSmall {
+                        budget,
+                        smallest: smallest.bytes.len() as u64,
+                    });
+                }
+                // Bracket [fine (too big), coarse (fits)] on log Δ, then bisect.
+                let (mut fine, mut coarse) = (peak * 1e-6, smallest);
+                let mut tries = 0;
+                while tries < 40 {
+                    tries += 1;
+                    let step = (fine * coarse.step).sqrt();
+                    if coarse.step / fine < 1.02 {
+                        break;
+                    }
+                    let a = attempt(step);
+                    attempts += 1;
+                    if fits(&a) {
+                        coarse = a;
+                    } else {
+                        fine = step;
+                    }
+                }
+                coarse
+            }
+        }
+        Rate::MaxError(target) => {
+            if !(target > 0.0 && target.is_finite()) {
+                return Err(VtxError::InvalidErrorTarget { error: target });
+            }
+            if !quantisable {
+                lossless
+            } else {
+                let (rays, want) = probe_truth(grid)?;
+                let error_of = |a: &Attempt| probe_error(&a.bytes, &rays, &want);
+                // Bracket [fine (within the target), coarse (beyond)], then bisect.
+                let mut fine = attempt(target * peak);
+                let mut fine_error = error_of(&fine)?;
+                attempts += 1;
+                let mut coarse_step = fine.step;
+                if fine_error <= target {
+                    loop {
+                        coarse_step *= 2.0;
+                        if coarse_step > coarsest {
+                            break;
+                        }
+                        let a = attempt(coarse_step);
+                        attempts += 1;
+                        let e = error_of(&a)?;
+                        if e > target {
+                            break;
+                        }
+                        (fine, fine_error) = (a, e);
+                    }
+                } else {
+                    loop {
+                        let step = fine.step / 2.0;
+                        coarse_step = fine.step;
+                        if step < peak * 1e-9 {
+                            return Ok(finish(grid, lossless, 0.0, attempts));
+                        }
+                        fine = attempt(step);
+                        attempts += 1;
+                        fine_error = error_of(&fine)?;
+                        if fine_error <= target {
+                            break;
+                        }
+                    }
+                }
+                while coarse_step / fine.step > 1.05 && attempts < 40 {
+                    let step = (fine.step * coarse_step).sqrt();
+                    let a = attempt(step);
+                    attempts += 1;
+                    let e = error_of(&a)?;
+                    if e <= target {
+                        (fine, fine_error) = (a, e);
+                    } else {
+                        coarse_step = step;
+                    }
+                }
+                probe = Some(fine_error);
+                // A lossless file no bigger is better still.
+                if lossless.bytes.len() <= fine.bytes.len() {
+                    probe = Some(0.0);
+                    lossless
+                } else {
+                    fine
+                }
+            }
+        }
+    };
+    let error = match probe {
+        Some(e) => e,
+        None if chosen.step == 0.0 || !quantisable => 0.0,
+        None => {
+            let (rays, want) = probe_truth(grid)?;
+            probe_error(&chosen.bytes, &rays, &want)?
+        }
+    };
+    Ok(finish(grid, chosen, error, attempts))
+}
+
+/// The file of `attempt` and its report.
+fn finish(
+    grid: &SparseGrid,
+    attempt: Attempt,
+    probe_wmape: f64,
+    attempts: usize,
+) -> (Vec<u8>, EncodeReport) {
     let report = EncodeReport {
-        bytes: bytes.len() as u64,
-        step,
-        probe_wmape: 0.0,
-        probe_lines: 0,
+        bytes: attempt.bytes.len() as u64,
+        step: attempt.step,
+        probe_wmape,
+        probe_lines: PROBE_LINES,
         bricks: grid.table().len(),
         occupied_bricks: grid.occupied_bricks(),
         constant_bricks: grid.occupied_bricks() - grid.voxel_bricks(),
-        palette_bricks: counts[0],
-        float_bricks: counts[1],
-        quantised_bricks: counts[2],
-        index_bytes: 0,
-        attempts: 1,
+        palette_bricks: attempt.counts[0],
+        float_bricks: attempt.counts[1],
+        quantised_bricks: attempt.counts[2],
+        attempts,
     };
-    Ok((bytes, report))
+    (attempt.bytes, report)
 }
 
 /// Where a compact file's bytes are: in memory, or in a file read chunk by chunk.
@@ -625,6 +866,77 @@ mod tests {
     fn cloud(res: usize, seed: u64) -> SparseGrid {
         let g = voxel_grid::generate::octave_cloud(res, 3.0, seed).unwrap();
         SparseGrid::from_dense(&g).unwrap()
+    }
+
+    #[test]
+    fn the_cache_traces_the_decoded_voxels_bit_for_bit_whatever_its_size() {
+        let grid = cloud(128, 5);
+        let (bytes, report) = encode(&grid, Rate::Step(0.05)).unwrap();
+        assert!(report.quantised_bricks > 0);
+        let decoded = CompactFile::from_bytes(bytes.clone())
+            .unwrap()
+            .to_sparse()
+            .unwrap();
+        let rays = probe_lines(grid.bounds(), 3000);
+        let want = ground_truth::Tracer::build(&decoded, ground_truth::Skipping::Auto, None)
+            .unwrap()
+            .trace_rays(&rays);
+        let file = CompactFile::from_bytes(bytes.clone()).unwrap();
+        let minimum = CompactGrid::minimum_cache_bytes(&file);
+        for cache in [minimum, 3 * minimum, 1 << 30] {
+            let grid =
+                CompactGrid::new(CompactFile::from_bytes(bytes.clone()).unwrap(), cache).unwrap();
+            for round in 0..2 {
+                let got = grid.trace(&rays).unwrap();
+                for (i, (a, b)) in got.iter().zip(&want).enumerate() {
+                    assert_eq!(
+                        (a.tau.to_bits(), a.optical_depth.to_bits(), a.occluded),
+                        (b.tau.to_bits(), b.optical_depth.to_bits(), b.occluded),
+                        "cache {cache}, round {round}, ray {i}"
+                    );
+                }
+            }
+            if cache == minimum {
+                // A cache smaller than the file's bricks decodes chunks again as rays move on.
+                assert!(grid.cache_bytes() < report.quantised_bricks as u64 * 2048);
+                assert!(grid.chunks_decoded() > 64, "{}", grid.chunks_decoded());
+            }
+        }
+        assert!(matches!(
+            CompactGrid::new(file, minimum - 1),
+            Err(VtxError::CacheTooSmall { .. })
+        ));
+    }
+
+    #[test]
+    fn the_rate_control_meets_its_targets() {
+        let grid = cloud(48, 7);
+        let (lossless, _) = encode(&grid, Rate::Lossless).unwrap();
+        let budget = lossless.len() as u64 / 5;
+        let (bytes, report) = encode(&grid, Rate::MaxBytes(budget)).unwrap();
+        assert!(
+            bytes.len() as u64 <= budget && report.step > 0.0,
+            "{report:?}"
+        );
+        // Not much smaller than allowed: the search stops within 5 % of the budget's step.
+        assert!(
+            bytes.len() as u64 > budget * 8 / 10,
+            "{} of {budget}",
+            bytes.len()
+        );
+        let (_, report) = encode(&grid, Rate::MaxError(1e-3)).unwrap();
+        assert!(
+            report.probe_wmape <= 1e-3 && report.probe_wmape > 2e-4,
+            "{report:?}"
+        );
+        assert!(matches!(
+            encode(&grid, Rate::MaxBytes(100)),
+            Err(VtxError::BudgetTooSmall { .. })
+        ));
+        assert!(matches!(
+            encode(&grid, Rate::MaxError(f64::NAN)),
+            Err(VtxError::InvalidErrorTarget { .. })
+        ));
     }
 
     #[test]

@@ -131,6 +131,51 @@ pub trait BrickTable: Sync {
     fn table(&self) -> &[u32];
     /// 512 voxels per slot (x fastest within the brick).
     fn pool(&self) -> &[f32];
+
+    /// Per brick of `size`³ voxels (aligned at voxel 0, x fastest), whether some voxel in it
+    /// may have σ_t > 0: by default read from the pool; a store that knows less (a cache of
+    /// bricks not all decoded) may say "maybe" for more, which only skips less.
+    fn occupied_bricks(&self, size: usize) -> Vec<bool> {
+        pool_occupancy(self, size)
+    }
+}
+
+/// [`BrickTable::occupied_bricks`] from the voxels in the pool.
+fn pool_occupancy<T: BrickTable + ?Sized>(store: &T, size: usize) -> Vec<bool> {
+    let res = store.resolution();
+    let phase = store.phase();
+    let per_axis = res.map(|n| n.div_ceil(size));
+    let mut occupied = vec![false; per_axis.iter().product()];
+    let [nx, ny, nz] = store.bricks_per_axis();
+    let (table, pool) = (store.table(), store.pool());
+    for bz in 0..nz {
+        for by in 0..ny {
+            for bx in 0..nx {
+                let slot = table[(bz * ny + by) * nx + bx] as usize;
+                if slot == 0 {
+                    continue;
+                }
+                let voxels = &pool[slot << 9..][..512];
+                let b = [bx, by, bz];
+                let range: [std::ops::Range<usize>; 3] = std::array::from_fn(|a| {
+                    (b[a] * 8).saturating_sub(phase[a])..((b[a] + 1) * 8 - phase[a]).min(res[a])
+                });
+                for z in range[2].clone() {
+                    for y in range[1].clone() {
+                        for x in range[0].clone() {
+                            let p = [x + phase[0], y + phase[1], z + phase[2]];
+                            let local = ((p[2] & 7) << 6) | ((p[1] & 7) << 3) | (p[0] & 7);
+                            if voxels[local] > 0.0 {
+                                let s = [x / size, y / size, z / size];
+                                occupied[(s[2] * per_axis[1] + s[1]) * per_axis[0] + s[0]] = true;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    occupied
 }
 
 impl BrickTable for voxel_grid::sparse::SparseGrid {
@@ -172,6 +217,9 @@ impl<T: BrickTable + ?Sized> BrickTable for &T {
     }
     fn pool(&self) -> &[f32] {
         (**self).pool()
+    }
+    fn occupied_bricks(&self, size: usize) -> Vec<bool> {
+        (**self).occupied_bricks(size)
     }
 }
 
@@ -217,41 +265,7 @@ impl<T: BrickTable> VoxelStore for T {
     }
 
     fn occupied_bricks(&self, size: usize) -> Vec<bool> {
-        let res = BrickTable::resolution(self);
-        let phase = self.phase();
-        let per_axis = res.map(|n| n.div_ceil(size));
-        let mut occupied = vec![false; per_axis.iter().product()];
-        let [nx, ny, nz] = self.bricks_per_axis();
-        let (table, pool) = (self.table(), self.pool());
-        for bz in 0..nz {
-            for by in 0..ny {
-                for bx in 0..nx {
-                    let slot = table[(bz * ny + by) * nx + bx] as usize;
-                    if slot == 0 {
-                        continue;
-                    }
-                    let voxels = &pool[slot << 9..][..512];
-                    let b = [bx, by, bz];
-                    let range: [std::ops::Range<usize>; 3] = std::array::from_fn(|a| {
-                        (b[a] * 8).saturating_sub(phase[a])..((b[a] + 1) * 8 - phase[a]).min(res[a])
-                    });
-                    for z in range[2].clone() {
-                        for y in range[1].clone() {
-                            for x in range[0].clone() {
-                                let p = [x + phase[0], y + phase[1], z + phase[2]];
-                                let local = ((p[2] & 7) << 6) | ((p[1] & 7) << 3) | (p[0] & 7);
-                                if voxels[local] > 0.0 {
-                                    let s = [x / size, y / size, z / size];
-                                    occupied[(s[2] * per_axis[1] + s[1]) * per_axis[0] + s[0]] =
-                                        true;
-                                }
-                            }
-                        }
-                    }
-                }
-            }
-        }
-        occupied
+        BrickTable::occupied_bricks(self, size)
     }
 
     #[cfg(target_arch = "x86_64")]
