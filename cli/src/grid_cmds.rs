@@ -3,7 +3,7 @@
 use crate::shared::args::{GridRead, parse_bounds};
 use crate::shared::describe::describe;
 use crate::shared::failure::Result;
-use crate::shared::load::{read_grid, summarise_grid};
+use crate::shared::load::{read_grid, read_volume, summarise_grid};
 use crate::shared::paths::check_distinct;
 use crate::shared::progress::{Ui, print_line};
 use clap::{Args, ValueEnum};
@@ -79,10 +79,11 @@ pub fn voxelize(args: VoxelizeArgs, ui: &Ui) -> Result<()> {
 
 #[derive(Args)]
 pub struct ConvertArgs {
-    /// The grid to read: `.vol`, `.npy` or `.vdb`.
+    /// The grid to read: `.vol`, `.npy`, `.vdb` or `.vtx`.
     input: PathBuf,
     /// The grid to write, its format by extension: `.vol`, `.npy` (σ_t only: bounds are not
-    /// stored) or `.vdb` (one float grid called `density`, σ_t > 0 active; needs cubic voxels).
+    /// stored), `.vdb` (one float grid called `density`, σ_t > 0 active; needs cubic voxels) or
+    /// `.vtx` (lossless; `voxtau encode` for the other rates).
     output: PathBuf,
     #[command(flatten)]
     read: GridRead,
@@ -93,8 +94,24 @@ pub struct ConvertArgs {
 /// an empty border (the voxels keep their world positions).
 pub fn convert(args: ConvertArgs, ui: &Ui) -> Result<()> {
     let start = Instant::now();
-    io::GridFormat::from_path(&args.output)?;
+    let format = io::GridFormat::from_path(&args.output)?;
     check_distinct(&[("INPUT", &args.input)], &[("OUTPUT", &args.output)])?;
+    if format == io::GridFormat::Vtx {
+        let volume = read_volume(&args.input, &args.read, None)?;
+        let sparse = volume.sparse()?;
+        let (bytes, _) = compositor::vtx::encode(&sparse, compositor::vtx::Rate::Lossless)?;
+        voxel_grid::files::write_atomically(&args.output, |w| {
+            std::io::Write::write_all(w, &bytes)
+        })?;
+        ui.say(format!(
+            "wrote {} (lossless, {} bytes, {:.0} ms)",
+            args.output.display(),
+            bytes.len(),
+            start.elapsed().as_secs_f64() * 1e3
+        ));
+        ui.say_with(|| describe(&volume.summary().expect("a volume just read has a summary")));
+        return Ok(());
+    }
     let grid = read_grid(&args.input, &args.read)?;
     io::write_grid(&args.output, &grid)?;
     ui.say(format!(
@@ -108,7 +125,7 @@ pub fn convert(args: ConvertArgs, ui: &Ui) -> Result<()> {
 
 #[derive(Args)]
 pub struct InfoArgs {
-    /// A `.vol`, `.npy` or `.vdb` grid.
+    /// A `.vol`, `.npy`, `.vdb` or `.vtx` grid.
     grid: PathBuf,
     #[command(flatten)]
     read: GridRead,
@@ -119,7 +136,48 @@ pub fn info(args: InfoArgs, _ui: &Ui) -> Result<()> {
     let summary = summarise_grid(&args.grid, &args.read)?;
     print_line(&format!("file         {}", args.grid.display()));
     print_line(&describe(&summary));
+    if io::GridFormat::from_path(&args.grid)? == io::GridFormat::Vtx {
+        let file = compositor::vtx::CompactFile::open(&args.grid).map_err(|source| {
+            compositor::volume::VolumeError::Vtx {
+                path: args.grid.clone(),
+                source,
+            }
+        })?;
+        print_line(&describe_compact(&file, &summary));
+    }
     Ok(())
+}
+
+/// How a compact file is coded, in words.
+fn describe_compact(file: &compositor::vtx::CompactFile, summary: &GridSummary) -> String {
+    let [bx, by, bz] = file.bricks_per_axis();
+    let (chunks, zstd) = file.chunk_counts();
+    let quality = if file.step() > 0.0 {
+        format!(
+            "lossy: σ_t quantised at Δ = {:e} (1/world units) where not exact",
+            file.step()
+        )
+    } else {
+        "lossless: every voxel exact".to_owned()
+    };
+    format!(
+        "vtx format   version {}, {} bytes on disk ({:.1}× smaller than the dense f32 grid)\n\
+         quality      {quality}\n\
+         bricks       {bx} x {by} x {bz} of 8³: {} coded, {} constant, the rest empty; {chunks} chunks of 4³ bricks ({zstd} zstd)\n\
+         palette      {}\n\
+         decoder      none (no model weights)\n\
+         decoded      {} bytes of bricks for a cache holding all of them",
+        compositor::vtx::VERSION,
+        file.len(),
+        summary.memory_bytes() as f64 / file.len().max(1) as f64,
+        file.coded_bricks(),
+        file.constant_bricks(),
+        match file.palette().len() {
+            0 => "none".to_owned(),
+            n => format!("{n} values"),
+        },
+        file.decoded_bytes(),
+    )
 }
 
 #[derive(Clone, Copy, ValueEnum)]

@@ -12,6 +12,7 @@ mod bench_cmds;
 mod compare_cmds;
 mod dataset_cmds;
 mod demo;
+mod encode_cmds;
 mod eval_cmds;
 mod export_cmds;
 mod grid_cmds;
@@ -42,12 +43,16 @@ struct Cli {
 enum Command {
     /// Voxelise an OBJ mesh into a σ_t grid (.vol or .npy).
     Voxelize(grid_cmds::VoxelizeArgs),
-    /// Describe a grid file: resolution, bounds, occupancy, σ_t range, memory.
+    /// Describe a grid file (.vol, .npy, .vdb or .vtx): resolution, bounds, occupancy, σ_t range,
+    /// memory, and for a .vtx how it is coded.
     Info(grid_cmds::InfoArgs),
-    /// Convert a grid between .vol, .npy and OpenVDB .vdb.
+    /// Convert a grid between .vol, .npy, OpenVDB .vdb and .vtx (read, or written lossless).
     Convert(grid_cmds::ConvertArgs),
     /// Write a procedural grid (no input files needed).
     Generate(grid_cmds::GenerateArgs),
+    /// Encode a grid as a compact .vtx file (--max-bytes, --max-error or --lossless), which every
+    /// command that takes --grid reads without ever building the dense grid.
+    Encode(encode_cmds::EncodeArgs),
     /// Throughput of rays (CSV or .npy) through a grid, one result per ray in order.
     Trace(trace_cmds::TraceArgs),
     /// An orthographic throughput image of a grid under a directional light.
@@ -111,6 +116,7 @@ fn main() -> ExitCode {
         Command::Info(args) => grid_cmds::info(args, &ui),
         Command::Convert(args) => grid_cmds::convert(args, &ui),
         Command::Generate(args) => grid_cmds::generate(args, &ui),
+        Command::Encode(args) => encode_cmds::run(args, &ui),
         Command::Trace(args) => trace_cmds::trace(args, &ui),
         Command::Render(args) => trace_cmds::render(args, &ui),
         Command::Dataset(args) => dataset_cmds::dataset(args, &ui),

@@ -1,9 +1,9 @@
 //! `trace` and `render`: throughput of rays from files, and images under a directional light.
 
-use crate::shared::args::{GridRead, MethodArgs, check_angles, parse_size};
+use crate::shared::args::{CacheArgs, GridRead, MethodArgs, check_angles, parse_size};
 use crate::shared::failure::{Result, bad_argument};
 use crate::shared::images::{image_is_png, render_image, write_image};
-use crate::shared::load::read_grid;
+use crate::shared::load::read_volume;
 use crate::shared::paths::{Named, check_distinct};
 use crate::shared::progress::Ui;
 use clap::Args;
@@ -14,11 +14,13 @@ use std::time::Instant;
 
 #[derive(Args)]
 pub struct TraceArgs {
-    /// The grid, `.vol`, `.npy` or `.vdb`.
+    /// The grid, `.vol`, `.npy`, `.vdb` or `.vtx`.
     #[arg(long)]
     grid: PathBuf,
     #[command(flatten)]
     read: GridRead,
+    #[command(flatten)]
+    cache: CacheArgs,
     /// Rays: CSV with header `ox,oy,oz,dx,dy,dz`, or `.npy` `[n, 6]` float32/float64.
     #[arg(long)]
     rays: PathBuf,
@@ -41,12 +43,16 @@ pub fn trace(args: TraceArgs, ui: &Ui) -> Result<()> {
     inputs.extend(model_input(&args.how));
     check_distinct(&inputs, &[("--out", &args.out)])?;
     let model = args.how.load_model()?;
-    let (grid, rays) = rayon::join(
-        || read_grid(&args.grid, &args.read),
+    let (volume, rays) = rayon::join(
+        || read_volume(&args.grid, &args.read, args.cache.cache_bytes),
         || rays_io::read_rays(&args.rays),
     );
-    let (grid, rays) = (grid?, rays?);
-    let results = args.how.estimator(&grid, model.as_ref())?.trace(&rays)?;
+    let (volume, rays) = (volume?, rays?);
+    let dense = args.how.needs_dense().then(|| volume.dense()).transpose()?;
+    let results = args
+        .how
+        .estimator(&volume, dense.as_deref(), model.as_ref())?
+        .trace(&rays)?;
     rays_io::write_throughputs(&args.out, &results)?;
     ui.say(format!(
         "traced {} rays in {:.3} s, wrote {}",
@@ -59,11 +65,13 @@ pub fn trace(args: TraceArgs, ui: &Ui) -> Result<()> {
 
 #[derive(Args)]
 pub struct RenderArgs {
-    /// The grid, `.vol`, `.npy` or `.vdb`.
+    /// The grid, `.vol`, `.npy`, `.vdb` or `.vtx`.
     #[arg(long)]
     grid: PathBuf,
     #[command(flatten)]
     read: GridRead,
+    #[command(flatten)]
+    cache: CacheArgs,
     /// Azimuth of the light, degrees from +x towards +y.
     #[arg(long, allow_negative_numbers = true)]
     phi: f64,
@@ -111,15 +119,18 @@ pub fn render(args: RenderArgs, ui: &Ui) -> Result<()> {
         )));
     }
     let model = args.how.load_model()?;
-    let grid = read_grid(&args.grid, &args.read)?;
+    let volume = read_volume(&args.grid, &args.read, args.cache.cache_bytes)?;
     let view = OrthoView::new(
-        grid.bounds(),
+        volume.bounds(),
         args.phi.to_radians(),
         args.theta.to_radians(),
         width,
         height,
     );
-    let estimator = args.how.estimator(&grid, model.as_ref())?;
+    let dense = args.how.needs_dense().then(|| volume.dense()).transpose()?;
+    let estimator = args
+        .how
+        .estimator(&volume, dense.as_deref(), model.as_ref())?;
     let image = render_image(estimator.as_ref(), &view, args.samples, ui)?;
     write_image(&args.out, width, height, &image.tau)?;
     if let Some(p) = &args.occlusion {

@@ -220,6 +220,7 @@ mod learned;
 mod query;
 mod refine;
 pub mod representation;
+pub mod volume;
 pub mod vtx;
 
 pub use learned::BrickCompositor;

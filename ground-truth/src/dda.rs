@@ -166,49 +166,15 @@ impl<S: VoxelStore> Tracer<S> {
         skipping: Skipping,
         early_exit_below: Option<f64>,
     ) -> Result<Self, TraceError> {
-        let stop_optical_depth = match early_exit_below {
-            None => f64::INFINITY,
-            Some(epsilon) if epsilon > 0.0 && epsilon < 1.0 => -epsilon.ln(),
-            Some(epsilon) => return Err(TraceError::InvalidEpsilon { epsilon }),
-        };
+        let stop_optical_depth = stop_depth(early_exit_below)?;
         let resolution = store.resolution();
-        let largest = resolution.into_iter().max().unwrap_or(1);
         let bounds = store.bounds();
         let (lo, hi) = (bounds.min(), bounds.max());
         let res = resolution.map(|n| n as i64);
         let extent = hi - lo;
         let h = extent / DVec3::new(res[0] as f64, res[1] as f64, res[2] as f64);
         let diagonal = extent.length();
-        let occupancy = |size: usize| BrickOccupancy::new(&store, size);
-        let skip = match skipping {
-            Skipping::None => SkipStructure::None,
-            Skipping::Auto => {
-                let occ = occupancy(8.min(largest));
-                if occ.occupied_fraction() > 0.5 {
-                    SkipStructure::None
-                } else {
-                    SkipStructure::Bvh(BrickBvh::build(occ, resolution, h)?)
-                }
-            }
-            Skipping::BrickDda { brick_size } | Skipping::BrickBvh { brick_size }
-                if brick_size == 0 =>
-            {
-                return Err(TraceError::InvalidBrickSize { brick_size });
-            }
-            Skipping::BrickDda { brick_size } => {
-                let size = brick_size.min(largest);
-                SkipStructure::Dda(BrickLevels {
-                    fine: occupancy(size),
-                    // Four bricks per coarse cell, fewer where the grid is smaller than that.
-                    coarse: occupancy(size * 4.min(largest.div_ceil(size))),
-                })
-            }
-            Skipping::BrickBvh { brick_size } => SkipStructure::Bvh(BrickBvh::build(
-                occupancy(brick_size.min(largest)),
-                resolution,
-                h,
-            )?),
-        };
+        let skip = skip_structure(&store, skipping, h)?;
         Ok(Self {
             store,
             lo,
@@ -222,6 +188,19 @@ impl<S: VoxelStore> Tracer<S> {
             sliver: SLIVER * diagonal,
             diagonal,
         })
+    }
+
+    /// Traces with `skipping` and early exit below τ `early_exit_below` from now on; on an
+    /// error (see [`DdaTracer::with_options`]) nothing changes.
+    pub fn set_options(
+        &mut self,
+        skipping: Skipping,
+        early_exit_below: Option<f64>,
+    ) -> Result<(), TraceError> {
+        let stop = stop_depth(early_exit_below)?;
+        self.skip = skip_structure(&self.store, skipping, self.h)?;
+        self.stop_optical_depth = stop;
+        Ok(())
     }
 
     /// The voxels being traced.
@@ -559,6 +538,55 @@ impl<S: VoxelStore> Tracer<S> {
             .map(|r| self.trace_ray(r))
             .collect()
     }
+}
+
+/// The optical depth past which a ray stops, for early exit below τ `epsilon` (∞: never).
+fn stop_depth(epsilon: Option<f64>) -> Result<f64, TraceError> {
+    match epsilon {
+        None => Ok(f64::INFINITY),
+        Some(e) if e > 0.0 && e < 1.0 => Ok(-e.ln()),
+        Some(epsilon) => Err(TraceError::InvalidEpsilon { epsilon }),
+    }
+}
+
+/// The skipping structure `skipping` asks for over `store` (voxels of size `h`).
+fn skip_structure<S: VoxelStore>(
+    store: &S,
+    skipping: Skipping,
+    h: DVec3,
+) -> Result<SkipStructure, TraceError> {
+    let resolution = store.resolution();
+    let largest = resolution.into_iter().max().unwrap_or(1);
+    let occupancy = |size: usize| BrickOccupancy::new(store, size);
+    Ok(match skipping {
+        Skipping::None => SkipStructure::None,
+        Skipping::Auto => {
+            let occ = occupancy(8.min(largest));
+            if occ.occupied_fraction() > 0.5 {
+                SkipStructure::None
+            } else {
+                SkipStructure::Bvh(BrickBvh::build(occ, resolution, h)?)
+            }
+        }
+        Skipping::BrickDda { brick_size } | Skipping::BrickBvh { brick_size }
+            if brick_size == 0 =>
+        {
+            return Err(TraceError::InvalidBrickSize { brick_size });
+        }
+        Skipping::BrickDda { brick_size } => {
+            let size = brick_size.min(largest);
+            SkipStructure::Dda(BrickLevels {
+                fine: occupancy(size),
+                // Four bricks per coarse cell, fewer where the grid is smaller than that.
+                coarse: occupancy(size * 4.min(largest.div_ceil(size))),
+            })
+        }
+        Skipping::BrickBvh { brick_size } => SkipStructure::Bvh(BrickBvh::build(
+            occupancy(brick_size.min(largest)),
+            resolution,
+            h,
+        )?),
+    })
 }
 
 /// Where a ray enters the grid ([`Tracer::enter`]): the entry point in grid coordinates, the

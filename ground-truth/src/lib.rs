@@ -259,6 +259,12 @@ pub trait ThroughputEstimator: Sync {
     fn trace(&self, rays: &[Ray]) -> Result<Vec<Throughput>, TraceError>;
 }
 
+impl<T: ThroughputEstimator + ?Sized> ThroughputEstimator for &T {
+    fn trace(&self, rays: &[Ray]) -> Result<Vec<Throughput>, TraceError> {
+        (**self).trace(rays)
+    }
+}
+
 /// The slab test: the parameter interval `[t0, t1]` (clipped to `[0, t_max]`) where `ray` is
 /// inside the closed box `[lo, hi]`, or `None` when it misses. Zero direction components use the
 /// origin's position alone, so rays parallel to a face are inside exactly when the origin is.

@@ -4,6 +4,7 @@
 use super::failure::{Result, bad_argument};
 use clap::{Args, ValueEnum};
 use compositor::representation::Representation;
+use compositor::volume::Volume;
 use ground_truth::{DdaTracer, Skipping, ThroughputEstimator};
 use neural_model::model::Model;
 use std::path::PathBuf;
@@ -23,6 +24,20 @@ pub struct GridRead {
 }
 
 pub use compositor::representation::{DEFAULT_BRICK, DEFAULT_COMPRESSION, demo_options};
+
+/// The brick cache a `.vtx` file is traced through.
+#[derive(Args, Clone, Default)]
+pub struct CacheArgs {
+    /// Bytes of decoded bricks a `.vtx` grid is traced through (`8000000`, `64M`, `2G`); by
+    /// default half the memory budget, and never more than the file's bricks. Only for `.vtx`.
+    #[arg(long, value_parser = parse_cache_bytes)]
+    pub cache_bytes: Option<u64>,
+}
+
+fn parse_cache_bytes(text: &str) -> std::result::Result<u64, String> {
+    voxel_grid::budget::parse_bytes(text)
+        .ok_or_else(|| format!("{text:?} is not a size in bytes (e.g. 8000000, 64M, 2G)"))
+}
 
 /// Checks that encoding `volumes` volumes of `n`³ voxels with `model` fits the memory budget (the
 /// σ_t, and g_w's first level of `latent` features per voxel, twice), naming `--sizes n`.
@@ -243,12 +258,37 @@ impl MethodArgs {
         }
     }
 
-    /// The estimator for `grid`, behind the common interface (`model` from [`Self::load_model`]).
+    /// Whether the method reads the dense grid (every method but the exact tracer).
+    pub fn needs_dense(&self) -> bool {
+        self.method != MethodArg::Dda
+    }
+
+    /// The estimator for `volume`, behind the common interface (`model` from
+    /// [`Self::load_model`]; `dense`, the volume's dense grid, when [`Self::needs_dense`]).
     pub fn estimator<'a>(
         &self,
-        grid: &'a VoxelGrid,
+        volume: &'a Volume,
+        dense: Option<&'a VoxelGrid>,
         model: Option<&'a Representation>,
     ) -> Result<Box<dyn ThroughputEstimator + 'a>> {
+        if self.method == MethodArg::Dda {
+            if self.neural.brick.is_some()
+                || self.neural.latent_bits.is_some()
+                || self.neural.max_bytes.is_some()
+                || self.neural.out_of_domain != OutOfDomainArg::Exact
+            {
+                return Err(bad_argument(
+                    "--brick, --latent-bits, --max-bytes and --out-of-domain set up --method neural or linear, not the exact tracer",
+                ));
+            }
+            return Ok(volume.exact(self.tracer.skipping()?, self.tracer.early_exit)?);
+        }
+        if self.tracer.changed() {
+            return Err(bad_argument(
+                "--skipping, --brick-size and --early-exit set up the exact tracer (--method dda)",
+            ));
+        }
+        let grid = dense.expect("the caller reads the dense grid for the neural methods");
         Ok(match (self.method, self.neural.brick_size(), model) {
             (MethodArg::Neural | MethodArg::Linear, None, Some(Representation::Cube(model))) => {
                 if self.neural.latent_bits.is_some() || self.neural.max_bytes.is_some() {
@@ -271,17 +311,7 @@ impl MethodArgs {
             (MethodArg::Neural | MethodArg::Linear, _, None) => {
                 return Err(bad_argument("--method neural needs --model M.safetensors"));
             }
-            (MethodArg::Dda, _, _) => {
-                if self.neural.brick.is_some()
-                    || self.neural.latent_bits.is_some()
-                    || self.neural.max_bytes.is_some()
-                {
-                    return Err(bad_argument(
-                        "--brick, --latent-bits and --max-bytes set up --method neural or linear, not the exact tracer",
-                    ));
-                }
-                Box::new(self.tracer.tracer(grid)?)
-            }
+            (MethodArg::Dda, _, _) => unreachable!("answered above"),
         })
     }
 }
@@ -304,9 +334,9 @@ pub struct TracerArgs {
     /// Empty-space skipping structure.
     #[arg(long, value_enum, default_value = "auto")]
     pub skipping: SkippingArg,
-    /// Brick edge (voxels) of --skipping brick-dda and brick-bvh.
-    #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u32).range(1..=1 << 30))]
-    pub brick_size: u32,
+    /// Brick edge (voxels) of --skipping brick-dda and brick-bvh (default 8).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=1 << 30))]
+    pub brick_size: Option<u32>,
     /// Stop a ray once τ falls below this (the absolute error of τ is then below it); off by default.
     #[arg(long)]
     pub early_exit: Option<f64>,
@@ -317,25 +347,36 @@ impl TracerArgs {
     pub fn automatic() -> Self {
         Self {
             skipping: SkippingArg::Auto,
-            brick_size: DEFAULT_BRICK as u32,
+            brick_size: None,
             early_exit: None,
         }
     }
 
-    pub fn skipping(&self) -> Skipping {
-        let brick_size = self.brick_size as usize;
-        match self.skipping {
-            SkippingArg::Auto => Skipping::Auto,
-            SkippingArg::None => Skipping::None,
+    /// Whether any flag was given.
+    pub fn changed(&self) -> bool {
+        self.skipping != SkippingArg::Auto || self.brick_size.is_some() || self.early_exit.is_some()
+    }
+
+    /// The skipping structure; `--brick-size` without a structure that has bricks is an error.
+    pub fn skipping(&self) -> Result<Skipping> {
+        let brick_size = self.brick_size.unwrap_or(DEFAULT_BRICK as u32) as usize;
+        Ok(match self.skipping {
             SkippingArg::BrickDda => Skipping::BrickDda { brick_size },
             SkippingArg::BrickBvh => Skipping::BrickBvh { brick_size },
-        }
+            SkippingArg::Auto | SkippingArg::None if self.brick_size.is_some() => {
+                return Err(bad_argument(
+                    "--brick-size sets the bricks of --skipping brick-dda or brick-bvh",
+                ));
+            }
+            SkippingArg::Auto => Skipping::Auto,
+            SkippingArg::None => Skipping::None,
+        })
     }
 
     pub fn tracer<'g>(&self, grid: &'g VoxelGrid) -> Result<DdaTracer<'g>> {
         Ok(DdaTracer::with_options(
             grid,
-            self.skipping(),
+            self.skipping()?,
             self.early_exit,
         )?)
     }

@@ -117,6 +117,9 @@ classified!(
     neural_model::model::ModelError,
     neural_model::train::TrainError,
     compositor::CompositorError,
+    compositor::volume::VolumeError,
+    compositor::vtx::VtxError,
+    voxel_grid::sparse::SparseError,
 );
 
 impl From<voxel_grid::budget::MemoryError> for Failure {

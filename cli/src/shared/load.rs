@@ -3,6 +3,7 @@
 
 use super::args::GridRead;
 use super::failure::{Result, bad_argument};
+use compositor::volume::Volume;
 use neural_model::model::Model;
 use std::path::Path;
 use voxel_grid::io::{self, GridFormat};
@@ -19,6 +20,7 @@ fn read_options<'a>(
         GridFormat::Vol => ".vol",
         GridFormat::Npy => ".npy",
         GridFormat::Vdb => ".vdb",
+        GridFormat::Vtx => ".vtx",
     };
     if read.bounds.is_some() && format != GridFormat::Npy {
         return Err(bad_argument(format!(
@@ -42,15 +44,35 @@ fn read_options<'a>(
     Ok((bounds, read.vdb_grid.as_deref()))
 }
 
-/// Reads a grid, with `--bounds` for `.npy` and `--vdb-grid` for `.vdb`.
+/// Opens a grid of any format, with `--bounds` for `.npy`, `--vdb-grid` for `.vdb` and a brick
+/// cache of `cache_bytes` for `.vtx` (`None`: the default; given for another format, an error).
+pub fn read_volume(path: &Path, read: &GridRead, cache_bytes: Option<u64>) -> Result<Volume> {
+    let (bounds, vdb_grid) = read_options(path, read)?;
+    if cache_bytes.is_some() && GridFormat::from_path(path)? != GridFormat::Vtx {
+        return Err(bad_argument(format!(
+            "--cache-bytes applies to .vtx files; '{}' is read whole",
+            path.display()
+        )));
+    }
+    Ok(Volume::open(path, bounds, vdb_grid, cache_bytes)?)
+}
+
+/// Reads a grid whole (a `.vtx` decoded), with `--bounds` for `.npy` and `--vdb-grid` for `.vdb`.
 pub fn read_grid(path: &Path, read: &GridRead) -> Result<VoxelGrid> {
     let (bounds, vdb_grid) = read_options(path, read)?;
+    if GridFormat::from_path(path)? == GridFormat::Vtx {
+        return Ok(read_volume(path, read, None)?.dense()?.into_owned());
+    }
     Ok(io::read_grid_named(path, bounds, vdb_grid)?)
 }
 
-/// Describes a grid file without reading all of a `.vol` or `.npy` into memory.
+/// Describes a grid file without holding all of its voxels (a `.vol` or `.npy` streamed, a
+/// `.vtx` decoded a few chunks at a time).
 pub fn summarise_grid(path: &Path, read: &GridRead) -> Result<GridSummary> {
     let (bounds, vdb_grid) = read_options(path, read)?;
+    if GridFormat::from_path(path)? == GridFormat::Vtx {
+        return Ok(read_volume(path, read, None)?.summary()?);
+    }
     Ok(io::summarise(path, bounds, vdb_grid)?)
 }
 

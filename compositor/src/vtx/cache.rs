@@ -185,6 +185,13 @@ impl CompactGrid {
         &self.file
     }
 
+    /// Traces with `skipping` and early exit below τ `early_exit` from now on (the default is
+    /// automatic skipping and no early exit). Skipping structures other than 8³ bricks see the
+    /// index's occupancy, brick by brick: they skip less, and answer the same.
+    pub fn set_tracing(&self, skipping: Skipping, early_exit: Option<f64>) -> Result<(), VtxError> {
+        Ok(self.lock().0.set_options(skipping, early_exit)?)
+    }
+
     /// Chunks decoded so far.
     pub fn chunks_decoded(&self) -> usize {
         self.lock().1.decoded

@@ -90,6 +90,8 @@ const OCCUPANCY_NEIGHBOURS: [(usize, usize, usize); 10] = [
 /// The occupancy models' starting probabilities: a voxel is as likely occupied as its
 /// neighbours in the context are (the six nearest counting double), so a chunk's stream does not
 /// pay to learn what every chunk knows.
+static OCCUPANCY_PRIORS: std::sync::LazyLock<Vec<Bit>> = std::sync::LazyLock::new(occupancy_priors);
+
 fn occupancy_priors() -> Vec<Bit> {
     (0..1usize << OCCUPANCY_NEIGHBOURS.len())
         .map(|ctx| {
@@ -137,6 +139,29 @@ pub(crate) struct Place {
 }
 
 impl Place {
+    /// Calls `visit(brick voxel index, chunk voxel index, chunk coordinates)` for each of the
+    /// brick's voxels inside the grid, in raster order; stops at the first error.
+    #[inline(always)]
+    fn for_each<E>(
+        &self,
+        mut visit: impl FnMut(usize, usize, [usize; 3]) -> Result<(), E>,
+    ) -> Result<(), E> {
+        let [(x0, x1), (y0, y1), (z0, z1)] = self.inside;
+        let origin = self.at.map(|b| b * BRICK);
+        for z in z0..z1 {
+            for y in y0..y1 {
+                let (cz, cy) = (origin[2] + z, origin[1] + y);
+                let row = (cz * SPAN + cy) * SPAN;
+                for x in x0..x1 {
+                    let cx = origin[0] + x;
+                    visit((z * BRICK + y) * BRICK + x, row + cx, [cx, cy, cz])?;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    #[cfg(test)]
     fn voxels(&self) -> impl Iterator<Item = (usize, [usize; 3])> + '_ {
         let [(x0, x1), (y0, y1), (z0, z1)] = self.inside;
         (z0..z1).flat_map(move |z| {
@@ -146,6 +171,7 @@ impl Place {
     }
 
     /// The chunk index of brick-local voxel `v`.
+    #[cfg(test)]
     fn chunk_index(&self, v: [usize; 3]) -> usize {
         let c: [usize; 3] = std::array::from_fn(|a| self.at[a] * BRICK + v[a]);
         (c[2] * SPAN + c[1]) * SPAN + c[0]
@@ -158,13 +184,40 @@ impl ChunkCoder {
             sigma: vec![0.0; CHUNK_VOXELS],
             value: vec![0; CHUNK_VOXELS],
             magnitude: vec![0; CHUNK_VOXELS],
-            occupancy: occupancy_priors(),
+            occupancy: OCCUPANCY_PRIORS.clone(),
             full: [Bit::default(); 2],
             mode: [Bit::default(); 3],
             residuals: IntegerModel::new(RESIDUAL_CONTEXTS),
             palette_index: IntegerModel::new(4),
             last_full: false,
         }
+    }
+
+    /// Back to the state of [`ChunkCoder::new`], keeping the buffers' memory.
+    pub(crate) fn reset(&mut self) {
+        self.sigma.fill(0.0);
+        self.value.fill(0);
+        self.magnitude.fill(0);
+        self.occupancy.copy_from_slice(&OCCUPANCY_PRIORS);
+        self.full = [Bit::default(); 2];
+        self.mode = [Bit::default(); 3];
+        self.residuals = IntegerModel::new(RESIDUAL_CONTEXTS);
+        self.palette_index = IntegerModel::new(4);
+        self.last_full = false;
+    }
+
+    /// Runs `f` with this thread's coder, reset: chunks are decoded many at a time, and a fresh
+    /// coder's buffers would be allocated (and their pages faulted in) for each.
+    pub(crate) fn with_thread_coder<T>(f: impl FnOnce(&mut ChunkCoder) -> T) -> T {
+        thread_local! {
+            static CODER: std::cell::RefCell<Option<ChunkCoder>> = const { std::cell::RefCell::new(None) };
+        }
+        CODER.with(|cell| {
+            let mut slot = cell.borrow_mut();
+            let coder = slot.get_or_insert_with(ChunkCoder::new);
+            coder.reset();
+            f(coder)
+        })
     }
 
     /// Puts a brick the index already describes (constant) into the buffer, with the value
@@ -175,18 +228,27 @@ impl ChunkCoder {
             None if params.step > 0.0 => params.quantise(sigma),
             None => sigma.to_bits() as i64,
         };
-        for (_, v) in place.voxels() {
-            let i = place.chunk_index(v);
+        let _ = place.for_each(|_, i, _| {
             self.sigma[i] = sigma;
             self.value[i] = q;
-        }
+            Ok::<(), ()>(())
+        });
     }
 
     /// The occupancy context of chunk voxel `i` (coordinates `c`): its ten causal neighbours'
     /// occupancy. A neighbour outside the chunk (unknown to a reader of this chunk alone) reads
     /// as the nearest face neighbour that is inside it, which at a chunk's faces guesses far
     /// better than "empty".
+    #[inline(always)]
     fn occupancy_context(&self, i: usize, c: [usize; 3]) -> usize {
+        if c[0] >= 2 && c[1] >= 2 && c[2] >= 2 {
+            // Every neighbour inside the chunk: no checks.
+            let mut ctx = 0;
+            for (bit, &(dz, dy, dx)) in OCCUPANCY_NEIGHBOURS.iter().enumerate() {
+                ctx |= ((self.sigma[i - (dz * SPAN + dy) * SPAN - dx] > 0.0) as usize) << bit;
+            }
+            return ctx;
+        }
         let occupied = |dz: usize, dy: usize, dx: usize| -> Option<bool> {
             (c[0] >= dx && c[1] >= dy && c[2] >= dz)
                 .then(|| self.sigma[i - (dz * SPAN + dy) * SPAN - dx] > 0.0)
@@ -205,7 +267,35 @@ impl ChunkCoder {
 
     /// The prediction of the value at chunk voxel `i` (coordinates `c`) from its neighbours'
     /// values, and whether it was the full Lorenzo one.
+    #[inline(always)]
     fn predict(&self, i: usize, c: [usize; 3], fallback: i64) -> (i64, bool) {
+        if c[0] >= 1 && c[1] >= 1 && c[2] >= 1 {
+            // Every neighbour inside the chunk: the Lorenzo seven, read once.
+            const X: usize = 1;
+            const Y: usize = SPAN;
+            const Z: usize = SPAN * SPAN;
+            // `i` is at least one row, column and slab in: every neighbour below it exists.
+            let sigma = &self.sigma[i - X - Y - Z..=i];
+            let value = &self.value[i - X - Y - Z..=i];
+            let at = |offset: usize| (sigma[X + Y + Z - offset] > 0.0, value[X + Y + Z - offset]);
+            let (ox, vx) = at(X);
+            let (oy, vy) = at(Y);
+            let (oz, vz) = at(Z);
+            let (oxy, vxy) = at(X + Y);
+            let (oxz, vxz) = at(X + Z);
+            let (oyz, vyz) = at(Y + Z);
+            let (oxyz, vxyz) = at(X + Y + Z);
+            if ox && oy && oz && oxy && oxz && oyz && oxyz {
+                return (vx + vy + vz - vxy - vxz - vyz + vxyz, true);
+            }
+            let count = ox as i64 + oy as i64 + oz as i64;
+            let sum = if ox { vx } else { 0 } + if oy { vy } else { 0 } + if oz { vz } else { 0 };
+            return if count > 0 {
+                (sum.div_euclid(count), false)
+            } else {
+                (fallback, false)
+            };
+        }
         let at = |dz: usize, dy: usize, dx: usize| -> Option<i64> {
             if c[0] >= dx && c[1] >= dy && c[2] >= dz {
                 let j = i - (dz * SPAN + dy) * SPAN - dx;
@@ -245,11 +335,12 @@ impl ChunkCoder {
         (0, false)
     }
 
+    #[inline(always)]
     fn residual_context(&self, i: usize, c: [usize; 3], lorenzo: bool) -> usize {
         let mut m = 0u64;
-        for (dz, dy, dx) in [(0, 0, 1), (0, 1, 0), (1, 0, 0)] {
-            if c[0] >= dx && c[1] >= dy && c[2] >= dz {
-                m += self.magnitude[i - (dz * SPAN + dy) * SPAN - dx] as u64;
+        for (a, stride) in [(0, 1), (1, SPAN), (2, SPAN * SPAN)] {
+            if c[a] >= 1 {
+                m += self.magnitude[i - stride] as u64;
             }
         }
         // The neighbours' classes summed: about three times a class.
@@ -280,22 +371,23 @@ impl ChunkCoder {
         if !m0 {
             e.bit(&mut self.mode[1], m1);
         }
-        let full = place.voxels().all(|(v, _)| values[v] > 0.0);
+        let mut full = true;
+        let _ = place.for_each(|v, _, _| {
+            full &= values[v] > 0.0;
+            Ok::<(), ()>(())
+        });
         e.bit(&mut self.full[self.last_full as usize], full);
         self.last_full = full;
-        for (v, local) in place.voxels() {
-            let i = place.chunk_index(local);
+        let _ = place.for_each(|v, i, c| {
             let occupied = values[v] > 0.0;
             if !full {
-                let c = self.chunk_coords(i);
                 let ctx = self.occupancy_context(i, c);
                 e.bit(&mut self.occupancy[ctx], occupied);
             }
             if !occupied {
                 self.sigma[i] = 0.0;
-                continue;
+                return Ok::<(), ()>(());
             }
-            let c = self.chunk_coords(i);
             match mode {
                 Mode::Palette => {
                     let index = params
@@ -328,7 +420,8 @@ impl ChunkCoder {
                     };
                 }
             }
-        }
+            Ok(())
+        });
     }
 
     /// Decodes one brick coded by [`ChunkCoder::encode_brick`] into the buffer, returning its
@@ -353,16 +446,14 @@ impl ChunkCoder {
         }
         let full = d.bit(&mut self.full[self.last_full as usize])?;
         self.last_full = full;
-        for (_, local) in place.voxels() {
-            let i = place.chunk_index(local);
-            let c = self.chunk_coords(i);
+        place.for_each(|_, i, c| {
             let occupied = full || {
                 let ctx = self.occupancy_context(i, c);
                 d.bit(&mut self.occupancy[ctx])?
             };
             if !occupied {
                 self.sigma[i] = 0.0;
-                continue;
+                return Ok(());
             }
             match mode {
                 Mode::Palette => {
@@ -405,12 +496,9 @@ impl ChunkCoder {
                     self.sigma[i] = sigma;
                 }
             }
-        }
+            Ok(())
+        })?;
         Ok(mode)
-    }
-
-    fn chunk_coords(&self, i: usize) -> [usize; 3] {
-        [i % SPAN, (i / SPAN) % SPAN, i / (SPAN * SPAN)]
     }
 }
 

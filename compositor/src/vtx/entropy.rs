@@ -60,6 +60,42 @@ impl DecoderModel<PRECISION> for BitProbability {
     }
 }
 
+/// `bits` raw bits (1 ..= 16) as one symbol, each value equally likely.
+#[derive(Clone, Copy)]
+struct Uniform {
+    bits: u32,
+}
+
+impl EntropyModel<PRECISION> for Uniform {
+    type Symbol = u32;
+    type Probability = u32;
+}
+
+impl EncoderModel<PRECISION> for Uniform {
+    fn left_cumulative_and_probability(
+        &self,
+        symbol: impl std::borrow::Borrow<u32>,
+    ) -> Option<(u32, NonZeroU32)> {
+        let width = 1u32 << (PRECISION as u32 - self.bits);
+        Some((
+            *symbol.borrow() * width,
+            NonZeroU32::new(width).expect("bits ≤ 16"),
+        ))
+    }
+}
+
+impl DecoderModel<PRECISION> for Uniform {
+    fn quantile_function(&self, quantile: u32) -> (u32, u32, NonZeroU32) {
+        let shift = PRECISION as u32 - self.bits;
+        let symbol = quantile >> shift;
+        (
+            symbol,
+            symbol << shift,
+            NonZeroU32::new(1 << shift).expect("bits ≤ 16"),
+        )
+    }
+}
+
 /// `−log₂ p` for `p = (i + 0.5) / 4096`, bits: the price of a bit.
 static COST: LazyLock<Vec<f32>> = LazyLock::new(|| {
     (0..4096)
@@ -141,9 +177,22 @@ impl Encoder {
     /// Codes `bit` at probability one half.
     #[inline]
     pub(crate) fn raw(&mut self, bit: bool) {
-        self.coder
-            .encode_symbol(bit, BitProbability { one: ONE / 2 })
-            .expect("a bit model gives every symbol a probability");
+        self.raw_bits(bit as u64, 1);
+    }
+
+    /// Codes the low `count` bits of `value` (up to 64), each at probability one half, sixteen
+    /// to a symbol.
+    #[inline]
+    pub(crate) fn raw_bits(&mut self, value: u64, count: u32) {
+        let mut left = count;
+        while left > 0 {
+            let bits = left.min(16);
+            left -= bits;
+            let symbol = ((value >> left) & ((1 << bits) - 1)) as u32;
+            self.coder
+                .encode_symbol(symbol, Uniform { bits })
+                .expect("a uniform model gives every symbol a probability");
+        }
     }
 
     /// The coded bytes (little-endian words).
@@ -189,9 +238,24 @@ impl Decoder {
 
     #[inline]
     pub(crate) fn raw(&mut self) -> Result<bool, InvalidData> {
-        self.coder
-            .decode_symbol(BitProbability { one: ONE / 2 })
-            .map_err(|_| InvalidData)
+        Ok(self.raw_bits(1)? == 1)
+    }
+
+    /// Decodes `count` raw bits coded by [`Encoder::raw_bits`].
+    #[inline]
+    pub(crate) fn raw_bits(&mut self, count: u32) -> Result<u64, InvalidData> {
+        let mut value = 0u64;
+        let mut left = count;
+        while left > 0 {
+            let bits = left.min(16);
+            left -= bits;
+            let symbol = self
+                .coder
+                .decode_symbol(Uniform { bits })
+                .map_err(|_| InvalidData)?;
+            value = (value << bits) | symbol as u64;
+        }
+        Ok(value)
     }
 }
 
@@ -243,16 +307,16 @@ impl IntegerModel {
     }
 
     fn encode_mantissa(&mut self, e: &mut Encoder, k: usize, m: u64) {
+        let modelled = k.min(MODELLED_MANTISSA);
         let mut node = 1usize;
-        for bit in (0..k).rev() {
-            let b = (m >> bit) & 1 == 1;
-            let depth = k - 1 - bit;
-            if depth < MODELLED_MANTISSA {
-                e.bit(&mut self.mantissa[k * (1 << MODELLED_MANTISSA) + node], b);
-                node = 2 * node + b as usize;
-            } else {
-                e.raw(b);
-            }
+        for depth in 0..modelled {
+            let b = (m >> (k - 1 - depth)) & 1 == 1;
+            e.bit(&mut self.mantissa[k * (1 << MODELLED_MANTISSA) + node], b);
+            node = 2 * node + b as usize;
+        }
+        let raw = (k - modelled) as u32;
+        if raw > 0 {
+            e.raw_bits(m & ((1u64 << raw) - 1), raw);
         }
     }
 
@@ -267,15 +331,15 @@ impl IntegerModel {
         }
         let mut m: u64 = 1;
         let mut node = 1usize;
-        for depth in 0..k {
-            let b = if depth < MODELLED_MANTISSA {
-                let b = d.bit(&mut self.mantissa[k * (1 << MODELLED_MANTISSA) + node])?;
-                node = 2 * node + b as usize;
-                b
-            } else {
-                d.raw()?
-            };
+        let modelled = k.min(MODELLED_MANTISSA);
+        for _ in 0..modelled {
+            let b = d.bit(&mut self.mantissa[k * (1 << MODELLED_MANTISSA) + node])?;
+            node = 2 * node + b as usize;
             m = (m << 1) | b as u64;
+        }
+        let raw = (k - modelled) as u32;
+        if raw > 0 {
+            m = (m << raw) | d.raw_bits(raw)?;
         }
         let v = m as i64;
         Ok(if negative { -v } else { v })

@@ -21,9 +21,10 @@
 mod cache;
 pub(crate) mod codec;
 pub(crate) mod entropy;
-pub(crate) mod file;
+pub mod file;
 
 pub use cache::CompactGrid;
+pub use file::{MAGIC, VERSION};
 
 use codec::{CHUNK, ChunkCoder, Mode, Params, Place};
 use entropy::{Decoder, Encoder};
@@ -692,6 +693,98 @@ impl CompactFile {
         self.len
     }
 
+    /// Where the file was read from (`<memory>` for bytes).
+    pub fn path(&self) -> &Path {
+        match &self.source {
+            Source::File(_, path) => path,
+            Source::Memory(_) => Path::new("<memory>"),
+        }
+    }
+
+    /// Bytes the coded bricks take decoded (f32): what a cache holding all of them needs.
+    pub fn decoded_bytes(&self) -> u64 {
+        self.coded_bricks() as u64 * (BRICK_VOXELS * 4) as u64
+    }
+
+    /// Bricks coded in chunks (neither empty nor constant).
+    pub fn coded_bricks(&self) -> usize {
+        self.index.classes.iter().filter(|&&c| c == CODED).count()
+    }
+
+    /// Bricks of the lattice that are constant.
+    pub fn constant_bricks(&self) -> usize {
+        self.index.classes.iter().filter(|&&c| c >= 2).count()
+    }
+
+    /// Bricks along x, y, z.
+    pub fn bricks_per_axis(&self) -> [usize; 3] {
+        self.header.bricks()
+    }
+
+    /// Chunks holding coded bricks, and how many of them zstd compressed.
+    pub fn chunk_counts(&self) -> (usize, usize) {
+        let coded = self.index.chunks.iter().filter(|c| c.1 > 0);
+        let zstd = self
+            .index
+            .chunks
+            .iter()
+            .filter(|c| c.1 > 0 && c.2 == ChunkKind::Zstd)
+            .count();
+        (coded.count(), zstd)
+    }
+
+    /// The palette of palette bricks (empty when there is none).
+    pub fn palette(&self) -> &[f32] {
+        &self.header.params.palette
+    }
+
+    /// What the voxels hold, decoding the chunks a few at a time (never the whole grid at once).
+    pub fn summary(&self) -> Result<voxel_grid::GridSummary, VtxError> {
+        let header = &self.header;
+        let mut s = voxel_grid::GridSummary::start(header.resolution, header.bounds);
+        let in_grid = |i: usize| -> usize {
+            inside(header, brick_coords(header, i))
+                .iter()
+                .map(|(a, b)| b - a)
+                .product()
+        };
+        let mut empty = 0usize;
+        for (i, &class) in self.index.classes.iter().enumerate() {
+            match class {
+                EMPTY => empty += in_grid(i),
+                CODED => {}
+                k => s.add_repeated(header.constants[(k - 2) as usize], in_grid(i)),
+            }
+        }
+        let dims = header.chunks();
+        let all: Vec<[usize; 3]> = (0..dims.iter().product::<usize>())
+            .map(|c| {
+                [
+                    c % dims[0],
+                    (c / dims[0]) % dims[1],
+                    c / (dims[0] * dims[1]),
+                ]
+            })
+            .collect();
+        for batch in all.chunks(64) {
+            let decoded: Vec<_> = batch
+                .par_iter()
+                .map(|&c| self.decode_chunk(c))
+                .collect::<Result<_, _>>()?;
+            for (i, voxels) in decoded.into_iter().flatten() {
+                let r = inside(header, brick_coords(header, i));
+                for z in r[2].0..r[2].1 {
+                    for y in r[1].0..r[1].1 {
+                        let row = (z * BRICK + y) * BRICK;
+                        s.add(&voxels[row + r[0].0..row + r[0].1]);
+                    }
+                }
+            }
+        }
+        s.add_repeated(0.0, empty);
+        Ok(s)
+    }
+
     /// Whether the file is empty (never: a valid file has a header).
     pub fn is_empty(&self) -> bool {
         self.len == 0
@@ -726,43 +819,47 @@ impl CompactFile {
             return self.decode_zstd_chunk(c, data);
         }
         let mut d = Decoder::new(data).map_err(invalid)?;
-        let mut coder = ChunkCoder::new();
         let header = &self.header;
-        let mut out = Vec::new();
-        for i in file::chunk_bricks(header, c) {
-            let b = brick_coords(header, i);
-            let place = Place {
-                at: std::array::from_fn(|a| b[a] - CHUNK * c[a]),
-                inside: inside(header, b),
-            };
-            match self.index.classes[i] {
-                EMPTY => {}
-                CODED => {
-                    coder
-                        .decode_brick(&mut d, &place, &header.params)
-                        .map_err(invalid)?;
-                    out.push((i, place));
+        ChunkCoder::with_thread_coder(|coder| {
+            let mut out = Vec::new();
+            for i in file::chunk_bricks(header, c) {
+                let b = brick_coords(header, i);
+                let place = Place {
+                    at: std::array::from_fn(|a| b[a] - CHUNK * c[a]),
+                    inside: inside(header, b),
+                };
+                match self.index.classes[i] {
+                    EMPTY => {}
+                    CODED => {
+                        coder
+                            .decode_brick(&mut d, &place, &header.params)
+                            .map_err(invalid)?;
+                        out.push((i, place));
+                    }
+                    k => coder.fill(&place, header.constants[(k - 2) as usize], &header.params),
                 }
-                k => coder.fill(&place, header.constants[(k - 2) as usize], &header.params),
             }
-        }
-        Ok(out
-            .into_iter()
-            .map(|(i, place)| {
-                let mut voxels = Box::new([0.0f32; BRICK_VOXELS]);
-                for z in place.inside[2].0..place.inside[2].1 {
-                    for y in place.inside[1].0..place.inside[1].1 {
-                        for x in place.inside[0].0..place.inside[0].1 {
-                            let c: [usize; 3] =
-                                std::array::from_fn(|a| place.at[a] * BRICK + [x, y, z][a]);
-                            voxels[(z * BRICK + y) * BRICK + x] =
-                                coder.sigma[(c[2] * codec::SPAN + c[1]) * codec::SPAN + c[0]];
+            Ok(out
+                .into_iter()
+                .map(|(i, place)| {
+                    let mut voxels = Box::new([0.0f32; BRICK_VOXELS]);
+                    for z in place.inside[2].0..place.inside[2].1 {
+                        for y in place.inside[1].0..place.inside[1].1 {
+                            let c: [usize; 3] = [
+                                place.at[0] * BRICK,
+                                place.at[1] * BRICK + y,
+                                place.at[2] * BRICK + z,
+                            ];
+                            let row = (c[2] * codec::SPAN + c[1]) * codec::SPAN + c[0];
+                            let (x0, x1) = place.inside[0];
+                            voxels[(z * BRICK + y) * BRICK + x0..(z * BRICK + y) * BRICK + x1]
+                                .copy_from_slice(&coder.sigma[row + x0..row + x1]);
                         }
                     }
-                }
-                (i, voxels)
-            })
-            .collect())
+                    (i, voxels)
+                })
+                .collect())
+        })
     }
 
     /// A chunk of palette bricks compressed by zstd.

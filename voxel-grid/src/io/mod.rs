@@ -61,7 +61,9 @@ pub enum IoError {
         /// The cause.
         source: std::io::Error,
     },
-    #[error("'{path}' is not a grid file this tool knows: use a .vol, .npy or .vdb extension")]
+    #[error(
+        "'{path}' is not a grid file this tool knows: use a .vol, .npy, .vdb or .vtx extension"
+    )]
     /// The extension names no format voxtau knows.
     UnknownExtension {
         /// The file.
@@ -181,6 +183,12 @@ pub enum IoError {
         /// The voxel size the f32 corners would give.
         stored: f64,
     },
+    #[error("'{path}' is a compact .vtx file, which this reader does not decode")]
+    /// A `.vtx` file given to a reader or writer of plain grids (the codec reads and writes it).
+    CompactFile {
+        /// The file.
+        path: PathBuf,
+    },
     #[error("'{path}': {source}")]
     /// Reading the file would exceed the memory budget.
     Memory {
@@ -225,6 +233,9 @@ pub enum GridFormat {
     Npy,
     /// OpenVDB `.vdb`: a float grid, named (see [`vdb`]); its transform gives the bounds.
     Vdb,
+    /// voxtau's compact file `.vtx`, read and written by its codec (the `compositor` crate),
+    /// not here.
+    Vtx,
 }
 
 /// A path's extension in lower case, if it has one that is text.
@@ -241,6 +252,7 @@ impl GridFormat {
             Some("vol") => Ok(Self::Vol),
             Some("npy") => Ok(Self::Npy),
             Some("vdb") => Ok(Self::Vdb),
+            Some("vtx") => Ok(Self::Vtx),
             _ => Err(IoError::UnknownExtension {
                 path: path.to_owned(),
             }),
@@ -265,6 +277,9 @@ pub fn read_grid_named(
         GridFormat::Vol => read_vol(path),
         GridFormat::Npy => read_npy(path, npy_bounds.unwrap_or_else(Bounds::unit)),
         GridFormat::Vdb => vdb::read_vdb(path, vdb_grid),
+        GridFormat::Vtx => Err(IoError::CompactFile {
+            path: path.to_owned(),
+        }),
     }
 }
 
@@ -275,6 +290,9 @@ pub fn write_grid(path: &Path, grid: &VoxelGrid) -> Result<(), IoError> {
         GridFormat::Vol => write_vol(path, grid),
         GridFormat::Npy => write_npy(path, grid),
         GridFormat::Vdb => vdb::write_vdb(path, grid, vdb::DEFAULT_GRID),
+        GridFormat::Vtx => Err(IoError::CompactFile {
+            path: path.to_owned(),
+        }),
     }
 }
 
@@ -374,6 +392,11 @@ pub fn summarise(
 ) -> Result<GridSummary, IoError> {
     let (mut file, resolution, bounds) = match GridFormat::from_path(path)? {
         GridFormat::Vdb => return Ok(GridSummary::of(&vdb::read_vdb(path, vdb_grid)?)),
+        GridFormat::Vtx => {
+            return Err(IoError::CompactFile {
+                path: path.to_owned(),
+            });
+        }
         GridFormat::Vol => open_vol(path)?,
         GridFormat::Npy => {
             let (file, resolution) = open_npy_grid(path)?;
@@ -423,6 +446,11 @@ pub fn write_grid_slices(
     mut slice: impl FnMut(usize, &mut [f32]),
 ) -> Result<GridSummary, IoError> {
     let format = GridFormat::from_path(path)?;
+    if format == GridFormat::Vtx {
+        return Err(IoError::CompactFile {
+            path: path.to_owned(),
+        });
+    }
     let count = checked_voxel_count(resolution).map_err(grid_err(path))?;
     let [nx, ny, nz] = resolution;
     if format == GridFormat::Vdb {
@@ -444,7 +472,7 @@ pub fn write_grid_slices(
     let header = match format {
         GridFormat::Vol => vol_header(resolution, vol_bounds(path, resolution, bounds)?),
         GridFormat::Npy => npy_header_of("<f4", &[nz, ny, nx]),
-        GridFormat::Vdb => Vec::new(), // written whole above
+        GridFormat::Vdb | GridFormat::Vtx => Vec::new(), // written, or refused, above
     };
     let mut summary = GridSummary::start(resolution, bounds);
     let mut invalid = None;

@@ -1,0 +1,113 @@
+//! `encode`: a grid as a compact `.vtx` file, at one rate control.
+
+use crate::shared::args::GridRead;
+use crate::shared::failure::{Result, bad_argument};
+use crate::shared::load::read_volume;
+use crate::shared::paths::check_distinct;
+use crate::shared::progress::Ui;
+use clap::Args;
+use compositor::vtx::{self, Rate};
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(Args)]
+#[command(group(clap::ArgGroup::new("rate").required(true).multiple(false)))]
+pub struct EncodeArgs {
+    /// The grid: `.vol`, `.npy`, `.vdb` (or a `.vtx` to re-encode).
+    #[arg(long)]
+    grid: PathBuf,
+    #[command(flatten)]
+    read: GridRead,
+    /// The compact file to write (`.vtx`).
+    #[arg(long)]
+    out: PathBuf,
+    /// The most accurate file of at most this many bytes (`40000`, `64K`, `2M`).
+    #[arg(long, group = "rate", value_parser = parse_size_bytes)]
+    max_bytes: Option<u64>,
+    /// The smallest file whose wMAPE of τ over the encoder's 8,192 probe lines is at most this.
+    #[arg(long, group = "rate")]
+    max_error: Option<f64>,
+    /// Every voxel exact.
+    #[arg(long, group = "rate")]
+    lossless: bool,
+    /// Also write the encoder's report as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+fn parse_size_bytes(text: &str) -> std::result::Result<u64, String> {
+    voxel_grid::budget::parse_bytes(text)
+        .ok_or_else(|| format!("{text:?} is not a size in bytes (e.g. 40000, 64K, 2M)"))
+}
+
+pub fn run(args: EncodeArgs, ui: &Ui) -> Result<()> {
+    let start = Instant::now();
+    if voxel_grid::io::lowercase_extension(&args.out).as_deref() != Some("vtx") {
+        return Err(bad_argument(format!(
+            "--out '{}' must be a .vtx file",
+            args.out.display()
+        )));
+    }
+    let mut outputs = vec![("--out", args.out.as_path())];
+    if let Some(j) = &args.json {
+        outputs.push(("--json", j));
+    }
+    check_distinct(&[("--grid", &args.grid)], &outputs)?;
+    let rate = match (args.max_bytes, args.max_error, args.lossless) {
+        (Some(b), _, _) => Rate::MaxBytes(b),
+        (_, Some(e), _) => Rate::MaxError(e),
+        _ => Rate::Lossless,
+    };
+    let volume = read_volume(&args.grid, &args.read, None)?;
+    let spinner = ui.spinner("encoding");
+    let sparse = volume.sparse()?;
+    let (bytes, report) = vtx::encode(&sparse, rate)?;
+    voxel_grid::files::write_atomically(&args.out, |w| w.write_all(&bytes))?;
+    spinner.finish_and_clear();
+    if let Some(j) = &args.json {
+        let text = serde_json::to_string_pretty(&report)?;
+        voxel_grid::files::write_atomically(j, |w| w.write_all(text.as_bytes()))?;
+    }
+    let dense = sparse
+        .resolution()
+        .iter()
+        .map(|&n| n as u64)
+        .product::<u64>()
+        * 4;
+    ui.say(format!(
+        "wrote {} ({:.2} s)",
+        args.out.display(),
+        start.elapsed().as_secs_f64()
+    ));
+    ui.say_with(|| describe_report(&report, dense));
+    Ok(())
+}
+
+/// The encoder's report in words.
+fn describe_report(r: &vtx::EncodeReport, dense: u64) -> String {
+    let quality = if r.step > 0.0 {
+        format!(
+            "lossy: σ_t quantised at Δ = {:e} (1/world units) in {} bricks; probe wMAPE of τ {:.6} over {} lines",
+            r.step, r.quantised_bricks, r.probe_wmape, r.probe_lines
+        )
+    } else {
+        "lossless: every voxel exact".to_owned()
+    };
+    format!(
+        "bytes        {} ({:.1}× smaller than the dense f32 grid)\n\
+         quality      {quality}\n\
+         bricks       {} of {} occupied: {} constant, {} palette, {} exact f32, {} quantised\n\
+         decoder      none (no model weights)\n\
+         rate control {} encodes",
+        r.bytes,
+        dense as f64 / r.bytes.max(1) as f64,
+        r.occupied_bricks,
+        r.bricks,
+        r.constant_bricks,
+        r.palette_bricks,
+        r.float_bricks,
+        r.quantised_bricks,
+        r.attempts,
+    )
+}
