@@ -32,7 +32,16 @@ class Grid:
     @property
     def hi(self) -> Tuple[float, float, float]: ...
     def write(self, path: _Path) -> None:
-        """Writes .vol, .npy or .vdb (by extension), atomically."""
+        """Writes .vol, .npy, .vdb or a lossless .vtx (by extension), atomically."""
+    def encode(
+        self,
+        path: _Path,
+        *,
+        max_bytes: Optional[int] = None,
+        max_error: Optional[float] = None,
+        lossless: bool = False,
+    ) -> Dict[str, float]:
+        """Writes a compact .vtx at exactly one rate control, as `voxtau encode`; its report."""
     def trace(self, rays: _Rays) -> npt.NDArray[np.float64]:
         """Exact throughput of (n, 6) rays: (n, 3) of τ, optical depth, occluded (0/1)."""
     def render(
@@ -63,7 +72,8 @@ class Compositor:
 def read_grid(
     path: _Path, bounds: Optional[_Box] = None, vdb_grid: Optional[str] = None
 ) -> Grid:
-    """Reads .vol, .npy (over bounds, the unit cube by default) or .vdb (grid vdb_grid)."""
+    """Reads .vol, .vtx (decoded), .npy (over bounds, the unit cube by default) or .vdb
+    (grid vdb_grid)."""
 
 def voxelize(
     mesh_path: _Path,

@@ -29,7 +29,7 @@ pub enum BenchCommand {
 
 #[derive(Args)]
 pub struct BenchTradeoffArgs {
-    /// The grid, `.vol`, `.npy` or `.vdb`.
+    /// The grid, `.vol`, `.npy`, `.vdb` or `.vtx` (decoded).
     #[arg(long)]
     grid: PathBuf,
     #[command(flatten)]

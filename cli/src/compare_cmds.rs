@@ -1,9 +1,11 @@
 //! `compare`: exact and neural renders of the same pixels, side by side with an error heat map,
 //! and a summary of error, time and size (see `shared::reports::compare`).
 
-use crate::shared::args::{GridRead, ModelMethodArg, NeuralArgs, TracerArgs, parse_size};
+use crate::shared::args::{
+    CacheArgs, GridRead, ModelMethodArg, NeuralArgs, TracerArgs, parse_size,
+};
 use crate::shared::failure::{Result, bad_argument};
-use crate::shared::load::read_grid;
+use crate::shared::load::read_volume;
 use crate::shared::paths::check_distinct;
 use crate::shared::progress::{Ui, print_line};
 use crate::shared::reports::{compare, compare_files, markdown, view_angles};
@@ -12,11 +14,14 @@ use std::path::PathBuf;
 
 #[derive(Args)]
 pub struct CompareArgs {
-    /// The grid, `.vol`, `.npy` or `.vdb`.
+    /// The grid, `.vol`, `.npy`, `.vdb` or `.vtx` (traced exactly through its brick cache; the
+    /// model encodes its decoded voxels).
     #[arg(long)]
     grid: PathBuf,
     #[command(flatten)]
     read: GridRead,
+    #[command(flatten)]
+    cache: CacheArgs,
     /// What to compare with the exact answer: a trained model (`--model`, or the built-in one)
     /// or the non-learned linear code.
     #[arg(long, value_enum, default_value = "neural")]
@@ -64,7 +69,9 @@ pub fn run(args: CompareArgs, ui: &Ui) -> Result<()> {
     let outputs: Vec<_> = written.iter().map(|p| ("--out", p.as_path())).collect();
     check_distinct(&inputs, &outputs)?;
     let model = args.method.model(args.neural.model.as_deref())?;
-    let grid = read_grid(&args.grid, &args.read)?;
+    let volume = read_volume(&args.grid, &args.read, args.cache.cache_bytes)?;
+    let exact = volume.exact(args.tracer.skipping()?, args.tracer.early_exit)?;
+    let grid = volume.dense()?;
     let Some(brick) = args.neural.brick_size() else {
         return Err(bad_argument(
             "compare composites bricks: --brick whole is for trace and render",
@@ -73,12 +80,12 @@ pub fn run(args: CompareArgs, ui: &Ui) -> Result<()> {
     let options = args.neural.options(brick, &grid);
     let report = compare(
         &grid,
+        exact.as_ref(),
         &model,
         None,
         options,
         &angles,
         (width, height),
-        &args.tracer,
         &args.out,
         ui,
     )?;

@@ -71,14 +71,15 @@ pub fn run(args: DemoArgs, ui: &Ui) -> Result<()> {
     // table.
     let model = Representation::builtin()?;
     let linear = Representation::linear()?;
+    let exact = TracerArgs::automatic().tracer(&grid)?;
     let report = compare(
         &grid,
+        &exact,
         &model,
         Some(("linear code", &linear)),
         demo_options(&grid),
         &angles,
         (512, 512),
-        &TracerArgs::automatic(),
         &args.out,
         ui,
     )?;

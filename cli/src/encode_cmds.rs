@@ -26,7 +26,7 @@ pub struct EncodeArgs {
     #[arg(long, group = "rate", value_parser = parse_size_bytes)]
     max_bytes: Option<u64>,
     /// The smallest file whose wMAPE of τ over the encoder's 8,192 probe lines is at most this.
-    #[arg(long, group = "rate")]
+    #[arg(long, group = "rate", allow_negative_numbers = true)]
     max_error: Option<f64>,
     /// Every voxel exact.
     #[arg(long, group = "rate")]

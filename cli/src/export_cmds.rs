@@ -19,7 +19,7 @@ pub enum ExportCommand {
 
 #[derive(Args)]
 pub struct MitsubaArgs {
-    /// The grid, `.vol`, `.npy` or `.vdb`.
+    /// The grid, `.vol`, `.npy`, `.vdb` or `.vtx` (decoded).
     #[arg(long)]
     grid: PathBuf,
     #[command(flatten)]

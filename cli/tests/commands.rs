@@ -76,32 +76,40 @@ fn every_skipping_mode_gives_the_exact_answers_and_early_exit_bounds_tau() {
         .unwrap()
         .trace_rays(&rays);
     let out = d.join("o.csv");
-    for skipping in ["none", "auto", "brick-dda", "brick-bvh"] {
-        for brick in ["1", "2", "8"] {
-            let o = voxtau(&[
-                "trace",
-                "--grid",
-                &path,
-                "--rays",
-                &rays_path,
-                "--out",
-                out.to_str().unwrap(),
-                "--skipping",
-                skipping,
-                "--brick-size",
-                brick,
-            ]);
-            assert_ok(&o);
-            for ((tau, od, occ), e) in read_rows(&out).into_iter().zip(&exact) {
-                assert!(
-                    (od - e.optical_depth).abs() <= 1e-12 * (1.0 + e.optical_depth),
-                    "{skipping}"
-                );
-                assert!(
-                    (tau - e.tau).abs() <= 1e-12 && occ == e.occluded,
-                    "{skipping}"
-                );
-            }
+    // Bit-identical answers in every mode (the CSV holds each f64's shortest round trip).
+    let modes = [
+        ("none", None),
+        ("auto", None),
+        ("brick-dda", Some("1")),
+        ("brick-dda", Some("2")),
+        ("brick-dda", Some("8")),
+        ("brick-bvh", Some("1")),
+        ("brick-bvh", Some("2")),
+        ("brick-bvh", Some("8")),
+    ];
+    for (skipping, brick) in modes {
+        let mut args = vec![
+            "trace",
+            "--grid",
+            &path,
+            "--rays",
+            &rays_path,
+            "--out",
+            out.to_str().unwrap(),
+            "--skipping",
+            skipping,
+        ];
+        if let Some(b) = brick {
+            args.extend(["--brick-size", b]);
+        }
+        assert_ok(&voxtau(&args));
+        for ((tau, od, occ), e) in read_rows(&out).into_iter().zip(&exact) {
+            assert_eq!(od, e.optical_depth, "{skipping} {brick:?}");
+            assert!(tau == e.tau && occ == e.occluded, "{skipping} {brick:?}");
+        }
+        if brick.is_none() {
+            args.extend(["--brick-size", "4"]);
+            assert_bad_input(&voxtau(&args), &["--brick-size"]);
         }
     }
     // Early exit, on the same grid ten times denser: τ is reported below ε exactly when it

@@ -49,7 +49,7 @@ fn subnormal_direction_components_give_the_right_answer_in_every_mode() {
     let out_s = out.to_str().unwrap();
     for skipping in ["none", "auto", "brick-bvh", "brick-dda"] {
         for (grid, rays, depth) in [(&ones, &crash, 1.0), (&single, &wrong, 0.25)] {
-            let o = voxtau(&[
+            let mut args = vec![
                 "trace",
                 "--grid",
                 grid,
@@ -59,10 +59,11 @@ fn subnormal_direction_components_give_the_right_answer_in_every_mode() {
                 out_s,
                 "--skipping",
                 skipping,
-                "--brick-size",
-                "1",
-            ]);
-            assert_ok(&o);
+            ];
+            if skipping.starts_with("brick") {
+                args.extend(["--brick-size", "1"]);
+            }
+            assert_ok(&voxtau(&args));
             for row in read_results(&out) {
                 assert!((row[1] - depth).abs() < 1e-12, "{skipping}: {row:?}");
             }

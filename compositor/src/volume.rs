@@ -56,7 +56,7 @@ pub enum Volume {
     /// The occupied bricks in memory.
     Sparse(SparseGrid),
     /// A compact file, decoded brick by brick into a bounded cache.
-    Compact(CompactGrid),
+    Compact(Box<CompactGrid>),
 }
 
 /// The cache a compact file gets unless told otherwise: half the memory budget, and never more
@@ -87,9 +87,9 @@ impl Volume {
                         .min(file.decoded_bytes())
                         .max(CompactGrid::minimum_cache_bytes(&file))
                 });
-                Ok(Volume::Compact(
+                Ok(Volume::Compact(Box::new(
                     CompactGrid::new(file, cache).map_err(in_file)?,
-                ))
+                )))
             }
             _ => Ok(Volume::Dense(io::read_grid_named(
                 path, npy_bounds, vdb_grid,
@@ -140,7 +140,7 @@ impl Volume {
                         path: g.file().path().to_owned(),
                         source,
                     })?;
-                Box::new(g)
+                Box::new(&**g)
             }
         })
     }

@@ -60,6 +60,8 @@ classified!(
     voxel_grid::voxelize::MeshError,
     ground_truth::TraceError,
     compositor::CompositorError,
+    compositor::volume::VolumeError,
+    compositor::vtx::VtxError,
 );
 
 /// A library error as a Python exception.
@@ -227,10 +229,59 @@ impl Grid {
         self.inner.bounds().max().into()
     }
 
-    /// Writes the grid (`.vol`, `.npy` or `.vdb` by extension), atomically.
+    /// Writes the grid (`.vol`, `.npy`, `.vdb` or a lossless `.vtx` by extension), atomically.
     fn write(&self, py: Python<'_>, path: PathBuf) -> PyResult<()> {
+        if GridFormat::from_path(&path).map_err(py_err)? == GridFormat::Vtx {
+            return self.encode(py, path, None, None, true).map(|_| ());
+        }
         py.allow_threads(|| io::write_grid(&path, &self.inner))
             .map_err(py_err)
+    }
+
+    /// Writes the grid as a compact `.vtx` file at exactly one rate control, as `voxtau encode`
+    /// does: `max_bytes` (the file's size), `max_error` (wMAPE of τ over the encoder's probe
+    /// lines) or `lossless`. Returns the encoder's report (`bytes`, `step`, `probe_wmape`, …).
+    #[pyo3(signature = (path, *, max_bytes = None, max_error = None, lossless = false))]
+    fn encode(
+        &self,
+        py: Python<'_>,
+        path: PathBuf,
+        max_bytes: Option<u64>,
+        max_error: Option<f64>,
+        lossless: bool,
+    ) -> PyResult<std::collections::BTreeMap<&'static str, f64>> {
+        use compositor::vtx::{self, Rate};
+        let rate = match (max_bytes, max_error, lossless) {
+            (Some(b), None, false) => Rate::MaxBytes(b),
+            (None, Some(e), false) => Rate::MaxError(e),
+            (None, None, true) => Rate::Lossless,
+            _ => {
+                return Err(bad(
+                    "give exactly one of max_bytes, max_error and lossless=True",
+                ));
+            }
+        };
+        if GridFormat::from_path(&path).map_err(py_err)? != GridFormat::Vtx {
+            return Err(bad(format!("'{}' must be a .vtx file", path.display())));
+        }
+        let report = py.allow_threads(|| -> PyResult<vtx::EncodeReport> {
+            let sparse = voxel_grid::sparse::SparseGrid::from_dense(&self.inner)
+                .map_err(|e| py_err(compositor::vtx::VtxError::Grid(e)))?;
+            let (bytes, report) = vtx::encode(&sparse, rate).map_err(py_err)?;
+            voxel_grid::files::write_atomically(&path, |w| std::io::Write::write_all(w, &bytes))
+                .map_err(|e| py_err(io::IoError::from(e)))?;
+            Ok(report)
+        })?;
+        Ok([
+            ("bytes", report.bytes as f64),
+            ("step", report.step),
+            ("probe_wmape", report.probe_wmape),
+            ("probe_lines", report.probe_lines as f64),
+            ("occupied_bricks", report.occupied_bricks as f64),
+            ("quantised_bricks", report.quantised_bricks as f64),
+        ]
+        .into_iter()
+        .collect())
     }
 
     /// Exact throughput of `rays` (`(n, 6)`: origin, direction): an `(n, 3)` float64 array of
@@ -285,7 +336,7 @@ fn exact_tracer(grid: &VoxelGrid) -> PyResult<DdaTracer<'_>> {
     DdaTracer::with_options(grid, Skipping::Auto, None).map_err(py_err)
 }
 
-/// Reads a grid file: `.vol`, `.npy` (over `bounds`, `(xmin, ymin, zmin, xmax, ymax, zmax)`, the
+/// Reads a grid file: `.vol`, `.vtx` (decoded), `.npy` (over `bounds`, `(xmin, ymin, zmin, xmax, ymax, zmax)`, the
 /// unit cube by default) or `.vdb` (grid `vdb_grid`; by default `density`, or the only one).
 #[pyfunction]
 #[pyo3(signature = (path, bounds = None, vdb_grid = None))]
@@ -312,6 +363,15 @@ fn read_grid(
         .map(|(a, b, c, d, e, f)| Bounds::new([a, b, c], [d, e, f]))
         .transpose()
         .map_err(py_err)?;
+    if format == GridFormat::Vtx {
+        // Every chunk of the compact file decoded.
+        let inner = py.allow_threads(|| -> PyResult<VoxelGrid> {
+            let volume =
+                compositor::volume::Volume::open(&path, None, None, None).map_err(py_err)?;
+            Ok(volume.dense().map_err(py_err)?.into_owned())
+        })?;
+        return Ok(Grid { inner });
+    }
     let inner = py
         .allow_threads(|| io::read_grid_named(&path, bounds, vdb_grid.as_deref()))
         .map_err(py_err)?;

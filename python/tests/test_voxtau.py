@@ -126,7 +126,7 @@ def test_numpy_round_trips_through_every_format(tmp_path):
     # float64 and non-contiguous views are read in logical order, rounded to float32.
     wide = voxtau.Grid(sigma.astype(np.float64).transpose(0, 1, 2)[:, :, ::-1])
     assert np.array_equal(wide.sigma, sigma[:, :, ::-1])
-    for name in ["g.vol", "g.npy", "g.vdb"]:
+    for name in ["g.vol", "g.npy", "g.vdb", "g.vtx"]:
         g.write(tmp_path / name)
         bounds = (0.0, 0.0, 0.0, 1.75, 1.5, 1.25) if name.endswith(".npy") else None
         back = voxtau.read_grid(tmp_path / name, bounds=bounds)
@@ -135,6 +135,29 @@ def test_numpy_round_trips_through_every_format(tmp_path):
     fixture = ROOT / "voxel-grid" / "tests" / "data" / "vdb" / "several.vdb"
     smoke = voxtau.read_grid(fixture, vdb_grid="smoke")
     assert smoke.resolution == (2, 2, 9)
+
+
+def test_a_compact_file_reads_back_as_the_cli_encodes_and_decodes_it(tmp_path):
+    rng = np.random.default_rng(4)
+    sigma = (rng.uniform(0.0, 3.0, (24, 20, 18)) * (rng.uniform(size=(24, 20, 18)) < 0.6))
+    g = voxtau.Grid(sigma.astype(np.float32), lo=(0.0, -1.0, 0.5), hi=(0.875, 0.0, 1.75))
+    g.write(tmp_path / "g.vol")
+    report = g.encode(tmp_path / "py.vtx", max_error=0.003)
+    assert report["bytes"] == (tmp_path / "py.vtx").stat().st_size
+    assert 0.0 < report["probe_wmape"] <= 0.003
+    run("encode", "--grid", tmp_path / "g.vol", "--out", tmp_path / "cli.vtx", "--max-error", 0.003)
+    assert (tmp_path / "py.vtx").read_bytes() == (tmp_path / "cli.vtx").read_bytes()
+    run("convert", tmp_path / "cli.vtx", tmp_path / "decoded.vol")
+    decoded = voxtau.read_grid(tmp_path / "py.vtx")
+    assert np.array_equal(decoded.sigma, voxtau.read_grid(tmp_path / "decoded.vol").sigma)
+    assert np.array_equal(decoded.sigma > 0, g.sigma > 0)  # occupancy is kept exactly
+    assert not np.array_equal(decoded.sigma, g.sigma)  # but the values are quantised
+    with pytest.raises(ValueError, match="exactly one"):
+        g.encode(tmp_path / "x.vtx", max_bytes=1000, lossless=True)
+    cut = tmp_path / "cut.vtx"
+    cut.write_bytes((tmp_path / "py.vtx").read_bytes()[:-9])
+    with pytest.raises(ValueError, match="truncated"):
+        voxtau.read_grid(cut)
 
 
 def test_errors_are_python_exceptions_with_the_cli_message(tmp_path):

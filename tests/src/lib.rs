@@ -5,6 +5,7 @@
 
 pub mod fuzz;
 pub mod rational;
+pub mod sparse;
 
 use glam::DVec3;
 use rayon::prelude::*;

@@ -583,3 +583,98 @@ fn fuzz_the_tracer_against_the_plane_crossing_integrator() {
     );
     finish("tracer", report);
 }
+
+/// The `.vtx` reader and decoder on mutated files: half the cases have their checksums
+/// recomputed (`vtx::file::reseal`) so the mutation reaches the index and chunk decoders. A file
+/// that opens must decode to a valid grid whose summary is the one `summary` gives, and trace
+/// through the chunk cache exactly as through the decoded grid; every error is the file's fault.
+#[test]
+fn fuzz_vtx_files() {
+    use compositor::vtx::{self, CompactFile, CompactGrid, Rate};
+    use voxel_grid::sparse::SparseGrid;
+    let grids = [
+        voxel_grid::generate::cloud(16, 6.0, 4).unwrap(),
+        voxel_grid::generate::sphere(20, 3.0).unwrap(),
+        voxel_grid::generate::menger(27, 5.0).unwrap(),
+        VoxelGrid::from_fn([17, 9, 24], Bounds::unit(), |[x, y, z]| {
+            if z < 16 { 2.5 } else { (x + y) as f32 * 0.25 }
+        })
+        .unwrap(),
+    ];
+    let mut corpus = Vec::new();
+    for g in &grids {
+        let sparse = SparseGrid::from_dense(g).unwrap();
+        corpus.push(vtx::encode(&sparse, Rate::Lossless).unwrap().0);
+        if let Ok((bytes, _)) = vtx::encode(&sparse, Rate::Step(0.05)) {
+            corpus.push(bytes);
+        }
+    }
+    let rays: Vec<Ray> = (0..24)
+        .map(|k| {
+            let t = k as f64 * 0.37;
+            Ray::new(
+                DVec3::new(
+                    -0.5,
+                    0.1 + 0.8 * (t.sin() * 0.5 + 0.5),
+                    0.05 + 0.03 * k as f64,
+                ),
+                DVec3::new(1.0, 0.2 * t.cos(), 0.3 * (0.7 * t).sin()),
+            )
+            .unwrap()
+        })
+        .collect();
+    let check = |bytes: Vec<u8>| -> Verdict {
+        let file = match CompactFile::from_bytes(bytes) {
+            Ok(f) => f,
+            Err(e) if e.is_bad_input() => return check_error(&e),
+            Err(e) => return Err(format!("an internal error on open: {e}")),
+        };
+        let decoded = match file.to_sparse() {
+            Ok(g) => g,
+            Err(e) if e.is_bad_input() => {
+                // The chunk cache must fail the same way, not trace garbage.
+                let traced = CompactGrid::new(file, 0).and_then(|g| g.trace(&rays));
+                return match traced {
+                    Ok(_) => Err(format!(
+                        "decoding fails ({e}) but tracing the file succeeds"
+                    )),
+                    Err(_) => check_error(&e),
+                };
+            }
+            Err(e) => return Err(format!("an internal error on decode: {e}")),
+        };
+        let summary = file.summary().map_err(|e| format!("summary fails: {e}"))?;
+        if summary != decoded.summary() {
+            return Err("the file's summary disagrees with its decoded grid".to_owned());
+        }
+        let dense = decoded.to_dense().map_err(|e| e.to_string())?;
+        check_grid(&dense)?;
+        let exact = DdaTracer::new(&dense).trace_rays(&rays);
+        let minimum = CompactGrid::minimum_cache_bytes(&file);
+        let cached = CompactGrid::new(file, minimum)
+            .and_then(|g| g.trace(&rays))
+            .map_err(|e| format!("the decoded file does not trace: {e}"))?;
+        // Bit for bit in what a ray carries; the count of voxels visited depends on skipping.
+        let physics = voxtau_tests::sparse::answer;
+        if !cached.iter().map(physics).eq(exact.iter().map(physics)) {
+            return Err("tracing through the chunk cache differs from the decoded grid".to_owned());
+        }
+        Ok(Outcome::Valid)
+    };
+    let report = fuzz::run(
+        "vtx",
+        &corpus,
+        false,
+        fuzz::cases(DEFAULT_CASES),
+        fuzz::seed(5),
+        |input| {
+            let mut sealed = input.to_vec();
+            if input.len() % 2 == 0 && vtx::file::reseal(&mut sealed) {
+                check(sealed)
+            } else {
+                check(input.to_vec())
+            }
+        },
+    );
+    finish("vtx", report);
+}

@@ -1,81 +1,11 @@
 //! Sparse grids against dense ones: the same voxels give bit-identical answers, whatever holds
 //! them, with random occupancy, constant tiles and rays.
 
-use ground_truth::{DVec3, Ray, Skipping, Throughput, Tracer};
+use ground_truth::{DVec3, Ray, Skipping, Tracer};
 use proptest::prelude::*;
-use voxel_grid::random::SplitMix64;
-use voxel_grid::sparse::{BRICK_VOXELS, SparseBuilder, SparseGrid};
+use voxel_grid::sparse::{BRICK_VOXELS, SparseBuilder};
 use voxel_grid::{Bounds, Vec3};
-
-/// A sparse grid of `res` voxels over a box that is not dyadic: random bricks (a fraction
-/// `fill` of them, each with empty voxels), constant tiles (boxes of voxels, some cut by the
-/// grid's edge or not on brick boundaries), at lattice phase `phase`.
-fn sparse_grid(
-    res: [usize; 3],
-    phase: [usize; 3],
-    fill: f64,
-    tiles: usize,
-    seed: u64,
-) -> SparseGrid {
-    let mut rng = SplitMix64::new(seed);
-    let lo = Vec3::new(-0.3, 0.7, 1.1);
-    let hi = lo + Vec3::new(res[0] as f32, res[1] as f32, res[2] as f32) * 0.137;
-    let mut b = SparseBuilder::new(res, Bounds::new(lo, hi).unwrap(), phase).unwrap();
-    let [nx, ny, nz] = b.bricks_per_axis();
-    for bz in 0..nz {
-        for by in 0..ny {
-            for bx in 0..nx {
-                if rng.next_f64() >= fill {
-                    continue;
-                }
-                let mut values = [0.0f32; BRICK_VOXELS];
-                for v in values.iter_mut() {
-                    if rng.next_f64() < 0.6 {
-                        *v = (0.2 + 3.0 * rng.next_f64()) as f32;
-                    }
-                }
-                b.insert([bx, by, bz], &values).unwrap();
-            }
-        }
-    }
-    for _ in 0..tiles {
-        let region = std::array::from_fn(|a| {
-            let start = rng.below(res[a] as u64) as usize;
-            start..start + 1 + rng.below(res[a] as u64 + 8) as usize
-        });
-        b.fill(region, [1.5f32, 0.75, 4.0][rng.below(3) as usize])
-            .unwrap();
-    }
-    b.finish()
-}
-
-fn rays(grid: &SparseGrid, count: usize, seed: u64) -> Vec<Ray> {
-    let mut rng = SplitMix64::new(seed);
-    let (lo, ext) = (grid.bounds().min(), grid.bounds().extent());
-    (0..count)
-        .filter_map(|i| {
-            let p = |rng: &mut SplitMix64| {
-                lo + ext
-                    * DVec3::new(
-                        rng.next_f64() * 1.4 - 0.2,
-                        rng.next_f64() * 1.4 - 0.2,
-                        rng.next_f64() * 1.4 - 0.2,
-                    )
-            };
-            let (o, target) = (p(&mut rng), p(&mut rng));
-            let mut d = target - o;
-            if i % 5 == 0 {
-                d = DVec3::ZERO;
-                d[i % 3] = if i % 2 == 0 { 1.0 } else { -1.0 };
-            }
-            Ray::new(o, d).ok()
-        })
-        .collect()
-}
-
-fn answer(t: &Throughput) -> (u64, u64, bool) {
-    (t.tau.to_bits(), t.optical_depth.to_bits(), t.occluded)
-}
+use voxtau_tests::sparse::{answer, rays, sparse_grid};
 
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(40))]
@@ -88,7 +18,7 @@ proptest! {
         tiles in 0usize..4,
         seed in any::<u64>(),
     ) {
-        let sparse = sparse_grid(res, phase, fill, tiles, seed);
+        let sparse = sparse_grid(res, phase, fill, tiles, seed, |rng| (0.2 + 3.0 * rng.next_f64()) as f32);
         let dense = sparse.to_dense().unwrap();
         let rays = rays(&sparse, 600, seed ^ 1);
         for skipping in [Skipping::Auto, Skipping::None, Skipping::BrickBvh { brick_size: 8 }, Skipping::BrickBvh { brick_size: 3 }, Skipping::BrickDda { brick_size: 8 }] {

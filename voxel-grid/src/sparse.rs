@@ -408,7 +408,13 @@ impl SparseBuilder {
                 self.constant_slot(first)?
             }
         } else {
-            let slot = self.new_slot(false)?;
+            // A brick written again keeps its own slot.
+            let own = self.table[at];
+            let slot = if own != 0 && !self.constant[own as usize] {
+                own
+            } else {
+                self.new_slot(false)?
+            };
             let dst = &mut self.pool[slot as usize * BRICK_VOXELS..][..BRICK_VOXELS];
             for (d, &s) in dst.iter_mut().zip(values) {
                 // Canonical zero, and zeros (never read) beyond the grid.
@@ -526,8 +532,37 @@ impl SparseBuilder {
         Ok(slots as u32)
     }
 
-    /// The grid.
-    pub fn finish(self) -> SparseGrid {
+    /// The grid, without the slots no brick refers to any more (bricks made constant or empty
+    /// after they were written).
+    pub fn finish(mut self) -> SparseGrid {
+        let mut referenced = vec![false; self.constant.len()];
+        referenced[0] = true;
+        for &slot in &self.table {
+            referenced[slot as usize] = true;
+        }
+        if referenced.iter().any(|&r| !r) {
+            let mut remap = vec![0u32; referenced.len()];
+            let mut kept = 0usize;
+            for (slot, &r) in referenced.iter().enumerate() {
+                if r {
+                    if kept != slot {
+                        self.pool.copy_within(
+                            slot * BRICK_VOXELS..(slot + 1) * BRICK_VOXELS,
+                            kept * BRICK_VOXELS,
+                        );
+                        self.constant[kept] = self.constant[slot];
+                    }
+                    remap[slot] = kept as u32;
+                    kept += 1;
+                }
+            }
+            self.pool.truncate(kept * BRICK_VOXELS);
+            self.pool.shrink_to_fit();
+            self.constant.truncate(kept);
+            for slot in self.table.iter_mut() {
+                *slot = remap[*slot as usize];
+            }
+        }
         SparseGrid {
             resolution: self.resolution,
             bounds: self.bounds,
@@ -635,6 +670,34 @@ mod tests {
                 if x >= 2 { 1.5 } else { 0.0 }
             },
         )
+        .unwrap();
+        assert_eq!(s.to_dense().unwrap(), want);
+    }
+
+    #[test]
+    fn bricks_written_over_hold_no_memory() {
+        let mut b = SparseBuilder::new([24, 8, 8], Bounds::unit(), [0; 3]).unwrap();
+        let mut ramp = [0.0f32; BRICK_VOXELS];
+        for (i, v) in ramp.iter_mut().enumerate() {
+            *v = 1.0 + i as f32;
+        }
+        for x in 0..3 {
+            b.insert([x, 0, 0], &ramp).unwrap();
+        }
+        b.insert([2, 0, 0], &ramp).unwrap();
+        // Brick 0 becomes constant, brick 1 empty; brick 2 keeps its voxels.
+        b.fill([0..8, 0..8, 0..8], 2.0).unwrap();
+        b.insert([1, 0, 0], &[0.0; BRICK_VOXELS]).unwrap();
+        let s = b.finish();
+        assert_eq!(s.occupied_bricks(), 2);
+        assert_eq!(s.voxel_bricks(), 1);
+        // The table, then slots: empty, the one voxel brick, the constant 2.
+        assert_eq!(s.memory_bytes(), 3 * 4 + 3 * BRICK_VOXELS * 4 + 3);
+        let want = VoxelGrid::from_fn([24, 8, 8], Bounds::unit(), |[x, y, z]| match x / 8 {
+            0 => 2.0,
+            1 => 0.0,
+            _ => ramp[(z * 8 + y) * 8 + x % 8],
+        })
         .unwrap();
         assert_eq!(s.to_dense().unwrap(), want);
     }

@@ -1,13 +1,13 @@
 //! The reports that `compare`, `bench tradeoff` and the demo write: exact and neural renders of
 //! the same pixels side by side, and run time against error of every method on one set of rays.
 
-use super::args::{DEFAULT_BRICK, TracerArgs, demo_options};
+use super::args::{DEFAULT_BRICK, demo_options};
 use super::failure::{Failure, Result, create_dir};
 use super::images::{HEAT_SCALE, Panel, render_image, write_image, write_panels};
 use super::progress::Ui;
 use compositor::representation::Representation;
 use ground_truth::render::{OrthoView, ThroughputImage};
-use ground_truth::{DdaTracer, Skipping};
+use ground_truth::{DdaTracer, Skipping, ThroughputEstimator};
 use metrics::Scores;
 use metrics::table::{Table, number};
 use serde::Serialize;
@@ -110,22 +110,23 @@ fn view_name(phi: f64, theta: f64) -> String {
     format!("view_phi{phi:.0}_theta{theta:.0}")
 }
 
-/// Renders every view both ways (and with `baseline`, when given, at the same options), writes
-/// the images and `summary.{json,md}` into `out`.
+/// Renders every view both ways — `exact`, the exact tracer of `grid`'s voxels (through a `.vtx`
+/// file's brick cache, say), and `model` encoding `grid` — (and with `baseline`, when given, at
+/// the same options), writes the images and `summary.{json,md}` into `out`.
 #[allow(clippy::too_many_arguments)]
 pub fn compare(
     grid: &VoxelGrid,
+    exact: &dyn ThroughputEstimator,
     model: &Representation,
     baseline: Option<(&str, &Representation)>,
     options: compositor::Options,
     angles: &[(f64, f64)],
     (width, height): (usize, usize),
-    tracer_args: &TracerArgs,
     out: &Path,
     ui: &Ui,
 ) -> Result<CompareReport> {
     create_dir(out)?;
-    let tracer = tracer_args.tracer(grid)?;
+    let tracer = exact;
     let start = Instant::now();
     let comp = model.compositor(grid, options)?;
     let encode_seconds = start.elapsed().as_secs_f64();
@@ -144,7 +145,7 @@ pub fn compare(
             height,
         );
         let t = Instant::now();
-        let exact = render_image(&tracer, &view, 1, ui)?;
+        let exact = render_image(tracer, &view, 1, ui)?;
         let exact_seconds = t.elapsed().as_secs_f64();
         let t = Instant::now();
         let neural = render_image(&comp, &view, 1, ui)?;
@@ -412,7 +413,6 @@ pub fn tradeoff(
     runs: usize,
     ui: &Ui,
 ) -> Result<Vec<TradeoffRow>> {
-    use ground_truth::ThroughputEstimator;
     let view = ground_truth::render::OrthoView::new(
         grid.bounds(),
         30f64.to_radians(),

@@ -395,7 +395,13 @@ impl ground_truth::ThroughputEstimator for CompactGrid {
     fn trace(&self, rays: &[Ray]) -> Result<Vec<Throughput>, TraceError> {
         CompactGrid::trace(self, rays).map_err(|e| match e {
             VtxError::Trace(t) => t,
-            other => TraceError::estimator(other.is_bad_input(), other),
+            other => TraceError::estimator(
+                other.is_bad_input(),
+                crate::volume::VolumeError::Vtx {
+                    path: self.file().path().to_owned(),
+                    source: other,
+                },
+            ),
         })
     }
 }

@@ -57,14 +57,24 @@ pub(crate) struct Params {
     pub(crate) palette: Vec<f32>,
 }
 
+/// The largest quantised value: residuals of the Lorenzo predictor (seven terms) then stay below
+/// the `2³⁹` an [`IntegerModel`] codes. A brick with a value above it is coded as exact floats.
+pub(crate) const MAX_QUANTISED: i64 = 1 << 35;
+
 impl Params {
-    /// The quantised value of σ_t at the step: `max(1, round(σ/Δ))` for σ > 0, 0 for σ = 0.
+    /// The quantised value of σ_t at the step: `max(1, round(σ/Δ))` for σ > 0, 0 for σ = 0,
+    /// at most [`MAX_QUANTISED`].
     pub(crate) fn quantise(&self, sigma: f32) -> i64 {
         if sigma <= 0.0 {
             0
         } else {
-            ((sigma as f64 / self.step).round() as i64).max(1)
+            ((sigma as f64 / self.step).round().min(MAX_QUANTISED as f64) as i64).max(1)
         }
+    }
+
+    /// Whether `sigma` quantises without reaching the cap [`MAX_QUANTISED`].
+    pub(crate) fn quantisable(&self, sigma: f32) -> bool {
+        (sigma as f64 / self.step).round() < MAX_QUANTISED as f64
     }
 
     /// σ_t of a quantised value.
@@ -482,7 +492,7 @@ impl ChunkCoder {
                             f32::from_bits(bits)
                         }
                         _ => {
-                            if value < 1 {
+                            if !(1..MAX_QUANTISED).contains(&value) {
                                 return Err(InvalidData);
                             }
                             params.dequantise(value)

@@ -15,7 +15,6 @@ use constriction::stream::model::{DecoderModel, EncoderModel, EntropyModel};
 use constriction::stream::queue::{DefaultRangeDecoder, DefaultRangeEncoder};
 use constriction::stream::{Decode, Encode};
 use std::num::NonZeroU32;
-use std::sync::LazyLock;
 
 /// Probabilities are 16-bit fixed point.
 const PRECISION: usize = 16;
@@ -96,13 +95,6 @@ impl DecoderModel<PRECISION> for Uniform {
     }
 }
 
-/// `−log₂ p` for `p = (i + 0.5) / 4096`, bits: the price of a bit.
-static COST: LazyLock<Vec<f32>> = LazyLock::new(|| {
-    (0..4096)
-        .map(|i| -((i as f64 + 0.5) / 4096.0).log2() as f32)
-        .collect()
-});
-
 /// An adaptive probability of a one: the mean of a fast and a slow running estimate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) struct Bit {
@@ -139,13 +131,6 @@ impl Bit {
         self.fast = (f + ((target - f) >> 4)) as u16;
         self.slow = (s + ((target - s) >> 7)) as u16;
     }
-
-    /// Bits it would cost to code `bit` now.
-    pub(crate) fn cost(self, bit: bool) -> f32 {
-        let one = self.probability().one;
-        let p = if bit { one } else { ONE - one };
-        COST[(p >> 4) as usize]
-    }
 }
 
 /// Why a stream could not be decoded: it is not what the encoder wrote.
@@ -172,12 +157,6 @@ impl Encoder {
             .encode_symbol(bit, model.probability())
             .expect("a bit model gives every symbol a probability");
         model.update(bit);
-    }
-
-    /// Codes `bit` at probability one half.
-    #[inline]
-    pub(crate) fn raw(&mut self, bit: bool) {
-        self.raw_bits(bit as u64, 1);
     }
 
     /// Codes the low `count` bits of `value` (up to 64), each at probability one half, sixteen
@@ -234,11 +213,6 @@ impl Decoder {
             .map_err(|_| InvalidData)?;
         model.update(bit);
         Ok(bit)
-    }
-
-    #[inline]
-    pub(crate) fn raw(&mut self) -> Result<bool, InvalidData> {
-        Ok(self.raw_bits(1)? == 1)
     }
 
     /// Decodes `count` raw bits coded by [`Encoder::raw_bits`].
@@ -344,32 +318,6 @@ impl IntegerModel {
         let v = m as i64;
         Ok(if negative { -v } else { v })
     }
-
-    /// Bits it would cost to code `v` in context `ctx` now (the models unchanged).
-    pub(crate) fn cost(&self, ctx: usize, v: i64) -> f32 {
-        let mut bits = self.zero[ctx].cost(v == 0);
-        if v == 0 {
-            return bits;
-        }
-        bits += self.sign[ctx].cost(v < 0);
-        let m = v.unsigned_abs();
-        let k = 63 - m.leading_zeros() as usize;
-        for i in 0..(k + 1).min(MAX_EXPONENT - 1) {
-            bits += self.exponent[ctx * MAX_EXPONENT + i].cost(i < k);
-        }
-        let mut node = 1usize;
-        for bit in (0..k).rev() {
-            let b = (m >> bit) & 1 == 1;
-            let depth = k - 1 - bit;
-            if depth < MODELLED_MANTISSA {
-                bits += self.mantissa[k * (1 << MODELLED_MANTISSA) + node].cost(b);
-                node = 2 * node + b as usize;
-            } else {
-                bits += 1.0;
-            }
-        }
-        bits
-    }
 }
 
 /// The context of a magnitude for [`IntegerModel`]s: 0 for 0, then one per doubling, capped.
@@ -382,7 +330,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn bits_and_integers_round_trip_and_cost_what_they_say() {
+    fn bits_and_integers_round_trip() {
         let mut rng = voxel_grid::random::SplitMix64::new(3);
         let values: Vec<i64> = (0..20_000)
             .map(|i| match i % 4 {
@@ -397,27 +345,19 @@ mod tests {
             .collect();
         let mut e = Encoder::new();
         let (mut ints, mut flags) = (IntegerModel::new(8), vec![Bit::default(); 3]);
-        let mut priced = 0.0f64;
         for (i, (&v, &b)) in values.iter().zip(&bits).enumerate() {
-            priced += ints.cost(i % 8, v) as f64 + flags[i % 3].cost(b) as f64;
             ints.encode(&mut e, i % 8, v);
             e.bit(&mut flags[i % 3], b);
-            e.raw(i % 5 == 0);
-            priced += 1.0;
+            e.raw_bits(i as u64, 1 + (i % 40) as u32);
         }
         let bytes = e.finish();
-        // The prices are the code lengths, to within the coder's rounding.
-        let coded = bytes.len() as f64 * 8.0;
-        assert!(
-            (coded - priced).abs() < 0.01 * priced + 64.0,
-            "{coded} vs {priced}"
-        );
         let mut d = Decoder::new(&bytes).unwrap();
         let (mut ints, mut flags) = (IntegerModel::new(8), vec![Bit::default(); 3]);
         for (i, (&v, &b)) in values.iter().zip(&bits).enumerate() {
             assert_eq!(ints.decode(&mut d, i % 8).unwrap(), v, "value {i}");
             assert_eq!(d.bit(&mut flags[i % 3]).unwrap(), b, "bit {i}");
-            assert_eq!(d.raw().unwrap(), i % 5 == 0);
+            let count = 1 + (i % 40) as u32;
+            assert_eq!(d.raw_bits(count).unwrap(), i as u64 & ((1u64 << count) - 1));
         }
     }
 

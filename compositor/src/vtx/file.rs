@@ -29,7 +29,7 @@ use super::VtxError;
 use super::codec::{CHUNK, Params};
 use super::entropy::{Bit, Decoder, Encoder, IntegerModel};
 use voxel_grid::Bounds;
-use voxel_grid::sparse::BRICK;
+use voxel_grid::sparse::{BRICK, SparseError};
 
 /// The file's first eight bytes.
 pub const MAGIC: &[u8; 8] = b"VOXTAUvx";
@@ -331,7 +331,16 @@ pub(crate) fn decode_index(
 ) -> Result<Index, VtxError> {
     let corrupt = |reason: String| VtxError::Corrupt { reason };
     let bricks = header.bricks();
-    let count: usize = bricks.iter().product();
+    let count = bricks.iter().map(|&n| n as u128).product::<u128>();
+    if count > voxel_grid::sparse::MAX_BRICKS as u128 {
+        return Err(VtxError::Grid(SparseError::TooManyBricks {
+            resolution: header.resolution,
+            bricks: count.min(u64::MAX as u128) as u64,
+        }));
+    }
+    voxel_grid::budget::check_items::<Class>("the brick index of a .vtx file", count)
+        .map_err(|e| VtxError::Grid(SparseError::Memory(e)))?;
+    let count = count as usize;
     let mut d =
         Decoder::new(bytes).map_err(|_| corrupt("the index is not whole words".to_owned()))?;
     let mut m = IndexModels::new();
@@ -417,4 +426,53 @@ pub(crate) fn chunk_bricks(header: &Header, c: [usize; 3]) -> impl Iterator<Item
         ry.clone()
             .flat_map(move |y| rx.clone().map(move |x| (z * bricks[1] + y) * bricks[0] + x))
     })
+}
+
+/// Recomputes every checksum of `bytes` (a `.vtx` whose header and index still parse) in place,
+/// so a mutated payload reaches the decoders instead of stopping at a CRC: what the fuzz suite
+/// uses. Returns false, changing nothing, when the header's lengths do not fit the bytes.
+pub fn reseal(bytes: &mut [u8]) -> bool {
+    if bytes.len() < FIXED + 16 || &bytes[..8] != MAGIC {
+        return false;
+    }
+    let u32_at = |b: &[u8], o: usize| u32::from_le_bytes(b[o..o + 4].try_into().expect("4 bytes"));
+    let lists = (u32_at(bytes, FIXED - 8) as u64 + u32_at(bytes, FIXED - 4) as u64) * 4;
+    let header_len = FIXED as u64 + lists + 16;
+    if header_len > bytes.len() as u64 {
+        return false;
+    }
+    let header_len = header_len as usize;
+    let index_len = u64::from_le_bytes(
+        bytes[header_len - 16..header_len - 8]
+            .try_into()
+            .expect("8 bytes"),
+    );
+    if index_len > (bytes.len() - header_len) as u64 {
+        return false;
+    }
+    let index_end = header_len + index_len as usize;
+    let index_crc = crc32fast::hash(&bytes[header_len..index_end]);
+    bytes[header_len - 8..header_len - 4].copy_from_slice(&index_crc.to_le_bytes());
+    let header_crc = crc32fast::hash(&bytes[..header_len - 4]);
+    bytes[header_len - 4..header_len].copy_from_slice(&header_crc.to_le_bytes());
+    let file_len = bytes.len() as u64;
+    let Ok((header, ..)) = read_header(bytes, file_len) else {
+        return true;
+    };
+    let Ok(index) = decode_index(
+        &header,
+        &bytes[header_len..index_end],
+        index_end as u64,
+        file_len,
+    ) else {
+        return true;
+    };
+    for &(offset, chunk_len, _) in &index.chunks {
+        if chunk_len > 0 {
+            let (o, l) = (offset as usize, chunk_len as usize);
+            let crc = crc32fast::hash(&bytes[o..o + l]);
+            bytes[o + l..o + l + 4].copy_from_slice(&crc.to_le_bytes());
+        }
+    }
+    true
 }

@@ -248,7 +248,7 @@ fn encode_once(grid: &SparseGrid, params: &Params, constants: &[f32]) -> (Vec<u8
         })
         .collect();
     let chunk_dims = header.chunks();
-    let coded: Vec<((ChunkKind, Vec<u8>), [usize; 3])> = (0..chunk_dims.iter().product::<usize>())
+    let coded: Vec<(CodedChunk, [usize; 3])> = (0..chunk_dims.iter().product::<usize>())
         .into_par_iter()
         .filter_map(|c| {
             let cc = [
@@ -265,9 +265,15 @@ fn encode_once(grid: &SparseGrid, params: &Params, constants: &[f32]) -> (Vec<u8
             counts[k] += n[k];
         }
     }
-    let chunks: Vec<(ChunkKind, Vec<u8>)> = coded.into_iter().map(|(c, _)| c).collect();
+    let chunks: Vec<CodedChunk> = coded.into_iter().map(|(c, _)| c).collect();
     (file::assemble(&header, &classes, &chunks), counts)
 }
+
+/// A chunk's stream and how it is coded.
+type CodedChunk = (ChunkKind, Vec<u8>);
+
+/// A decoded brick: its index in the brick lattice and its σ_t (1/length unit), x fastest.
+pub(crate) type DecodedBrick = (usize, Box<[f32; BRICK_VOXELS]>);
 
 /// The stream of chunk `cc`, or `None` when it holds no coded brick; and its bricks per mode.
 /// A chunk of palette bricks is also compressed by zstd, and keeps whichever stream is smaller.
@@ -276,7 +282,7 @@ fn encode_chunk(
     header: &Header,
     classes: &[Class],
     cc: [usize; 3],
-) -> Option<((ChunkKind, Vec<u8>), [usize; 3])> {
+) -> Option<(CodedChunk, [usize; 3])> {
     let members: Vec<usize> = file::chunk_bricks(header, cc).collect();
     if !members.iter().any(|&i| classes[i] == CODED) {
         return None;
@@ -301,7 +307,7 @@ fn encode_chunk(
                     });
                 let mode = if in_palette {
                     Mode::Palette
-                } else if params.step > 0.0 {
+                } else if params.step > 0.0 && values.iter().all(|&v| params.quantisable(v)) {
                     Mode::Quantised
                 } else {
                     Mode::Float
@@ -796,10 +802,7 @@ impl CompactFile {
     }
 
     /// Decodes chunk `c` (chunk coordinates): the lattice index and voxels of each coded brick.
-    pub(crate) fn decode_chunk(
-        &self,
-        c: [usize; 3],
-    ) -> Result<Vec<(usize, Box<[f32; BRICK_VOXELS]>)>, VtxError> {
+    pub(crate) fn decode_chunk(&self, c: [usize; 3]) -> Result<Vec<DecodedBrick>, VtxError> {
         let dims = self.header.chunks();
         let (offset, len, kind) = self.index.chunks[(c[2] * dims[1] + c[1]) * dims[0] + c[0]];
         if len == 0 {
@@ -863,11 +866,7 @@ impl CompactFile {
     }
 
     /// A chunk of palette bricks compressed by zstd.
-    fn decode_zstd_chunk(
-        &self,
-        c: [usize; 3],
-        data: &[u8],
-    ) -> Result<Vec<(usize, Box<[f32; BRICK_VOXELS]>)>, VtxError> {
+    fn decode_zstd_chunk(&self, c: [usize; 3], data: &[u8]) -> Result<Vec<DecodedBrick>, VtxError> {
         let header = &self.header;
         let corrupt = |what: &str| VtxError::Corrupt {
             reason: format!("chunk {c:?} {what}"),
