@@ -25,6 +25,9 @@ pub enum BenchCommand {
     /// Run time against error on one fixed set of rays: exact DDA with and without skipping,
     /// downsampled grids, early exit, and the neural compositor at several brick sizes.
     Tradeoff(BenchTradeoffArgs),
+    /// The compact file against the volume compressors (NanoVDB's quantised codecs zipped, xz,
+    /// zstd, OpenVDB) on one set of rays: bytes on disk against τ error, with a plot.
+    Codec(crate::bench_codec::BenchCodecArgs),
 }
 
 #[derive(Args)]
@@ -136,6 +139,7 @@ pub fn run(command: BenchCommand, ui: &Ui) -> Result<()> {
         BenchCommand::Trace(args) => bench_trace(args, ui),
         BenchCommand::Inference(args) => bench_inference(args, ui),
         BenchCommand::Tradeoff(args) => bench_tradeoff(args, ui),
+        BenchCommand::Codec(args) => crate::bench_codec::run(args, ui),
     }
 }
 

@@ -1,6 +1,7 @@
 //! `demo`: the main job on a built-in scene — exact and neural renders of three views with error
 //! heat maps, the run time against error table and plot, and a report beside the paper's figures.
 
+use crate::bench_codec::CODEC_FILES;
 use crate::shared::args::{DEFAULT_COMPRESSION, ModelMethodArg, TracerArgs, demo_options};
 use crate::shared::describe::describe;
 use crate::shared::failure::{Result, create_dir};
@@ -34,13 +35,19 @@ pub fn run(args: DemoArgs, ui: &Ui) -> Result<()> {
     } else {
         "cloud.vol"
     };
+    let compact_name = if args.mesh.is_some() {
+        "mesh.vtx"
+    } else {
+        "cloud.vtx"
+    };
     let angles = view_angles(3);
     let mut written: Vec<PathBuf> = compare_files(&angles)
         .iter()
         .map(String::as_str)
         .chain(TRADEOFF_FILES)
-        .chain([grid_name, "report.md"])
+        .chain([grid_name, compact_name, "report.md"])
         .map(|f| args.out.join(f))
+        .chain(CODEC_FILES.iter().map(|f| args.out.join("codec").join(f)))
         .collect();
     written.sort();
     let inputs: Vec<_> = args.mesh.iter().map(|m| ("--mesh", m.as_path())).collect();
@@ -95,12 +102,38 @@ pub fn run(args: DemoArgs, ui: &Ui) -> Result<()> {
         ui,
     )?;
     write_tradeoff(&args.out, &rows)?;
+    // The scene as a compact file, and the file against the volume compressors a user has.
+    let sparse = voxel_grid::sparse::SparseGrid::from_dense(&grid)?;
+    let spinner = ui.spinner("encoding the compact file");
+    let (bytes, encoded) = compositor::vtx::encode(&sparse, compositor::vtx::Rate::MaxError(1e-3))?;
+    spinner.finish_and_clear();
+    let compact_path = args.out.join(compact_name);
+    write_atomically(&compact_path, |w| std::io::Write::write_all(w, &bytes))?;
+    ui.say(format!(
+        "wrote {} ({} bytes, {:.1}× smaller than the dense grid; probe wMAPE of τ {:.2e})",
+        compact_path.display(),
+        encoded.bytes,
+        (grid.sigma_t().len() * 4) as f64 / encoded.bytes.max(1) as f64,
+        encoded.probe_wmape
+    ));
+    let codec = crate::bench_codec::measure(
+        &grid,
+        &sparse,
+        grid_name,
+        &args.out.join("codec"),
+        192,
+        &[1e-2, 1e-3, 1e-4],
+        ui,
+    )?;
     let text = format!(
-        "# voxtau demo\n\nScene: {} ({}).\n\n{}\n## Run time against error\n\nOn the 262,144 rays of a 512×512 view at (φ, θ) = (30°, 60°); errors against the exact DDA over the rays it finds occluded.\n\n{}\nFiles: `view_*.png` (exact | learned bricks | linear code | both |error| heat maps with their colour bar, each panel labelled), `view_*_{{exact,neural,error}}.exr` (linear f32), `summary.json`, `tradeoff.json`, the grid itself.\n",
+        "# voxtau demo\n\nScene: {} ({}).\n\n{}\n## Run time against error\n\nOn the 262,144 rays of a 512×512 view at (φ, θ) = (30°, 60°); errors against the exact DDA over the rays it finds occluded.\n\n{}\n## The compact file against the volume compressors\n\n`{}` is the scene at `voxtau encode --max-error 0.001`: {} bytes. The peers are measured when their tools are installed (`apt-get install libnanovdb-tools xz-utils zstd`); the plot is `codec/codec.png`.\n\n{}\n\nFiles: `view_*.png` (exact | learned bricks | linear code | both |error| heat maps with their colour bar, each panel labelled), `view_*_{{exact,neural,error}}.exr` (linear f32), `summary.json`, `tradeoff.json`, `codec/` (the files measured and their table), the grid itself and its compact file.\n",
         path.display(),
         description.lines().next().unwrap_or(""),
         markdown(&report),
         tradeoff_markdown(&rows),
+        compact_path.display(),
+        encoded.bytes,
+        codec,
     );
     let report_path = args.out.join("report.md");
     write_atomically(&report_path, |w| {

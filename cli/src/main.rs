@@ -9,6 +9,7 @@
 #![forbid(unsafe_code)]
 
 mod bench_cmds;
+mod bench_codec;
 mod compare_cmds;
 mod dataset_cmds;
 mod demo;

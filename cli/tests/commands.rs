@@ -281,6 +281,32 @@ fn the_demo_writes_its_report_images_and_grid() {
         grid == expected,
         "the demo's grid is not the built-in cloud"
     );
+    // Its compact file decodes to the same grid within the error it was encoded at, and the
+    // report measures it beside the peers.
+    let compact = compositor::vtx::CompactFile::open(&out.join("cloud.vtx"))
+        .unwrap()
+        .to_sparse()
+        .unwrap()
+        .to_dense()
+        .unwrap();
+    let step = compositor::vtx::CompactFile::open(&out.join("cloud.vtx"))
+        .unwrap()
+        .step();
+    assert!(step > 0.0);
+    let worst = compact
+        .sigma_t()
+        .iter()
+        .zip(expected.sigma_t())
+        .map(|(a, b)| (a - b).abs() as f64)
+        .fold(0.0, f64::max);
+    // The nearest multiple of Δ, and at least Δ where the medium is: within Δ of every voxel.
+    assert!(worst <= step * (1.0 + 1e-6), "{worst} vs Δ {step}");
+    assert!(report.contains("The compact file against the volume compressors"));
+    let codec: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join("codec").join("codec.json")).unwrap(),
+    )
+    .unwrap();
+    assert!(codec["rows"].as_array().unwrap().len() >= 8);
     // Five labelled panels (exact, learned, linear code, two error maps) over a label strip.
     for (phi, theta) in [(30, 60), (150, 115), (270, 60)] {
         let png = image::open(out.join(format!("view_phi{phi}_theta{theta}.png"))).unwrap();

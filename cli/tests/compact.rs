@@ -355,3 +355,68 @@ fn damaged_files_and_bad_options_exit_2_with_one_line() {
         &["cache"],
     );
 }
+
+#[test]
+fn bench_codec_measures_the_files_it_writes_and_skips_missing_tools() {
+    let d = scratch("vtx-bench-codec");
+    let vol = mixed_grid(&d);
+    let out = d.join("codec");
+    // No external tool on the PATH: the peers are skipped with what to install.
+    let empty = d.join("no-tools");
+    std::fs::create_dir_all(&empty).unwrap();
+    let o = voxtau_with(
+        &[
+            "-q",
+            "bench",
+            "codec",
+            "--grid",
+            path(&vol),
+            "--out",
+            path(&out),
+            "--view",
+            "24",
+            "--max-error",
+            "0.01",
+        ],
+        &[("PATH", path(&empty))],
+    );
+    assert_ok(&o);
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("codec.json")).unwrap()).unwrap();
+    let rows = report["rows"].as_array().unwrap();
+    let row = |tool: &str, setting: &str| {
+        rows.iter()
+            .find(|r| r["tool"] == tool && r["setting"].as_str().unwrap().starts_with(setting))
+            .unwrap_or_else(|| panic!("no row {tool} {setting}"))
+    };
+    // The dense file: a 48-byte header and 4 bytes a voxel.
+    assert_eq!(row("dense .vol", "f32")["bytes"], 48 + 4 * 40 * 40 * 40);
+    // Each voxtau row is the size of a file on disk that decodes to what the row says.
+    let lossless = row("voxtau .vtx", "--lossless");
+    assert_eq!(lossless["exact"], true);
+    let files: Vec<u64> = std::fs::read_dir(out.join("files"))
+        .unwrap()
+        .map(|e| e.unwrap().metadata().unwrap().len())
+        .collect();
+    assert!(files.contains(&lossless["bytes"].as_u64().unwrap()));
+    let lossy = row("voxtau .vtx", "--max-error 0.01");
+    assert!(lossy["bytes"].as_u64() < lossless["bytes"].as_u64());
+    let wmape = lossy["scores"]["wmape"].as_f64().unwrap();
+    assert!(wmape > 0.0 && wmape < 0.02, "{wmape}");
+    // The learned decoder and the file at its bytes, side by side.
+    assert_eq!(row("learned brick decoder", "dense/25")["file"], false);
+    row("voxtau .vtx", "--max-bytes");
+    let notes = report["notes"].as_array().unwrap();
+    for tool in ["xz", "zstd", "NanoVDB fp4"] {
+        assert!(
+            notes.iter().any(|n| {
+                let n = n.as_str().unwrap();
+                n.starts_with(tool) && n.contains("apt-get install")
+            }),
+            "{tool}: {notes:?}"
+        );
+    }
+    for f in ["codec.md", "codec.png", "codec.svg"] {
+        assert!(out.join(f).metadata().unwrap().len() > 100, "{f}");
+    }
+}

@@ -107,6 +107,8 @@ pub struct CompactGrid {
     file: CompactFile,
     inner: Mutex<(Tracer<ResidentBricks>, CacheState)>,
     slots: usize,
+    /// Chunks of the file with coded bricks.
+    coded_chunks: usize,
 }
 
 /// Rays traced between two looks at the cache.
@@ -165,10 +167,12 @@ impl CompactGrid {
             batch: 0,
             decoded: 0,
         };
+        let coded_chunks = file.index.chunks.iter().filter(|c| c.1 > 0).count();
         Ok(CompactGrid {
             file,
             inner: Mutex::new((tracer, state)),
             slots,
+            coded_chunks,
         })
     }
 
@@ -227,6 +231,11 @@ impl CompactGrid {
         rays: &[Ray],
         out: &mut Vec<Throughput>,
     ) -> Result<(), VtxError> {
+        if state.resident.len() == self.coded_chunks {
+            // Every brick is resident: nothing to plan, load or evict.
+            out.extend(tracer.trace_rays(rays));
+            return Ok(());
+        }
         let needed = self.chunks_needed(tracer, rays);
         let slots_needed: usize = needed.iter().map(|&c| self.coded_in_chunk(c)).sum();
         if slots_needed > self.slots {
