@@ -2,7 +2,7 @@
 
 use crate::shared::args::{GridRead, parse_bounds};
 use crate::shared::describe::describe;
-use crate::shared::failure::Result;
+use crate::shared::failure::{Result, bad_argument};
 use crate::shared::load::{read_grid, read_volume, summarise_grid};
 use crate::shared::paths::check_distinct;
 use crate::shared::progress::{Ui, print_line};
@@ -113,7 +113,15 @@ pub fn convert(args: ConvertArgs, ui: &Ui) -> Result<()> {
         return Ok(());
     }
     let grid = read_grid(&args.input, &args.read)?;
-    io::write_grid(&args.output, &grid)?;
+    match io::write_grid(&args.output, &grid) {
+        Err(io::IoError::VdbUnwritable { source, .. }) => {
+            return Err(bad_argument(format!(
+                "'{}' cannot be converted to .vdb: {source}",
+                args.input.display()
+            )));
+        }
+        done => done?,
+    }
     ui.say(format!(
         "wrote {} ({:.0} ms)",
         args.output.display(),
@@ -227,6 +235,26 @@ pub struct GenerateArgs {
 /// within the budget).
 pub fn generate(args: GenerateArgs, ui: &Ui) -> Result<()> {
     io::GridFormat::from_path(&args.out)?;
+    // The flags are the input: their errors name them, not the file that would have been written.
+    let voxels = (args.res as u128).pow(3);
+    if args.res == 0 {
+        return Err(bad_argument(
+            "--res 0: a grid needs at least one voxel per axis",
+        ));
+    }
+    if voxels > voxel_grid::MAX_VOXELS as u128 {
+        return Err(bad_argument(format!(
+            "--res {} gives {voxels} voxels, more than the limit of {}",
+            args.res,
+            voxel_grid::MAX_VOXELS
+        )));
+    }
+    if !(args.sigma.is_finite() && args.sigma >= 0.0) {
+        return Err(bad_argument(format!(
+            "--sigma {} is invalid: σ_t must be finite and >= 0 (1/world units)",
+            args.sigma
+        )));
+    }
     let spinner = ui.spinner("generating");
     let summary = voxel_grid::generate::write_generated(
         &args.out,

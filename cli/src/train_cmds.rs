@@ -1,6 +1,6 @@
 //! `train`: fit a model to a dataset (see `neural_model::train`).
 
-use crate::shared::failure::Result;
+use crate::shared::failure::{Result, bad_argument};
 use crate::shared::paths::check_distinct;
 use crate::shared::progress::Ui;
 use clap::Args;
@@ -122,6 +122,12 @@ pub fn run(args: TrainArgs, ui: &Ui) -> Result<()> {
     let mut checkpoint_name = args.out.file_name().unwrap_or_default().to_os_string();
     checkpoint_name.push(".checkpoint");
     let checkpoint_path = args.out.with_file_name(checkpoint_name);
+    if args.resume && !checkpoint_path.exists() {
+        return Err(bad_argument(format!(
+            "--resume: there is no checkpoint '{}' to resume from (run without --resume to start afresh)",
+            checkpoint_path.display()
+        )));
+    }
     let data_files = dataset_files(&args.data)?;
     let held_out_files = match &args.held_out {
         Some(dir) => dataset_files(dir)?,
@@ -143,7 +149,7 @@ pub fn run(args: TrainArgs, ui: &Ui) -> Result<()> {
     let held_out = args.held_out.as_deref().map(load_dataset).transpose()?;
     let mut curve = LearningCurve::default();
     let mut scoring = Duration::ZERO;
-    let (model, first_step) = if args.resume && checkpoint_path.exists() {
+    let (model, first_step) = if args.resume {
         load_checkpoint(&checkpoint_path, &config)?
     } else {
         (Model::new(config.model.clone(), config.training.seed)?, 0)

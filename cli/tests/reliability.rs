@@ -657,3 +657,175 @@ fn a_killed_run_leaves_no_temporary_file() {
         }
     }
 }
+
+#[test]
+fn errors_name_the_flag_or_input_at_fault_not_the_output() {
+    let d = scratch("rel-blame");
+    let g = d.join("g.vol");
+    let g_s = g.to_str().unwrap();
+    for (flags, mention) in [
+        (vec!["--res", "0"], "--res 0"),
+        (vec!["--res", "2000"], "--res 2000"),
+        (vec!["--res", "16", "--sigma=nan"], "--sigma NaN"),
+        (vec!["--res", "16", "--sigma=-1"], "--sigma -1"),
+    ] {
+        let mut args = vec!["generate", "--shape", "cloud", "--out", g_s];
+        args.extend(flags);
+        let o = voxtau(&args);
+        assert_bad_input(&o, &[mention]);
+        assert!(!stderr(&o).contains("g.vol"), "{}", stderr(&o));
+        assert!(!g.exists());
+    }
+    // A grid of non-cubic voxels cannot become a .vdb: the input is named, and why.
+    let nc =
+        voxel_grid::VoxelGrid::from_fn([4, 4, 2], voxel_grid::Bounds::unit(), |_| 1.0).unwrap();
+    let nc_path = d.join("nc.vol");
+    voxel_grid::io::write_grid(&nc_path, &nc).unwrap();
+    let o = voxtau(&[
+        "convert",
+        nc_path.to_str().unwrap(),
+        d.join("nc.vdb").to_str().unwrap(),
+    ]);
+    assert_bad_input(&o, &["'", "nc.vol", "not cubes", ".vdb"]);
+    assert!(!stderr(&o).contains("cannot read"), "{}", stderr(&o));
+    assert!(!d.join("nc.vdb").exists());
+    // Range errors of a brick-training config name the file.
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/bricks.toml"),
+    )
+    .unwrap();
+    let bad = write_text(
+        &d,
+        "bad-bricks.toml",
+        &regex_free_replace(&text, "steps = ", "steps = 0 #"),
+    );
+    let o = voxtau(&[
+        "train-bricks",
+        "--config",
+        &bad,
+        "--out",
+        d.join("b.safetensors").to_str().unwrap(),
+    ]);
+    assert_bad_input(&o, &["bad-bricks.toml", "steps = 0"]);
+    // --resume with no checkpoint names the checkpoint it looked for.
+    let o = voxtau(&[
+        "train",
+        "--config",
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../configs/learned.toml")
+            .to_str()
+            .unwrap(),
+        "--data",
+        d.to_str().unwrap(),
+        "--out",
+        d.join("fresh.safetensors").to_str().unwrap(),
+        "--resume",
+    ]);
+    assert_bad_input(&o, &["--resume", "fresh.safetensors.checkpoint"]);
+}
+
+/// `text` with the first line starting `prefix` starting `with` instead.
+fn regex_free_replace(text: &str, prefix: &str, with: &str) -> String {
+    let mut done = false;
+    text.lines()
+        .map(|l| {
+            if !done && l.starts_with(prefix) {
+                done = true;
+                format!("{with}{}", &l[prefix.len()..])
+            } else {
+                l.to_owned()
+            }
+        })
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+#[test]
+fn the_neural_method_answers_grids_beyond_its_range_exactly() {
+    let d = scratch("rel-huge-sigma");
+    let rays = write_text(
+        &d,
+        "r.csv",
+        "ox,oy,oz,dx,dy,dz\n-1,0.5,0.5,1,0,0\n-1,0.3,0.6,1,0.1,0\n0.5,0.5,-3,0,0,1\n",
+    );
+    let out = d.join("o.csv");
+    for sigma in [2e38f32, 1e33, 1e20] {
+        let grid = grid_file(&d, "huge.vol", |_| sigma);
+        let mut answers = Vec::new();
+        for method in ["dda", "neural"] {
+            assert_ok(&voxtau(&[
+                "trace",
+                "--grid",
+                &grid,
+                "--rays",
+                &rays,
+                "--out",
+                out.to_str().unwrap(),
+                "--method",
+                method,
+            ]));
+            answers.push(read_results(&out));
+        }
+        // Analytic: σ times the length inside the unit cube (1 along each of these rays but the
+        // oblique one, 1/cos).
+        for (k, row) in answers[1].iter().enumerate() {
+            let length = if k == 1 { (1.0f64 + 0.01).sqrt() } else { 1.0 };
+            let want = sigma as f64 * length;
+            assert_eq!(row[0], 0.0, "τ at σ {sigma}");
+            assert!(
+                (row[1] - want).abs() <= 1e-9 * want,
+                "σ {sigma}, ray {k}: {} vs {want}",
+                row[1]
+            );
+            assert_eq!(row[2], 1.0);
+        }
+        assert_eq!(answers[0], answers[1], "σ {sigma}");
+    }
+}
+
+#[test]
+fn outputs_write_through_links_and_refuse_devices() {
+    let d = scratch("rel-links");
+    let grid = grid_file(&d, "g.vol", |_| 1.0);
+    let rays = write_text(&d, "r.csv", "ox,oy,oz,dx,dy,dz\n-1,0.5,0.5,1,0,0\n");
+    let real = d.join("real.csv");
+    std::fs::write(&real, "old").unwrap();
+    let link = d.join("link.csv");
+    std::os::unix::fs::symlink(&real, &link).unwrap();
+    assert_ok(&voxtau(&[
+        "-q",
+        "trace",
+        "--grid",
+        &grid,
+        "--rays",
+        &rays,
+        "--out",
+        link.to_str().unwrap(),
+    ]));
+    assert!(
+        std::fs::symlink_metadata(&link)
+            .unwrap()
+            .file_type()
+            .is_symlink()
+    );
+    let rows = read_results(&real);
+    assert!((rows[0][1] - 1.0).abs() < 1e-12, "{rows:?}");
+    let device = d.join("full.csv");
+    std::os::unix::fs::symlink("/dev/full", &device).unwrap();
+    let o = voxtau(&[
+        "trace",
+        "--grid",
+        &grid,
+        "--rays",
+        &rays,
+        "--out",
+        device.to_str().unwrap(),
+    ]);
+    assert_bad_input(&o, &["full.csv", "/dev/full", "not a regular file"]);
+    assert!(
+        std::fs::symlink_metadata(&device)
+            .unwrap()
+            .file_type()
+            .is_symlink()
+    );
+}

@@ -29,6 +29,11 @@ use neural_model::brick::{
 use rayon::prelude::*;
 use voxel_grid::VoxelGrid;
 
+/// The largest σ_t × brick edge (the optical depth across a brick) a code holds; a brick with a
+/// voxel beyond it is stored as its voxels (its τ is 0 to f64 across any voxel of it long
+/// before, and the decoder's f32 arithmetic would overflow on it).
+const LARGEST_CODED_OPTICAL_DEPTH: f64 = 1e12;
+
 /// A grid as learned brick codes, decoded and traced exactly.
 pub struct BrickCompositor {
     tracer: DdaTracer<'static>,
@@ -86,11 +91,31 @@ impl BrickCompositor {
             res.iter().map(|&n| n as u128).product::<u128>() * 4 * 6,
         )
         .map_err(neural_model::model::ModelError::from)?;
-        let local: Vec<f32> = grid
+        let mut local: Vec<f32> = grid
             .sigma_t()
             .par_iter()
             .map(|&v| (v as f64 * edge) as f32)
             .collect();
+        // Bricks beyond the coded range are kept exactly, outside the model's sight.
+        let nb = res.map(|n| n.div_ceil(BRICK));
+        let brick_of = |i: usize| {
+            let (x, y, z) = (i % res[0], (i / res[0]) % res[1], i / (res[0] * res[1]));
+            x / BRICK + nb[0] * (y / BRICK + nb[1] * (z / BRICK))
+        };
+        let mut kept_exactly = vec![false; nb.iter().product()];
+        for (i, &v) in local.iter().enumerate() {
+            if v.is_nan() || v as f64 > LARGEST_CODED_OPTICAL_DEPTH {
+                kept_exactly[brick_of(i)] = true;
+            }
+        }
+        let exact_bricks = kept_exactly.iter().filter(|&&e| e).count();
+        if exact_bricks > 0 {
+            local
+                .par_iter_mut()
+                .enumerate()
+                .filter(|(i, _)| kept_exactly[brick_of(*i)])
+                .for_each(|(_, v)| *v = 0.0);
+        }
         let scene = Scene::of(res, &local);
         let n = scene.occupied.len();
         let truth = brick_values(&scene, res, &local);
@@ -134,7 +159,10 @@ impl BrickCompositor {
         }
         let unique = distinct.contents.len();
         let bricks = scene.bricks.iter().product::<usize>();
-        let mut bytes = bricks * 4 + unique * code_bytes(options.latent_bits) + flag_bytes;
+        let mut bytes = bricks * 4
+            + unique * code_bytes(options.latent_bits)
+            + flag_bytes
+            + exact_bricks * VOXELS * 4;
         let (raw, bought, decoded) = match options.max_bytes {
             Some(budget) => {
                 let mut refinement =
@@ -167,14 +195,22 @@ impl BrickCompositor {
                     }
                 }
             });
+        if exact_bricks > 0 {
+            sigma
+                .par_iter_mut()
+                .zip(grid.sigma_t().par_iter())
+                .enumerate()
+                .filter(|(i, _)| kept_exactly[brick_of(*i)])
+                .for_each(|(_, (d, &v))| *d = v);
+        }
         let decoded_grid = VoxelGrid::new(res, grid.bounds(), sigma)
             .map_err(|e| CompositorError::Decoded(e.to_string()))?;
         let stats = Stats {
             bricks,
             occupied_bricks: n,
             unique_latents: unique,
-            out_of_domain_bricks: 0,
-            exact_bricks: 0,
+            out_of_domain_bricks: exact_bricks,
+            exact_bricks,
             split_bricks: 0,
             raw_bricks: raw,
             masked_octants: bought.masks,

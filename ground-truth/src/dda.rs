@@ -89,7 +89,11 @@ const FAR_DIAGONALS: f64 = 4.0;
 /// place plus `2⁻⁹⁶·D / h`, with `h` the smallest voxel edge — f64-exact up to `D ≈ 10¹⁶` voxels,
 /// 10⁻⁹ relative at `D ≈ 10²³` voxels (`tests/tests/tracer_exactness.rs` checks this bound
 /// against exact rational arithmetic from 2 to 10²² box diagonals). Whether a ray passing within
-/// `2⁻⁵⁰·D` of the box's edge hits it at all is decided in f64.
+/// `2⁻⁵⁰·D` of the box's edge hits it at all is decided in f64. The entry point of a far ray is
+/// then rounded once to f64 grid coordinates, which moves its crossings of axis `a` by up to an
+/// ulp of the coordinate over `|d_a|` (unit direction): for a ray nearly parallel to a voxel
+/// plane that is an absolute error of up to `2·σ_max·(n_a + 1)·2⁻⁵²·n_a·h_a / |d_a|` (2·10⁻⁸
+/// relative at 5·10⁵ diagonals with `d_a = 10⁻⁹`; the fuzz target `far origins` checks it).
 pub struct Tracer<S> {
     store: S,
     /// The world box.

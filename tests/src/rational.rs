@@ -14,7 +14,8 @@
 use num_bigint::BigInt;
 use num_rational::BigRational;
 use num_traits::{ToPrimitive, Zero};
-use voxel_grid::VoxelGrid;
+use voxel_grid::random::SplitMix64;
+use voxel_grid::{Bounds, Vec3, VoxelGrid};
 
 fn r(v: f64) -> BigRational {
     BigRational::from_float(v).expect("finite inputs")
@@ -102,4 +103,30 @@ pub fn rational_optical_depth(
     };
     let od = sum.to_f64().expect("a finite sum") * length;
     (od, !sum.is_zero())
+}
+
+/// A grid of `res` voxels over f32 bounds that are not dyadic, σ_t random with empty voxels.
+pub fn grid_with(res: [usize; 3], lo: [f32; 3], extent: [f32; 3], seed: u64) -> VoxelGrid {
+    let hi: [f32; 3] = std::array::from_fn(|a| lo[a] + extent[a]);
+    let bounds = Bounds::new(Vec3::from_array(lo), Vec3::from_array(hi)).unwrap();
+    let mut rng = SplitMix64::new(seed);
+    VoxelGrid::from_fn(res, bounds, |_| {
+        if rng.next_f64() < 0.3 {
+            0.0
+        } else {
+            (0.1 + 5.0 * rng.next_f64()) as f32
+        }
+    })
+    .unwrap()
+}
+
+/// The f64 nearest to voxel plane `k` of axis `a`, moved by `ulps` units in the last place.
+pub fn plane_coordinate(grid: &VoxelGrid, a: usize, k: usize, ulps: i32) -> f64 {
+    let b = grid.bounds();
+    let n = grid.resolution()[a] as f64;
+    let mut x = b.min()[a] + (b.max()[a] - b.min()[a]) * (k as f64 / n);
+    for _ in 0..ulps.abs() {
+        x = if ulps > 0 { x.next_up() } else { x.next_down() };
+    }
+    x
 }

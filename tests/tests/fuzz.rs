@@ -584,6 +584,184 @@ fn fuzz_the_tracer_against_the_plane_crossing_integrator() {
     finish("tracer", report);
 }
 
+/// Grids of non-dyadic f32 bounds for the exactness targets, and every skipping mode's tracer.
+fn exactness_grids() -> Vec<VoxelGrid> {
+    use voxtau_tests::rational::grid_with;
+    vec![
+        grid_with([7, 5, 3], [-0.3, 0.1, 0.25], [1.0, 1.2, 0.75], 1),
+        grid_with([4, 4, 4], [0.0; 3], [1.0; 3], 2),
+        grid_with([6, 1, 5], [-2.7, 1e3, 0.7], [3.3, 0.07, 2.1], 3),
+        grid_with([3, 6, 2], [1e4, -1e4, 3.0], [0.9, 1.7, 0.3], 4),
+    ]
+}
+
+/// A little-endian f64 from 8 bytes of `input` at `at` (zero past its end).
+fn f64_at(input: &[u8], at: usize) -> f64 {
+    let mut b = [0u8; 8];
+    for (k, v) in b.iter_mut().enumerate() {
+        *v = input.get(at + k).copied().unwrap_or(0);
+    }
+    f64::from_le_bytes(b)
+}
+
+/// Rays along an axis at, and a few ulps either side of, a voxel plane of each other axis:
+/// every skipping mode against the rational integrator (bytes: grid, axis, the two planes,
+/// their ulp offsets, where the ray starts along its axis and which way it goes).
+#[test]
+fn fuzz_axis_rays_beside_voxel_planes() {
+    use voxtau_tests::rational::{plane_coordinate, rational_optical_depth};
+    let grids = exactness_grids();
+    let modes = [
+        Skipping::None,
+        Skipping::Auto,
+        Skipping::BrickDda { brick_size: 2 },
+        Skipping::BrickBvh { brick_size: 1 },
+    ];
+    let tracers: Vec<Vec<DdaTracer<'_>>> = grids
+        .iter()
+        .map(|g| {
+            modes
+                .iter()
+                .map(|&m| DdaTracer::with_options(g, m, None).unwrap())
+                .collect()
+        })
+        .collect();
+    let corpus = vec![
+        vec![0, 2, 6, 1, 0xff, 0, 0],
+        vec![1, 0, 2, 2, 1, 0xfe, 1],
+        vec![2, 1, 3, 0, 3, 0, 2],
+    ];
+    let report = fuzz::run(
+        "axis rays beside planes",
+        &corpus,
+        false,
+        fuzz::cases(DEFAULT_CASES),
+        fuzz::seed(31),
+        |input| {
+            if input.len() < 7 {
+                return Ok(Outcome::Rejected);
+            }
+            let g = input[0] as usize % grids.len();
+            let grid = &grids[g];
+            let res = grid.resolution();
+            let axis = input[1] as usize % 3;
+            let (b, c) = ((axis + 1) % 3, (axis + 2) % 3);
+            // Offsets of up to 4 ulps either way.
+            let ulps = |byte: u8| (byte as i8 as i32).clamp(-4, 4);
+            let mut o = [0.0; 3];
+            o[b] = plane_coordinate(grid, b, input[2] as usize % (res[b] + 1), ulps(input[4]));
+            o[c] = plane_coordinate(grid, c, input[3] as usize % (res[c] + 1), ulps(input[5]));
+            let (lo, hi) = (grid.bounds().min()[axis], grid.bounds().max()[axis]);
+            o[axis] = match input[6] % 3 {
+                0 => lo - 1.0,
+                1 => hi + 1.0,
+                _ => 0.5 * (lo + hi),
+            };
+            let mut d = [0.0; 3];
+            d[axis] = if input[6] % 3 == 1 { -1.0 } else { 1.0 };
+            let (want, occluded) = rational_optical_depth(grid, o, d);
+            let ray =
+                Ray::new(DVec3::from_array(o), DVec3::from_array(d)).map_err(|e| e.to_string())?;
+            for (m, t) in modes.iter().zip(&tracers[g]) {
+                let got = t.trace_ray(&ray);
+                if (got.optical_depth - want).abs() > 1e-13 * want.max(1e-300)
+                    || got.occluded != occluded
+                {
+                    return Err(format!(
+                        "{m:?} {o:?} {d:?}: {got:?}, want {want} ({occluded})"
+                    ));
+                }
+            }
+            Ok(Outcome::Valid)
+        },
+    );
+    finish("axis rays beside planes", report);
+}
+
+/// Rays from far away (up to 1e6 box diagonals, along mutated directions, aimed at a mutated
+/// point of the box): the optical depth within 1e-9 (relative) of the rational integrator's on
+/// the ray as given, or within what grazing the box's edge can change (the tracer's docs).
+#[test]
+fn fuzz_far_origins() {
+    use voxtau_tests::rational::rational_optical_depth;
+    let grids = exactness_grids();
+    let tracers: Vec<DdaTracer<'_>> = grids.iter().map(DdaTracer::new).collect();
+    let case = |g: u8, target: [f64; 3], d: [f64; 3], distance: f64| {
+        let mut bytes = vec![g];
+        for x in target.into_iter().chain(d).chain([distance]) {
+            bytes.extend_from_slice(&x.to_le_bytes());
+        }
+        bytes
+    };
+    let corpus = vec![
+        case(0, [0.3, 0.5, 0.7], [1.0, 0.3, -0.2], 1e6),
+        case(1, [0.5, 0.5, 0.5], [0.0, 1.0, 1e-9], 3e5),
+        case(2, [0.1, 0.9, 0.4], [-0.7, 0.1, 0.7], 17.0),
+        case(3, [0.8, 0.2, 0.6], [0.2, -1.0, 0.4], 9e5),
+    ];
+    let report = fuzz::run(
+        "far origins",
+        &corpus,
+        false,
+        fuzz::cases(DEFAULT_CASES),
+        fuzz::seed(37),
+        |input| {
+            if input.is_empty() {
+                return Ok(Outcome::Rejected);
+            }
+            let g = input[0] as usize % grids.len();
+            let grid = &grids[g];
+            let b = grid.bounds();
+            // Fractions of the box in [0, 1], a direction, a distance in diagonals up to 1e6.
+            let unit = |x: f64| if x.is_finite() { x.abs().fract() } else { 0.5 };
+            let target = b.min()
+                + b.extent()
+                    * DVec3::new(
+                        unit(f64_at(input, 1)),
+                        unit(f64_at(input, 9)),
+                        unit(f64_at(input, 17)),
+                    );
+            let d = DVec3::new(f64_at(input, 25), f64_at(input, 33), f64_at(input, 41));
+            if !(d.is_finite() && d.length() > 1e-100 && d.length() < 1e100) {
+                return Ok(Outcome::Rejected);
+            }
+            let d = d.normalize();
+            let distance = f64_at(input, 49);
+            if !(distance.is_finite() && (0.0..=1e6).contains(&distance.abs())) {
+                return Ok(Outcome::Rejected);
+            }
+            let o = target - d * distance.abs() * b.extent().length();
+            let (want, _) = rational_optical_depth(grid, o.to_array(), d.to_array());
+            let ray = Ray::new(o, d).map_err(|e| e.to_string())?;
+            let got = tracers[g].trace_ray(&ray);
+            let error = (got.optical_depth - want).abs();
+            // The documented bound: 1e-9 relative, except that whether a ray within 2⁻⁵⁰·D of
+            // the box's edge hits it, and pieces under 2⁻⁴⁹ of the diagonal, are decided in f64,
+            // and the entry point is rounded once to f64 grid coordinates, which moves the
+            // crossings of axis a by up to an ulp of the coordinate over |d_a|.
+            let diagonal = b.extent().length();
+            let sigma = grid.sigma_range().1 as f64;
+            let (res, h) = (grid.resolution(), grid.voxel_size());
+            let rounding: f64 = (0..3)
+                .filter(|&a| d[a] != 0.0)
+                .map(|a| {
+                    let n = res[a] as f64;
+                    2.0 * (n + 1.0) * 2f64.powi(-52) * n * h[a] / d[a].abs()
+                })
+                .sum();
+            let edge = sigma
+                * (4.0 * 2f64.powi(-49) * diagonal
+                    + 4.0 * 2f64.powi(-50) * distance.abs() * diagonal
+                    + 4.0 * rounding);
+            if error > 1e-9 * want && error > edge {
+                return Err(format!("{o:?} {d:?}: {} vs {want}", got.optical_depth));
+            }
+            Ok(Outcome::Valid)
+        },
+    );
+    finish("far origins", report);
+}
+
 /// The `.vtx` reader and decoder on mutated files: half the cases have their checksums
 /// recomputed (`vtx::file::reseal`) so the mutation reaches the index and chunk decoders. A file
 /// that opens must decode to a valid grid whose summary is the one `summary` gives, and trace

@@ -6,7 +6,7 @@ use ground_truth::{DVec3, DdaTracer, Ray, Skipping};
 use proptest::prelude::*;
 use voxel_grid::random::SplitMix64;
 use voxel_grid::{Bounds, Vec3, VoxelGrid};
-use voxtau_tests::rational::rational_optical_depth;
+use voxtau_tests::rational::{grid_with, plane_coordinate, rational_optical_depth};
 
 /// Every skipping mode, so each is held to the exact answer.
 const MODES: [Skipping; 5] = [
@@ -49,32 +49,6 @@ fn a_ray_along_an_axis_half_an_ulp_from_a_plane_reads_its_own_column() {
             }
         }
     }
-}
-
-/// A grid of `res` voxels over f32 bounds that are not dyadic, σ_t random with empty voxels.
-fn grid_with(res: [usize; 3], lo: [f32; 3], extent: [f32; 3], seed: u64) -> VoxelGrid {
-    let hi: [f32; 3] = std::array::from_fn(|a| lo[a] + extent[a]);
-    let bounds = Bounds::new(Vec3::from_array(lo), Vec3::from_array(hi)).unwrap();
-    let mut rng = SplitMix64::new(seed);
-    VoxelGrid::from_fn(res, bounds, |_| {
-        if rng.next_f64() < 0.3 {
-            0.0
-        } else {
-            (0.1 + 5.0 * rng.next_f64()) as f32
-        }
-    })
-    .unwrap()
-}
-
-/// The f64 nearest to voxel plane `k` of axis `a`, moved by `ulps` units in the last place.
-fn plane_coordinate(grid: &VoxelGrid, a: usize, k: usize, ulps: i32) -> f64 {
-    let b = grid.bounds();
-    let n = grid.resolution()[a] as f64;
-    let mut x = b.min()[a] + (b.max()[a] - b.min()[a]) * (k as f64 / n);
-    for _ in 0..ulps.abs() {
-        x = if ulps > 0 { x.next_up() } else { x.next_down() };
-    }
-    x
 }
 
 proptest! {

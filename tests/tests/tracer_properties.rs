@@ -6,12 +6,18 @@ use proptest::prelude::*;
 use voxel_grid::{Bounds, Vec3, VoxelGrid};
 use voxtau_tests::tracer_agrees;
 
+/// An f32 in `[lo, hi)` on a grid of 2²⁰ steps (proptest's own f32 ranges can trip an assertion
+/// of its sampler in debug builds).
+fn f32_in(lo: f32, hi: f32) -> impl Strategy<Value = f32> + Clone {
+    (0u32..1 << 20).prop_map(move |k| lo + (hi - lo) * (k as f32 / (1u32 << 20) as f32))
+}
+
 /// Small random grids over random boxes, σ_t log-uniform over six decades or zero.
 fn grids() -> impl Strategy<Value = VoxelGrid> {
     (
         [1usize..6, 1usize..6, 1usize..6],
-        [-3.0f32..3.0, -3.0f32..3.0, -3.0f32..3.0],
-        [0.2f32..4.0, 0.2f32..4.0, 0.2f32..4.0],
+        [f32_in(-3.0, 3.0), f32_in(-3.0, 3.0), f32_in(-3.0, 3.0)],
+        [f32_in(0.2, 4.0), f32_in(0.2, 4.0), f32_in(0.2, 4.0)],
         0.0f64..1.0,
         any::<u64>(),
     )
@@ -134,7 +140,7 @@ proptest! {
     }
 
     #[test]
-    fn scaling_sigma_by_k_and_the_box_by_one_over_k_keeps_tau(g in grids(), r in relative_rays(), j in -8i32..8, fine in prop_oneof![Just(1.0f32), 0.5f32..2.0]) {
+    fn scaling_sigma_by_k_and_the_box_by_one_over_k_keeps_tau(g in grids(), r in relative_rays(), j in -8i32..8, fine in prop_oneof![Just(1.0f32), f32_in(0.5, 2.0)]) {
         // A power of two scales the f32 bounds and σ_t exactly; other factors are checked to the
         // f32 rounding of the scaled inputs themselves.
         let k = 2f32.powi(j) * fine;
@@ -218,7 +224,7 @@ proptest! {
     }
 
     #[test]
-    fn tau_never_increases_when_sigma_increases(g in grids(), r in relative_rays(), voxel in any::<prop::sample::Index>(), add in 0.0f32..10.0) {
+    fn tau_never_increases_when_sigma_increases(g in grids(), r in relative_rays(), voxel in any::<prop::sample::Index>(), add in f32_in(0.0, 10.0)) {
         let Some(ray) = world_ray(&g, r) else { return Ok(()) };
         let mut sigma = g.sigma_t().to_vec();
         let i = voxel.index(sigma.len());

@@ -61,6 +61,38 @@ pub fn write_atomically(
         path: path.to_owned(),
         source,
     };
+    // A symbolic link is written through: the file it names is replaced, the link kept. A link
+    // to something that is not a regular file (a device, a pipe) cannot be replaced atomically.
+    let resolved;
+    let path = match std::fs::symlink_metadata(path) {
+        Ok(m) if m.file_type().is_symlink() => match std::fs::canonicalize(path) {
+            Ok(target) => {
+                if std::fs::metadata(&target).is_ok_and(|t| !t.is_file()) {
+                    return Err(error(std::io::Error::new(
+                        std::io::ErrorKind::InvalidInput,
+                        format!(
+                            "it is a link to '{}', which is not a regular file",
+                            target.display()
+                        ),
+                    )));
+                }
+                resolved = target;
+                resolved.as_path()
+            }
+            // A dangling link: its target is created where the link points.
+            Err(_) => match std::fs::read_link(path) {
+                Ok(target) => {
+                    resolved = match path.parent() {
+                        Some(dir) if target.is_relative() => dir.join(target),
+                        _ => target,
+                    };
+                    resolved.as_path()
+                }
+                Err(e) => return Err(error(e)),
+            },
+        },
+        _ => path,
+    };
     let name = path.file_name().ok_or_else(|| {
         error(std::io::Error::new(
             std::io::ErrorKind::InvalidInput,

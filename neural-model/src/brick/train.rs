@@ -71,7 +71,14 @@ impl BrickTrainingConfig {
                 path: path.to_owned(),
                 source: Box::new(source),
             })?;
-        file.brick_model.validate()?;
+        // A value out of range is the config file's fault: the error names it.
+        file.brick_model.validate().map_err(|e| match e {
+            TrainError::Model(source) => TrainError::ConfigModel {
+                path: path.to_owned(),
+                source: Box::new(source),
+            },
+            other => other,
+        })?;
         Ok(file.brick_model)
     }
 

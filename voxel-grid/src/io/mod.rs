@@ -162,12 +162,20 @@ pub enum IoError {
         source: GridError,
     },
     #[error("cannot read '{path}' as OpenVDB: {source}")]
-    /// A `.vdb` file that cannot be read (or a grid that cannot be written as one).
+    /// A `.vdb` file that cannot be read.
     Vdb {
         /// The file.
         path: PathBuf,
         /// The cause.
         source: vdb::VdbError,
+    },
+    #[error("a .vdb file ('{path}') cannot hold this grid: {source}")]
+    /// A grid a `.vdb` file cannot hold (the grid is at fault, not the path).
+    VdbUnwritable {
+        /// The file that was to be written.
+        path: PathBuf,
+        /// The cause.
+        source: Box<vdb::VdbError>,
     },
     #[error(
         "'{path}' cannot hold this grid exactly: a .vol header stores its bounds as f32, which would make the voxels {stored:e} instead of {voxel_size:e} world units along {axis}; write a .vdb or .vtx instead"

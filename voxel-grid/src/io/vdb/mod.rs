@@ -92,7 +92,7 @@ pub enum VdbError {
         source: crate::GridError,
     },
     /// The grid cannot be written as a `.vdb` voxtau reads back.
-    #[error("cannot be written as .vdb: {0}")]
+    #[error("{0}")]
     NotWritable(String),
 }
 

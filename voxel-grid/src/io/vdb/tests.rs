@@ -79,6 +79,7 @@ fn every_fixture_reads_back_voxel_for_voxel_and_bounds_for_bounds() {
         ("several", &["density", "temperature", "smoke"]),
         ("half", &["density"]),
         ("translated", &["density"]),
+        ("far", &["density"]),
     ] {
         let data = fixture(&format!("{file}.vdb"));
         for name in grids {
@@ -86,6 +87,43 @@ fn every_fixture_reads_back_voxel_for_voxel_and_bounds_for_bounds() {
             check_against_openvdb(file, name, &grid);
         }
     }
+}
+
+#[test]
+fn a_grid_far_from_the_origin_keeps_cubic_voxels_and_refuses_a_vol() {
+    // OpenVDB's fixture: voxel size 0.1 at index z = -2,000,000, world z near -200,000.
+    let grid = parse_vdb(&fixture("far.vdb"), None).unwrap();
+    let expected: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(fixture_dir().join("far.json")).unwrap())
+            .unwrap();
+    let e = &expected["density"];
+    for (got, key) in [
+        (grid.bounds().min(), "world_min"),
+        (grid.bounds().max(), "world_max"),
+    ] {
+        for i in 0..3 {
+            let w = e[key][i].as_f64().unwrap();
+            assert!((got[i] - w).abs() <= 1e-9, "{key}: {got:?} vs {w}");
+        }
+    }
+    let size = grid.voxel_size();
+    for i in 0..3 {
+        assert!((size[i] - 0.1).abs() <= 1e-12, "{size:?}");
+    }
+    // A .vol header's f32 corners cannot hold it; a .vdb can, and reads back the same.
+    let dir = std::env::temp_dir().join(format!("voxtau-far-vdb-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let vol = dir.join("far.vol");
+    let err = crate::io::write_grid(&vol, &grid).unwrap_err();
+    assert!(matches!(err, crate::io::IoError::Precision { .. }), "{err}");
+    assert!(!vol.exists());
+    let again = parse_vdb(&write::vdb_bytes(&grid, "density").unwrap(), None).unwrap();
+    assert_eq!(again.sigma_t(), grid.sigma_t());
+    for i in 0..3 {
+        assert!((again.bounds().min()[i] - grid.bounds().min()[i]).abs() <= 1e-9);
+        assert!((again.voxel_size()[i] - 0.1).abs() <= 1e-12);
+    }
+    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]

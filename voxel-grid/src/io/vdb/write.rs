@@ -21,9 +21,9 @@ const CUBIC_TOLERANCE: f64 = 1e-5;
 
 /// Writes `grid` to `path` as a `.vdb` file with one float grid called `name`, atomically.
 pub fn write_vdb(path: &Path, grid: &VoxelGrid, name: &str) -> Result<(), super::super::IoError> {
-    let bytes = vdb_bytes(grid, name).map_err(|source| super::super::IoError::Vdb {
+    let bytes = vdb_bytes(grid, name).map_err(|source| super::super::IoError::VdbUnwritable {
         path: path.to_owned(),
-        source,
+        source: Box::new(source),
     })?;
     write_atomically(path, |w| w.write_all(&bytes))?;
     Ok(())

@@ -107,3 +107,8 @@ vector = vdb.Vec3SGrid()
 vector.name = "density"
 vector.getAccessor().setValueOn((1, 2, 3), (1.0, 2.0, 3.0))
 vdb.write(os.path.join(HERE, "vector.vdb"), grids=[vector])
+
+# Far from the origin: a 10x12x14 block of voxel size 0.1 at index z = -2,000,000, whose world
+# box (z near -200,000) f32 cannot hold to the voxel size.
+far = rng.uniform(0.5, 3.0, (10, 12, 14))
+write("far", [grid_from_array("density", far, origin=(0, 0, -2000000), voxel_size=0.1)])
