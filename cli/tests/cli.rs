@@ -797,10 +797,10 @@ fn tsne_and_tradeoff_write_their_tables_and_plots() {
         rows[8]
     );
     // (This grid is a periodic voxel-scale pattern, the hardest case for a 2× code: the learned
-    // model stays within 10% of the linear code there.)
+    // model is no worse than the linear code there — measured 0.0836 against 0.0842.)
     let wmape = |r: &serde_json::Value| r["scores"]["wmape"].as_f64().unwrap();
     assert!(
-        wmape(&rows[9]) < 1.1 * wmape(&rows[10]),
+        wmape(&rows[9]) <= wmape(&rows[10]),
         "{:?} vs {:?}",
         rows[9],
         rows[10]

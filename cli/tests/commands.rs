@@ -218,7 +218,8 @@ fn trace_and_render_with_bricks_composite_the_models_answers() {
     assert_ok(&o);
     let got: Vec<f64> = read_rows(&out).iter().map(|r| r.0).collect();
     let w = metrics::wmape(&actual, &got).unwrap();
-    assert!(w < 0.2, "bricks of 8: wMAPE {w}");
+    // Measured 0.045.
+    assert!(w < 0.055, "bricks of 8: wMAPE {w}");
     // A render with bricks (the linear code, exact at 4): every pixel against the library's exact
     // render of the same view.
     let png = d.join("n.png");

@@ -1,4 +1,4 @@
-//! The hostile inputs of issue 11, each through the release binary's front door: they crashed,
+//! Hostile inputs, each through the release binary's front door: they crashed,
 //! panicked, aborted, answered wrongly, overwrote an input or exited with the wrong status. Each
 //! test here failed on the code before the fix.
 
@@ -252,7 +252,7 @@ fn input_sized_allocations_are_refused_with_the_flag_and_the_bytes() {
         // The bytes it would need, in GiB or TiB.
         assert_bad_input(&o, &[mention, "iB of memory"]);
     }
-    // At the default budget, the hostile sizes of issue 11 are refused too (they need TiB).
+    // At the default budget, the hostile sizes are refused too (they need TiB).
     assert_bad_input(
         &voxtau(&["bench", "inference", "--model", &model, "--sizes", "1024"]),
         &["--sizes 1024", "TiB"],

@@ -921,7 +921,7 @@ mod tests {
         }
     }
 
-    /// The reproducers of issue 11: a subnormal direction component crashed the SIMD walk
+    /// Hostile reproducers: a subnormal direction component crashed the SIMD walk
     /// (NaN plane times let the index run out of the grid), panicked the brick walk, and gave
     /// whole-voxel errors; a component of 1e-300 did the same with voxels 2.5e8 wide.
     #[test]
@@ -1030,7 +1030,7 @@ mod tests {
                 }
             }
         }
-        // By hand: the ray of issue 11, in the plane x = 7/16 and through y–z edges, in a grid
+        // By hand: the hostile ray, in the plane x = 7/16 and through y–z edges, in a grid
         // occupied only where it passes diagonally next to its path.
         let g = VoxelGrid::from_fn([16; 3], Bounds::unit(), |[x, y, z]| {
             // The ray visits voxels (7, k, 13 + k); occupy their diagonal neighbours (7, k, 12 + k)

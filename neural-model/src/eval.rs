@@ -447,8 +447,8 @@ mod tests {
         assert_eq!(rows.len(), 3 * 6);
         for r in rows.iter().filter(|r| r.size <= 4) {
             // Both non-learned methods hold a grid of up to 4³ cells exactly.
-            assert!(r.block_mean.wmape.is_none_or(|w| w < 1e-6), "{r:?}");
-            assert!(r.linear_code.wmape.is_none_or(|w| w < 1e-5), "{r:?}");
+            assert!(r.block_mean.wmape.is_some_and(|w| w < 1e-6), "{r:?}");
+            assert!(r.linear_code.wmape.is_some_and(|w| w < 1e-5), "{r:?}");
             assert_eq!(r.block_mean.occlusion_agreement, Some(1.0));
             assert_eq!(r.linear_code.occlusion_agreement, Some(1.0));
         }

@@ -852,7 +852,7 @@ mod tests {
             Err(TrainError::ConfigModel { source, .. })
                 if matches!(*source, ModelError::InvalidConfig { field: "latent", .. })
         ));
-        // Every [training] value has a range: the hostile values of issue 11 among them.
+        // Every [training] value has a range, hostile values among them.
         for (from, to, field) in [
             (
                 "occlusion_weight = 0.1",

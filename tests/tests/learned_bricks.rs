@@ -83,8 +83,10 @@ fn composited_tau_and_occlusion_of_held_out_volumes_are_close_to_exact() {
     let model = committed();
     let cloud = voxel_grid::generate::octave_cloud(64, 3.0, 0x4e1d).unwrap();
     for (name, grid, bound) in [
-        ("multi-octave cloud", cloud, 0.02),
-        ("torus σ 30", torus(64, 30.0), 0.04),
+        // Measured: 0.0136 and 2e-20 (the torus fits whole within the budget); the model and
+        // the rays are fixed, so the margin is for other CPUs' rounding only.
+        ("multi-octave cloud", cloud, 0.015),
+        ("torus σ 30", torus(64, 30.0), 1e-9),
     ] {
         let comp = BrickCompositor::new(&model, &grid, demo_options(&grid)).unwrap();
         let stats = comp.stats();
@@ -173,6 +175,19 @@ fn the_learned_model_beats_the_linear_code_at_equal_bytes_on_held_out_bricks() {
         let code = Compositor::with_options(&linear, &grid, options).unwrap();
         let (a, _) = scores(&grid, &learned, &rays);
         let (b, _) = scores(&grid, &code, &rays);
+        // The same bytes but for the learned model's byte of octant flags per occupied brick.
+        let (learned_bytes, code_bytes) = (
+            learned.stats().representation_bytes,
+            code.stats().representation_bytes,
+        );
+        let occupied = grid
+            .split_into_bricks(8)
+            .unwrap()
+            .bricks
+            .iter()
+            .filter(|b| !b.is_empty)
+            .count();
+        assert_eq!(learned_bytes, code_bytes + occupied, "grid {seed}");
         assert!(a < b, "grid {seed}: learned {a} ≥ linear code {b}");
         learned_total += a;
         linear_total += b;
@@ -265,8 +280,10 @@ fn the_learned_model_beats_its_non_learned_control_where_bytes_are_scarce() {
     let cloud =
         voxel_grid::generate::generate(voxel_grid::generate::Shape::Cloud, 64, 8.0, 0x33).unwrap();
     for (name, grid, compression, ratio) in [
-        ("torus σ 30", &torus, 100, 0.8),
-        ("smooth cloud", &cloud, 40, 1.05),
+        // Measured: 0.33× on the torus, 0.98× on the smooth cloud (where each octant reads the
+        // interpolation its probes prefer).
+        ("torus σ 30", &torus, 100, 0.4),
+        ("smooth cloud", &cloud, 40, 1.0),
     ] {
         let options = at(grid, compression);
         let rays = rays(grid.bounds(), 4000, 5);

@@ -2,7 +2,7 @@
 //! that writes σ on the brick's own voxels, read by exact ray walks — the compositor's default
 //! representation.
 //!
-//! Why this shape (measured in BENCHMARKS.md, "issue 14"):
+//! Why this shape (measured in BENCHMARKS.md, "The learned brick model"):
 //! - **One byte per 2×2×2 block.** A brick of 8³ voxels is stored as 64 numbers (8-bit) and one
 //!   f32 σ scale: the bytes of the 4³ linear code. The default model's numbers are the blocks'
 //!   mean σ ([`Encoder::BlockMean`]): the code then holds each block's σ mass exactly (to 8

@@ -587,15 +587,37 @@ mod tests {
     use super::*;
 
     #[test]
-    fn block_mean_is_idempotent_and_wmape_is_zero_on_itself() {
-        let set = BrickSet::held_out(5, 8, 16, [0.5, 4.0]);
-        assert_eq!(set.wmape(&set.sigma), 0.0);
-        assert_eq!(set.occlusion_agreement(&set.sigma), 1.0);
-        let once = block_mean(&set.sigma);
-        let twice = block_mean(&once);
-        for (a, b) in once.iter().zip(&twice) {
-            assert!((a - b).abs() <= 1e-6 * a.abs().max(1.0));
+    fn block_means_and_wmape_match_their_definitions() {
+        // A linear field: each 2×2×2 block's mean is the field at the block's centre.
+        let n = WINDOW;
+        let field =
+            |x: usize, y: usize, z: usize| 1.0 + x as f32 + 10.0 * y as f32 + 100.0 * z as f32;
+        let sigma: Vec<f32> = (0..WINDOW_VOXELS)
+            .map(|v| field(v % n, (v / n) % n, v / (n * n)))
+            .collect();
+        let means = block_mean(&sigma);
+        for (v, &m) in means.iter().enumerate() {
+            let (x, y, z) = ((v % n) & !1, ((v / n) % n) & !1, (v / (n * n)) & !1);
+            let centre =
+                1.0 + (x as f32 + 0.5) + 10.0 * (y as f32 + 0.5) + 100.0 * (z as f32 + 0.5);
+            assert!(
+                (m - centre).abs() <= 1e-4 * centre,
+                "voxel {v}: {m} vs {centre}"
+            );
         }
+        let set = BrickSet::held_out(5, 8, 16, [0.5, 4.0]);
+        // A doubled estimate: τ̂ = τ², so the error is Σ(τ − τ²) / Σ τ, computed apart.
+        let doubled: Vec<f32> = set.sigma.iter().map(|v| 2.0 * v).collect();
+        let (mut num, mut den) = (0.0, 0.0);
+        for (b, chords) in &set.lines {
+            let od: f64 = chords
+                .iter()
+                .map(|&(c, l)| l * set.sigma[b * WINDOW_VOXELS + c as usize] as f64)
+                .sum();
+            num += (-od).exp() - (-2.0 * od).exp();
+            den += (-od).exp();
+        }
+        assert!((set.wmape(&doubled) - num / den).abs() < 1e-9 * (num / den));
         // An empty estimate: every τ̂ = 1, so the error is Σ(1 − τ) / Σ τ, computed apart.
         let zero = vec![0.0f32; set.sigma.len()];
         let (mut num, mut den) = (0.0, 0.0);

@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# Reruns the benchmarks BENCHMARKS.md reports, into bench-out/ (a release build first). The
+# peers of the codec benchmark need `apt-get install libnanovdb-tools xz-utils zstd hyperfine time`;
+# the meshes come from ../shared/models. About an hour on a 2-core machine; the cube-model
+# training it does not rerun (see docs/models.md).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+cargo build --release -p voxtau-cli
+voxtau="$PWD/target/release/voxtau"
+shared="$PWD/../shared/models"
+out="${1:-bench-out}"
+mkdir -p "$out"
+cd "$out"
+
+# The exact tracer.
+"$voxtau" bench trace > trace.md
+
+# The test volumes of the codec benchmark (validation volumes are not reported).
+"$voxtau" -q voxelize --mesh "$shared/stanford-bunny.obj" --res 64 --mode solid --sigma 30 --out bunny.vol
+for mesh in spot teapot suzanne; do
+  "$voxtau" -q voxelize --mesh "$shared/$mesh.obj" --res 64 --mode solid --sigma 3 --out "$mesh.vol"
+done
+"$voxtau" -q generate --shape cloud --res 64 --sigma 8 --seed 5 --out smooth.vol
+"$voxtau" -q generate --shape octave-cloud --res 128 --sigma 3 --seed 3 --out oc128.vol
+"$voxtau" -q generate --shape octave-cloud --res 256 --sigma 3 --seed 11 --out oc256.vol
+for v in bunny spot teapot suzanne smooth oc128 oc256; do
+  "$voxtau" -q bench codec --grid "$v.vol" --out "codec-$v" > /dev/null
+done
+
+# Tracing from the compact file: cold renders, peak memory, warm views.
+"$voxtau" -q encode --grid oc256.vol --out oc256.vtx --max-error 0.001
+hyperfine -N --warmup 2 --runs 15 --export-json render.json \
+  "$voxtau -q render --grid oc256.vol --phi 30 --theta 60 --out a.exr" \
+  "$voxtau -q render --grid oc256.vtx --phi 30 --theta 60 --out b.exr" \
+  "$voxtau -q render --grid oc256.vtx --cache-bytes 8000000 --phi 30 --theta 60 --out c.exr"
+for grid in "oc256.vol" "oc256.vtx" "oc256.vtx --cache-bytes 8000000"; do
+  # shellcheck disable=SC2086
+  /usr/bin/time -v "$voxtau" -q render --grid $grid --phi 30 --theta 60 --out d.exr 2>&1 |
+    grep "Maximum resident" | sed "s|^|$grid: |"
+done
+for grid in oc256.vol oc256.vtx; do
+  "$voxtau" -q compare --grid "$grid" --views 3 --size 512x512 --out "compare-$grid"
+done
+
+# Compositing: run time against error as the grid grows.
+for n in 64 128 256; do
+  "$voxtau" -q generate --shape octave-cloud --res "$n" --sigma 3 --seed 1 --out "oc$n-seed1.vol"
+  "$voxtau" -q bench tradeoff --grid "oc$n-seed1.vol" --bricks 8 --runs 3 --compression 25,40,100 --out "tradeoff-$n"
+done
+
+# Fuzzing, long runs.
+cd ..
+VOXTAU_FUZZ_CASES=1000000 VOXTAU_FUZZ_SEED=77 cargo test --release -p voxtau-tests --test fuzz fuzz_vtx -- --nocapture
+VOXTAU_FUZZ_CASES=300000 VOXTAU_FUZZ_SEED=20261215 cargo test --release -p voxtau-tests --test fuzz -- --nocapture
