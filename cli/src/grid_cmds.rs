@@ -144,7 +144,16 @@ pub fn info(args: InfoArgs, _ui: &Ui) -> Result<()> {
     let summary = summarise_grid(&args.grid, &args.read)?;
     print_line(&format!("file         {}", args.grid.display()));
     print_line(&describe(&summary));
-    if io::GridFormat::from_path(&args.grid)? == io::GridFormat::Vtx {
+    let format = io::GridFormat::from_path(&args.grid)?;
+    let traced = match format {
+        io::GridFormat::Vtx => "from the file, through a cache of decoded bricks",
+        io::GridFormat::Vdb if !compositor::volume::dense_is_chosen(summary.resolution) => {
+            "sparse: the occupied 8³ bricks (the dense array is over a quarter of the memory budget)"
+        }
+        _ => "dense: every voxel in memory",
+    };
+    print_line(&format!("traced       {traced}"));
+    if format == io::GridFormat::Vtx {
         let file = compositor::vtx::CompactFile::open(&args.grid).map_err(|source| {
             compositor::volume::VolumeError::Vtx {
                 path: args.grid.clone(),

@@ -247,3 +247,52 @@ fn export_mitsuba_writes_the_scene_and_its_grid_and_refuses_bad_flags() {
     );
     assert!(!other.exists() && !clash.exists() && !not_xml.exists());
 }
+
+#[test]
+fn a_vdb_whose_box_is_over_the_budget_is_traced_sparsely_and_refused_densely() {
+    // OpenVDB's sparse fixture: five voxels in a box of 210 × 201 × 301 (51 MB as dense f32).
+    let d = scratch("vdb-sparse-budget");
+    let vdb = fixture("sparse.vdb");
+    let rays = write(
+        &d,
+        "rays.csv",
+        b"ox,oy,oz,dx,dy,dz\n-100,0,0,1,0,0\n7,7,-100,0,0,1\n40,3,400,0,0,-1\n0,50,50,1,0,0\n",
+    );
+    let out = d.join("o.csv");
+    let limit = [("VOXTAU_MEMORY_LIMIT", "32M")];
+    let o = voxtau_with(&["info", vdb.to_str().unwrap()], &limit);
+    assert_ok(&o);
+    assert!(String::from_utf8_lossy(&o.stdout).contains("traced       sparse"));
+    assert_ok(&voxtau_with(
+        &[
+            "trace",
+            "--grid",
+            vdb.to_str().unwrap(),
+            "--rays",
+            &rays,
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        &limit,
+    ));
+    // Each ray crosses one voxel of the fixture along its unit edge (voxel centres at integer
+    // index coordinates, voxel size 1), or none.
+    let text = std::fs::read_to_string(&out).unwrap();
+    let depths: Vec<f64> = text
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(1).unwrap().parse().unwrap())
+        .collect();
+    assert_eq!(depths, [1.5, 0.125, 2.25, 0.0]);
+    // Forced dense (a .vol of it), the same budget refuses it, naming the bytes.
+    let o = voxtau_with(
+        &[
+            "convert",
+            vdb.to_str().unwrap(),
+            d.join("dense.vol").to_str().unwrap(),
+        ],
+        &limit,
+    );
+    assert_bad_input(&o, &["MiB"]);
+    assert!(!d.join("dense.vol").exists());
+}

@@ -65,6 +65,16 @@ pub fn default_cache_bytes() -> u64 {
     voxel_grid::budget::limit() / 2
 }
 
+/// Whether a grid read sparsely is traced densely instead: when its dense array is within a
+/// quarter of the memory budget. The dense walk reads a voxel with one load, the sparse walk
+/// with two (its brick's slot, then the voxel), so the dense grid is the faster wherever it
+/// fits comfortably; the sparse one holds grids whose box is far bigger than memory.
+pub fn dense_is_chosen(resolution: [usize; 3]) -> bool {
+    let voxels: u128 = resolution.iter().map(|&n| n as u128).product();
+    voxels <= voxel_grid::MAX_VOXELS as u128
+        && voxels * 4 <= voxel_grid::budget::limit() as u128 / 4
+}
+
 impl Volume {
     /// Opens the grid file at `path`: `.vol`, `.npy` (over `npy_bounds`, the unit cube when
     /// `None`), `.vdb` (grid `vdb_grid`, or the default one) or `.vtx` (traced through a cache of
@@ -90,6 +100,14 @@ impl Volume {
                 Ok(Volume::Compact(Box::new(
                     CompactGrid::new(file, cache).map_err(in_file)?,
                 )))
+            }
+            GridFormat::Vdb => {
+                let sparse = io::vdb::read_vdb_sparse(path, vdb_grid)?;
+                Ok(if dense_is_chosen(sparse.resolution()) {
+                    Volume::Dense(sparse.to_dense()?)
+                } else {
+                    Volume::Sparse(sparse)
+                })
             }
             _ => Ok(Volume::Dense(io::read_grid_named(
                 path, npy_bounds, vdb_grid,

@@ -148,6 +148,12 @@ fn pool_occupancy<T: BrickTable + ?Sized>(store: &T, size: usize) -> Vec<bool> {
     let mut occupied = vec![false; per_axis.iter().product()];
     let [nx, ny, nz] = store.bricks_per_axis();
     let (table, pool) = (store.table(), store.pool());
+    // Slots whose every voxel has medium (constant bricks, shared by many bricks): their bricks
+    // mark the cells they overlap without reading a voxel.
+    let full: Vec<bool> = pool
+        .chunks_exact(512)
+        .map(|v| v.iter().all(|&s| s > 0.0))
+        .collect();
     for bz in 0..nz {
         for by in 0..ny {
             for bx in 0..nx {
@@ -160,6 +166,19 @@ fn pool_occupancy<T: BrickTable + ?Sized>(store: &T, size: usize) -> Vec<bool> {
                 let range: [std::ops::Range<usize>; 3] = std::array::from_fn(|a| {
                     (b[a] * 8).saturating_sub(phase[a])..((b[a] + 1) * 8 - phase[a]).min(res[a])
                 });
+                if full[slot] {
+                    let cells: [std::ops::Range<usize>; 3] = std::array::from_fn(|a| {
+                        range[a].start / size..(range[a].end - 1) / size + 1
+                    });
+                    for z in cells[2].clone() {
+                        for y in cells[1].clone() {
+                            for x in cells[0].clone() {
+                                occupied[(z * per_axis[1] + y) * per_axis[0] + x] = true;
+                            }
+                        }
+                    }
+                    continue;
+                }
                 for z in range[2].clone() {
                     for y in range[1].clone() {
                         for x in range[0].clone() {

@@ -399,7 +399,7 @@ pub fn summarise(
     vdb_grid: Option<&str>,
 ) -> Result<GridSummary, IoError> {
     let (mut file, resolution, bounds) = match GridFormat::from_path(path)? {
-        GridFormat::Vdb => return Ok(GridSummary::of(&vdb::read_vdb(path, vdb_grid)?)),
+        GridFormat::Vdb => return Ok(vdb::read_vdb_sparse(path, vdb_grid)?.summary()),
         GridFormat::Vtx => {
             return Err(IoError::CompactFile {
                 path: path.to_owned(),

@@ -22,6 +22,7 @@ mod write;
 
 pub use write::write_vdb;
 
+use crate::sparse::{SparseBuilder, SparseGrid};
 use crate::{Bounds, DVec3, VoxelGrid};
 use std::path::Path;
 
@@ -91,6 +92,9 @@ pub enum VdbError {
         /// What is wrong.
         source: crate::GridError,
     },
+    /// The grid's bricks are more than a sparse grid holds, or than the memory budget allows.
+    #[error("grid cannot be held sparsely: {0}")]
+    Sparse(Box<crate::sparse::SparseError>),
     /// The grid cannot be written as a `.vdb` voxtau reads back.
     #[error("{0}")]
     NotWritable(String),
@@ -527,6 +531,35 @@ fn read_transform(cursor: &mut Cursor<'_>) -> Result<(f64, [f64; 3]), VdbError> 
 /// The grid named `name` of a `.vdb` file's bytes, dense over its active bounding box. Without a
 /// name: the grid called [`DEFAULT_GRID`], or the file's only grid.
 pub fn parse_vdb(data: &[u8], name: Option<&str>) -> Result<VoxelGrid, VdbError> {
+    let t = parse_tree(data, name)?;
+    dense(
+        &t.name,
+        &t.tiles,
+        &t.leaves,
+        t.background,
+        t.voxel_size,
+        t.translation,
+    )
+}
+
+/// The grid of [`parse_vdb`] as a sparse grid: leaves become bricks and tiles constant bricks,
+/// with no array over the active bounding box, which may be far bigger than memory.
+pub fn parse_vdb_sparse(data: &[u8], name: Option<&str>) -> Result<SparseGrid, VdbError> {
+    let t = parse_tree(data, name)?;
+    sparse(&t)
+}
+
+/// A float grid's tree as read: tiles, leaves with their values, and where it lies.
+struct Tree {
+    name: String,
+    tiles: Vec<Tile>,
+    leaves: Vec<Leaf>,
+    background: f32,
+    voxel_size: f64,
+    translation: [f64; 3],
+}
+
+fn parse_tree(data: &[u8], name: Option<&str>) -> Result<Tree, VdbError> {
     let mut cursor = Cursor::new(data);
     let (_version, grids) = read_descriptors(&mut cursor)?;
     let chosen = match name {
@@ -594,7 +627,7 @@ pub fn parse_vdb(data: &[u8], name: Option<&str>) -> Result<VoxelGrid, VdbError>
         half,
         background,
     };
-    let root_tiles = cursor.count("the root's tile count", 25)?;
+    let root_tiles = cursor.count("the root's tile count", 17)?;
     let root_children = cursor.count("the root's child count", 12 + 8192)?;
     let (mut tiles, mut leaves) = (Vec::new(), Vec::new());
     for _ in 0..root_tiles {
@@ -632,18 +665,22 @@ pub fn parse_vdb(data: &[u8], name: Option<&str>) -> Result<VoxelGrid, VdbError>
         }
         leaf.values = node_values(&mut cursor, &storage, &leaf.mask, 512)?;
     }
-    dense(name, &tiles, &leaves, background, voxel_size, translation)
+    Ok(Tree {
+        name: name.to_owned(),
+        tiles,
+        leaves,
+        background,
+        voxel_size,
+        translation,
+    })
 }
 
-/// The dense grid over the active bounding box of `tiles` and `leaves`.
-fn dense(
+/// The active bounding box (index space, inclusive) of `tiles` and `leaves`.
+fn active_box(
     name: &str,
     tiles: &[Tile],
     leaves: &[Leaf],
-    background: f32,
-    voxel_size: f64,
-    translation: [f64; 3],
-) -> Result<VoxelGrid, VdbError> {
+) -> Result<([i64; 3], [i64; 3]), VdbError> {
     let mut lo = [i64::MAX; 3];
     let mut hi = [i64::MIN; 3];
     let mut grow = |a: [i64; 3], b: [i64; 3]| {
@@ -664,6 +701,84 @@ fn dense(
     if lo[0] > hi[0] {
         return Err(VdbError::Empty(name.into()));
     }
+    Ok((lo, hi))
+}
+
+/// The world box of the index box `lo..=hi` (voxel centres at integer index coordinates).
+fn world_bounds(
+    name: &str,
+    (lo, hi): ([i64; 3], [i64; 3]),
+    voxel_size: f64,
+    translation: [f64; 3],
+) -> Result<Bounds, VdbError> {
+    let world = |i: usize, c: f64| c * voxel_size + translation[i];
+    let min = [0, 1, 2].map(|i| world(i, lo[i] as f64 - 0.5));
+    let max = [0, 1, 2].map(|i| world(i, hi[i] as f64 + 0.5));
+    Bounds::new(DVec3::from(min), DVec3::from(max)).map_err(|source| VdbError::InvalidGrid {
+        name: name.into(),
+        source,
+    })
+}
+
+/// The sparse grid over the active bounding box of `tree`: the lattice's phase puts OpenVDB's
+/// leaves (8³, at multiples of 8 in index space) on its bricks.
+fn sparse(tree: &Tree) -> Result<SparseGrid, VdbError> {
+    let name = tree.name.as_str();
+    let (lo, hi) = active_box(name, &tree.tiles, &tree.leaves)?;
+    let bounds = world_bounds(name, (lo, hi), tree.voxel_size, tree.translation)?;
+    let res = [0, 1, 2].map(|i| (hi[i] - lo[i] + 1) as usize);
+    let phase = lo.map(|l| l.rem_euclid(8) as usize);
+    let invalid = |e: crate::sparse::SparseError| match e {
+        crate::sparse::SparseError::Grid(source) => VdbError::InvalidGrid {
+            name: name.into(),
+            source,
+        },
+        other => VdbError::Sparse(Box::new(other)),
+    };
+    let mut b = SparseBuilder::new(res, bounds, phase).map_err(invalid)?;
+    let grid_range = |from: i64, to: i64, i: usize| {
+        let a = (from.max(lo[i]) - lo[i]) as usize;
+        let z = (to.min(hi[i]) - lo[i] + 1).max(0) as usize;
+        a..z.max(a)
+    };
+    if tree.background != 0.0 {
+        b.fill(std::array::from_fn(|i| 0..res[i]), tree.background)
+            .map_err(invalid)?;
+    }
+    for t in &tree.tiles {
+        let region = std::array::from_fn(|i| grid_range(t.origin[i], t.origin[i] + t.edge - 1, i));
+        b.fill(region, t.value).map_err(invalid)?;
+    }
+    let per_axis = b.bricks_per_axis();
+    for leaf in &tree.leaves {
+        // The leaf's brick, and its values x fastest (OpenVDB stores them x slowest); voxels
+        // outside the active box are dropped by the builder.
+        let brick: [i64; 3] =
+            std::array::from_fn(|i| (leaf.origin[i] - lo[i] + phase[i] as i64).div_euclid(8));
+        if (0..3).any(|i| brick[i] < 0 || brick[i] as usize >= per_axis[i]) {
+            continue;
+        }
+        let mut values = [0.0f32; crate::sparse::BRICK_VOXELS];
+        for (n, &v) in leaf.values.iter().enumerate() {
+            let (x, y, z) = (n >> 6, (n >> 3) & 7, n & 7);
+            values[(z * 8 + y) * 8 + x] = v;
+        }
+        b.insert(brick.map(|c| c as usize), &values)
+            .map_err(invalid)?;
+    }
+    Ok(b.finish())
+}
+
+/// The dense grid over the active bounding box of `tiles` and `leaves`.
+fn dense(
+    name: &str,
+    tiles: &[Tile],
+    leaves: &[Leaf],
+    background: f32,
+    voxel_size: f64,
+    translation: [f64; 3],
+) -> Result<VoxelGrid, VdbError> {
+    let (lo, hi) = active_box(name, tiles, leaves)?;
     let res = [0, 1, 2].map(|i| (hi[i] - lo[i] + 1) as u64);
     let count = res.iter().fold(1u128, |a, &r| a * r as u128);
     if count > crate::MAX_VOXELS as u128 {
@@ -704,15 +819,20 @@ fn dense(
             }
         }
     }
-    let world = |i: usize, c: f64| c * voxel_size + translation[i];
-    let min = [0, 1, 2].map(|i| world(i, lo[i] as f64 - 0.5));
-    let max = [0, 1, 2].map(|i| world(i, hi[i] as f64 + 0.5));
-    let invalid = |source| VdbError::InvalidGrid {
+    let bounds = world_bounds(name, (lo, hi), voxel_size, translation)?;
+    VoxelGrid::new(res, bounds, sigma).map_err(|source| VdbError::InvalidGrid {
         name: name.into(),
         source,
-    };
-    let bounds = Bounds::new(DVec3::from(min), DVec3::from(max)).map_err(invalid)?;
-    VoxelGrid::new(res, bounds, sigma).map_err(invalid)
+    })
+}
+
+/// Reads grid `name` of the `.vdb` file at `path` as a sparse grid (see [`parse_vdb_sparse`]).
+pub fn read_vdb_sparse(path: &Path, name: Option<&str>) -> Result<SparseGrid, super::IoError> {
+    let data = read_file(path)?;
+    parse_vdb_sparse(&data, name).map_err(|source| super::IoError::Vdb {
+        path: path.to_owned(),
+        source,
+    })
 }
 
 /// Reads grid `name` of the `.vdb` file at `path` (see [`parse_vdb`] for `None`).

@@ -90,6 +90,56 @@ fn every_fixture_reads_back_voxel_for_voxel_and_bounds_for_bounds() {
 }
 
 #[test]
+fn every_fixture_reads_sparsely_to_the_same_voxels() {
+    for (file, grids) in [
+        ("block", &["density"][..]),
+        ("sparse", &["density"]),
+        ("several", &["density", "temperature", "smoke"]),
+        ("half", &["density"]),
+        ("translated", &["density"]),
+        ("far", &["density"]),
+    ] {
+        let data = fixture(&format!("{file}.vdb"));
+        for name in grids {
+            let sparse = parse_vdb_sparse(&data, Some(name)).unwrap();
+            let dense = sparse.to_dense().unwrap();
+            check_against_openvdb(file, name, &dense);
+            assert_eq!(
+                dense,
+                parse_vdb(&data, Some(name)).unwrap(),
+                "{file}/{name}"
+            );
+        }
+    }
+}
+
+#[test]
+fn a_root_tile_is_one_constant_region() {
+    // OpenVDB's FloatGrid.fill of 4096³ voxels: one active tile of the root, nothing else. (Held
+    // sparsely it is 512³ shared bricks, half a GB of table: the parse alone is checked here.)
+    let tree = parse_tree(&fixture("roottile.vdb"), None).unwrap();
+    assert!(tree.leaves.is_empty());
+    assert_eq!(tree.tiles.len(), 1);
+    let t = &tree.tiles[0];
+    assert_eq!(
+        (t.origin, t.edge, t.value, t.active),
+        ([0; 3], 4096, 1.0, true)
+    );
+    let (lo, hi) = active_box("density", &tree.tiles, &tree.leaves).unwrap();
+    let expected: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(fixture_dir().join("roottile.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(lo, coord(&expected["density"]["index_min"]));
+    assert_eq!(hi, coord(&expected["density"]["index_max"]));
+    // Densely it is refused by size, naming the box.
+    let e = parse_vdb(&fixture("roottile.vdb"), None)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("4096, 4096, 4096"), "{e}");
+}
+
+#[test]
 fn a_grid_far_from_the_origin_keeps_cubic_voxels_and_refuses_a_vol() {
     // OpenVDB's fixture: voxel size 0.1 at index z = -2,000,000, world z near -200,000.
     let grid = parse_vdb(&fixture("far.vdb"), None).unwrap();

@@ -112,3 +112,9 @@ vdb.write(os.path.join(HERE, "vector.vdb"), grids=[vector])
 # box (z near -200,000) f32 cannot hold to the voxel size.
 far = rng.uniform(0.5, 3.0, (10, 12, 14))
 write("far", [grid_from_array("density", far, origin=(0, 0, -2000000), voxel_size=0.1)])
+
+# One active root tile (4096³ voxels of σ 1): no leaves, no internal nodes.
+root = vdb.FloatGrid(0.0)
+root.name = "density"
+root.fill((0, 0, 0), (4095, 4095, 4095), 1.0, True)
+write("roottile", [root])
