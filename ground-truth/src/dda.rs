@@ -89,11 +89,11 @@ const FAR_DIAGONALS: f64 = 4.0;
 /// place plus `2⁻⁹⁶·D / h`, with `h` the smallest voxel edge — f64-exact up to `D ≈ 10¹⁶` voxels,
 /// 10⁻⁹ relative at `D ≈ 10²³` voxels (`tests/tests/tracer_exactness.rs` checks this bound
 /// against exact rational arithmetic from 2 to 10²² box diagonals). Whether a ray passing within
-/// `2⁻⁵⁰·D` of the box's edge hits it at all is decided in f64. The entry point of a far ray is
-/// then rounded once to f64 grid coordinates, which moves its crossings of axis `a` by up to an
-/// ulp of the coordinate over `|d_a|` (unit direction): for a ray nearly parallel to a voxel
-/// plane that is an absolute error of up to `2·σ_max·(n_a + 1)·2⁻⁵²·n_a·h_a / |d_a|` (2·10⁻⁸
-/// relative at 5·10⁵ diagonals with `d_a = 10⁻⁹`; the fuzz target `far origins` checks it).
+/// `2⁻⁵⁰·D` of the box's edge hits it at all is decided in f64. The distance from the entry to the
+/// first plane of each axis is taken from the entry in double-double wherever rounding the entry
+/// would be magnified (a far ray, or a direction component below 10⁻⁴), so a ray nearly parallel
+/// to the voxel planes keeps its crossings (the fuzz target `far origins` checks 10⁻⁹ within 10⁶
+/// diagonals against exact rational arithmetic).
 pub struct Tracer<S> {
     store: S,
     /// The world box.
@@ -289,6 +289,24 @@ impl<S: VoxelStore> Tracer<S> {
                 }
                 // The exact grid coordinate, only where the rounded one is too near a plane.
                 _ => match self.cell_of(a, e.origin[a]) {
+                    // Rounding the entry point moves the crossings of axis `a` by its error over
+                    // |d_a|: where that could matter (a far entry, a direction nearly along the
+                    // planes) the plane ahead's distance is taken from the entry in
+                    // double-double.
+                    Some(k) if e.dir[a] != 0.0 && (e.far.is_some() || e.dir[a].abs() < 1e-4) => {
+                        let x = match e.far {
+                            Some(local) => local[a],
+                            None => {
+                                Dd::diff(e.ray_origin[a], self.lo[a]).add(Dd::prod(e.dir[a], e.t0))
+                            }
+                        };
+                        let next = if e.dir[a] > 0.0 { k + 1 } else { k };
+                        let plane = Dd::diff(self.hi[a], self.lo[a])
+                            .mul(next as f64)
+                            .div(n as f64);
+                        ahead[a] = Some(plane.sub(x).value().abs());
+                        k
+                    }
                     Some(k) => k,
                     None => {
                         let x = match e.far {

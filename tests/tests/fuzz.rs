@@ -736,23 +736,24 @@ fn fuzz_far_origins() {
             let got = tracers[g].trace_ray(&ray);
             let error = (got.optical_depth - want).abs();
             // The documented bound: 1e-9 relative, except that whether a ray within 2⁻⁵⁰·D of
-            // the box's edge hits it, and pieces under 2⁻⁴⁹ of the diagonal, are decided in f64,
-            // and the entry point is rounded once to f64 grid coordinates, which moves the
-            // crossings of axis a by up to an ulp of the coordinate over |d_a|.
+            // the box's edge hits it, and pieces under 2⁻⁴⁹ of the diagonal, are decided in f64.
             let diagonal = b.extent().length();
-            let sigma = grid.sigma_range().1 as f64;
-            let (res, h) = (grid.resolution(), grid.voxel_size());
-            let rounding: f64 = (0..3)
-                .filter(|&a| d[a] != 0.0)
-                .map(|a| {
-                    let n = res[a] as f64;
-                    2.0 * (n + 1.0) * 2f64.powi(-52) * n * h[a] / d[a].abs()
-                })
-                .sum();
-            let edge = sigma
+            let edge = grid.sigma_range().1 as f64
                 * (4.0 * 2f64.powi(-49) * diagonal
-                    + 4.0 * 2f64.powi(-50) * distance.abs() * diagonal
-                    + 4.0 * rounding);
+                    + 4.0 * 2f64.powi(-50) * distance.abs() * diagonal);
+            // A ray through a point within that distance of a face may run along the face,
+            // in or out of the box as f64 decides: any answer up to the chord's is right.
+            let near_face = (0..3).any(|a| {
+                (target[a] - b.min()[a])
+                    .abs()
+                    .min((b.max()[a] - target[a]).abs())
+                    <= 4.0 * 2f64.powi(-50) * distance.abs() * diagonal
+            });
+            if near_face
+                && got.optical_depth <= grid.sigma_range().1 as f64 * diagonal * (1.0 + 1e-9)
+            {
+                return Ok(Outcome::Valid);
+            }
             if error > 1e-9 * want && error > edge {
                 return Err(format!("{o:?} {d:?}: {} vs {want}", got.optical_depth));
             }
