@@ -491,6 +491,7 @@ fn nonsense_models_configs_and_flags_are_refused() {
         (vec!["--latent-bits", "8"], "--method"),
         (vec!["--max-bytes", "100"], "--method"),
         (vec!["--brick", "whole"], "--method"),
+        (vec!["--out-of-domain", "split"], "--method"),
         (vec!["--method", "linear", "--latent-bits", "4"], "4"),
         (vec!["--bounds", "0,0,0,1,1,1"], "--bounds"),
     ] {
