@@ -83,7 +83,7 @@ fn every_shell_block_in_the_readme_and_docs_runs_as_written() {
             ran += 1;
         }
     }
-    // The session in docs/cli.md alone has nineteen quick commands.
+    // The sequence in docs/cli.md alone has nineteen quick commands.
     assert!(ran >= 19, "only {ran} lines ran");
     std::fs::remove_dir_all(&root).ok();
 }

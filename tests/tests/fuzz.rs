@@ -491,6 +491,19 @@ fn tracer_grids() -> Vec<VoxelGrid> {
     ]
 }
 
+/// A tracer of each grid in each skipping mode, `[grid][mode]`.
+fn tracers_per_mode<'a>(grids: &'a [VoxelGrid], modes: &[Skipping]) -> Vec<Vec<DdaTracer<'a>>> {
+    grids
+        .iter()
+        .map(|g| {
+            modes
+                .iter()
+                .map(|&m| DdaTracer::with_options(g, m, None).unwrap())
+                .collect()
+        })
+        .collect()
+}
+
 #[test]
 fn fuzz_the_tracer_against_the_plane_crossing_integrator() {
     let grids = tracer_grids();
@@ -503,15 +516,7 @@ fn fuzz_the_tracer_against_the_plane_crossing_integrator() {
         Skipping::BrickBvh { brick_size: 2 },
         Skipping::BrickBvh { brick_size: 8 },
     ];
-    let tracers: Vec<Vec<DdaTracer<'_>>> = grids
-        .iter()
-        .map(|g| {
-            modes
-                .iter()
-                .map(|&m| DdaTracer::with_options(g, m, None).unwrap())
-                .collect()
-        })
-        .collect();
+    let tracers = tracers_per_mode(&grids, &modes);
     // A case is a grid index and six f64 (origin, direction), mutated as bytes: NaN, ±∞,
     // subnormals and huge values land in the components.
     let ray = |grid: u8, v: [f64; 6]| {
@@ -617,15 +622,7 @@ fn fuzz_axis_rays_beside_voxel_planes() {
         Skipping::BrickDda { brick_size: 2 },
         Skipping::BrickBvh { brick_size: 1 },
     ];
-    let tracers: Vec<Vec<DdaTracer<'_>>> = grids
-        .iter()
-        .map(|g| {
-            modes
-                .iter()
-                .map(|&m| DdaTracer::with_options(g, m, None).unwrap())
-                .collect()
-        })
-        .collect();
+    let tracers = tracers_per_mode(&grids, &modes);
     let corpus = vec![
         vec![0, 2, 6, 1, 0xff, 0, 0],
         vec![1, 0, 2, 2, 1, 0xfe, 1],

@@ -265,11 +265,7 @@ impl CompactGrid {
     fn coded_in_chunk(&self, c: usize) -> usize {
         let header = &self.file.header;
         let dims = header.chunks();
-        let cc = [
-            c % dims[0],
-            (c / dims[0]) % dims[1],
-            c / (dims[0] * dims[1]),
-        ];
+        let cc = voxel_grid::unflatten(c, dims);
         super::file::chunk_bricks(header, cc)
             .filter(|&i| self.file.index.classes[i] == CODED)
             .count()
@@ -360,11 +356,7 @@ impl CompactGrid {
         let decoded: Vec<_> = missing
             .par_iter()
             .map(|&c| {
-                let cc = [
-                    c % dims[0],
-                    (c / dims[0]) % dims[1],
-                    c / (dims[0] * dims[1]),
-                ];
+                let cc = voxel_grid::unflatten(c, dims);
                 self.file.decode_chunk(cc).map(|bricks| (c, bricks))
             })
             .collect::<Result<_, _>>()?;

@@ -375,11 +375,7 @@ pub(crate) fn decode_index(
     let mut chunks = vec![(0u64, 0u32, ChunkKind::Predicted); chunk_dims.iter().product()];
     let mut offset = data_start;
     for (c, slot) in chunks.iter_mut().enumerate() {
-        let cc = [
-            c % chunk_dims[0],
-            (c / chunk_dims[0]) % chunk_dims[1],
-            c / (chunk_dims[0] * chunk_dims[1]),
-        ];
+        let cc = voxel_grid::unflatten(c, chunk_dims);
         if !chunk_bricks(header, cc).any(|i| classes[i] == CODED) {
             continue;
         }

@@ -251,11 +251,7 @@ fn encode_once(grid: &SparseGrid, params: &Params, constants: &[f32]) -> (Vec<u8
     let coded: Vec<(CodedChunk, [usize; 3])> = (0..chunk_dims.iter().product::<usize>())
         .into_par_iter()
         .filter_map(|c| {
-            let cc = [
-                c % chunk_dims[0],
-                (c / chunk_dims[0]) % chunk_dims[1],
-                c / (chunk_dims[0] * chunk_dims[1]),
-            ];
+            let cc = voxel_grid::unflatten(c, chunk_dims);
             encode_chunk(grid, &header, &classes, cc)
         })
         .collect();
@@ -762,31 +758,16 @@ impl CompactFile {
                 k => s.add_repeated(header.constants[(k - 2) as usize], in_grid(i)),
             }
         }
-        let dims = header.chunks();
-        let all: Vec<[usize; 3]> = (0..dims.iter().product::<usize>())
-            .map(|c| {
-                [
-                    c % dims[0],
-                    (c / dims[0]) % dims[1],
-                    c / (dims[0] * dims[1]),
-                ]
-            })
-            .collect();
-        for batch in all.chunks(64) {
-            let decoded: Vec<_> = batch
-                .par_iter()
-                .map(|&c| self.decode_chunk(c))
-                .collect::<Result<_, _>>()?;
-            for (i, voxels) in decoded.into_iter().flatten() {
-                let r = inside(header, brick_coords(header, i));
-                for z in r[2].0..r[2].1 {
-                    for y in r[1].0..r[1].1 {
-                        let row = (z * BRICK + y) * BRICK;
-                        s.add(&voxels[row + r[0].0..row + r[0].1]);
-                    }
+        self.each_coded_brick(|i, voxels| {
+            let r = inside(header, brick_coords(header, i));
+            for z in r[2].0..r[2].1 {
+                for y in r[1].0..r[1].1 {
+                    let row = (z * BRICK + y) * BRICK;
+                    s.add(&voxels[row + r[0].0..row + r[0].1]);
                 }
             }
-        }
+            Ok(())
+        })?;
         s.add_repeated(0.0, empty);
         Ok(s)
     }
@@ -914,26 +895,30 @@ impl CompactFile {
                 builder.insert(b, &[v; BRICK_VOXELS])?;
             }
         }
-        let dims = header.chunks();
+        self.each_coded_brick(|i, voxels| Ok(builder.insert(brick_coords(header, i), voxels)?))?;
+        Ok(builder.finish())
+    }
+
+    /// Calls `each` with the lattice index and voxels of every coded brick, decoding a batch of
+    /// chunks at a time in parallel (so memory holds one batch, not the file's bricks).
+    fn each_coded_brick(
+        &self,
+        mut each: impl FnMut(usize, &[f32; BRICK_VOXELS]) -> Result<(), VtxError>,
+    ) -> Result<(), VtxError> {
+        let dims = self.header.chunks();
         let all: Vec<[usize; 3]> = (0..dims.iter().product::<usize>())
-            .map(|c| {
-                [
-                    c % dims[0],
-                    (c / dims[0]) % dims[1],
-                    c / (dims[0] * dims[1]),
-                ]
-            })
+            .map(|c| voxel_grid::unflatten(c, dims))
             .collect();
-        for batch in all.chunks(256) {
+        for batch in all.chunks(64) {
             let decoded: Vec<_> = batch
                 .par_iter()
                 .map(|&c| self.decode_chunk(c))
                 .collect::<Result<_, _>>()?;
             for (i, voxels) in decoded.into_iter().flatten() {
-                builder.insert(brick_coords(header, i), &voxels)?;
+                each(i, &voxels)?;
             }
         }
-        Ok(builder.finish())
+        Ok(())
     }
 }
 

@@ -71,16 +71,19 @@ fn check_against_openvdb(file: &str, name: &str, grid: &VoxelGrid) {
     }
 }
 
+/// The readable fixtures OpenVDB wrote, and the grids in each.
+const FIXTURES: &[(&str, &[&str])] = &[
+    ("block", &["density"]),
+    ("sparse", &["density"]),
+    ("several", &["density", "temperature", "smoke"]),
+    ("half", &["density"]),
+    ("translated", &["density"]),
+    ("far", &["density"]),
+];
+
 #[test]
 fn every_fixture_reads_back_voxel_for_voxel_and_bounds_for_bounds() {
-    for (file, grids) in [
-        ("block", &["density"][..]),
-        ("sparse", &["density"]),
-        ("several", &["density", "temperature", "smoke"]),
-        ("half", &["density"]),
-        ("translated", &["density"]),
-        ("far", &["density"]),
-    ] {
+    for &(file, grids) in FIXTURES {
         let data = fixture(&format!("{file}.vdb"));
         for name in grids {
             let grid = parse_vdb(&data, Some(name)).unwrap();
@@ -91,14 +94,7 @@ fn every_fixture_reads_back_voxel_for_voxel_and_bounds_for_bounds() {
 
 #[test]
 fn every_fixture_reads_sparsely_to_the_same_voxels() {
-    for (file, grids) in [
-        ("block", &["density"][..]),
-        ("sparse", &["density"]),
-        ("several", &["density", "temperature", "smoke"]),
-        ("half", &["density"]),
-        ("translated", &["density"]),
-        ("far", &["density"]),
-    ] {
+    for &(file, grids) in FIXTURES {
         let data = fixture(&format!("{file}.vdb"));
         for name in grids {
             let sparse = parse_vdb_sparse(&data, Some(name)).unwrap();
