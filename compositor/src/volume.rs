@@ -101,14 +101,12 @@ impl Volume {
                     CompactGrid::new(file, cache).map_err(in_file)?,
                 )))
             }
-            GridFormat::Vdb => {
-                let sparse = io::vdb::read_vdb_sparse(path, vdb_grid)?;
-                Ok(if dense_is_chosen(sparse.resolution()) {
-                    Volume::Dense(sparse.to_dense()?)
-                } else {
-                    Volume::Sparse(sparse)
-                })
-            }
+            GridFormat::Vdb => Ok(
+                match io::vdb::read_vdb_choosing(path, vdb_grid, dense_is_chosen)? {
+                    io::vdb::VdbGrid::Dense(g) => Volume::Dense(g),
+                    io::vdb::VdbGrid::Sparse(g) => Volume::Sparse(g),
+                },
+            ),
             _ => Ok(Volume::Dense(io::read_grid_named(
                 path, npy_bounds, vdb_grid,
             )?)),

@@ -835,6 +835,46 @@ pub fn read_vdb_sparse(path: &Path, name: Option<&str>) -> Result<SparseGrid, su
     })
 }
 
+/// A `.vdb` grid as [`read_vdb_choosing`] built it.
+pub enum VdbGrid {
+    /// Every voxel of the active bounding box.
+    Dense(VoxelGrid),
+    /// The occupied bricks and tiles.
+    Sparse(SparseGrid),
+}
+
+/// Reads grid `name` of the `.vdb` file at `path` once, dense where `dense(resolution)` says so
+/// (the active bounding box's voxels) and sparse otherwise, building only the one chosen.
+pub fn read_vdb_choosing(
+    path: &Path,
+    name: Option<&str>,
+    dense: impl FnOnce([usize; 3]) -> bool,
+) -> Result<VdbGrid, super::IoError> {
+    let data = read_file(path)?;
+    let in_file = |source| super::IoError::Vdb {
+        path: path.to_owned(),
+        source,
+    };
+    let t = parse_tree(&data, name).map_err(in_file)?;
+    let (lo, hi) = active_box(&t.name, &t.tiles, &t.leaves).map_err(in_file)?;
+    let resolution = std::array::from_fn(|i| (hi[i] - lo[i] + 1) as usize);
+    Ok(if dense(resolution) {
+        VdbGrid::Dense(
+            self::dense(
+                &t.name,
+                &t.tiles,
+                &t.leaves,
+                t.background,
+                t.voxel_size,
+                t.translation,
+            )
+            .map_err(in_file)?,
+        )
+    } else {
+        VdbGrid::Sparse(sparse(&t).map_err(in_file)?)
+    })
+}
+
 /// Reads grid `name` of the `.vdb` file at `path` (see [`parse_vdb`] for `None`).
 pub fn read_vdb(path: &Path, name: Option<&str>) -> Result<VoxelGrid, super::IoError> {
     let data = read_file(path)?;
