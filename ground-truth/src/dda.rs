@@ -287,46 +287,44 @@ impl<S: VoxelStore> Tracer<S> {
                         n - 1
                     }
                 }
-                // The exact grid coordinate, only where the rounded one is too near a plane.
-                _ => match self.cell_of(a, e.origin[a]) {
-                    // Rounding the entry point moves the crossings of axis `a` by its error over
-                    // |d_a|: where that could matter (a far entry, a direction nearly along the
-                    // planes) the plane ahead's distance is taken from the entry in
-                    // double-double.
-                    Some(k) if e.dir[a] != 0.0 && (e.far.is_some() || e.dir[a].abs() < 1e-4) => {
-                        let x = match e.far {
-                            Some(local) => local[a],
-                            None => {
-                                Dd::diff(e.ray_origin[a], self.lo[a]).add(Dd::prod(e.dir[a], e.t0))
-                            }
-                        };
+                _ => {
+                    // The entry's grid coordinate in double-double, and the exact distance from
+                    // it to the plane ahead of cell `k`.
+                    let exact_x = || match e.far {
+                        Some(local) => local[a],
+                        None => Dd::diff(e.ray_origin[a], self.lo[a]).add(Dd::prod(e.dir[a], e.t0)),
+                    };
+                    let plane_ahead = |k: i64, x: Dd| {
                         let next = if e.dir[a] > 0.0 { k + 1 } else { k };
                         let plane = Dd::diff(self.hi[a], self.lo[a])
                             .mul(next as f64)
                             .div(n as f64);
-                        ahead[a] = Some(plane.sub(x).value().abs());
-                        k
-                    }
-                    Some(k) => k,
-                    None => {
-                        let x = match e.far {
-                            Some(local) => local[a],
-                            None => {
-                                Dd::diff(e.ray_origin[a], self.lo[a]).add(Dd::prod(e.dir[a], e.t0))
-                            }
-                        };
-                        let k = exact_cell(x, self.lo[a], self.hi[a], n, e.dir[a] < 0.0);
-                        // The plane ahead is as near as rounding: its distance, exactly.
-                        if e.dir[a] != 0.0 {
-                            let next = if e.dir[a] > 0.0 { k + 1 } else { k };
-                            let plane = Dd::diff(self.hi[a], self.lo[a])
-                                .mul(next as f64)
-                                .div(n as f64);
-                            ahead[a] = Some(plane.sub(x).value().abs());
+                        plane.sub(x).value().abs()
+                    };
+                    match self.cell_of(a, e.origin[a]) {
+                        // Rounding the entry point moves the crossings of axis `a` by its error
+                        // over |d_a|: where that could matter (a far entry, a direction nearly
+                        // along the planes) the plane ahead's distance is taken from the entry
+                        // in double-double.
+                        Some(k)
+                            if e.dir[a] != 0.0 && (e.far.is_some() || e.dir[a].abs() < 1e-4) =>
+                        {
+                            ahead[a] = Some(plane_ahead(k, exact_x()));
+                            k
                         }
-                        k
+                        Some(k) => k,
+                        // The exact cell, where the rounded coordinate is too near a plane; the
+                        // plane ahead is as near as rounding: its distance, exactly.
+                        None => {
+                            let x = exact_x();
+                            let k = exact_cell(x, self.lo[a], self.hi[a], n, e.dir[a] < 0.0);
+                            if e.dir[a] != 0.0 {
+                                ahead[a] = Some(plane_ahead(k, x));
+                            }
+                            k
+                        }
                     }
-                },
+                }
             };
         }
         RayFrame::new(self, e.origin, cell, e.dir, e.inv, ahead)
