@@ -28,6 +28,29 @@ pub enum BenchCommand {
     /// The compact file against the volume compressors (NanoVDB's quantised codecs zipped, xz,
     /// zstd, OpenVDB) on one set of rays: bytes on disk against τ error, with a plot.
     Codec(crate::bench_codec::BenchCodecArgs),
+    /// The sparse walk against the dense one: exact rays/s on the same rays, same run, over
+    /// octave clouds at several occupancies, with their memory and a check that the answers are
+    /// bit-identical.
+    Sparse(BenchSparseArgs),
+}
+
+#[derive(Args)]
+pub struct BenchSparseArgs {
+    /// Voxels per axis of the octave clouds (at most 1024: each is also held dense).
+    #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u64).range(8..=1024))]
+    res: u64,
+    /// Occupancies, comma-separated fractions in (0, 1].
+    #[arg(long, value_delimiter = ',', default_value = "0.05,0.2,0.6")]
+    occupancy: Vec<f64>,
+    /// The clouds' seed.
+    #[arg(long, default_value_t = 11)]
+    seed: u64,
+    /// Rays per cloud.
+    #[arg(long, default_value_t = 1_000_000)]
+    rays: usize,
+    /// Timed runs of each walk, alternating (the median is reported), 1 to 100.
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..=100))]
+    runs: u32,
 }
 
 #[derive(Args)]
@@ -140,7 +163,75 @@ pub fn run(command: BenchCommand, ui: &Ui) -> Result<()> {
         BenchCommand::Inference(args) => bench_inference(args, ui),
         BenchCommand::Tradeoff(args) => bench_tradeoff(args, ui),
         BenchCommand::Codec(args) => crate::bench_codec::run(args, ui),
+        BenchCommand::Sparse(args) => bench_sparse(args, ui),
     }
+}
+
+fn bench_sparse(args: BenchSparseArgs, ui: &Ui) -> Result<()> {
+    use voxel_grid::generate::{Shape, generate_sparse};
+    if let Some(bad) = args.occupancy.iter().find(|f| !(**f > 0.0 && **f <= 1.0)) {
+        return Err(crate::shared::failure::bad_argument(format!(
+            "--occupancy {bad}: occupancies are fractions in (0, 1]"
+        )));
+    }
+    voxel_grid::budget::check_items::<[u8; 96]>(
+        format!("{} rays (--rays)", args.rays),
+        args.rays as u128,
+    )?;
+    let res = args.res as usize;
+    print_line(&format!(
+        "octave clouds {res}³ (seed {}), {} random rays each, exact τ with automatic skipping on {} threads, median of {} alternating runs\n",
+        args.seed,
+        args.rays,
+        rayon::current_num_threads(),
+        args.runs
+    ));
+    print_line(
+        "| occupancy | occupied bricks | dense bytes | sparse bytes | dense rays/s | sparse rays/s | sparse / dense | answers |",
+    );
+    print_line("| --- | --- | --- | --- | --- | --- | --- | --- |");
+    let bar = ui.bar(args.occupancy.len() as u64, "benchmarking");
+    for &target in &args.occupancy {
+        let sparse = generate_sparse(Shape::OctaveCloud, res, 4.0, args.seed, Some(target))?;
+        let dense = sparse.to_dense()?;
+        let rays = random_rays(&dense, args.rays, 42);
+        let dense_tracer = DdaTracer::with_options(&dense, Skipping::Auto, None)?;
+        let sparse_tracer = ground_truth::Tracer::build(&sparse, Skipping::Auto, None)?;
+        let (mut dense_times, mut sparse_times) = (Vec::new(), Vec::new());
+        let mut identical = true;
+        for _ in 0..args.runs {
+            let start = Instant::now();
+            let want = dense_tracer.trace_rays(&rays);
+            dense_times.push(start.elapsed().as_secs_f64());
+            let start = Instant::now();
+            let got = sparse_tracer.trace_rays(&rays);
+            sparse_times.push(start.elapsed().as_secs_f64());
+            identical &= want.iter().zip(&got).all(|(a, b)| {
+                a.tau.to_bits() == b.tau.to_bits()
+                    && a.optical_depth.to_bits() == b.optical_depth.to_bits()
+                    && a.occluded == b.occluded
+            });
+        }
+        let (d, s) = (median(dense_times), median(sparse_times));
+        let [nx, ny, nz] = sparse.bricks_per_axis();
+        bar.suspend(|| {
+            print_line(&format!(
+                "| {:.1}% (asked {:.0}%) | {:.1}% | {:.1} MB | {:.1} MB | {:.2} M | {:.2} M | {:.2}× | {} |",
+                100.0 * dense.occupied_count() as f64 / dense.voxel_count() as f64,
+                100.0 * target,
+                100.0 * sparse.occupied_bricks() as f64 / (nx * ny * nz) as f64,
+                dense.voxel_count() as f64 * 4.0 / 1e6,
+                sparse.memory_bytes() as f64 / 1e6,
+                rays.len() as f64 / d / 1e6,
+                rays.len() as f64 / s / 1e6,
+                d / s,
+                if identical { "bit-identical" } else { "DIFFER" }
+            ))
+        });
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    Ok(())
 }
 
 fn bench_inference(args: BenchInferenceArgs, ui: &Ui) -> Result<()> {

@@ -3,7 +3,7 @@
 use crate::shared::args::{GridRead, parse_bounds};
 use crate::shared::describe::describe;
 use crate::shared::failure::{Result, bad_argument};
-use crate::shared::load::{read_grid, read_volume, summarise_grid};
+use crate::shared::load::{read_volume, summarise_grid};
 use crate::shared::paths::check_distinct;
 use crate::shared::progress::{Ui, print_line};
 use clap::{Args, ValueEnum};
@@ -89,7 +89,8 @@ pub struct ConvertArgs {
     read: GridRead,
 }
 
-/// Reads whole and writes atomically: a failed conversion leaves no output, never touches the
+/// Reads once (dense, or sparse when the dense array would be large) and writes atomically, a
+/// sparse grid without its dense array: a failed conversion leaves no output, never touches the
 /// input. A `.vdb` read back gives its active bounding box, so converting to `.vdb` and back drops
 /// an empty border (the voxels keep their world positions).
 pub fn convert(args: ConvertArgs, ui: &Ui) -> Result<()> {
@@ -112,8 +113,13 @@ pub fn convert(args: ConvertArgs, ui: &Ui) -> Result<()> {
         ui.say_with(|| describe(&volume.summary().expect("a volume just read has a summary")));
         return Ok(());
     }
-    let grid = read_grid(&args.input, &args.read)?;
-    match io::write_grid(&args.output, &grid) {
+    // Held as read (dense, or sparse when large), and written without densifying.
+    let volume = read_volume(&args.input, &args.read, None)?;
+    let written = match &volume {
+        compositor::volume::Volume::Dense(grid) => io::write_grid(&args.output, grid),
+        _ => io::write_sparse_grid(&args.output, &*volume.sparse()?),
+    };
+    match written {
         Err(io::IoError::VdbUnwritable { source, .. }) => {
             return Err(bad_argument(format!(
                 "'{}' cannot be converted to .vdb: {source}",
@@ -127,7 +133,7 @@ pub fn convert(args: ConvertArgs, ui: &Ui) -> Result<()> {
         args.output.display(),
         start.elapsed().as_secs_f64() * 1e3
     ));
-    ui.say_with(|| describe(&GridSummary::of(&grid)));
+    ui.say_with(|| describe(&volume.summary().expect("a volume just read has a summary")));
     Ok(())
 }
 
@@ -147,7 +153,7 @@ pub fn info(args: InfoArgs, _ui: &Ui) -> Result<()> {
     let format = io::GridFormat::from_path(&args.grid)?;
     let traced = match format {
         io::GridFormat::Vtx => "from the file, through a cache of decoded bricks",
-        io::GridFormat::Vdb if !compositor::volume::dense_is_chosen(summary.resolution) => {
+        _ if !compositor::volume::dense_is_chosen(summary.resolution) => {
             "sparse: the occupied 8³ bricks (the dense array is over a quarter of the memory budget)"
         }
         _ => "dense: every voxel in memory",
@@ -197,7 +203,7 @@ fn describe_compact(file: &compositor::vtx::CompactFile, summary: &GridSummary) 
     )
 }
 
-#[derive(Clone, Copy, ValueEnum)]
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum ShapeArg {
     Sphere,
     Torus,
@@ -235,15 +241,20 @@ pub struct GenerateArgs {
     /// σ_t of solid shapes, or the largest σ_t of `cloud`, `octave-cloud` and `random` (1/world units).
     #[arg(long, default_value_t = 4.0, allow_negative_numbers = true)]
     sigma: f32,
-    /// Output grid, `.vol` or `.npy`.
+    /// The fraction of voxels occupied, in (0, 1], for `cloud`, `octave-cloud` (the cloud's
+    /// level is shifted to reach it, to within a percent or so) and `random` (exactly).
+    #[arg(long)]
+    occupancy: Option<f64>,
+    /// Output grid: `.vol` or `.npy` (dense, up to 1024³), or `.vdb` (sparse: only the occupied
+    /// bricks are ever held, so far bigger grids fit).
     #[arg(long)]
     out: PathBuf,
 }
 
-/// Streams the grid to the file a slice at a time (except `random`, which is built in memory
-/// within the budget).
+/// Streams the grid to the file a slice at a time, or builds it sparse for a `.vdb` (except
+/// `random`, which is built in memory within the budget).
 pub fn generate(args: GenerateArgs, ui: &Ui) -> Result<()> {
-    io::GridFormat::from_path(&args.out)?;
+    let format = io::GridFormat::from_path(&args.out)?;
     // The flags are the input: their errors name them, not the file that would have been written.
     let voxels = (args.res as u128).pow(3);
     if args.res == 0 {
@@ -251,12 +262,34 @@ pub fn generate(args: GenerateArgs, ui: &Ui) -> Result<()> {
             "--res 0: a grid needs at least one voxel per axis",
         ));
     }
-    if voxels > voxel_grid::MAX_VOXELS as u128 {
+    let sparse = format == io::GridFormat::Vdb && args.shape != ShapeArg::Random;
+    let bricks = (args.res as u128).div_ceil(8).pow(3);
+    if sparse && bricks > voxel_grid::sparse::MAX_BRICKS as u128 {
         return Err(bad_argument(format!(
-            "--res {} gives {voxels} voxels, more than the limit of {}",
+            "--res {} gives {bricks} bricks of 8³, more than the sparse limit of {}",
+            args.res,
+            voxel_grid::sparse::MAX_BRICKS
+        )));
+    }
+    if !sparse && voxels > voxel_grid::MAX_VOXELS as u128 {
+        return Err(bad_argument(format!(
+            "--res {} gives {voxels} voxels, more than the limit of {} (a .vdb holds larger \
+             grids sparsely)",
             args.res,
             voxel_grid::MAX_VOXELS
         )));
+    }
+    if let Some(fraction) = args.occupancy {
+        let settable = matches!(
+            args.shape,
+            ShapeArg::Cloud | ShapeArg::OctaveCloud | ShapeArg::Random
+        );
+        if !(settable && fraction > 0.0 && fraction <= 1.0) {
+            return Err(bad_argument(format!(
+                "--occupancy {fraction}: it is a fraction in (0, 1] and applies to the cloud, \
+                 octave-cloud and random shapes"
+            )));
+        }
     }
     if !(args.sigma.is_finite() && args.sigma >= 0.0) {
         return Err(bad_argument(format!(
@@ -271,6 +304,7 @@ pub fn generate(args: GenerateArgs, ui: &Ui) -> Result<()> {
         args.res,
         args.sigma,
         args.seed,
+        args.occupancy,
     )?;
     spinner.finish_and_clear();
     ui.say(format!("wrote {}", args.out.display()));

@@ -101,15 +101,12 @@ impl Volume {
                     CompactGrid::new(file, cache).map_err(in_file)?,
                 )))
             }
-            GridFormat::Vdb => Ok(
-                match io::vdb::read_vdb_choosing(path, vdb_grid, dense_is_chosen)? {
-                    io::vdb::VdbGrid::Dense(g) => Volume::Dense(g),
-                    io::vdb::VdbGrid::Sparse(g) => Volume::Sparse(g),
+            _ => Ok(
+                match io::read_grid_choosing(path, npy_bounds, vdb_grid, dense_is_chosen)? {
+                    io::HeldGrid::Dense(g) => Volume::Dense(g),
+                    io::HeldGrid::Sparse(g) => Volume::Sparse(g),
                 },
             ),
-            _ => Ok(Volume::Dense(io::read_grid_named(
-                path, npy_bounds, vdb_grid,
-            )?)),
         }
     }
 

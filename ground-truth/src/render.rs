@@ -152,9 +152,11 @@ pub fn render_with_progress(
 ) -> Result<ThroughputImage, TraceError> {
     let per_pixel = samples.max(1).pow(2);
     let pixels = view.width as u128 * view.height as u128;
+    // The image, and one band: a small image's band is all its rays.
+    let band_rays = (pixels * per_pixel as u128).min(RAYS_PER_BAND as u128);
     voxel_grid::budget::check(
         format!("a {}x{} image", view.width, view.height),
-        pixels * 8 + (RAYS_PER_BAND as u128) * 96,
+        pixels * 8 + band_rays * 96,
     )?;
     let per_row = (view.width * per_pixel).max(1);
     let band = (RAYS_PER_BAND / per_row).max(1);

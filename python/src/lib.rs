@@ -8,9 +8,10 @@
 //! message.
 
 use compositor::representation::{self, Composited, Representation};
+use compositor::volume::Volume;
 use compositor::{Options, OutOfDomain};
 use ground_truth::render::OrthoView;
-use ground_truth::{DVec3, DdaTracer, Ray, Skipping, Throughput, ThroughputEstimator};
+use ground_truth::{DVec3, Ray, Skipping, Throughput, ThroughputEstimator};
 use numpy::ndarray::{Array2, Array3};
 use numpy::{IntoPyArray, PyArray2, PyArray3, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
@@ -170,10 +171,12 @@ fn render_with<'py>(
         .into_pyarray(py))
 }
 
-/// A σ_t grid: `(nz, ny, nx)` voxels of extinction (1/world units) over an axis-aligned box.
+/// A σ_t grid: `(nz, ny, nx)` voxels of extinction (1/world units) over an axis-aligned box,
+/// held as `voxtau` holds it: dense, sparse (its occupied 8³ bricks, when the dense array would
+/// be large) or a compact file read through a cache.
 #[pyclass(frozen, module = "voxtau")]
 struct Grid {
-    inner: VoxelGrid,
+    inner: Volume,
 }
 
 #[pymethods]
@@ -198,16 +201,32 @@ impl Grid {
             };
         let bounds = Bounds::new(DVec3::from(lo), DVec3::from(hi)).map_err(py_err)?;
         let inner = VoxelGrid::new([nx, ny, nz], bounds, values).map_err(py_err)?;
-        Ok(Grid { inner })
+        Ok(Grid {
+            inner: Volume::Dense(inner),
+        })
     }
 
-    /// σ_t as a new `(nz, ny, nx)` float32 array.
+    /// σ_t as a new `(nz, ny, nx)` float32 array; refused, with the bytes it would need, when
+    /// the grid is held sparsely and its dense array is over the memory budget.
     #[getter]
-    fn sigma<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray3<f32>> {
-        let [nx, ny, nz] = self.inner.resolution();
-        Array3::from_shape_vec((nz, ny, nx), self.inner.sigma_t().to_vec())
-            .expect("one value per voxel")
-            .into_pyarray(py)
+    fn sigma<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray3<f32>>> {
+        let dense = self.dense()?;
+        let [nx, ny, nz] = dense.resolution();
+        Ok(
+            Array3::from_shape_vec((nz, ny, nx), dense.sigma_t().to_vec())
+                .expect("one value per voxel")
+                .into_pyarray(py),
+        )
+    }
+
+    /// How the grid is held: `"dense"`, `"sparse"` or `"compact"`.
+    #[getter]
+    fn storage(&self) -> &'static str {
+        match &self.inner {
+            Volume::Dense(_) => "dense",
+            Volume::Sparse(_) => "sparse",
+            Volume::Compact(_) => "compact",
+        }
     }
 
     /// Voxels along x, y, z.
@@ -234,8 +253,12 @@ impl Grid {
         if GridFormat::from_path(&path).map_err(py_err)? == GridFormat::Vtx {
             return self.encode(py, path, None, None, true).map(|_| ());
         }
-        py.allow_threads(|| io::write_grid(&path, &self.inner))
-            .map_err(py_err)
+        py.allow_threads(|| match &self.inner {
+            Volume::Dense(grid) => io::write_grid(&path, grid).map_err(py_err),
+            _ => {
+                io::write_sparse_grid(&path, &*self.inner.sparse().map_err(py_err)?).map_err(py_err)
+            }
+        })
     }
 
     /// Writes the grid as a compact `.vtx` file at exactly one rate control, as `voxtau encode`
@@ -265,8 +288,7 @@ impl Grid {
             return Err(bad(format!("'{}' must be a .vtx file", path.display())));
         }
         let report = py.allow_threads(|| -> PyResult<vtx::EncodeReport> {
-            let sparse = voxel_grid::sparse::SparseGrid::from_dense(&self.inner)
-                .map_err(|e| py_err(compositor::vtx::VtxError::Grid(e)))?;
+            let sparse = self.inner.sparse().map_err(py_err)?;
             let (bytes, report) = vtx::encode(&sparse, rate).map_err(py_err)?;
             voxel_grid::files::write_atomically(&path, |w| std::io::Write::write_all(w, &bytes))
                 .map_err(|e| py_err(io::IoError::from(e)))?;
@@ -291,8 +313,8 @@ impl Grid {
         py: Python<'py>,
         rays: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyArray2<f64>>> {
-        let tracer = exact_tracer(&self.inner)?;
-        trace_with(py, &tracer, rays)
+        let tracer = self.exact_tracer()?;
+        trace_with(py, &*tracer, rays)
     }
 
     /// τ of an orthographic view under a directional light from (φ, θ) degrees, as
@@ -307,10 +329,10 @@ impl Grid {
         height: usize,
         samples: usize,
     ) -> PyResult<Bound<'py, PyArray2<f32>>> {
-        let tracer = exact_tracer(&self.inner)?;
+        let tracer = self.exact_tracer()?;
         render_with(
             py,
-            &tracer,
+            &*tracer,
             self.inner.bounds(),
             phi,
             theta,
@@ -323,17 +345,36 @@ impl Grid {
     fn __repr__(&self) -> String {
         let b = self.inner.bounds();
         format!(
-            "voxtau.Grid(resolution={:?}, lo={:?}, hi={:?})",
+            "voxtau.Grid(resolution={:?}, lo={:?}, hi={:?}, storage={:?})",
             self.resolution(),
             b.min().to_array(),
-            b.max().to_array()
+            b.max().to_array(),
+            self.storage()
         )
     }
 }
 
-/// The CLI's default exact tracer (empty-space skipping chosen by occupancy, no early exit).
-fn exact_tracer(grid: &VoxelGrid) -> PyResult<DdaTracer<'_>> {
-    DdaTracer::with_options(grid, Skipping::Auto, None).map_err(py_err)
+impl Grid {
+    /// The CLI's default exact tracer of however the grid is held (empty-space skipping chosen
+    /// by occupancy, no early exit).
+    fn exact_tracer(&self) -> PyResult<Box<dyn ThroughputEstimator + '_>> {
+        self.inner.exact(Skipping::Auto, None).map_err(py_err)
+    }
+
+    /// Every voxel, or the error naming the bytes the dense array would need.
+    fn dense(&self) -> PyResult<std::borrow::Cow<'_, VoxelGrid>> {
+        self.inner.dense().map_err(|e| {
+            let [nx, ny, nz] = self.inner.resolution();
+            let voxels = nx as u128 * ny as u128 * nz as u128;
+            bad(format!(
+                "this {nx}x{ny}x{nz} grid is held {} and its dense array would need {} bytes \
+                 ({voxels} voxels of float32): {}; trace, render or write it instead",
+                self.storage(),
+                voxels * 4,
+                one_line(&e)
+            ))
+        })
+    }
 }
 
 /// Reads a grid file: `.vol`, `.vtx` (decoded), `.npy` (over `bounds`, `(xmin, ymin, zmin, xmax, ymax, zmax)`, the
@@ -363,17 +404,10 @@ fn read_grid(
         .map(|(a, b, c, d, e, f)| Bounds::new([a, b, c], [d, e, f]))
         .transpose()
         .map_err(py_err)?;
-    if format == GridFormat::Vtx {
-        // Every chunk of the compact file decoded.
-        let inner = py.allow_threads(|| -> PyResult<VoxelGrid> {
-            let volume =
-                compositor::volume::Volume::open(&path, None, None, None).map_err(py_err)?;
-            Ok(volume.dense().map_err(py_err)?.into_owned())
-        })?;
-        return Ok(Grid { inner });
-    }
+    // Held as the CLI holds it: dense, sparse when the dense array would be large, a `.vtx`
+    // traced from the file.
     let inner = py
-        .allow_threads(|| io::read_grid_named(&path, bounds, vdb_grid.as_deref()))
+        .allow_threads(|| Volume::open(&path, bounds, vdb_grid.as_deref(), None))
         .map_err(py_err)?;
     Ok(Grid { inner })
 }
@@ -413,7 +447,9 @@ fn voxelize(
             voxel_grid::voxelize::voxelize(&mesh, placement, mode, SigmaT::Constant(sigma))
         })
         .map_err(py_err)?;
-    Ok(Grid { inner })
+    Ok(Grid {
+        inner: Volume::Dense(inner),
+    })
 }
 
 /// What a compositor borrows: the grid and the representation.
@@ -467,15 +503,14 @@ impl Compositor {
                 )));
             }
         };
+        let dense = grid.dense()?.into_owned();
         let options = Options {
             brick_size: brick,
             latent_bits,
-            max_bytes: Some(
-                max_bytes.unwrap_or_else(|| representation::default_max_bytes(&grid.inner)),
-            ),
+            max_bytes: Some(max_bytes.unwrap_or_else(|| representation::default_max_bytes(&dense))),
             out_of_domain,
         };
-        let grid = grid.inner.clone();
+        let grid = dense;
         let built = py.allow_threads(|| {
             let model = match (method, model) {
                 ("neural", path) => Representation::load_or_builtin(path.as_deref()),

@@ -4,6 +4,7 @@ compositor and the renderer to the CLI's answers, and NumPy round trips through 
 import os
 import shutil
 import subprocess
+import sys
 import threading
 from pathlib import Path
 
@@ -158,6 +159,39 @@ def test_a_compact_file_reads_back_as_the_cli_encodes_and_decodes_it(tmp_path):
     cut.write_bytes((tmp_path / "py.vtx").read_bytes()[:-9])
     with pytest.raises(ValueError, match="truncated"):
         voxtau.read_grid(cut)
+
+
+def test_a_grid_too_big_to_densify_is_held_sparse_and_traced_the_same(tmp_path):
+    # Under a 900 KiB budget a 64³ grid's dense array (1 MiB) does not fit: it is read
+    # sparse, traced and rendered as the dense grid is, and `.sigma` names the bytes it needs.
+    sigma = np.zeros((64, 64, 64), np.float32)
+    sigma[10:20, 30:50, 5:60] = varied_sigma((10, 20, 55), seed=3) + np.float32(0.5)
+    sigma[40:64, 0:64, 0:64] = 1.5  # constant bricks
+    dense = voxtau.Grid(sigma)
+    dense.write(tmp_path / "g.vol")
+    rays = rays_through((0.0, 0.0, 0.0), (1.0, 1.0, 1.0), n=3000)
+    np.save(tmp_path / "rays.npy", rays)
+    script = f"""
+import numpy as np, voxtau, sys
+g = voxtau.read_grid({str(tmp_path / "g.vol")!r})
+assert g.storage == "sparse", g.storage
+np.save({str(tmp_path / "got.npy")!r}, g.trace(np.load({str(tmp_path / "rays.npy")!r})))
+np.save({str(tmp_path / "img.npy")!r}, g.render(20.0, 50.0, 32, 24))
+g.write({str(tmp_path / "back.vdb")!r})
+try:
+    g.sigma
+except ValueError as e:
+    print(e)
+"""
+    env = dict(os.environ, VOXTAU_MEMORY_LIMIT="900K")
+    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert "1048576 bytes" in out.stdout, out.stdout
+    assert dense.storage == "dense"
+    assert np.array_equal(np.load(tmp_path / "got.npy"), dense.trace(rays))
+    assert np.array_equal(np.load(tmp_path / "img.npy"), dense.render(20.0, 50.0, 32, 24))
+    back = voxtau.read_grid(tmp_path / "back.vdb")  # its active box: from z = 10
+    assert np.array_equal(back.sigma, sigma[10:]) and back.lo == (0.0, 0.0, 10 / 64)
 
 
 def test_errors_are_python_exceptions_with_the_cli_message(tmp_path):

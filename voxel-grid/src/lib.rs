@@ -102,6 +102,16 @@ pub enum GridError {
         /// The value.
         value: f32,
     },
+    #[error(
+        "occupancy {value} for the {shape} shape: an occupancy is a fraction in (0, 1] and sets the cloud, octave-cloud and random shapes"
+    )]
+    /// An occupancy asked of a shape that has none to set, or outside `(0, 1]`.
+    InvalidOccupancy {
+        /// The shape's name.
+        shape: &'static str,
+        /// The occupancy given.
+        value: f64,
+    },
     #[error("{found} sigma_t values given for resolution {resolution:?}, which needs {expected}")]
     /// The number of σ_t values does not match the resolution.
     LengthMismatch {

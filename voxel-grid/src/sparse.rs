@@ -272,28 +272,42 @@ impl SparseGrid {
         Ok(VoxelGrid::new(self.resolution, self.bounds, sigma)?)
     }
 
-    /// The sparse form of a dense grid (phase 0).
-    pub fn from_dense(grid: &VoxelGrid) -> Result<SparseGrid, SparseError> {
-        let res = grid.resolution();
-        let mut builder = SparseBuilder::new(res, grid.bounds(), [0; 3])?;
-        let per_axis = builder.per_axis;
-        let mut brick = [0.0f32; BRICK_VOXELS];
-        for bz in 0..per_axis[2] {
-            for by in 0..per_axis[1] {
-                for bx in 0..per_axis[0] {
-                    brick.fill(0.0);
-                    for z in 0..BRICK.min(res[2] - bz * BRICK) {
-                        for y in 0..BRICK.min(res[1] - by * BRICK) {
-                            let x0 = bx * BRICK;
-                            let len = BRICK.min(res[0] - x0);
-                            let at = grid.index([x0, by * BRICK + y, bz * BRICK + z]);
-                            brick[(z * BRICK + y) * BRICK..][..len]
-                                .copy_from_slice(&grid.sigma_t()[at..at + len]);
+    /// Fills `out` (`nx·ny` values, x fastest) with z-slice `z` of the grid, so a sparse grid is
+    /// written as a dense file a slice at a time. Panics if `z` or `out`'s length is off the grid.
+    pub fn fill_slice(&self, z: usize, out: &mut [f32]) {
+        let [nx, ny, nz] = self.resolution;
+        assert!(
+            z < nz && out.len() == nx * ny,
+            "slice {z} of {:?}",
+            self.resolution
+        );
+        let bz = (z + self.phase[2]) / BRICK;
+        for by in 0..self.per_axis[1] {
+            for bx in 0..self.per_axis[0] {
+                let b = [bx, by, bz];
+                let r = self.brick_voxels(b);
+                for y in r[1].clone() {
+                    let row = &mut out[y * nx + r[0].start..y * nx + r[0].end];
+                    match self.brick(b) {
+                        BrickContent::Empty => row.fill(0.0),
+                        BrickContent::Constant(v) => row.fill(v),
+                        BrickContent::Voxels(values) => {
+                            let (_, first) = self.locate([r[0].start, y, z]);
+                            row.copy_from_slice(&values[first..first + r[0].len()]);
                         }
                     }
-                    builder.insert([bx, by, bz], &brick)?;
                 }
             }
+        }
+    }
+
+    /// The sparse form of a dense grid (phase 0).
+    pub fn from_dense(grid: &VoxelGrid) -> Result<SparseGrid, SparseError> {
+        let [nx, ny, nz] = grid.resolution();
+        let mut builder = SparseBuilder::new(grid.resolution(), grid.bounds(), [0; 3])?;
+        for (bz, layer) in grid.sigma_t().chunks(BRICK * nx * ny).enumerate() {
+            debug_assert!(bz * BRICK < nz);
+            builder.insert_layer(bz, layer)?;
         }
         Ok(builder.finish())
     }
@@ -425,6 +439,50 @@ impl SparseBuilder {
         Ok(())
     }
 
+    /// The range of grid voxels brick `b` covers along each axis (clipped to the grid).
+    fn covers(&self, b: [usize; 3]) -> [std::ops::Range<usize>; 3] {
+        std::array::from_fn(|a| {
+            let start = (b[a] * BRICK).saturating_sub(self.phase[a]);
+            start..((b[a] + 1) * BRICK - self.phase[a]).min(self.resolution[a])
+        })
+    }
+
+    /// Sets every brick of layer `bz` (the bricks with z index `bz`) from `slices`: the grid's
+    /// z-slices that layer covers, in order, each `nx·ny` values x fastest — how a grid read or
+    /// made a slice at a time becomes sparse holding one layer. Panics if `slices` is not that
+    /// many values (the caller's slicing, not input).
+    pub fn insert_layer(&mut self, bz: usize, slices: &[f32]) -> Result<(), SparseError> {
+        let [nx, ny, _] = self.resolution;
+        let z = self.covers([0, 0, bz])[2].clone();
+        assert_eq!(
+            slices.len(),
+            z.len() * nx * ny,
+            "slices of brick layer {bz}"
+        );
+        let mut brick = [0.0f32; BRICK_VOXELS];
+        for by in 0..self.per_axis[1] {
+            for bx in 0..self.per_axis[0] {
+                let b = [bx, by, bz];
+                let r = self.covers(b);
+                brick.fill(0.0);
+                let x0 = r[0].start + self.phase[0] - bx * BRICK;
+                for gz in r[2].clone() {
+                    for gy in r[1].clone() {
+                        let src = ((gz - z.start) * ny + gy) * nx;
+                        let local =
+                            ((gz + self.phase[2] - bz * BRICK) * BRICK + gy + self.phase[1]
+                                - by * BRICK)
+                                * BRICK;
+                        brick[local + x0..][..r[0].len()]
+                            .copy_from_slice(&slices[src + r[0].start..src + r[0].end]);
+                    }
+                }
+                self.insert(b, &brick)?;
+            }
+        }
+        Ok(())
+    }
+
     /// Sets every brick whose voxels inside the grid all lie in `region` (voxel ranges, grid
     /// coordinates) to the constant `sigma_t`, and the voxels of `region` in the other bricks it
     /// touches (an OpenVDB tile cut by the grid's box, say) one by one.
@@ -449,10 +507,7 @@ impl SparseBuilder {
             for by in brick_range[1].clone() {
                 for bx in brick_range[0].clone() {
                     let b = [bx, by, bz];
-                    let covers: [std::ops::Range<usize>; 3] = std::array::from_fn(|a| {
-                        let start = (b[a] * BRICK).saturating_sub(self.phase[a]);
-                        start..((b[a] + 1) * BRICK - self.phase[a]).min(self.resolution[a])
-                    });
+                    let covers = self.covers(b);
                     let whole = (0..3).all(|a| {
                         region[a].start <= covers[a].start && covers[a].end <= region[a].end
                     });

@@ -198,6 +198,15 @@ pub enum IoError {
         path: PathBuf,
     },
     #[error("'{path}': {source}")]
+    /// The file's grid cannot be held sparsely (too many bricks, over the memory budget, or
+    /// invalid σ_t).
+    Sparse {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: crate::sparse::SparseError,
+    },
+    #[error("'{path}': {source}")]
     /// Reading the file would exceed the memory budget.
     Memory {
         /// The file.
@@ -304,6 +313,99 @@ pub fn write_grid(path: &Path, grid: &VoxelGrid) -> Result<(), IoError> {
     }
 }
 
+/// A grid as [`read_grid_choosing`] built it.
+#[derive(Debug)]
+pub enum HeldGrid {
+    /// Every voxel.
+    Dense(VoxelGrid),
+    /// The occupied 8³ bricks and the constant ones.
+    Sparse(crate::sparse::SparseGrid),
+}
+
+/// Reads the grid file at `path` once (`.npy` over `npy_bounds`, the unit cube when `None`;
+/// grid `vdb_grid` of a `.vdb`), held dense where `dense(resolution)` says so and sparse
+/// otherwise, building only the one chosen: a `.vol` or `.npy` is read a layer of bricks (eight
+/// z-slices) at a time into the sparse grid, a `.vdb` leaf by leaf, so neither needs memory for
+/// the dense array. Only the dense grid is bounded by [`crate::MAX_VOXELS`].
+pub fn read_grid_choosing(
+    path: &Path,
+    npy_bounds: Option<Bounds>,
+    vdb_grid: Option<&str>,
+    dense: impl FnOnce([usize; 3]) -> bool,
+) -> Result<HeldGrid, IoError> {
+    let (mut file, resolution, bounds) = match GridFormat::from_path(path)? {
+        GridFormat::Vdb => return vdb::read_vdb_choosing(path, vdb_grid, dense),
+        GridFormat::Vtx => {
+            return Err(IoError::CompactFile {
+                path: path.to_owned(),
+            });
+        }
+        GridFormat::Vol => open_vol(path)?,
+        GridFormat::Npy => {
+            let (file, resolution) = open_npy_grid(path)?;
+            (file, resolution, npy_bounds.unwrap_or_else(Bounds::unit))
+        }
+    };
+    if dense(resolution) {
+        let count = checked_voxel_count(resolution).map_err(grid_err(path))?;
+        let sigma_t = read_f32s(&mut file, count, path)?;
+        return Ok(HeldGrid::Dense(
+            VoxelGrid::new(resolution, bounds, sigma_t).map_err(grid_err(path))?,
+        ));
+    }
+    let sparse_err = |e| match e {
+        crate::sparse::SparseError::Grid(source) => IoError::Grid {
+            path: path.to_owned(),
+            source,
+        },
+        source => IoError::Sparse {
+            path: path.to_owned(),
+            source,
+        },
+    };
+    let mut builder =
+        crate::sparse::SparseBuilder::new(resolution, bounds, [0; 3]).map_err(sparse_err)?;
+    let [nx, ny, nz] = resolution;
+    let brick = crate::sparse::BRICK;
+    let mut bytes = Vec::new();
+    let mut layer = Vec::new();
+    for bz in 0..builder.bricks_per_axis()[2] {
+        let values = (bz * brick..((bz + 1) * brick).min(nz)).len() * nx * ny;
+        crate::budget::check_items::<[f32; 2]>("a layer of the grid's bricks", values as u128)
+            .map_err(|source| IoError::Memory {
+                path: path.to_owned(),
+                source,
+            })?;
+        bytes.resize(4 * values, 0);
+        read_exact(&mut file, &mut bytes, path)?;
+        layer.clear();
+        layer.extend(
+            bytes
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])),
+        );
+        builder.insert_layer(bz, &layer).map_err(sparse_err)?;
+    }
+    Ok(HeldGrid::Sparse(builder.finish()))
+}
+
+/// Writes a sparse grid to `path` (`.vol`, `.npy` or `.vdb` by extension), atomically, without
+/// its dense array: a `.vdb` brick by brick, a `.vol` or `.npy` a z-slice at a time.
+pub fn write_sparse_grid(path: &Path, grid: &crate::sparse::SparseGrid) -> Result<(), IoError> {
+    match GridFormat::from_path(path)? {
+        GridFormat::Vdb => vdb::write_vdb_sparse(path, grid, vdb::DEFAULT_GRID),
+        GridFormat::Vtx => Err(IoError::CompactFile {
+            path: path.to_owned(),
+        }),
+        GridFormat::Vol | GridFormat::Npy => {
+            write_grid_slices(path, grid.resolution(), grid.bounds(), |z, out| {
+                grid.fill_slice(z, out)
+            })
+            .map(|_| ())
+        }
+    }
+}
+
 /// Opens a file and returns it with its length in bytes.
 pub(super) fn open_with_len(path: &Path) -> Result<(File, u64), IoError> {
     let read_err = |source| IoError::Read {
@@ -392,14 +494,14 @@ pub(super) fn write_f32s(w: &mut impl Write, values: &[f32]) -> std::io::Result<
 /// The [`GridSummary`] of a `.vol` or `.npy` grid file (`.npy` over `npy_bounds`, the unit cube
 /// when `None`), read in pieces: it validates every voxel as [`read_grid`] does but never holds
 /// more than a MiB of them, so it describes grids of any size the format allows. A `.vdb` grid
-/// (`vdb_grid`, or the default one) is read whole.
+/// (`vdb_grid`, or the default one) is read leaf by leaf, holding its topology.
 pub fn summarise(
     path: &Path,
     npy_bounds: Option<Bounds>,
     vdb_grid: Option<&str>,
 ) -> Result<GridSummary, IoError> {
     let (mut file, resolution, bounds) = match GridFormat::from_path(path)? {
-        GridFormat::Vdb => return Ok(vdb::read_vdb_sparse(path, vdb_grid)?.summary()),
+        GridFormat::Vdb => return vdb::summarise_vdb(path, vdb_grid),
         GridFormat::Vtx => {
             return Err(IoError::CompactFile {
                 path: path.to_owned(),
@@ -459,24 +561,30 @@ pub fn write_grid_slices(
             path: path.to_owned(),
         });
     }
-    let count = checked_voxel_count(resolution).map_err(grid_err(path))?;
     let [nx, ny, nz] = resolution;
     if format == GridFormat::Vdb {
-        // A tree is written whole: gather the slices into a grid first.
-        crate::budget::check_items::<f32>("the grid's voxels", count as u128).map_err(
-            |source| IoError::Memory {
-                path: path.to_owned(),
-                source,
-            },
-        )?;
-        let mut sigma = vec![0.0f32; count];
-        for (z, out) in sigma.chunks_exact_mut(nx * ny).enumerate() {
-            slice(z, out);
+        // The tree is built from the slices a layer of bricks (8 slices) at a time.
+        let sparse_err = |source| IoError::Sparse {
+            path: path.to_owned(),
+            source,
+        };
+        let mut builder =
+            crate::sparse::SparseBuilder::new(resolution, bounds, [0; 3]).map_err(sparse_err)?;
+        let brick = crate::sparse::BRICK;
+        let mut layer = Vec::new();
+        for bz in 0..builder.bricks_per_axis()[2] {
+            let slices = (bz * brick..((bz + 1) * brick).min(nz)).len();
+            layer.resize(slices * nx * ny, 0.0);
+            for (k, out) in layer.chunks_exact_mut(nx * ny).enumerate() {
+                slice(bz * brick + k, out);
+            }
+            builder.insert_layer(bz, &layer).map_err(sparse_err)?;
         }
-        let grid = VoxelGrid::new(resolution, bounds, sigma).map_err(grid_err(path))?;
-        vdb::write_vdb(path, &grid, vdb::DEFAULT_GRID)?;
-        return Ok(GridSummary::of(&grid));
+        let grid = builder.finish();
+        vdb::write_vdb_sparse(path, &grid, vdb::DEFAULT_GRID)?;
+        return Ok(grid.summary());
     }
+    checked_voxel_count(resolution).map_err(grid_err(path))?;
     let header = match format {
         GridFormat::Vol => vol_header(resolution, vol_bounds(path, resolution, bounds)?),
         GridFormat::Npy => npy_header_of("<f4", &[nz, ny, nx]),
@@ -531,6 +639,55 @@ mod tests {
             (x as f32) * 0.5 + y as f32 * 1e-3 + z as f32 * 7.0
         })
         .unwrap()
+    }
+
+    #[test]
+    fn vol_and_npy_read_sparse_hold_the_voxels_read_dense() {
+        let d = tmp_dir("sparse-read");
+        // Axes off the brick size, empty, constant and mixed bricks.
+        let grid = VoxelGrid::from_fn([13, 9, 20], Bounds::unit(), |[x, y, z]| {
+            if z >= 16 {
+                2.5
+            } else if (x * 7 + y * 3 + z * 5) % 4 == 0 && x > 8 {
+                (x + y + z) as f32 * 0.5
+            } else {
+                0.0
+            }
+        })
+        .unwrap();
+        for ext in ["vol", "npy"] {
+            let p = d.join(format!("g.{ext}"));
+            write_grid(&p, &grid).unwrap();
+            let Ok(HeldGrid::Sparse(sparse)) = read_grid_choosing(&p, None, None, |_| false) else {
+                panic!("{ext}: not sparse");
+            };
+            assert_eq!(sparse.to_dense().unwrap(), grid, "{ext}");
+            assert!(sparse.voxel_bricks() < sparse.occupied_bricks(), "{ext}");
+            let Ok(HeldGrid::Dense(dense)) = read_grid_choosing(&p, None, None, |_| true) else {
+                panic!("{ext}: not dense");
+            };
+            assert_eq!(dense, grid, "{ext}");
+        }
+        // A bad value deep in the file is named by its voxel, read sparsely too.
+        let mut bytes = vol_bytes(&grid);
+        let at = 48 + 4 * grid.index([3, 4, 17]);
+        bytes[at..at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+        let p = write_bytes(&d, "nan.vol", &bytes);
+        let e = read_grid_choosing(&p, None, None, |_| false).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                IoError::Grid {
+                    source: GridError::InvalidSigma {
+                        voxel: [3, 4, 17],
+                        ..
+                    },
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        std::fs::remove_dir_all(&d).ok();
     }
 
     #[test]
@@ -650,17 +807,14 @@ mod tests {
             Err(IoError::TrailingBytes { extra: 8, .. })
         ));
 
-        // A header that claims a huge grid must not allocate it.
+        // A header that claims a huge grid must not allocate it: the file cannot hold it.
         let mut huge = good[..48].to_vec();
         huge[8..12].copy_from_slice(&i32::MAX.to_le_bytes());
         huge[12..16].copy_from_slice(&i32::MAX.to_le_bytes());
         let p = write_bytes(&d, "huge.vol", &huge);
         assert!(matches!(
             read_vol(&p),
-            Err(IoError::Grid {
-                source: GridError::TooManyVoxels { .. },
-                ..
-            })
+            Err(IoError::Truncated { found: 48, .. })
         ));
         let mut lying = good[..48].to_vec();
         lying[8..12].copy_from_slice(&1000i32.to_le_bytes());

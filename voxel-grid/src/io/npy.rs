@@ -97,7 +97,8 @@ fn open_npy(path: &Path) -> Result<NpyHeader, IoError> {
 /// Reads a NumPy `.npy` grid: little-endian `f32`, C order, shape `[z, y, x]`, over `bounds`.
 pub fn read_npy(path: &Path, bounds: Bounds) -> Result<VoxelGrid, IoError> {
     let (mut file, resolution) = open_npy_grid(path)?;
-    let sigma_t = read_f32s(&mut file, resolution.iter().product(), path)?;
+    let count = checked_voxel_count(resolution).map_err(grid_err(path))?;
+    let sigma_t = read_f32s(&mut file, count, path)?;
     VoxelGrid::new(resolution, bounds, sigma_t).map_err(grid_err(path))
 }
 
@@ -123,11 +124,17 @@ pub(super) fn open_npy_grid(path: &Path) -> Result<(File, [usize; 3]), IoError> 
     }
     let as_usize = |n: u64| usize::try_from(n).unwrap_or(usize::MAX);
     let resolution = [as_usize(shape[2]), as_usize(shape[1]), as_usize(shape[0])];
-    let count = checked_voxel_count(resolution).map_err(grid_err(path))?;
+    if resolution.contains(&0) {
+        return Err(grid_err(path)(crate::GridError::ZeroResolution {
+            resolution,
+        }));
+    }
+    // Any size the file holds: the dense reader checks MAX_VOXELS, the sparse one its bricks.
+    let count = shape.iter().fold(1u64, |a, &n| a.saturating_mul(n));
     check_length(
         path,
         "the voxel data the header declares",
-        npy.data_start + 4 * count as u64,
+        npy.data_start.saturating_add(count.saturating_mul(4)),
         npy.len,
     )?;
     Ok((npy.file, resolution))

@@ -25,7 +25,8 @@ pub const VOL_HEADER_BYTES: u64 = 48;
 /// Reads a Mitsuba 3 `.vol` grid (float32, one channel), bounds from the header.
 pub fn read_vol(path: &Path) -> Result<VoxelGrid, IoError> {
     let (mut file, resolution, bounds) = open_vol(path)?;
-    let sigma_t = read_f32s(&mut file, resolution.iter().product(), path)?;
+    let count = checked_voxel_count(resolution).map_err(grid_err(path))?;
+    let sigma_t = read_f32s(&mut file, count, path)?;
     VoxelGrid::new(resolution, bounds, sigma_t).map_err(grid_err(path))
 }
 
@@ -94,11 +95,14 @@ pub(super) fn open_vol(path: &Path) -> Result<(File, [usize; 3], Bounds), IoErro
         });
     }
     let resolution = declared.map(|n| n as usize);
-    let count = checked_voxel_count(resolution).map_err(grid_err(path))?;
+    // Any size the file holds: the dense reader checks MAX_VOXELS, the sparse one its bricks.
+    let count = declared
+        .iter()
+        .fold(1u64, |a, &n| a.saturating_mul(n as u64));
     check_length(
         path,
         "the voxel data the header declares",
-        VOL_HEADER_BYTES + 4 * count as u64,
+        count.saturating_mul(4).saturating_add(VOL_HEADER_BYTES),
         len,
     )?;
     let min = Vec3::new(f32_at(24), f32_at(28), f32_at(32));

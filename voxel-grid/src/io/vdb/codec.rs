@@ -36,8 +36,17 @@ pub fn read_chunk(
         }
         return Ok(cursor.bytes(bytes, what)?.to_vec());
     }
+    // Neither codec grows data by more than a few bytes per block: a larger count is corrupt,
+    // and is refused before anything that large is read.
+    if count as u64 > bytes as u64 + bytes as u64 / 8 + 1024 {
+        return Err(cursor.malformed_at(
+            what,
+            at,
+            format!("a compressed chunk of {count} bytes for {bytes} decoded bytes"),
+        ));
+    }
     let packed_at = cursor.pos();
-    let packed = cursor.bytes(usize::try_from(count).unwrap_or(usize::MAX), what)?;
+    let packed = cursor.bytes(count as usize, what)?;
     let decoded = if compression & BLOSC != 0 {
         blosc_decode(packed, bytes)
     } else {

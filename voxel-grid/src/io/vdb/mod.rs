@@ -20,10 +20,10 @@
 mod codec;
 mod write;
 
-pub use write::write_vdb;
+pub use write::{write_vdb, write_vdb_sparse};
 
 use crate::sparse::{SparseBuilder, SparseGrid};
-use crate::{Bounds, DVec3, VoxelGrid};
+use crate::{Bounds, DVec3, GridSummary, VoxelGrid};
 use std::path::Path;
 
 /// OpenVDB's magic number, the file's first 8 bytes (little-endian `i64`).
@@ -98,24 +98,104 @@ pub enum VdbError {
     /// The grid cannot be written as a `.vdb` voxtau reads back.
     #[error("{0}")]
     NotWritable(String),
+    /// The file could not be read.
+    #[error("reading it failed: {0}")]
+    Read(#[source] std::io::Error),
 }
 
-/// A little-endian reader over the file's bytes that names what it reads when it runs out.
-pub(crate) struct Cursor<'a> {
-    data: &'a [u8],
-    pos: usize,
+/// Where a file's bytes come from: all in memory, or read from the file as the parser reaches
+/// them.
+pub(crate) trait Source {
+    /// The file's length in bytes.
+    fn len(&self) -> u64;
+    /// The `n` bytes at offset `at`, which the caller has checked lie within [`Source::len`].
+    fn bytes(&mut self, at: u64, n: usize) -> Result<&[u8], VdbError>;
 }
 
-impl<'a> Cursor<'a> {
-    fn new(data: &'a [u8]) -> Self {
-        Cursor { data, pos: 0 }
+impl Source for &[u8] {
+    fn len(&self) -> u64 {
+        <[u8]>::len(self) as u64
+    }
+    fn bytes(&mut self, at: u64, n: usize) -> Result<&[u8], VdbError> {
+        Ok(&self[at as usize..at as usize + n])
+    }
+}
+
+/// A `.vdb` file read through a window of its bytes that moves forward as the parser does, so
+/// a file of any size is read in a few MiB (plus the largest single part asked for, which the
+/// parser has checked against the file and the memory budget).
+pub(crate) struct FileSource {
+    file: std::fs::File,
+    len: u64,
+    /// The window: the file's bytes from `base`.
+    base: u64,
+    window: Vec<u8>,
+    /// Bytes read ahead at a time.
+    window_bytes: usize,
+}
+
+/// Bytes read ahead at a time: big enough that refills cost nothing next to decoding.
+const WINDOW: usize = 8 << 20;
+
+impl FileSource {
+    fn open(path: &Path) -> Result<Self, super::IoError> {
+        let (file, len) = super::open_with_len(path)?;
+        Ok(FileSource {
+            file,
+            len,
+            base: 0,
+            window: Vec::new(),
+            window_bytes: WINDOW,
+        })
+    }
+}
+
+impl Source for FileSource {
+    fn len(&self) -> u64 {
+        self.len
+    }
+    fn bytes(&mut self, at: u64, n: usize) -> Result<&[u8], VdbError> {
+        use std::io::{Read, Seek, SeekFrom};
+        let end = self.base + self.window.len() as u64;
+        if at < self.base || at + n as u64 > end {
+            let want = (n.max(self.window_bytes) as u64).min(self.len - at) as usize;
+            crate::budget::check("a part of the .vdb file", want as u128)?;
+            self.window.clear();
+            self.window.resize(want, 0);
+            self.file
+                .seek(SeekFrom::Start(at))
+                .and_then(|_| self.file.read_exact(&mut self.window))
+                .map_err(VdbError::Read)?;
+            self.base = at;
+        }
+        let from = (at - self.base) as usize;
+        Ok(&self.window[from..from + n])
+    }
+}
+
+/// A little-endian reader over a file's bytes that names what it reads when it runs out.
+pub(crate) struct Cursor<'s> {
+    source: &'s mut dyn Source,
+    pos: u64,
+    /// Where the part being read ends (the file, or one grid's bytes).
+    end: u64,
+}
+
+impl<'s> Cursor<'s> {
+    fn new(source: &'s mut dyn Source) -> Self {
+        let end = source.len();
+        Cursor {
+            source,
+            pos: 0,
+            end,
+        }
     }
     fn pos(&self) -> u64 {
-        self.pos as u64
+        self.pos
     }
     fn seek(&mut self, to: i64, what: &'static str) -> Result<(), VdbError> {
-        match usize::try_from(to) {
-            Ok(p) if p <= self.data.len() => {
+        match u64::try_from(to) {
+            Ok(p) if p <= self.end => {
                 self.pos = p;
                 Ok(())
             }
@@ -128,18 +208,33 @@ impl<'a> Cursor<'a> {
     fn malformed_at(&self, what: &'static str, at: u64, detail: String) -> VdbError {
         VdbError::Malformed { what, at, detail }
     }
-    fn bytes(&mut self, n: usize, what: &'static str) -> Result<&'a [u8], VdbError> {
-        match self.data.get(self.pos..self.pos.saturating_add(n)) {
-            Some(b) if self.pos.checked_add(n).is_some() => {
-                self.pos += n;
-                Ok(b)
-            }
-            _ => Err(VdbError::Truncated {
+    /// Bytes that remain before the end.
+    fn left(&self) -> u64 {
+        self.end - self.pos
+    }
+    fn bytes(&mut self, n: usize, what: &'static str) -> Result<&[u8], VdbError> {
+        if n as u64 > self.left() {
+            return Err(VdbError::Truncated {
                 what,
-                at: self.pos(),
-                len: self.data.len() as u64,
-            }),
+                at: self.pos,
+                len: self.end,
+            });
         }
+        let at = self.pos;
+        self.pos += n as u64;
+        self.source.bytes(at, n)
+    }
+    /// Skips `n` bytes without reading them.
+    fn skip(&mut self, n: usize, what: &'static str) -> Result<(), VdbError> {
+        if n as u64 > self.left() {
+            return Err(VdbError::Truncated {
+                what,
+                at: self.pos,
+                len: self.end,
+            });
+        }
+        self.pos += n as u64;
+        Ok(())
     }
     fn array<const N: usize>(&mut self, what: &'static str) -> Result<[u8; N], VdbError> {
         let b = self.bytes(N, what)?;
@@ -173,8 +268,7 @@ impl<'a> Cursor<'a> {
     fn count(&mut self, what: &'static str, min_bytes: usize) -> Result<usize, VdbError> {
         let at = self.pos();
         let n = self.u32(what)? as usize;
-        let left = self.data.len() - self.pos;
-        if n.saturating_mul(min_bytes.max(1)) > left {
+        if n.saturating_mul(min_bytes.max(1)) as u64 > self.left() {
             return Err(self.malformed_at(what, at, format!("{n}, more than the file can hold")));
         }
         Ok(n)
@@ -195,7 +289,7 @@ impl<'a> Cursor<'a> {
             self.string("a metadata name")?;
             self.string("a metadata type")?;
             let size = self.count("a metadata value size", 1)?;
-            self.bytes(size, "a metadata value")?;
+            self.skip(size, "a metadata value")?;
         }
         Ok(())
     }
@@ -237,11 +331,11 @@ fn read_descriptors(cursor: &mut Cursor<'_>) -> Result<(u32, Vec<Descriptor>), V
             "a file written as a stream, without grid offsets".into(),
         ));
     }
-    cursor.bytes(36, "the file's UUID")?;
+    cursor.skip(36, "the file's UUID")?;
     cursor.skip_metadata()?;
     let at = cursor.pos();
     let count = cursor.i32("the grid count")?;
-    if count < 0 || count as usize > cursor.data.len() {
+    if count < 0 || count as u64 > cursor.left() {
         return Err(cursor.malformed_at("the grid count", at, count.to_string()));
     }
     let mut grids = Vec::with_capacity(count as usize);
@@ -275,8 +369,8 @@ fn read_descriptors(cursor: &mut Cursor<'_>) -> Result<(u32, Vec<Descriptor>), V
 }
 
 /// The names of the grids in a `.vdb` file, in file order.
-pub fn grid_names(data: &[u8]) -> Result<Vec<String>, VdbError> {
-    Ok(read_descriptors(&mut Cursor::new(data))?
+pub fn grid_names(mut data: &[u8]) -> Result<Vec<String>, VdbError> {
+    Ok(read_descriptors(&mut Cursor::new(&mut data))?
         .1
         .into_iter()
         .map(|d| d.name)
@@ -407,11 +501,19 @@ struct Tile {
     active: bool,
 }
 
-/// A leaf: 8³ values, x slowest.
+/// A leaf of the topology: where it is and which of its 8³ voxels (x slowest) are active; its
+/// values come later, with the buffers.
 struct Leaf {
     origin: [i64; 3],
-    mask: Vec<u64>,
-    values: Vec<f32>,
+    mask: [u64; 8],
+}
+
+/// A leaf's value mask.
+fn leaf_mask(cursor: &mut Cursor<'_>) -> Result<[u64; 8], VdbError> {
+    let b = cursor.bytes(64, "a leaf's value mask")?;
+    Ok(std::array::from_fn(|w| {
+        u64::from_le_bytes(std::array::from_fn(|i| b[8 * w + i]))
+    }))
 }
 
 /// The origin of child `n` of a node at `origin` whose children are `2^child_log2` wide and
@@ -463,8 +565,7 @@ fn internal_topology(
         } else {
             leaves.push(Leaf {
                 origin: child,
-                mask: mask(cursor, 512, "a leaf's value mask")?,
-                values: Vec::new(),
+                mask: leaf_mask(cursor)?,
             });
         }
     }
@@ -530,26 +631,20 @@ fn read_transform(cursor: &mut Cursor<'_>) -> Result<(f64, [f64; 3]), VdbError> 
 
 /// The grid named `name` of a `.vdb` file's bytes, dense over its active bounding box. Without a
 /// name: the grid called [`DEFAULT_GRID`], or the file's only grid.
-pub fn parse_vdb(data: &[u8], name: Option<&str>) -> Result<VoxelGrid, VdbError> {
-    let t = parse_tree(data, name)?;
-    dense(
-        &t.name,
-        &t.tiles,
-        &t.leaves,
-        t.background,
-        t.voxel_size,
-        t.translation,
-    )
+pub fn parse_vdb(mut data: &[u8], name: Option<&str>) -> Result<VoxelGrid, VdbError> {
+    let t = parse_topology(&mut data, name)?;
+    dense(&mut data, &t)
 }
 
 /// The grid of [`parse_vdb`] as a sparse grid: leaves become bricks and tiles constant bricks,
 /// with no array over the active bounding box, which may be far bigger than memory.
-pub fn parse_vdb_sparse(data: &[u8], name: Option<&str>) -> Result<SparseGrid, VdbError> {
-    let t = parse_tree(data, name)?;
-    sparse(&t)
+pub fn parse_vdb_sparse(mut data: &[u8], name: Option<&str>) -> Result<SparseGrid, VdbError> {
+    let t = parse_topology(&mut data, name)?;
+    sparse(&mut data, &t)
 }
 
-/// A float grid's tree as read: tiles, leaves with their values, and where it lies.
+/// A float grid's tree as read up to its buffers: tiles, leaves (their masks), and where it
+/// lies; the leaves' values are read after, one at a time, by [`Tree::each_leaf`].
 struct Tree {
     name: String,
     tiles: Vec<Tile>,
@@ -557,10 +652,43 @@ struct Tree {
     background: f32,
     voxel_size: f64,
     translation: [f64; 3],
+    storage: Storage,
+    /// Where the buffers start, and where the grid's bytes end.
+    buffers: u64,
+    end: u64,
 }
 
-fn parse_tree(data: &[u8], name: Option<&str>) -> Result<Tree, VdbError> {
-    let mut cursor = Cursor::new(data);
+impl Tree {
+    /// Reads the buffers: each leaf's mask again and its 512 values, handed to `each` in
+    /// topology order (x slowest), so no more than one leaf's values are held.
+    fn each_leaf(
+        &self,
+        source: &mut dyn Source,
+        mut each: impl FnMut(&Leaf, &[f32]) -> Result<(), VdbError>,
+    ) -> Result<(), VdbError> {
+        let mut cursor = Cursor {
+            source,
+            pos: self.buffers,
+            end: self.end,
+        };
+        for leaf in &self.leaves {
+            let at = cursor.pos();
+            if leaf_mask(&mut cursor)? != leaf.mask {
+                return Err(cursor.malformed_at(
+                    "a leaf's value mask",
+                    at,
+                    "different from the one in the tree's topology".into(),
+                ));
+            }
+            let values = node_values(&mut cursor, &self.storage, &leaf.mask, 512)?;
+            each(leaf, &values)?;
+        }
+        Ok(())
+    }
+}
+
+fn parse_topology(source: &mut dyn Source, name: Option<&str>) -> Result<Tree, VdbError> {
+    let mut cursor = Cursor::new(source);
     let (_version, grids) = read_descriptors(&mut cursor)?;
     let chosen = match name {
         Some(name) => grids.iter().find(|d| d.name == name),
@@ -600,10 +728,7 @@ fn parse_tree(data: &[u8], name: Option<&str>) -> Result<Tree, VdbError> {
         )));
     }
     // The grid's own bytes end where its descriptor says.
-    let end = usize::try_from(d.end_pos)
-        .unwrap_or(usize::MAX)
-        .min(data.len());
-    let mut cursor = Cursor::new(&data[..end]);
+    cursor.end = u64::try_from(d.end_pos).unwrap_or(u64::MAX).min(cursor.end);
     cursor.seek(d.grid_pos, "a grid's offset")?;
     let at = cursor.pos();
     let compression = cursor.u32("the grid's compression flags")?;
@@ -652,19 +777,6 @@ fn parse_tree(data: &[u8], name: Option<&str>) -> Result<Tree, VdbError> {
             &mut leaves,
         )?;
     }
-    // The buffers: each leaf's mask again and its values, in topology order.
-    for leaf in &mut leaves {
-        let at = cursor.pos();
-        let again = mask(&mut cursor, 512, "a leaf's value mask")?;
-        if again != leaf.mask {
-            return Err(cursor.malformed_at(
-                "a leaf's value mask",
-                at,
-                "different from the one in the tree's topology".into(),
-            ));
-        }
-        leaf.values = node_values(&mut cursor, &storage, &leaf.mask, 512)?;
-    }
     Ok(Tree {
         name: name.to_owned(),
         tiles,
@@ -672,6 +784,9 @@ fn parse_tree(data: &[u8], name: Option<&str>) -> Result<Tree, VdbError> {
         background,
         voxel_size,
         translation,
+        buffers: cursor.pos(),
+        end: cursor.end,
+        storage,
     })
 }
 
@@ -720,9 +835,10 @@ fn world_bounds(
     })
 }
 
-/// The sparse grid over the active bounding box of `tree`: the lattice's phase puts OpenVDB's
-/// leaves (8³, at multiples of 8 in index space) on its bricks.
-fn sparse(tree: &Tree) -> Result<SparseGrid, VdbError> {
+/// The sparse grid over the active bounding box of `tree`, its leaves read one at a time from
+/// `source`: the lattice's phase puts OpenVDB's leaves (8³, at multiples of 8 in index space) on
+/// its bricks.
+fn sparse(source: &mut dyn Source, tree: &Tree) -> Result<SparseGrid, VdbError> {
     let name = tree.name.as_str();
     let (lo, hi) = active_box(name, &tree.tiles, &tree.leaves)?;
     let bounds = world_bounds(name, (lo, hi), tree.voxel_size, tree.translation)?;
@@ -750,35 +866,30 @@ fn sparse(tree: &Tree) -> Result<SparseGrid, VdbError> {
         b.fill(region, t.value).map_err(invalid)?;
     }
     let per_axis = b.bricks_per_axis();
-    for leaf in &tree.leaves {
+    tree.each_leaf(source, |leaf, leaf_values| {
         // The leaf's brick, and its values x fastest (OpenVDB stores them x slowest); voxels
         // outside the active box are dropped by the builder.
         let brick: [i64; 3] =
             std::array::from_fn(|i| (leaf.origin[i] - lo[i] + phase[i] as i64).div_euclid(8));
         if (0..3).any(|i| brick[i] < 0 || brick[i] as usize >= per_axis[i]) {
-            continue;
+            return Ok(());
         }
         let mut values = [0.0f32; crate::sparse::BRICK_VOXELS];
-        for (n, &v) in leaf.values.iter().enumerate() {
+        for (n, &v) in leaf_values.iter().enumerate() {
             let (x, y, z) = (n >> 6, (n >> 3) & 7, n & 7);
             values[(z * 8 + y) * 8 + x] = v;
         }
         b.insert(brick.map(|c| c as usize), &values)
-            .map_err(invalid)?;
-    }
+            .map_err(invalid)
+    })?;
     Ok(b.finish())
 }
 
-/// The dense grid over the active bounding box of `tiles` and `leaves`.
-fn dense(
-    name: &str,
-    tiles: &[Tile],
-    leaves: &[Leaf],
-    background: f32,
-    voxel_size: f64,
-    translation: [f64; 3],
-) -> Result<VoxelGrid, VdbError> {
-    let (lo, hi) = active_box(name, tiles, leaves)?;
+/// The dense grid over the active bounding box of `tree`, its leaves read one at a time from
+/// `source`.
+fn dense(source: &mut dyn Source, tree: &Tree) -> Result<VoxelGrid, VdbError> {
+    let name = tree.name.as_str();
+    let (lo, hi) = active_box(name, &tree.tiles, &tree.leaves)?;
     let res = [0, 1, 2].map(|i| (hi[i] - lo[i] + 1) as u64);
     let count = res.iter().fold(1u128, |a, &r| a * r as u128);
     if count > crate::MAX_VOXELS as u128 {
@@ -790,14 +901,14 @@ fn dense(
     }
     let res = res.map(|r| r as usize);
     crate::budget::check_items::<f32>("the .vdb grid's voxels", count)?;
-    let mut sigma = vec![background; count as usize];
+    let mut sigma = vec![tree.background; count as usize];
     let index = |p: [i64; 3]| -> Option<usize> {
         let q = [0, 1, 2].map(|i| p[i] - lo[i]);
         (0..3)
             .all(|i| q[i] >= 0 && (q[i] as usize) < res[i])
             .then(|| (q[2] as usize * res[1] + q[1] as usize) * res[0] + q[0] as usize)
     };
-    for t in tiles {
+    for t in &tree.tiles {
         let a = [0, 1, 2].map(|i| t.origin[i].max(lo[i]));
         let b = [0, 1, 2].map(|i| (t.origin[i] + t.edge - 1).min(hi[i]));
         if (0..3).any(|i| a[i] > b[i]) {
@@ -812,91 +923,132 @@ fn dense(
             }
         }
     }
-    for leaf in leaves {
-        for (n, &v) in leaf.values.iter().enumerate() {
+    tree.each_leaf(source, |leaf, values| {
+        for (n, &v) in values.iter().enumerate() {
             if let Some(i) = index(child_origin(leaf.origin, n, LEAF_LOG2, 0)) {
                 sigma[i] = v;
             }
         }
-    }
-    let bounds = world_bounds(name, (lo, hi), voxel_size, translation)?;
+        Ok(())
+    })?;
+    let bounds = world_bounds(name, (lo, hi), tree.voxel_size, tree.translation)?;
     VoxelGrid::new(res, bounds, sigma).map_err(|source| VdbError::InvalidGrid {
         name: name.into(),
         source,
     })
 }
 
-/// Reads grid `name` of the `.vdb` file at `path` as a sparse grid (see [`parse_vdb_sparse`]).
+/// Reads grid `name` of the `.vdb` file at `path` as a sparse grid (see [`parse_vdb_sparse`]),
+/// through a window of the file's bytes.
 pub fn read_vdb_sparse(path: &Path, name: Option<&str>) -> Result<SparseGrid, super::IoError> {
-    let data = read_file(path)?;
-    parse_vdb_sparse(&data, name).map_err(|source| super::IoError::Vdb {
-        path: path.to_owned(),
-        source,
+    read_with(path, name, |source, tree, _| sparse(source, tree))
+}
+
+/// The summary of grid `name` of the `.vdb` file at `path` (what [`read_vdb_sparse`]'s grid would
+/// report), read leaf by leaf without building the grid, so it needs the memory of the
+/// topology alone. σ_t is validated as the readers do.
+pub fn summarise_vdb(path: &Path, name: Option<&str>) -> Result<GridSummary, super::IoError> {
+    read_with(path, name, |source, tree, resolution| {
+        let name = tree.name.as_str();
+        let (lo, hi) = active_box(name, &tree.tiles, &tree.leaves)?;
+        let bounds = world_bounds(name, (lo, hi), tree.voxel_size, tree.translation)?;
+        let invalid = |voxel: [i64; 3], value: f32| VdbError::InvalidGrid {
+            name: name.into(),
+            source: crate::GridError::InvalidSigma {
+                voxel: std::array::from_fn(|i| (voxel[i] - lo[i]) as usize),
+                value,
+            },
+        };
+        let valid = |v: f32| (0.0..f32::INFINITY).contains(&v);
+        let mut summary = GridSummary::start(resolution, bounds);
+        let total: u128 = resolution.iter().map(|&n| n as u128).product();
+        let mut covered = 0u128;
+        for t in &tree.tiles {
+            let a = [0, 1, 2].map(|i| t.origin[i].max(lo[i]));
+            let b = [0, 1, 2].map(|i| (t.origin[i] + t.edge - 1).min(hi[i]));
+            if (0..3).any(|i| a[i] > b[i]) {
+                continue;
+            }
+            if !valid(t.value) {
+                return Err(invalid(a, t.value));
+            }
+            let count: u128 = (0..3).map(|i| (b[i] - a[i] + 1) as u128).product();
+            summary.add_repeated(t.value + 0.0, count as usize);
+            covered += count;
+        }
+        let mut inside = Vec::with_capacity(512);
+        tree.each_leaf(source, |leaf, values| {
+            inside.clear();
+            for (n, &v) in values.iter().enumerate() {
+                let p = child_origin(leaf.origin, n, LEAF_LOG2, 0);
+                if (0..3).all(|i| lo[i] <= p[i] && p[i] <= hi[i]) {
+                    if !valid(v) {
+                        return Err(invalid(p, v));
+                    }
+                    inside.push(v + 0.0);
+                }
+            }
+            summary.add(&inside);
+            covered += inside.len() as u128;
+            Ok(())
+        })?;
+        if covered > total {
+            return Err(VdbError::Malformed {
+                what: "the tree",
+                at: tree.buffers,
+                detail: "nodes that overlap".into(),
+            });
+        }
+        if covered < total {
+            if !valid(tree.background) {
+                return Err(invalid(lo, tree.background));
+            }
+            summary.add_repeated(tree.background + 0.0, (total - covered) as usize);
+        }
+        Ok(summary)
     })
 }
 
-/// A `.vdb` grid as [`read_vdb_choosing`] built it.
-pub enum VdbGrid {
-    /// Every voxel of the active bounding box.
-    Dense(VoxelGrid),
-    /// The occupied bricks and tiles.
-    Sparse(SparseGrid),
-}
-
-/// Reads grid `name` of the `.vdb` file at `path` once, dense where `dense(resolution)` says so
-/// (the active bounding box's voxels) and sparse otherwise, building only the one chosen.
-pub fn read_vdb_choosing(
+/// Reads the topology of grid `name` of the `.vdb` file at `path`, through a window of its
+/// bytes, then builds what `build` makes of it (given the active box's resolution), the leaves'
+/// values read straight into it.
+fn read_with<T>(
     path: &Path,
     name: Option<&str>,
-    dense: impl FnOnce([usize; 3]) -> bool,
-) -> Result<VdbGrid, super::IoError> {
-    let data = read_file(path)?;
+    build: impl FnOnce(&mut dyn Source, &Tree, [usize; 3]) -> Result<T, VdbError>,
+) -> Result<T, super::IoError> {
+    let mut source = FileSource::open(path)?;
     let in_file = |source| super::IoError::Vdb {
         path: path.to_owned(),
         source,
     };
-    let t = parse_tree(&data, name).map_err(in_file)?;
-    let (lo, hi) = active_box(&t.name, &t.tiles, &t.leaves).map_err(in_file)?;
+    let tree = parse_topology(&mut source, name).map_err(in_file)?;
+    let (lo, hi) = active_box(&tree.name, &tree.tiles, &tree.leaves).map_err(in_file)?;
     let resolution = std::array::from_fn(|i| (hi[i] - lo[i] + 1) as usize);
-    Ok(if dense(resolution) {
-        VdbGrid::Dense(
-            self::dense(
-                &t.name,
-                &t.tiles,
-                &t.leaves,
-                t.background,
-                t.voxel_size,
-                t.translation,
-            )
-            .map_err(in_file)?,
-        )
-    } else {
-        VdbGrid::Sparse(sparse(&t).map_err(in_file)?)
+    build(&mut source, &tree, resolution).map_err(in_file)
+}
+
+/// Reads grid `name` of the `.vdb` file at `path` once, through a window of its bytes, dense
+/// where `dense(resolution)` says so (the active bounding box's voxels) and sparse otherwise,
+/// building only the one chosen: the topology is read first, then each leaf's values straight
+/// into the grid.
+pub fn read_vdb_choosing(
+    path: &Path,
+    name: Option<&str>,
+    dense: impl FnOnce([usize; 3]) -> bool,
+) -> Result<super::HeldGrid, super::IoError> {
+    read_with(path, name, |source, tree, resolution| {
+        Ok(if dense(resolution) {
+            super::HeldGrid::Dense(self::dense(source, tree)?)
+        } else {
+            super::HeldGrid::Sparse(sparse(source, tree)?)
+        })
     })
 }
 
 /// Reads grid `name` of the `.vdb` file at `path` (see [`parse_vdb`] for `None`).
 pub fn read_vdb(path: &Path, name: Option<&str>) -> Result<VoxelGrid, super::IoError> {
-    let data = read_file(path)?;
-    parse_vdb(&data, name).map_err(|source| super::IoError::Vdb {
-        path: path.to_owned(),
-        source,
-    })
-}
-
-/// The whole file, after checking the memory budget.
-fn read_file(path: &Path) -> Result<Vec<u8>, super::IoError> {
-    let (_, len) = super::open_with_len(path)?;
-    crate::budget::check("the .vdb file", len as u128).map_err(|source| {
-        super::IoError::Memory {
-            path: path.to_owned(),
-            source,
-        }
-    })?;
-    std::fs::read(path).map_err(|source| super::IoError::Read {
-        path: path.to_owned(),
-        source,
-    })
+    read_with(path, name, |source, tree, _| dense(source, tree))
 }
 
 #[cfg(test)]

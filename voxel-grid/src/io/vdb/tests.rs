@@ -110,10 +110,36 @@ fn every_fixture_reads_sparsely_to_the_same_voxels() {
 }
 
 #[test]
+fn a_file_read_through_a_small_window_is_the_file_read_whole() {
+    // The window moves forward, and back for the grid table, at every size: down to a few
+    // bytes, where nearly every read refills it.
+    for &(name, grids) in FIXTURES {
+        let file = format!("{name}.vdb");
+        let path = fixture_dir().join(&file);
+        let grid = grids.first().copied();
+        let whole = parse_vdb_sparse(&fixture(&file), grid);
+        for window in [7, 100, 4096] {
+            let mut source = FileSource::open(&path).unwrap();
+            source.window_bytes = window;
+            let got = parse_topology(&mut source, grid).and_then(|t| sparse(&mut source, &t));
+            match (&whole, &got) {
+                (Ok(a), Ok(b)) => {
+                    assert_eq!(a, b, "{name} through {window} bytes");
+                    // The streamed summary is the built grid's.
+                    assert_eq!(summarise_vdb(&path, grid).unwrap(), b.summary(), "{name}");
+                }
+                (Err(a), Err(b)) => assert_eq!(a.to_string(), b.to_string(), "{name}"),
+                _ => panic!("{name} through {window} bytes: {whole:?} vs {got:?}"),
+            }
+        }
+    }
+}
+
+#[test]
 fn a_root_tile_is_one_constant_region() {
     // OpenVDB's FloatGrid.fill of 4096³ voxels: one active tile of the root, nothing else. (Held
     // sparsely it is 512³ shared bricks, half a GB of table: the parse alone is checked here.)
-    let tree = parse_tree(&fixture("roottile.vdb"), None).unwrap();
+    let tree = parse_topology(&mut &fixture("roottile.vdb")[..], None).unwrap();
     assert!(tree.leaves.is_empty());
     assert_eq!(tree.tiles.len(), 1);
     let t = &tree.tiles[0];
