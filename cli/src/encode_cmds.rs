@@ -31,6 +31,10 @@ pub struct EncodeArgs {
     /// Every voxel exact.
     #[arg(long, group = "rate")]
     lossless: bool,
+    /// One encode at this quantisation step Δ of σ_t (1/world units), no rate search: for
+    /// volumes where the searches' repeated encodes take long.
+    #[arg(long, group = "rate", allow_negative_numbers = true)]
+    step: Option<f64>,
     /// Also write the encoder's report as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -54,9 +58,10 @@ pub fn run(args: EncodeArgs, ui: &Ui) -> Result<()> {
         outputs.push(("--json", j));
     }
     check_distinct(&[("--grid", &args.grid)], &outputs)?;
-    let rate = match (args.max_bytes, args.max_error, args.lossless) {
+    let rate = match (args.max_bytes, args.max_error, args.step) {
         (Some(b), _, _) => Rate::MaxBytes(b),
         (_, Some(e), _) => Rate::MaxError(e),
+        (_, _, Some(step)) => Rate::Step(step),
         _ => Rate::Lossless,
     };
     let volume = read_volume(&args.grid, &args.read, None)?;

@@ -151,10 +151,14 @@ pub fn info(args: InfoArgs, _ui: &Ui) -> Result<()> {
     print_line(&format!("file         {}", args.grid.display()));
     print_line(&describe(&summary));
     let format = io::GridFormat::from_path(&args.grid)?;
+    let occupied = summary.occupied as f64 / summary.voxel_count().max(1) as f64;
     let traced = match format {
         io::GridFormat::Vtx => "from the file, through a cache of decoded bricks",
-        _ if !compositor::volume::dense_is_chosen(summary.resolution) => {
+        _ if !compositor::volume::dense_fits(summary.resolution) => {
             "sparse: the occupied 8³ bricks (the dense array is over a quarter of the memory budget)"
+        }
+        _ if !compositor::volume::dense_is_chosen(summary.resolution, occupied) => {
+            "sparse: the occupied 8³ bricks (under half the voxels are occupied, where the sparse walk is the faster)"
         }
         _ => "dense: every voxel in memory",
     };

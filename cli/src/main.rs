@@ -51,7 +51,7 @@ enum Command {
     Convert(grid_cmds::ConvertArgs),
     /// Write a procedural grid (no input files needed).
     Generate(grid_cmds::GenerateArgs),
-    /// Encode a grid as a compact .vtx file (--max-bytes, --max-error or --lossless), which every
+    /// Encode a grid as a compact .vtx file (--max-bytes, --max-error, --step or --lossless), which every
     /// command that takes --grid reads without ever building the dense grid.
     Encode(encode_cmds::EncodeArgs),
     /// Throughput of rays (CSV or .npy) through a grid, one result per ray in order.

@@ -2,10 +2,10 @@
 
 use crate::shared::args::{CacheArgs, GridRead, MethodArgs, check_angles, parse_size};
 use crate::shared::failure::{Result, bad_argument};
-use crate::shared::images::{image_is_png, render_image, write_image};
+use crate::shared::images::{image_is_png, read_exr_tau, render_image, write_image};
 use crate::shared::load::read_volume;
 use crate::shared::paths::{Named, check_distinct};
-use crate::shared::progress::Ui;
+use crate::shared::progress::{Ui, print_line};
 use clap::Args;
 use ground_truth::rays_io;
 use ground_truth::render::OrthoView;
@@ -90,6 +90,11 @@ pub struct RenderArgs {
     /// Also write the occluded fraction per pixel (`.png` or `.exr`, same mapping).
     #[arg(long)]
     occlusion: Option<PathBuf>,
+    /// A τ image to compare this render with (an `.exr` of the same size, the exact render of
+    /// the same view, say): prints the wMAPE and Lin's ρ_c of τ over the pixels, this render
+    /// as the forecast.
+    #[arg(long)]
+    against: Option<PathBuf>,
     #[command(flatten)]
     how: MethodArgs,
 }
@@ -110,8 +115,25 @@ pub fn render(args: RenderArgs, ui: &Ui) -> Result<()> {
     }
     let mut inputs = vec![("--grid", args.grid.as_path())];
     inputs.extend(model_input(&args.how));
+    if let Some(p) = &args.against {
+        inputs.push(("--against", p));
+    }
     check_distinct(&inputs, &outputs)?;
     check_angles(args.phi, args.theta)?;
+    let reference = args
+        .against
+        .as_ref()
+        .map(|p| -> Result<Vec<f32>> {
+            let (w, h, tau) = read_exr_tau(p, "--against")?;
+            if (w, h) != (width, height) {
+                return Err(bad_argument(format!(
+                    "--against '{}' is {w}x{h}, not the --size {width}x{height} of this render",
+                    p.display()
+                )));
+            }
+            Ok(tau)
+        })
+        .transpose()?;
     if !(1..=16).contains(&args.samples) {
         return Err(bad_argument(format!(
             "--samples {} must lie in 1..=16",
@@ -142,5 +164,17 @@ pub fn render(args: RenderArgs, ui: &Ui) -> Result<()> {
         start.elapsed().as_secs_f64(),
         args.out.display()
     ));
+    if let (Some(reference), Some(p)) = (reference, &args.against) {
+        let actual: Vec<f64> = reference.iter().map(|&v| v as f64).collect();
+        let forecast: Vec<f64> = image.tau.iter().map(|&v| v as f64).collect();
+        let wmape = metrics::wmape(&actual, &forecast)
+            .map_err(|e| bad_argument(format!("--against '{}': {e}", p.display())))?;
+        let concordance = metrics::concordance(&actual, &forecast)
+            .map_err(|e| bad_argument(format!("--against '{}': {e}", p.display())))?;
+        print_line(&format!(
+            "against {}: wMAPE of τ {wmape:.3e}, Lin's ρ_c {concordance:.6}",
+            p.display()
+        ));
+    }
     Ok(())
 }

@@ -427,3 +427,65 @@ fn compare_panels_hold_the_exact_and_neural_renders() {
         }
     }
 }
+
+#[test]
+fn render_against_a_reference_prints_its_error_and_refuses_a_mismatch() {
+    let d = scratch("render-against");
+    let grid = d.join("c.vol");
+    assert_ok(&voxtau(&[
+        "generate",
+        "--shape",
+        "octave-cloud",
+        "--res",
+        "24",
+        "--out",
+        grid.to_str().unwrap(),
+    ]));
+    let render = |out: &str, size: &str, against: Option<&str>| {
+        let mut args = vec![
+            "render",
+            "--grid",
+            grid.to_str().unwrap(),
+            "--phi",
+            "20",
+            "--theta",
+            "70",
+            "--size",
+            size,
+            "--out",
+            out,
+        ];
+        if let Some(a) = against {
+            args.extend(["--against", a]);
+        }
+        voxtau(&args)
+    };
+    let exact = d.join("a.exr");
+    let exact_s = exact.to_str().unwrap();
+    assert_ok(&render(exact_s, "40x30", None));
+    // The same view against itself: no error, full concordance.
+    let again = d.join("b.exr");
+    let o = render(again.to_str().unwrap(), "40x30", Some(exact_s));
+    assert_ok(&o);
+    let text = String::from_utf8_lossy(&o.stdout).to_string();
+    assert!(
+        text.contains("wMAPE of τ 0.000e0, Lin's ρ_c 1.000000"),
+        "{text}"
+    );
+    // Another size, a PNG reference or a missing one: one line, exit 2, no image written.
+    let other = d.join("c.exr");
+    let o = render(other.to_str().unwrap(), "20x30", Some(exact_s));
+    assert_bad_input(&o, &["is 40x30, not the --size 20x30"]);
+    assert!(!other.exists());
+    let png = d.join("a.png");
+    assert_ok(&render(png.to_str().unwrap(), "40x30", None));
+    let o = render(
+        other.to_str().unwrap(),
+        "40x30",
+        Some(png.to_str().unwrap()),
+    );
+    assert_bad_input(&o, &["--against", "a reference image is an .exr"]);
+    let o = render(other.to_str().unwrap(), "40x30", Some("missing.exr"));
+    assert_bad_input(&o, &["--against 'missing.exr'"]);
+    assert!(!other.exists());
+}

@@ -262,7 +262,7 @@ fn input_sized_allocations_are_refused_with_the_flag_and_the_bytes() {
         &["--sizes 1024"],
     );
     // Streaming: a 128³ grid (8 MiB) is generated and described within a 1 MiB budget, while
-    // reading it whole is refused.
+    // tracing it is refused: neither its dense array nor its occupied bricks fit.
     let tiny = [("VOXTAU_MEMORY_LIMIT", "1M")];
     let big = d.join("big.vol");
     let big_s = big.to_str().unwrap();
@@ -288,7 +288,7 @@ fn input_sized_allocations_are_refused_with_the_flag_and_the_bytes() {
         ],
         &tiny,
     );
-    assert_bad_input(&o, &["big.vol", "the voxels"]);
+    assert_bad_input(&o, &["big.vol", "bricks of a sparse grid", "of memory"]);
 }
 
 #[test]

@@ -284,15 +284,117 @@ fn a_vdb_whose_box_is_over_the_budget_is_traced_sparsely_and_refused_densely() {
         .map(|l| l.split(',').nth(1).unwrap().parse().unwrap())
         .collect();
     assert_eq!(depths, [1.5, 0.125, 2.25, 0.0]);
-    // Forced dense (a .vol of it), the same budget refuses it, naming the bytes.
+    // Converted to a .vol it is written a slice at a time from the bricks, within the budget:
+    // every voxel of the box, the five traced above among them.
+    let vol = d.join("dense.vol");
+    assert_ok(&voxtau_with(
+        &["convert", vdb.to_str().unwrap(), vol.to_str().unwrap()],
+        &limit,
+    ));
+    assert_eq!(
+        std::fs::metadata(&vol).unwrap().len(),
+        48 + 4 * 210 * 201 * 301
+    );
     let o = voxtau_with(
         &[
-            "convert",
+            "trace",
+            "--grid",
+            vol.to_str().unwrap(),
+            "--rays",
+            &rays,
+            "--out",
+            d.join("v.csv").to_str().unwrap(),
+        ],
+        &limit,
+    );
+    assert_ok(&o);
+    assert_eq!(std::fs::read_to_string(d.join("v.csv")).unwrap(), text);
+    // Forced dense (the linear code reads the dense grid), the same budget refuses it, naming
+    // the bytes.
+    let o = voxtau_with(
+        &[
+            "trace",
+            "--grid",
             vdb.to_str().unwrap(),
-            d.join("dense.vol").to_str().unwrap(),
+            "--rays",
+            &rays,
+            "--method",
+            "linear",
+            "--out",
+            d.join("l.csv").to_str().unwrap(),
         ],
         &limit,
     );
     assert_bad_input(&o, &["MiB"]);
-    assert!(!d.join("dense.vol").exists());
+    assert!(!d.join("l.csv").exists());
+}
+
+#[test]
+fn generate_writes_grids_beyond_the_dense_limit_as_vdb_only() {
+    // 1100³ is over MAX_VOXELS as a dense array: a .vol is refused naming --res, a .vdb is
+    // built sparse (σ_t 0 keeps it quick: nothing is occupied, so nothing is evaluated).
+    let d = scratch("vdb-generate-big");
+    let vol = d.join("big.vol");
+    let o = voxtau(&[
+        "generate",
+        "--shape",
+        "sphere",
+        "--res",
+        "1100",
+        "--sigma",
+        "0",
+        "--out",
+        vol.to_str().unwrap(),
+    ]);
+    assert_bad_input(&o, &["--res 1100", "a .vdb holds larger grids"]);
+    let vdb = d.join("big.vdb");
+    assert_ok(&voxtau(&[
+        "generate",
+        "--shape",
+        "sphere",
+        "--res",
+        "1100",
+        "--sigma",
+        "0",
+        "--out",
+        vdb.to_str().unwrap(),
+    ]));
+    // Nothing active: the file reads as an empty grid, which has no extent.
+    let o = voxtau(&["info", vdb.to_str().unwrap()]);
+    assert_bad_input(&o, &["no active voxels"]);
+    // An occupancy only for the shapes that have one, and within (0, 1].
+    for (shape, value) in [("sphere", "0.5"), ("cloud", "0"), ("octave-cloud", "1.5")] {
+        let o = voxtau(&[
+            "generate",
+            "--shape",
+            shape,
+            "--res",
+            "16",
+            "--occupancy",
+            value,
+            "--out",
+            d.join("x.vdb").to_str().unwrap(),
+        ]);
+        assert_bad_input(&o, &[&format!("--occupancy {value}")]);
+    }
+    let o = voxtau(&[
+        "generate",
+        "--shape",
+        "octave-cloud",
+        "--res",
+        "64",
+        "--occupancy",
+        "0.2",
+        "--out",
+        d.join("c.vdb").to_str().unwrap(),
+    ]);
+    assert_ok(&o);
+    let text = String::from_utf8_lossy(&o.stdout).to_string();
+    let line = text.lines().find(|l| l.starts_with("occupancy")).unwrap();
+    let percent: f64 = line
+        .split_once('(')
+        .and_then(|(_, p)| p.strip_suffix("%)"))
+        .and_then(|p| p.parse().ok())
+        .unwrap_or(f64::NAN);
+    assert!((percent - 20.0).abs() < 2.0, "{text}");
 }

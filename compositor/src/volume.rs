@@ -65,11 +65,25 @@ pub fn default_cache_bytes() -> u64 {
     voxel_grid::budget::limit() / 2
 }
 
-/// Whether a grid read sparsely is traced densely instead: when its dense array is within a
-/// quarter of the memory budget. The dense walk reads a voxel with one load, the sparse walk
-/// with two (its brick's slot, then the voxel), so the dense grid is the faster wherever it
-/// fits comfortably; the sparse one holds grids whose box is far bigger than memory.
-pub fn dense_is_chosen(resolution: [usize; 3]) -> bool {
+/// The fraction of occupied voxels (σ_t > 0) from which the dense walk is the faster: below it
+/// the sparse grid's smaller footprint wins in cache what its extra load (the brick's slot,
+/// then the voxel) costs; above it, that load does not pay. Chosen on the validation clouds of
+/// `voxtau bench sparse` (BENCHMARKS.md): sparse 1.05–1.17× dense from 2 % to 40 % occupied,
+/// 0.90–0.97× at 60 % and 80 %.
+pub const SPARSE_CROSSOVER: f64 = 0.5;
+
+/// Whether a grid of `resolution` with a fraction `occupied` of its voxels occupied is held
+/// dense: when its dense array fits within a quarter of the memory budget (and
+/// [`voxel_grid::MAX_VOXELS`]) and it is at least [`SPARSE_CROSSOVER`] occupied. Otherwise it
+/// is held as its occupied 8³ bricks, which also holds grids whose box is far bigger than
+/// memory.
+pub fn dense_is_chosen(resolution: [usize; 3], occupied: f64) -> bool {
+    dense_fits(resolution) && occupied >= SPARSE_CROSSOVER
+}
+
+/// Whether the dense array of `resolution` is within [`voxel_grid::MAX_VOXELS`] and a quarter
+/// of the memory budget.
+pub fn dense_fits(resolution: [usize; 3]) -> bool {
     let voxels: u128 = resolution.iter().map(|&n| n as u128).product();
     voxels <= voxel_grid::MAX_VOXELS as u128
         && voxels * 4 <= voxel_grid::budget::limit() as u128 / 4

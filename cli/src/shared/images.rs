@@ -35,6 +35,25 @@ fn encode(
     Ok(bytes.into_inner())
 }
 
+/// The τ of an `.exr` image `voxtau render` wrote (its first channel), for `flag`'s errors.
+pub fn read_exr_tau(path: &Path, flag: &str) -> Result<(usize, usize, Vec<f32>)> {
+    if image_is_png(path)? {
+        return Err(bad_argument(format!(
+            "{flag} '{}': a reference image is an .exr (a .png holds τ to 8 bits)",
+            path.display()
+        )));
+    }
+    let (_, len) = std::fs::metadata(path)
+        .map(|m| ((), m.len()))
+        .map_err(|e| bad_argument(format!("{flag} '{}': {e}", path.display())))?;
+    voxel_grid::budget::check(format!("{flag} '{}'", path.display()), len as u128 * 4)?;
+    let img = image::open(path)
+        .map_err(|e| bad_argument(format!("{flag} '{}': {e}", path.display())))?
+        .into_rgb32f();
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    Ok((w, h, img.pixels().map(|p| p.0[0]).collect()))
+}
+
 /// Writes one channel of values in [0, 1] as PNG (8-bit, linear) or EXR (float32 RGB), atomically.
 pub fn write_image(path: &Path, width: usize, height: usize, values: &[f32]) -> Result<()> {
     let is_png = image_is_png(path)?;

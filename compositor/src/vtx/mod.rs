@@ -105,7 +105,7 @@ pub enum VtxError {
         /// What one ray can need.
         minimum: u64,
     },
-    #[error("quantisation step {step} is invalid: it must be a finite number > 0")]
+    #[error("quantisation step {step} is invalid: it must be a finite number > 0 (1/world units)")]
     /// A quantisation step that is not a positive number.
     InvalidStep {
         /// The step given.

@@ -323,15 +323,18 @@ pub enum HeldGrid {
 }
 
 /// Reads the grid file at `path` once (`.npy` over `npy_bounds`, the unit cube when `None`;
-/// grid `vdb_grid` of a `.vdb`), held dense where `dense(resolution)` says so and sparse
-/// otherwise, building only the one chosen: a `.vol` or `.npy` is read a layer of bricks (eight
-/// z-slices) at a time into the sparse grid, a `.vdb` leaf by leaf, so neither needs memory for
-/// the dense array. Only the dense grid is bounded by [`crate::MAX_VOXELS`].
+/// grid `vdb_grid` of a `.vdb`), held dense where `dense(resolution, occupied)` says so (given
+/// the fraction of voxels occupied, or 1 when the choice must be made before reading) and
+/// sparse otherwise. A grid that would not be dense even fully occupied is read straight into
+/// the sparse grid — a `.vol` or `.npy` a layer of bricks (eight z-slices) at a time, a `.vdb`
+/// leaf by leaf — so it never needs memory for the dense array; a `.vol` or `.npy` that may be
+/// is read dense and made sparse if its occupancy says so. Only the dense grid is bounded by
+/// [`crate::MAX_VOXELS`].
 pub fn read_grid_choosing(
     path: &Path,
     npy_bounds: Option<Bounds>,
     vdb_grid: Option<&str>,
-    dense: impl FnOnce([usize; 3]) -> bool,
+    dense: impl Fn([usize; 3], f64) -> bool,
 ) -> Result<HeldGrid, IoError> {
     let (mut file, resolution, bounds) = match GridFormat::from_path(path)? {
         GridFormat::Vdb => return vdb::read_vdb_choosing(path, vdb_grid, dense),
@@ -346,13 +349,6 @@ pub fn read_grid_choosing(
             (file, resolution, npy_bounds.unwrap_or_else(Bounds::unit))
         }
     };
-    if dense(resolution) {
-        let count = checked_voxel_count(resolution).map_err(grid_err(path))?;
-        let sigma_t = read_f32s(&mut file, count, path)?;
-        return Ok(HeldGrid::Dense(
-            VoxelGrid::new(resolution, bounds, sigma_t).map_err(grid_err(path))?,
-        ));
-    }
     let sparse_err = |e| match e {
         crate::sparse::SparseError::Grid(source) => IoError::Grid {
             path: path.to_owned(),
@@ -363,6 +359,17 @@ pub fn read_grid_choosing(
             source,
         },
     };
+    if dense(resolution, 1.0) {
+        let count = checked_voxel_count(resolution).map_err(grid_err(path))?;
+        let sigma_t = read_f32s(&mut file, count, path)?;
+        let grid = VoxelGrid::new(resolution, bounds, sigma_t).map_err(grid_err(path))?;
+        let occupied = grid.occupied_count() as f64 / count as f64;
+        return Ok(if dense(resolution, occupied) {
+            HeldGrid::Dense(grid)
+        } else {
+            HeldGrid::Sparse(crate::sparse::SparseGrid::from_dense(&grid).map_err(sparse_err)?)
+        });
+    }
     let mut builder =
         crate::sparse::SparseBuilder::new(resolution, bounds, [0; 3]).map_err(sparse_err)?;
     let [nx, ny, nz] = resolution;
@@ -658,12 +665,13 @@ mod tests {
         for ext in ["vol", "npy"] {
             let p = d.join(format!("g.{ext}"));
             write_grid(&p, &grid).unwrap();
-            let Ok(HeldGrid::Sparse(sparse)) = read_grid_choosing(&p, None, None, |_| false) else {
+            let Ok(HeldGrid::Sparse(sparse)) = read_grid_choosing(&p, None, None, |_, _| false)
+            else {
                 panic!("{ext}: not sparse");
             };
             assert_eq!(sparse.to_dense().unwrap(), grid, "{ext}");
             assert!(sparse.voxel_bricks() < sparse.occupied_bricks(), "{ext}");
-            let Ok(HeldGrid::Dense(dense)) = read_grid_choosing(&p, None, None, |_| true) else {
+            let Ok(HeldGrid::Dense(dense)) = read_grid_choosing(&p, None, None, |_, _| true) else {
                 panic!("{ext}: not dense");
             };
             assert_eq!(dense, grid, "{ext}");
@@ -673,7 +681,7 @@ mod tests {
         let at = 48 + 4 * grid.index([3, 4, 17]);
         bytes[at..at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
         let p = write_bytes(&d, "nan.vol", &bytes);
-        let e = read_grid_choosing(&p, None, None, |_| false).unwrap_err();
+        let e = read_grid_choosing(&p, None, None, |_, _| false).unwrap_err();
         assert!(
             matches!(
                 e,

@@ -1029,16 +1029,32 @@ fn read_with<T>(
 }
 
 /// Reads grid `name` of the `.vdb` file at `path` once, through a window of its bytes, dense
-/// where `dense(resolution)` says so (the active bounding box's voxels) and sparse otherwise,
-/// building only the one chosen: the topology is read first, then each leaf's values straight
-/// into the grid.
+/// where `dense(resolution, occupied)` says so (the active bounding box's voxels, and the
+/// fraction of them the topology marks active) and sparse otherwise, building only the one
+/// chosen: the topology is read first, then each leaf's values straight into the grid.
 pub fn read_vdb_choosing(
     path: &Path,
     name: Option<&str>,
-    dense: impl FnOnce([usize; 3]) -> bool,
+    dense: impl FnOnce([usize; 3], f64) -> bool,
 ) -> Result<super::HeldGrid, super::IoError> {
     read_with(path, name, |source, tree, resolution| {
-        Ok(if dense(resolution) {
+        let (lo, hi) = active_box(&tree.name, &tree.tiles, &tree.leaves)?;
+        let mut active: u128 = tree
+            .leaves
+            .iter()
+            .map(|l| l.mask.iter().map(|w| w.count_ones() as u128).sum::<u128>())
+            .sum();
+        for t in tree.tiles.iter().filter(|t| t.active) {
+            active += (0..3)
+                .map(|i| {
+                    let a = t.origin[i].max(lo[i]);
+                    let b = (t.origin[i] + t.edge - 1).min(hi[i]);
+                    (b - a + 1).max(0) as u128
+                })
+                .product::<u128>();
+        }
+        let voxels: u128 = resolution.iter().map(|&n| n as u128).product();
+        Ok(if dense(resolution, active as f64 / voxels as f64) {
             super::HeldGrid::Dense(self::dense(source, tree)?)
         } else {
             super::HeldGrid::Sparse(sparse(source, tree)?)
