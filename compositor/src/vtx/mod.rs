@@ -455,6 +455,20 @@ pub fn encode(grid: &SparseGrid, rate: Rate) -> Result<(Vec<u8>, EncodeReport), 
             counts,
         }
     };
+    if let Rate::Step(step) = rate {
+        // One encode: exact where no brick was quantised.
+        if !(step > 0.0 && step.is_finite()) {
+            return Err(VtxError::InvalidStep { step });
+        }
+        let chosen = attempt(step);
+        let error = if chosen.counts[2] == 0 {
+            0.0
+        } else {
+            let (rays, want) = probe_truth(grid)?;
+            probe_error(&chosen.bytes, &rays, &want)?
+        };
+        return Ok(finish(grid, chosen, error, 1));
+    }
     let lossless = attempt(0.0);
     // A grid all of whose coded bricks are palette bricks is exact whatever the step.
     let quantisable = lossless.counts[1] > 0;
@@ -467,14 +481,7 @@ pub fn encode(grid: &SparseGrid, rate: Rate) -> Result<(Vec<u8>, EncodeReport), 
     let mut attempts = 1;
     let mut probe = None;
     let chosen = match rate {
-        Rate::Lossless => lossless,
-        Rate::Step(step) => {
-            if !(step > 0.0 && step.is_finite()) {
-                return Err(VtxError::InvalidStep { step });
-            }
-            attempts += 1;
-            attempt(step)
-        }
+        Rate::Lossless | Rate::Step(_) => lossless,
         Rate::MaxBytes(budget) => {
             if lossless.bytes.len() as u64 <= budget || !quantisable {
                 if lossless.bytes.len() as u64 > budget {

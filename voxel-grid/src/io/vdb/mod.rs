@@ -808,10 +808,22 @@ fn active_box(
         grow(t.origin, t.origin.map(|o| o + t.edge - 1));
     }
     for leaf in leaves {
-        for n in (0..512).filter(|&n| is_on(&leaf.mask, n)) {
-            let p = child_origin(leaf.origin, n, LEAF_LOG2, 0);
-            grow(p, p);
-        }
+        // Voxel n = (x·8 + y)·8 + z: word x of the mask holds the 64 (y, z) of that x, byte y
+        // of a word the 8 z of that y.
+        let Some(x_lo) = leaf.mask.iter().position(|&w| w != 0) else {
+            continue;
+        };
+        let x_hi = 7 - leaf.mask.iter().rev().position(|&w| w != 0).unwrap_or(0);
+        let yz = leaf.mask.iter().fold(0u64, |a, &w| a | w);
+        let y_lo = yz.trailing_zeros() as usize / 8;
+        let y_hi = 7 - yz.leading_zeros() as usize / 8;
+        let z = (0..8).fold(0u8, |a, y| a | (yz >> (8 * y)) as u8);
+        let (z_lo, z_hi) = (z.trailing_zeros() as usize, 7 - z.leading_zeros() as usize);
+        let o = leaf.origin;
+        grow(
+            [o[0] + x_lo as i64, o[1] + y_lo as i64, o[2] + z_lo as i64],
+            [o[0] + x_hi as i64, o[1] + y_hi as i64, o[2] + z_hi as i64],
+        );
     }
     if lo[0] > hi[0] {
         return Err(VdbError::Empty(name.into()));
