@@ -12,8 +12,10 @@ out="${1:-bench-out}"
 mkdir -p "$out"
 cd "$out"
 
-# The exact tracer.
+# The exact tracer, and its sparse walk against the dense one (the 2048³ volume from file to
+# render is scripts/sparse-2048.sh: another hour, 10 GB of disk).
 "$voxtau" bench trace > trace.md
+"$voxtau" bench sparse --res 256 --seed 11 --occupancy 0.05,0.2,0.6 --rays 500000 --runs 5 > sparse.md
 
 # The test volumes of the codec benchmark (validation volumes are not reported).
 "$voxtau" -q voxelize --mesh "$shared/stanford-bunny.obj" --res 64 --mode solid --sigma 30 --out bunny.vol

@@ -251,7 +251,23 @@ fn truncated_and_byte_flipped_fixtures_are_errors_never_panics() {
                 parse_vdb(&data[..len], None).is_err(),
                 "{file} cut to {len} bytes"
             );
+            assert!(
+                parse_vdb_sparse(&data[..len], None).is_err(),
+                "{file} cut to {len} bytes, sparse"
+            );
         }
+        // Through the file's moving window too (a small one, so reads cross it).
+        let dir = std::env::temp_dir().join(format!("voxtau-vdb-cut-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let cut = dir.join(file);
+        for len in (0..data.len()).step_by(step * 8) {
+            std::fs::write(&cut, &data[..len]).unwrap();
+            let mut source = FileSource::open(&cut).unwrap();
+            source.window_bytes = 64;
+            let got = parse_topology(&mut source, None).and_then(|t| sparse(&mut source, &t));
+            assert!(got.is_err(), "{file} cut to {len} bytes, from the file");
+        }
+        std::fs::remove_dir_all(&dir).ok();
         let mut flipped = data.clone();
         let mut read = 0;
         let mut rng = SplitMix64::new(data.len() as u64);
@@ -264,6 +280,9 @@ fn truncated_and_byte_flipped_fixtures_are_errors_never_panics() {
             if parse_vdb(&flipped, None).is_ok() {
                 read += 1;
             }
+            // The sparse reader must not panic either (a flipped origin can give a box only it
+            // holds, so its answer may differ).
+            let _ = parse_vdb_sparse(&flipped, None);
             flipped[at] = data[at];
         }
         assert!(read < positions.len(), "{file}: every flip was read");
