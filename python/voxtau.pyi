@@ -13,7 +13,9 @@ _Box = Tuple[float, float, float, float, float, float]
 _Rays = Union[npt.NDArray[np.float64], npt.NDArray[np.float32]]
 
 class Grid:
-    """A σ_t grid: (nz, ny, nx) voxels of extinction (1/world units) over an axis-aligned box."""
+    """A σ_t grid: (nz, ny, nx) voxels of extinction (1/world units) over an axis-aligned box,
+    held dense, sparse (its occupied 8³ bricks, when the dense array would be large) or as a
+    compact file read through a cache, as `voxtau` holds it."""
 
     def __init__(
         self,
@@ -23,7 +25,11 @@ class Grid:
     ) -> None: ...
     @property
     def sigma(self) -> npt.NDArray[np.float32]:
-        """σ_t as a new (nz, ny, nx) float32 array."""
+        """σ_t as a new (nz, ny, nx) float32 array; ValueError naming the bytes it would need
+        when the dense array does not fit the memory budget."""
+    @property
+    def storage(self) -> str:
+        """How the grid is held: "dense", "sparse" or "compact"."""
     @property
     def resolution(self) -> Tuple[int, int, int]:
         """Voxels along x, y, z."""

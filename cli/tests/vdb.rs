@@ -334,31 +334,19 @@ fn generate_writes_grids_beyond_the_dense_limit_as_vdb_only() {
     // 1100³ is over MAX_VOXELS as a dense array: a .vol is refused naming --res, a .vdb is
     // built sparse (σ_t 0 keeps it quick: nothing is occupied, so nothing is evaluated).
     let d = scratch("vdb-generate-big");
-    let vol = d.join("big.vol");
-    let o = voxtau(&[
-        "generate",
-        "--shape",
-        "sphere",
-        "--res",
-        "1100",
-        "--sigma",
-        "0",
-        "--out",
-        vol.to_str().unwrap(),
-    ]);
-    assert_bad_input(&o, &["--res 1100", "a .vdb holds larger grids"]);
-    let vdb = d.join("big.vdb");
-    assert_ok(&voxtau(&[
-        "generate",
-        "--shape",
-        "sphere",
-        "--res",
-        "1100",
-        "--sigma",
-        "0",
-        "--out",
-        vdb.to_str().unwrap(),
-    ]));
+    let big = |ext: &str| {
+        let out = d.join(format!("big.{ext}"));
+        let args = [
+            "--shape", "sphere", "--res", "1100", "--sigma", "0", "--out",
+        ];
+        (
+            voxtau(&[&["generate"], &args[..], &[out.to_str().unwrap()]].concat()),
+            out,
+        )
+    };
+    assert_bad_input(&big("vol").0, &["--res 1100", "a .vdb holds larger grids"]);
+    let (o, vdb) = big("vdb");
+    assert_ok(&o);
     // Nothing active: the file reads as an empty grid, which has no extent.
     let o = voxtau(&["info", vdb.to_str().unwrap()]);
     assert_bad_input(&o, &["no active voxels"]);

@@ -314,7 +314,9 @@ fn encode_chunk(
         }
     }
     let predicted = e.finish();
-    if counts[0] > 0 && counts[1] + counts[2] == 0 {
+    // One byte a voxel holds 0 (empty) and 255 palette values: a full palette of 256 keeps the
+    // predicted stream.
+    if counts[0] > 0 && counts[1] + counts[2] == 0 && params.palette.len() < 256 {
         // The chunk in raster order, which keeps the rows a dictionary coder finds repeats in.
         let indices: Vec<u8> = coder
             .sigma
@@ -1025,6 +1027,24 @@ mod tests {
             encode(&grid, Rate::MaxError(f64::NAN)),
             Err(VtxError::InvalidErrorTarget { .. })
         ));
+    }
+
+    #[test]
+    fn a_full_palette_of_256_values_gives_back_every_voxel() {
+        // A palette byte holds 0 (empty) and 255 values: the 256th value must not wrap it.
+        let grid = VoxelGrid::from_fn([16, 16, 4], Bounds::unit(), |[x, y, z]| {
+            if z < 2 {
+                (y * 16 + x + 1) as f32 * 0.01
+            } else {
+                0.0
+            }
+        })
+        .unwrap();
+        let sparse = SparseGrid::from_dense(&grid).unwrap();
+        assert_eq!(palette_of(&sparse).map(|p| p.len()), Some(MAX_PALETTE));
+        let (bytes, _) = encode(&sparse, Rate::Lossless).unwrap();
+        let back = CompactFile::from_bytes(bytes).unwrap().to_sparse().unwrap();
+        assert_eq!(back.to_dense().unwrap(), grid);
     }
 
     #[test]

@@ -648,6 +648,17 @@ mod tests {
         .unwrap()
     }
 
+    /// Whether `e` names an invalid σ_t at `at`.
+    fn invalid_at(e: &IoError, at: [usize; 3]) -> bool {
+        matches!(
+            e,
+            IoError::Grid {
+                source: GridError::InvalidSigma { voxel, .. },
+                ..
+            } if *voxel == at
+        )
+    }
+
     #[test]
     fn vol_and_npy_read_sparse_hold_the_voxels_read_dense() {
         let d = tmp_dir("sparse-read");
@@ -682,19 +693,7 @@ mod tests {
         bytes[at..at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
         let p = write_bytes(&d, "nan.vol", &bytes);
         let e = read_grid_choosing(&p, None, None, |_, _| false).unwrap_err();
-        assert!(
-            matches!(
-                e,
-                IoError::Grid {
-                    source: GridError::InvalidSigma {
-                        voxel: [3, 4, 17],
-                        ..
-                    },
-                    ..
-                }
-            ),
-            "{e}"
-        );
+        assert!(invalid_at(&e, [3, 4, 17]), "{e}");
         std::fs::remove_dir_all(&d).ok();
     }
 
@@ -839,19 +838,7 @@ mod tests {
             bad[48 + 8..48 + 12].copy_from_slice(&value.to_le_bytes());
             let p = write_bytes(&d, name, &bad);
             let e = read_vol(&p).unwrap_err();
-            assert!(
-                matches!(
-                    e,
-                    IoError::Grid {
-                        source: GridError::InvalidSigma {
-                            voxel: [2, 0, 0],
-                            ..
-                        },
-                        ..
-                    }
-                ),
-                "{e}"
-            );
+            assert!(invalid_at(&e, [2, 0, 0]), "{e}");
         }
 
         let mut bad = good.clone();

@@ -12,15 +12,52 @@ pub const ACTIVE_MASK: u32 = 0x2;
 /// `COMPRESS_BLOSC`: chunks are blosc frames.
 pub const BLOSC: u32 = 0x4;
 
-/// Reads one chunk of exactly `bytes` decoded bytes under `compression`.
-pub fn read_chunk(
+/// A chunk as the file stores it, read but not yet decoded (so that many can be decoded at
+/// once, in parallel).
+pub enum StoredChunk {
+    /// Stored uncompressed.
+    Raw(Vec<u8>),
+    /// Compressed: the packed bytes, where they start in the file, the decoded size expected,
+    /// and whether they are a blosc frame (else a zlib stream).
+    Packed {
+        packed: Vec<u8>,
+        at: u64,
+        bytes: usize,
+        blosc: bool,
+        what: &'static str,
+    },
+}
+
+impl StoredChunk {
+    /// The chunk's decoded bytes, exactly as many as expected.
+    pub fn decode(self) -> Result<Vec<u8>, VdbError> {
+        match self {
+            StoredChunk::Raw(raw) => Ok(raw),
+            StoredChunk::Packed {
+                packed,
+                at,
+                bytes,
+                blosc,
+                what,
+            } => if blosc {
+                blosc_decode(&packed, bytes)
+            } else {
+                zlib_decode(&packed, bytes)
+            }
+            .map_err(|detail| VdbError::Malformed { what, at, detail }),
+        }
+    }
+}
+
+/// Reads one chunk of `bytes` decoded bytes under `compression`, leaving it coded.
+pub fn read_stored_chunk(
     cursor: &mut Cursor<'_>,
     compression: u32,
     bytes: usize,
     what: &'static str,
-) -> Result<Vec<u8>, VdbError> {
+) -> Result<StoredChunk, VdbError> {
     if compression & (ZIP | BLOSC) == 0 {
-        return Ok(cursor.bytes(bytes, what)?.to_vec());
+        return Ok(StoredChunk::Raw(cursor.bytes(bytes, what)?.to_vec()));
     }
     let at = cursor.pos();
     let count = cursor.i64(what)?;
@@ -34,7 +71,7 @@ pub fn read_chunk(
                 format!("an uncompressed chunk of {raw} bytes where {bytes} were expected"),
             ));
         }
-        return Ok(cursor.bytes(bytes, what)?.to_vec());
+        return Ok(StoredChunk::Raw(cursor.bytes(bytes, what)?.to_vec()));
     }
     // Neither codec grows data by more than a few bytes per block: a larger count is corrupt,
     // and is refused before anything that large is read.
@@ -46,13 +83,13 @@ pub fn read_chunk(
         ));
     }
     let packed_at = cursor.pos();
-    let packed = cursor.bytes(count as usize, what)?;
-    let decoded = if compression & BLOSC != 0 {
-        blosc_decode(packed, bytes)
-    } else {
-        zlib_decode(packed, bytes)
-    };
-    decoded.map_err(|detail| cursor.malformed_at(what, packed_at, detail))
+    Ok(StoredChunk::Packed {
+        packed: cursor.bytes(count as usize, what)?.to_vec(),
+        at: packed_at,
+        bytes,
+        blosc: compression & BLOSC != 0,
+        what,
+    })
 }
 
 /// Inflates a zlib stream that must decode to exactly `bytes` bytes.

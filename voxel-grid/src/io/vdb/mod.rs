@@ -134,6 +134,9 @@ pub(crate) struct FileSource {
     window_bytes: usize,
 }
 
+/// Leaves read, then decoded in parallel, at a time (about 4 MiB of them).
+const LEAF_BATCH: usize = 1024;
+
 /// Bytes read ahead at a time: big enough that refills cost nothing next to decoding.
 const WINDOW: usize = 8 << 20;
 
@@ -414,83 +417,120 @@ fn node_values(
     value_mask: &[u64],
     count: usize,
 ) -> Result<Vec<f32>, VdbError> {
-    let at = cursor.pos();
-    let meta = cursor.u8("a node's compression metadata")?;
-    if meta > NO_MASK_AND_ALL_VALS {
-        return Err(cursor.malformed_at(
-            "a node's compression metadata",
-            at,
-            format!("{meta}, not 0 to 6"),
-        ));
-    }
-    let bg = storage.background;
-    let mut inactive = [
-        if meta == NO_MASK_OR_INACTIVE_VALS {
-            bg
-        } else {
-            -bg
-        },
-        bg,
-    ];
-    if matches!(
-        meta,
-        NO_MASK_AND_ONE_INACTIVE_VAL | MASK_AND_ONE_INACTIVE_VAL | MASK_AND_TWO_INACTIVE_VALS
-    ) {
-        inactive[0] = cursor.f32("a node's inactive value")?;
-        if meta == MASK_AND_TWO_INACTIVE_VALS {
-            inactive[1] = cursor.f32("a node's inactive value")?;
+    StoredValues::read(cursor, storage, value_mask, count)?.decode(storage, value_mask)
+}
+
+/// A node's values as read, their chunk not yet decoded.
+struct StoredValues {
+    count: usize,
+    inactive: [f32; 2],
+    selection: Option<Vec<u64>>,
+    active_only: bool,
+    chunk: Option<codec::StoredChunk>,
+}
+
+impl StoredValues {
+    fn read(
+        cursor: &mut Cursor<'_>,
+        storage: &Storage,
+        value_mask: &[u64],
+        count: usize,
+    ) -> Result<Self, VdbError> {
+        let at = cursor.pos();
+        let meta = cursor.u8("a node's compression metadata")?;
+        if meta > NO_MASK_AND_ALL_VALS {
+            return Err(cursor.malformed_at(
+                "a node's compression metadata",
+                at,
+                format!("{meta}, not 0 to 6"),
+            ));
         }
-    }
-    let selection = if matches!(
-        meta,
-        MASK_AND_NO_INACTIVE_VALS | MASK_AND_ONE_INACTIVE_VAL | MASK_AND_TWO_INACTIVE_VALS
-    ) {
-        Some(mask(cursor, count, "a node's selection mask")?)
-    } else {
-        None
-    };
-    let active_only = storage.compression & codec::ACTIVE_MASK != 0 && meta != NO_MASK_AND_ALL_VALS;
-    let stored = if active_only {
-        value_mask.iter().map(|w| w.count_ones() as usize).sum()
-    } else {
-        count
-    };
-    let width = if storage.half { 2 } else { 4 };
-    // OpenVDB's half reader writes no chunk at all for no values; the float one writes an
-    // empty chunk.
-    let raw = if storage.half && stored == 0 {
-        Vec::new()
-    } else {
-        codec::read_chunk(
-            cursor,
-            storage.compression,
-            stored * width,
-            "a node's values",
-        )?
-    };
-    let values: Vec<f32> = if storage.half {
-        raw.chunks_exact(2)
-            .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
-            .collect()
-    } else {
-        raw.chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect()
-    };
-    if !active_only {
-        return Ok(values);
-    }
-    let mut next = values.into_iter();
-    Ok((0..count)
-        .map(|i| {
-            if is_on(value_mask, i) {
-                next.next().unwrap_or(bg)
+        let bg = storage.background;
+        let mut inactive = [
+            if meta == NO_MASK_OR_INACTIVE_VALS {
+                bg
             } else {
-                let pick = selection.as_ref().is_some_and(|s| is_on(s, i));
-                inactive[pick as usize]
+                -bg
+            },
+            bg,
+        ];
+        if matches!(
+            meta,
+            NO_MASK_AND_ONE_INACTIVE_VAL | MASK_AND_ONE_INACTIVE_VAL | MASK_AND_TWO_INACTIVE_VALS
+        ) {
+            inactive[0] = cursor.f32("a node's inactive value")?;
+            if meta == MASK_AND_TWO_INACTIVE_VALS {
+                inactive[1] = cursor.f32("a node's inactive value")?;
             }
+        }
+        let selection = if matches!(
+            meta,
+            MASK_AND_NO_INACTIVE_VALS | MASK_AND_ONE_INACTIVE_VAL | MASK_AND_TWO_INACTIVE_VALS
+        ) {
+            Some(mask(cursor, count, "a node's selection mask")?)
+        } else {
+            None
+        };
+        let active_only =
+            storage.compression & codec::ACTIVE_MASK != 0 && meta != NO_MASK_AND_ALL_VALS;
+        let stored = if active_only {
+            value_mask.iter().map(|w| w.count_ones() as usize).sum()
+        } else {
+            count
+        };
+        let width = if storage.half { 2 } else { 4 };
+        // OpenVDB's half reader writes no chunk at all for no values; the float one writes an
+        // empty chunk.
+        let chunk = if storage.half && stored == 0 {
+            None
+        } else {
+            Some(codec::read_stored_chunk(
+                cursor,
+                storage.compression,
+                stored * width,
+                "a node's values",
+            )?)
+        };
+        Ok(StoredValues {
+            count,
+            inactive,
+            selection,
+            active_only,
+            chunk,
         })
-        .collect())
+    }
+
+    /// The node's values: the chunk decoded, and the inactive ones filled in.
+    fn decode(self, storage: &Storage, value_mask: &[u64]) -> Result<Vec<f32>, VdbError> {
+        let raw = match self.chunk {
+            Some(chunk) => chunk.decode()?,
+            None => Vec::new(),
+        };
+        let values: Vec<f32> = if storage.half {
+            raw.chunks_exact(2)
+                .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
+                .collect()
+        } else {
+            raw.chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect()
+        };
+        if !self.active_only {
+            return Ok(values);
+        }
+        let bg = storage.background;
+        let mut next = values.into_iter();
+        Ok((0..self.count)
+            .map(|i| {
+                if is_on(value_mask, i) {
+                    next.next().unwrap_or(bg)
+                } else {
+                    let pick = self.selection.as_ref().is_some_and(|s| is_on(s, i));
+                    self.inactive[pick as usize]
+                }
+            })
+            .collect())
+    }
 }
 
 /// A constant region: a tile of an internal node or the root.
@@ -671,17 +711,42 @@ impl Tree {
             pos: self.buffers,
             end: self.end,
         };
-        for leaf in &self.leaves {
-            let at = cursor.pos();
-            if leaf_mask(&mut cursor)? != leaf.mask {
-                return Err(cursor.malformed_at(
-                    "a leaf's value mask",
-                    at,
-                    "different from the one in the tree's topology".into(),
-                ));
+        // Read in order, decoded a batch at a time in parallel, handed over in order.
+        for batch in self.leaves.chunks(LEAF_BATCH) {
+            let mut stored = Vec::with_capacity(batch.len());
+            let mut failed = None;
+            for leaf in batch {
+                let at = cursor.pos();
+                let read = leaf_mask(&mut cursor).and_then(|mask| {
+                    if mask != leaf.mask {
+                        return Err(cursor.malformed_at(
+                            "a leaf's value mask",
+                            at,
+                            "different from the one in the tree's topology".into(),
+                        ));
+                    }
+                    StoredValues::read(&mut cursor, &self.storage, &leaf.mask, 512)
+                });
+                match read {
+                    Ok(s) => stored.push(s),
+                    Err(e) => {
+                        failed = Some(e);
+                        break;
+                    }
+                }
             }
-            let values = node_values(&mut cursor, &self.storage, &leaf.mask, 512)?;
-            each(leaf, &values)?;
+            use rayon::prelude::*;
+            let decoded: Vec<Result<Vec<f32>, VdbError>> = stored
+                .into_par_iter()
+                .zip(batch)
+                .map(|(s, leaf)| s.decode(&self.storage, &leaf.mask))
+                .collect();
+            for (values, leaf) in decoded.into_iter().zip(batch) {
+                each(leaf, &values?)?;
+            }
+            if let Some(e) = failed {
+                return Err(e);
+            }
         }
         Ok(())
     }
