@@ -260,21 +260,16 @@ fn a_vdb_whose_box_is_over_the_budget_is_traced_sparsely_and_refused_densely() {
     );
     let out = d.join("o.csv");
     let limit = [("VOXTAU_MEMORY_LIMIT", "32M")];
+    // `voxtau trace` of the rays through `grid` into `out`, under the limit, with `extra` flags.
+    let trace = |grid: &Path, out: &Path, extra: &[&str]| {
+        let head = ["trace", "--grid", grid.to_str().unwrap(), "--rays", &rays];
+        let tail = ["--out", out.to_str().unwrap()];
+        voxtau_with(&[&head[..], extra, &tail[..]].concat(), &limit)
+    };
     let o = voxtau_with(&["info", vdb.to_str().unwrap()], &limit);
     assert_ok(&o);
     assert!(String::from_utf8_lossy(&o.stdout).contains("traced       sparse"));
-    assert_ok(&voxtau_with(
-        &[
-            "trace",
-            "--grid",
-            vdb.to_str().unwrap(),
-            "--rays",
-            &rays,
-            "--out",
-            out.to_str().unwrap(),
-        ],
-        &limit,
-    ));
+    assert_ok(&trace(&vdb, &out, &[]));
     // Each ray crosses one voxel of the fixture along its unit edge (voxel centres at integer
     // index coordinates, voxel size 1), or none.
     let text = std::fs::read_to_string(&out).unwrap();
@@ -295,36 +290,11 @@ fn a_vdb_whose_box_is_over_the_budget_is_traced_sparsely_and_refused_densely() {
         std::fs::metadata(&vol).unwrap().len(),
         48 + 4 * 210 * 201 * 301
     );
-    let o = voxtau_with(
-        &[
-            "trace",
-            "--grid",
-            vol.to_str().unwrap(),
-            "--rays",
-            &rays,
-            "--out",
-            d.join("v.csv").to_str().unwrap(),
-        ],
-        &limit,
-    );
-    assert_ok(&o);
+    assert_ok(&trace(&vol, &d.join("v.csv"), &[]));
     assert_eq!(std::fs::read_to_string(d.join("v.csv")).unwrap(), text);
     // Forced dense (the linear code reads the dense grid), the same budget refuses it, naming
     // the bytes.
-    let o = voxtau_with(
-        &[
-            "trace",
-            "--grid",
-            vdb.to_str().unwrap(),
-            "--rays",
-            &rays,
-            "--method",
-            "linear",
-            "--out",
-            d.join("l.csv").to_str().unwrap(),
-        ],
-        &limit,
-    );
+    let o = trace(&vdb, &d.join("l.csv"), &["--method", "linear"]);
     assert_bad_input(&o, &["MiB"]);
     assert!(!d.join("l.csv").exists());
 }

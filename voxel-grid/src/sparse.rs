@@ -239,35 +239,8 @@ impl SparseGrid {
         .map_err(|e| densify(e.into()))?;
         let [nx, ny, _] = self.resolution;
         let mut sigma = vec![0.0f32; count];
-        let [bx, by, bz] = self.per_axis;
-        for z_brick in 0..bz {
-            for y_brick in 0..by {
-                for x_brick in 0..bx {
-                    let b = [x_brick, y_brick, z_brick];
-                    let r = self.brick_voxels(b);
-                    match self.brick(b) {
-                        BrickContent::Empty => {}
-                        BrickContent::Constant(v) => {
-                            for z in r[2].clone() {
-                                for y in r[1].clone() {
-                                    let row = (z * ny + y) * nx;
-                                    sigma[row + r[0].start..row + r[0].end].fill(v);
-                                }
-                            }
-                        }
-                        BrickContent::Voxels(values) => {
-                            for z in r[2].clone() {
-                                for y in r[1].clone() {
-                                    let row = (z * ny + y) * nx;
-                                    let (_, first) = self.locate([r[0].start, y, z]);
-                                    sigma[row + r[0].start..row + r[0].end]
-                                        .copy_from_slice(&values[first..first + r[0].len()]);
-                                }
-                            }
-                        }
-                    }
-                }
-            }
+        for (z, slice) in sigma.chunks_exact_mut(nx * ny).enumerate() {
+            self.fill_slice(z, slice);
         }
         Ok(VoxelGrid::new(self.resolution, self.bounds, sigma)?)
     }

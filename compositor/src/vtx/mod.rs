@@ -463,12 +463,7 @@ pub fn encode(grid: &SparseGrid, rate: Rate) -> Result<(Vec<u8>, EncodeReport), 
             return Err(VtxError::InvalidStep { step });
         }
         let chosen = attempt(step);
-        let error = if chosen.counts[2] == 0 {
-            0.0
-        } else {
-            let (rays, want) = probe_truth(grid)?;
-            probe_error(&chosen.bytes, &rays, &want)?
-        };
+        let error = measured_error(grid, &chosen)?;
         return Ok(finish(grid, chosen, error, 1));
     }
     let lossless = attempt(0.0);
@@ -590,13 +585,19 @@ pub fn encode(grid: &SparseGrid, rate: Rate) -> Result<(Vec<u8>, EncodeReport), 
     };
     let error = match probe {
         Some(e) => e,
-        None if chosen.step == 0.0 || !quantisable => 0.0,
-        None => {
-            let (rays, want) = probe_truth(grid)?;
-            probe_error(&chosen.bytes, &rays, &want)?
-        }
+        None => measured_error(grid, &chosen)?,
     };
     Ok(finish(grid, chosen, error, attempts))
+}
+
+/// The wMAPE of τ over the probe lines of `attempt`'s file: 0 without a quantised brick (every
+/// voxel is then exact), else traced.
+fn measured_error(grid: &SparseGrid, attempt: &Attempt) -> Result<f64, VtxError> {
+    if attempt.counts[2] == 0 {
+        return Ok(0.0);
+    }
+    let (rays, want) = probe_truth(grid)?;
+    probe_error(&attempt.bytes, &rays, &want)
 }
 
 /// The file of `attempt` and its report.

@@ -338,16 +338,7 @@ pub fn read_grid_choosing(
 ) -> Result<HeldGrid, IoError> {
     let (mut file, resolution, bounds) = match GridFormat::from_path(path)? {
         GridFormat::Vdb => return vdb::read_vdb_choosing(path, vdb_grid, dense),
-        GridFormat::Vtx => {
-            return Err(IoError::CompactFile {
-                path: path.to_owned(),
-            });
-        }
-        GridFormat::Vol => open_vol(path)?,
-        GridFormat::Npy => {
-            let (file, resolution) = open_npy_grid(path)?;
-            (file, resolution, npy_bounds.unwrap_or_else(Bounds::unit))
-        }
+        format => open_voxels(path, format, npy_bounds)?,
     };
     let sparse_err = |e| match e {
         crate::sparse::SparseError::Grid(source) => IoError::Grid {
@@ -374,23 +365,9 @@ pub fn read_grid_choosing(
         crate::sparse::SparseBuilder::new(resolution, bounds, [0; 3]).map_err(sparse_err)?;
     let [nx, ny, nz] = resolution;
     let brick = crate::sparse::BRICK;
-    let mut bytes = Vec::new();
-    let mut layer = Vec::new();
     for bz in 0..builder.bricks_per_axis()[2] {
         let values = (bz * brick..((bz + 1) * brick).min(nz)).len() * nx * ny;
-        crate::budget::check_items::<[f32; 2]>("a layer of the grid's bricks", values as u128)
-            .map_err(|source| IoError::Memory {
-                path: path.to_owned(),
-                source,
-            })?;
-        bytes.resize(4 * values, 0);
-        read_exact(&mut file, &mut bytes, path)?;
-        layer.clear();
-        layer.extend(
-            bytes
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])),
-        );
+        let layer = read_f32s(&mut file, values, path)?;
         builder.insert_layer(bz, &layer).map_err(sparse_err)?;
     }
     Ok(HeldGrid::Sparse(builder.finish()))
@@ -410,6 +387,32 @@ pub fn write_sparse_grid(path: &Path, grid: &crate::sparse::SparseGrid) -> Resul
             })
             .map(|_| ())
         }
+    }
+}
+
+/// Opens a grid file that stores its voxels as an array (`.vol`, or `.npy` over `npy_bounds`,
+/// the unit cube when `None`), at its first voxel, with its resolution and bounds. A `.vtx` is
+/// refused (the codec reads it); a `.vdb`, a tree, is read by [`vdb`].
+fn open_voxels(
+    path: &Path,
+    format: GridFormat,
+    npy_bounds: Option<Bounds>,
+) -> Result<(File, [usize; 3], Bounds), IoError> {
+    match format {
+        GridFormat::Vol => open_vol(path),
+        GridFormat::Npy => {
+            let (file, resolution) = open_npy_grid(path)?;
+            Ok((file, resolution, npy_bounds.unwrap_or_else(Bounds::unit)))
+        }
+        GridFormat::Vtx => Err(IoError::CompactFile {
+            path: path.to_owned(),
+        }),
+        GridFormat::Vdb => Err(IoError::Vdb {
+            path: path.to_owned(),
+            source: vdb::VdbError::Unsupported(
+                "a .vdb holds a tree of nodes, not an array of voxels".into(),
+            ),
+        }),
     }
 }
 
@@ -509,16 +512,7 @@ pub fn summarise(
 ) -> Result<GridSummary, IoError> {
     let (mut file, resolution, bounds) = match GridFormat::from_path(path)? {
         GridFormat::Vdb => return vdb::summarise_vdb(path, vdb_grid),
-        GridFormat::Vtx => {
-            return Err(IoError::CompactFile {
-                path: path.to_owned(),
-            });
-        }
-        GridFormat::Vol => open_vol(path)?,
-        GridFormat::Npy => {
-            let (file, resolution) = open_npy_grid(path)?;
-            (file, resolution, npy_bounds.unwrap_or_else(Bounds::unit))
-        }
+        format => open_voxels(path, format, npy_bounds)?,
     };
     let count: usize = resolution.iter().product();
     let mut summary = GridSummary::start(resolution, bounds);

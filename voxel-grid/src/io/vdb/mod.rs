@@ -216,15 +216,8 @@ impl<'s> Cursor<'s> {
         self.end - self.pos
     }
     fn bytes(&mut self, n: usize, what: &'static str) -> Result<&[u8], VdbError> {
-        if n as u64 > self.left() {
-            return Err(VdbError::Truncated {
-                what,
-                at: self.pos,
-                len: self.end,
-            });
-        }
         let at = self.pos;
-        self.pos += n as u64;
+        self.skip(n, what)?;
         self.source.bytes(at, n)
     }
     /// Skips `n` bytes without reading them.
@@ -693,12 +686,28 @@ struct Tree {
     voxel_size: f64,
     translation: [f64; 3],
     storage: Storage,
+    /// The active bounding box, index space, inclusive.
+    active: ([i64; 3], [i64; 3]),
     /// Where the buffers start, and where the grid's bytes end.
     buffers: u64,
     end: u64,
 }
 
 impl Tree {
+    /// The voxels of the active box's resolution.
+    fn resolution(&self) -> [usize; 3] {
+        let (lo, hi) = self.active;
+        std::array::from_fn(|i| (hi[i] - lo[i] + 1) as usize)
+    }
+
+    /// Tile `t` clipped to the active box (index space, inclusive), if they meet.
+    fn clipped(&self, t: &Tile) -> Option<([i64; 3], [i64; 3])> {
+        let (lo, hi) = self.active;
+        let a = [0, 1, 2].map(|i| t.origin[i].max(lo[i]));
+        let b = [0, 1, 2].map(|i| (t.origin[i] + t.edge - 1).min(hi[i]));
+        (0..3).all(|i| a[i] <= b[i]).then_some((a, b))
+    }
+
     /// Reads the buffers: each leaf's mask again and its 512 values, handed to `each` in
     /// topology order (x slowest), so no more than one leaf's values are held.
     fn each_leaf(
@@ -842,10 +851,12 @@ fn parse_topology(source: &mut dyn Source, name: Option<&str>) -> Result<Tree, V
             &mut leaves,
         )?;
     }
+    let active = active_box(name, &tiles, &leaves)?;
     Ok(Tree {
         name: name.to_owned(),
         tiles,
         leaves,
+        active,
         background,
         voxel_size,
         translation,
@@ -853,6 +864,11 @@ fn parse_topology(source: &mut dyn Source, name: Option<&str>) -> Result<Tree, V
         end: cursor.end,
         storage,
     })
+}
+
+/// The voxels of the index region `a..=b`.
+fn region_voxels(a: [i64; 3], b: [i64; 3]) -> u128 {
+    (0..3).map(|i| (b[i] - a[i] + 1) as u128).product()
 }
 
 /// The active bounding box (index space, inclusive) of `tiles` and `leaves`.
@@ -917,9 +933,9 @@ fn world_bounds(
 /// its bricks.
 fn sparse(source: &mut dyn Source, tree: &Tree) -> Result<SparseGrid, VdbError> {
     let name = tree.name.as_str();
-    let (lo, hi) = active_box(name, &tree.tiles, &tree.leaves)?;
+    let (lo, hi) = tree.active;
     let bounds = world_bounds(name, (lo, hi), tree.voxel_size, tree.translation)?;
-    let res = [0, 1, 2].map(|i| (hi[i] - lo[i] + 1) as usize);
+    let res = tree.resolution();
     let phase = lo.map(|l| l.rem_euclid(8) as usize);
     let invalid = |e: crate::sparse::SparseError| match e {
         crate::sparse::SparseError::Grid(source) => VdbError::InvalidGrid {
@@ -966,7 +982,7 @@ fn sparse(source: &mut dyn Source, tree: &Tree) -> Result<SparseGrid, VdbError> 
 /// `source`.
 fn dense(source: &mut dyn Source, tree: &Tree) -> Result<VoxelGrid, VdbError> {
     let name = tree.name.as_str();
-    let (lo, hi) = active_box(name, &tree.tiles, &tree.leaves)?;
+    let (lo, hi) = tree.active;
     let res = [0, 1, 2].map(|i| (hi[i] - lo[i] + 1) as u64);
     let count = res.iter().fold(1u128, |a, &r| a * r as u128);
     if count > crate::MAX_VOXELS as u128 {
@@ -986,11 +1002,9 @@ fn dense(source: &mut dyn Source, tree: &Tree) -> Result<VoxelGrid, VdbError> {
             .then(|| (q[2] as usize * res[1] + q[1] as usize) * res[0] + q[0] as usize)
     };
     for t in &tree.tiles {
-        let a = [0, 1, 2].map(|i| t.origin[i].max(lo[i]));
-        let b = [0, 1, 2].map(|i| (t.origin[i] + t.edge - 1).min(hi[i]));
-        if (0..3).any(|i| a[i] > b[i]) {
+        let Some((a, b)) = tree.clipped(t) else {
             continue;
-        }
+        };
         for z in a[2]..=b[2] {
             for y in a[1]..=b[1] {
                 let (Some(from), Some(to)) = (index([a[0], y, z]), index([b[0], y, z])) else {
@@ -1018,16 +1032,17 @@ fn dense(source: &mut dyn Source, tree: &Tree) -> Result<VoxelGrid, VdbError> {
 /// Reads grid `name` of the `.vdb` file at `path` as a sparse grid (see [`parse_vdb_sparse`]),
 /// through a window of the file's bytes.
 pub fn read_vdb_sparse(path: &Path, name: Option<&str>) -> Result<SparseGrid, super::IoError> {
-    read_with(path, name, |source, tree, _| sparse(source, tree))
+    read_with(path, name, sparse)
 }
 
 /// The summary of grid `name` of the `.vdb` file at `path` (what [`read_vdb_sparse`]'s grid would
 /// report), read leaf by leaf without building the grid, so it needs the memory of the
 /// topology alone. σ_t is validated as the readers do.
 pub fn summarise_vdb(path: &Path, name: Option<&str>) -> Result<GridSummary, super::IoError> {
-    read_with(path, name, |source, tree, resolution| {
+    read_with(path, name, |source, tree| {
         let name = tree.name.as_str();
-        let (lo, hi) = active_box(name, &tree.tiles, &tree.leaves)?;
+        let resolution = tree.resolution();
+        let (lo, hi) = tree.active;
         let bounds = world_bounds(name, (lo, hi), tree.voxel_size, tree.translation)?;
         let invalid = |voxel: [i64; 3], value: f32| VdbError::InvalidGrid {
             name: name.into(),
@@ -1041,15 +1056,13 @@ pub fn summarise_vdb(path: &Path, name: Option<&str>) -> Result<GridSummary, sup
         let total: u128 = resolution.iter().map(|&n| n as u128).product();
         let mut covered = 0u128;
         for t in &tree.tiles {
-            let a = [0, 1, 2].map(|i| t.origin[i].max(lo[i]));
-            let b = [0, 1, 2].map(|i| (t.origin[i] + t.edge - 1).min(hi[i]));
-            if (0..3).any(|i| a[i] > b[i]) {
+            let Some((a, b)) = tree.clipped(t) else {
                 continue;
-            }
+            };
             if !valid(t.value) {
                 return Err(invalid(a, t.value));
             }
-            let count: u128 = (0..3).map(|i| (b[i] - a[i] + 1) as u128).product();
+            let count = region_voxels(a, b);
             summary.add_repeated(t.value + 0.0, count as usize);
             covered += count;
         }
@@ -1087,12 +1100,12 @@ pub fn summarise_vdb(path: &Path, name: Option<&str>) -> Result<GridSummary, sup
 }
 
 /// Reads the topology of grid `name` of the `.vdb` file at `path`, through a window of its
-/// bytes, then builds what `build` makes of it (given the active box's resolution), the leaves'
+/// bytes, then builds what `build` makes of it, the leaves'
 /// values read straight into it.
 fn read_with<T>(
     path: &Path,
     name: Option<&str>,
-    build: impl FnOnce(&mut dyn Source, &Tree, [usize; 3]) -> Result<T, VdbError>,
+    build: impl FnOnce(&mut dyn Source, &Tree) -> Result<T, VdbError>,
 ) -> Result<T, super::IoError> {
     let mut source = FileSource::open(path)?;
     let in_file = |source| super::IoError::Vdb {
@@ -1100,9 +1113,7 @@ fn read_with<T>(
         source,
     };
     let tree = parse_topology(&mut source, name).map_err(in_file)?;
-    let (lo, hi) = active_box(&tree.name, &tree.tiles, &tree.leaves).map_err(in_file)?;
-    let resolution = std::array::from_fn(|i| (hi[i] - lo[i] + 1) as usize);
-    build(&mut source, &tree, resolution).map_err(in_file)
+    build(&mut source, &tree).map_err(in_file)
 }
 
 /// Reads grid `name` of the `.vdb` file at `path` once, through a window of its bytes, dense
@@ -1114,21 +1125,17 @@ pub fn read_vdb_choosing(
     name: Option<&str>,
     dense: impl FnOnce([usize; 3], f64) -> bool,
 ) -> Result<super::HeldGrid, super::IoError> {
-    read_with(path, name, |source, tree, resolution| {
-        let (lo, hi) = active_box(&tree.name, &tree.tiles, &tree.leaves)?;
+    read_with(path, name, |source, tree| {
+        let resolution = tree.resolution();
         let mut active: u128 = tree
             .leaves
             .iter()
             .map(|l| l.mask.iter().map(|w| w.count_ones() as u128).sum::<u128>())
             .sum();
         for t in tree.tiles.iter().filter(|t| t.active) {
-            active += (0..3)
-                .map(|i| {
-                    let a = t.origin[i].max(lo[i]);
-                    let b = (t.origin[i] + t.edge - 1).min(hi[i]);
-                    (b - a + 1).max(0) as u128
-                })
-                .product::<u128>();
+            if let Some((a, b)) = tree.clipped(t) {
+                active += region_voxels(a, b);
+            }
         }
         let voxels: u128 = resolution.iter().map(|&n| n as u128).product();
         Ok(if dense(resolution, active as f64 / voxels as f64) {
@@ -1141,7 +1148,7 @@ pub fn read_vdb_choosing(
 
 /// Reads grid `name` of the `.vdb` file at `path` (see [`parse_vdb`] for `None`).
 pub fn read_vdb(path: &Path, name: Option<&str>) -> Result<VoxelGrid, super::IoError> {
-    read_with(path, name, |source, tree, _| dense(source, tree))
+    read_with(path, name, dense)
 }
 
 #[cfg(test)]
