@@ -40,9 +40,19 @@ for grid in "oc256.vol" "oc256.vtx" "oc256.vtx --cache-bytes 8000000"; do
   /usr/bin/time -v "$voxtau" -q render --grid $grid --phi 30 --theta 60 --out d.exr 2>&1 |
     grep "Maximum resident" | sed "s|^|$grid: |"
 done
-for grid in oc256.vol oc256.vtx; do
-  "$voxtau" -q compare --grid "$grid" --views 3 --size 512x512 --out "compare-$grid"
+# Warm: the exact render's seconds per view, 11 alternating runs, medians.
+for run in $(seq 11); do
+  for grid in oc256.vol oc256.vtx; do
+    "$voxtau" -q compare --grid "$grid" --views 3 --size 512x512 --method linear --out "compare-$grid-$run"
+  done
 done
+python3 - <<'PY'
+import json, statistics
+for grid in ["oc256.vol", "oc256.vtx"]:
+    views = [[json.load(open(f"compare-{grid}-{run}/summary.json"))["views"][v]["exact_seconds"]
+              for run in range(1, 12)] for v in range(3)]
+    print(grid, "exact seconds per view (medians):", [round(statistics.median(v), 4) for v in views])
+PY
 
 # Compositing: run time against error as the grid grows.
 for n in 64 128 256; do

@@ -216,8 +216,17 @@ impl CompactGrid {
         let mut guard = self.lock();
         let (tracer, state) = &mut *guard;
         let mut out = Vec::with_capacity(rays.len());
-        for batch in rays.chunks(BATCH) {
+        let mut rest = rays;
+        while !rest.is_empty() {
+            if state.resident.len() == self.coded_chunks {
+                // Every brick is resident: the rest go to the tracer at once, so its threads
+                // balance over all of them rather than wait at the end of each batch.
+                out.extend(tracer.trace_rays(rest));
+                break;
+            }
+            let (batch, later) = rest.split_at(rest.len().min(BATCH));
             self.trace_batch(tracer, state, batch, &mut out)?;
+            rest = later;
         }
         Ok(out)
     }
@@ -231,11 +240,6 @@ impl CompactGrid {
         rays: &[Ray],
         out: &mut Vec<Throughput>,
     ) -> Result<(), VtxError> {
-        if state.resident.len() == self.coded_chunks {
-            // Every brick is resident: nothing to plan, load or evict.
-            out.extend(tracer.trace_rays(rays));
-            return Ok(());
-        }
         let needed = self.chunks_needed(tracer, rays);
         let slots_needed: usize = needed.iter().map(|&c| self.coded_in_chunk(c)).sum();
         if slots_needed > self.slots {
