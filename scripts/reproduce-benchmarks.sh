@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Reruns the benchmarks BENCHMARKS.md reports, into bench-out/ (a release build first). The
 # peers of the codec benchmark need `apt-get install libnanovdb-tools xz-utils zstd hyperfine time`;
-# the meshes come from ../shared/models. About an hour on a 2-core machine; the cube-model
-# training it does not rerun (see docs/models.md).
+# the meshes come from ../shared/models and scripts/test-meshes.py (NumPy). About an hour on a
+# 2-core machine; the cube-model training it does not rerun (see docs/models.md).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+root="$PWD"
 cargo build --release -p voxtau-cli
 voxtau="$PWD/target/release/voxtau"
 shared="$PWD/../shared/models"
@@ -28,6 +29,24 @@ done
 for v in bunny spot teapot suzanne smooth oc128 oc256; do
   "$voxtau" -q bench codec --grid "$v.vol" --out "codec-$v" > /dev/null
 done
+
+# The test set no design choice looked at: the codec, and the brick model against its control
+# and the linear code.
+"$root/scripts/test-volumes.sh" "$PWD/test-volumes"
+for v in trefoil pinched trefoil-shell cloud31 oc128s41 oc256s43; do
+  "$voxtau" -q bench codec --grid "test-volumes/$v.vol" --out "codec-test-$v" > /dev/null
+done
+for v in trefoil pinched trefoil-shell cloud31 oc128s41; do
+  for method in neural linear; do
+    "$voxtau" -q compare --grid "test-volumes/$v.vol" --method "$method" --views 3 --size 256x256 --out "cmp-$v-$method"
+  done
+  "$voxtau" -q bench tradeoff --grid "test-volumes/$v.vol" --bricks 8 --runs 1 --compression 25,40,50,100 --out "sweep-$v"
+done
+
+# The cube models on their test set (the committed models; training is in docs/models.md).
+"$voxtau" -q dataset --sizes 1,2,4,8,16 --volumes 800 --queries-per-volume 256 --seed 20261218 --out cube-test
+"$voxtau" eval --model "$root/models/cube.safetensors" --data cube-test > eval-cube.md
+"$voxtau" eval --model "$root/models/paper.safetensors" --data cube-test > eval-paper.md
 
 # Tracing from the compact file: cold renders, peak memory, warm views.
 "$voxtau" -q encode --grid oc256.vol --out oc256.vtx --max-error 0.001

@@ -1,6 +1,6 @@
 //! `voxtau bench …`: reproducible benchmarks that print Markdown tables for `BENCHMARKS.md`.
 
-use crate::shared::args::{GridRead, ModelMethodArg, check_encoding_budget};
+use crate::shared::args::{GridInput, ModelMethodArg, check_encoding_budget};
 use crate::shared::failure::Result;
 use crate::shared::load::read_grid;
 use crate::shared::paths::check_distinct;
@@ -55,11 +55,8 @@ pub struct BenchSparseArgs {
 
 #[derive(Args)]
 pub struct BenchTradeoffArgs {
-    /// The grid, `.vol`, `.npy`, `.vdb` or `.vtx` (decoded).
-    #[arg(long)]
-    grid: PathBuf,
     #[command(flatten)]
-    read: GridRead,
+    input: GridInput,
     /// A model written by `voxtau train` (the committed default model when absent).
     #[arg(long)]
     model: Option<PathBuf>,
@@ -95,11 +92,11 @@ pub struct BenchTradeoffArgs {
 
 fn bench_tradeoff(args: BenchTradeoffArgs, ui: &Ui) -> Result<()> {
     let written: Vec<PathBuf> = TRADEOFF_FILES.iter().map(|f| args.out.join(f)).collect();
-    let mut inputs = vec![("--grid", args.grid.as_path())];
+    let mut inputs = vec![("--grid", args.input.grid.as_path())];
     inputs.extend(args.model.as_deref().map(|m| ("--model", m)));
     let outputs: Vec<_> = written.iter().map(|p| ("--out", p.as_path())).collect();
     check_distinct(&inputs, &outputs)?;
-    let grid = read_grid(&args.grid, &args.read)?;
+    let grid = read_grid(&args.input.grid, &args.input.read)?;
     let models = args
         .method
         .iter()

@@ -5,7 +5,7 @@
 //! writes; a missing program is skipped with the package that provides it, so the command runs
 //! (with voxtau's own rows) on a machine without them.
 
-use crate::shared::args::GridRead;
+use crate::shared::args::GridInput;
 use crate::shared::failure::{Result, bad_argument, create_dir};
 use crate::shared::load::read_volume;
 use crate::shared::paths::check_distinct;
@@ -29,11 +29,8 @@ use voxel_grid::sparse::SparseGrid;
 
 #[derive(Args)]
 pub struct BenchCodecArgs {
-    /// The grid: `.vol`, `.npy`, `.vdb` or `.vtx`.
-    #[arg(long)]
-    grid: PathBuf,
     #[command(flatten)]
-    read: GridRead,
+    input: GridInput,
     /// Output folder: `codec.md`, `codec.json`, `codec.png`, `codec.svg`, and the files measured
     /// (in `files/`).
     #[arg(long)]
@@ -102,12 +99,13 @@ const INSTALL_HINT: &str = "apt-get install libnanovdb-tools xz-utils zstd";
 pub fn run(args: BenchCodecArgs, ui: &Ui) -> Result<()> {
     let written: Vec<PathBuf> = CODEC_FILES.iter().map(|f| args.out.join(f)).collect();
     let outputs: Vec<_> = written.iter().map(|p| ("--out", p.as_path())).collect();
-    check_distinct(&[("--grid", args.grid.as_path())], &outputs)?;
-    let volume = read_volume(&args.grid, &args.read, None)?;
+    check_distinct(&[("--grid", args.input.grid.as_path())], &outputs)?;
+    let volume = read_volume(&args.input.grid, &args.input.read, None)?;
     let grid = volume.dense()?.into_owned();
     let sparse = volume.sparse()?.into_owned();
     drop(volume);
     let name = args
+        .input
         .grid
         .file_name()
         .map_or_else(String::new, |n| n.to_string_lossy().into_owned());

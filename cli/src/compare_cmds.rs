@@ -2,7 +2,7 @@
 //! and a summary of error, time and size (see `shared::reports::compare`).
 
 use crate::shared::args::{
-    CacheArgs, GridRead, ModelMethodArg, NeuralArgs, TracerArgs, parse_size,
+    CacheArgs, GridInput, ModelMethodArg, NeuralArgs, TracerArgs, parse_size,
 };
 use crate::shared::failure::{Result, bad_argument};
 use crate::shared::load::read_volume;
@@ -14,12 +14,8 @@ use std::path::PathBuf;
 
 #[derive(Args)]
 pub struct CompareArgs {
-    /// The grid, `.vol`, `.npy`, `.vdb` or `.vtx` (traced exactly through its brick cache; the
-    /// model encodes its decoded voxels).
-    #[arg(long)]
-    grid: PathBuf,
     #[command(flatten)]
-    read: GridRead,
+    input: GridInput,
     #[command(flatten)]
     cache: CacheArgs,
     /// What to compare with the exact answer: a trained model (`--model`, or the built-in one)
@@ -64,12 +60,12 @@ pub fn run(args: CompareArgs, ui: &Ui) -> Result<()> {
         .iter()
         .map(|f| args.out.join(f))
         .collect();
-    let mut inputs = vec![("--grid", args.grid.as_path())];
+    let mut inputs = vec![("--grid", args.input.grid.as_path())];
     inputs.extend(args.neural.model.as_deref().map(|m| ("--model", m)));
     let outputs: Vec<_> = written.iter().map(|p| ("--out", p.as_path())).collect();
     check_distinct(&inputs, &outputs)?;
     let model = args.method.model(args.neural.model.as_deref())?;
-    let volume = read_volume(&args.grid, &args.read, args.cache.cache_bytes)?;
+    let volume = read_volume(&args.input.grid, &args.input.read, args.cache.cache_bytes)?;
     let exact = volume.exact(args.tracer.skipping()?, args.tracer.early_exit)?;
     let grid = volume.dense()?;
     let Some(brick) = args.neural.brick_size() else {

@@ -1,6 +1,6 @@
 //! `encode`: a grid as a compact `.vtx` file, at one rate control.
 
-use crate::shared::args::GridRead;
+use crate::shared::args::GridInput;
 use crate::shared::failure::{Result, bad_argument};
 use crate::shared::load::read_volume;
 use crate::shared::paths::check_distinct;
@@ -14,11 +14,8 @@ use std::time::Instant;
 #[derive(Args)]
 #[command(group(clap::ArgGroup::new("rate").required(true).multiple(false)))]
 pub struct EncodeArgs {
-    /// The grid: `.vol`, `.npy`, `.vdb` (or a `.vtx` to re-encode).
-    #[arg(long)]
-    grid: PathBuf,
     #[command(flatten)]
-    read: GridRead,
+    input: GridInput,
     /// The compact file to write (`.vtx`).
     #[arg(long)]
     out: PathBuf,
@@ -57,14 +54,14 @@ pub fn run(args: EncodeArgs, ui: &Ui) -> Result<()> {
     if let Some(j) = &args.json {
         outputs.push(("--json", j));
     }
-    check_distinct(&[("--grid", &args.grid)], &outputs)?;
+    check_distinct(&[("--grid", &args.input.grid)], &outputs)?;
     let rate = match (args.max_bytes, args.max_error, args.step) {
         (Some(b), _, _) => Rate::MaxBytes(b),
         (_, Some(e), _) => Rate::MaxError(e),
         (_, _, Some(step)) => Rate::Step(step),
         _ => Rate::Lossless,
     };
-    let volume = read_volume(&args.grid, &args.read, None)?;
+    let volume = read_volume(&args.input.grid, &args.input.read, None)?;
     let spinner = ui.spinner("encoding");
     let sparse = volume.sparse()?;
     let (bytes, report) = vtx::encode(&sparse, rate)?;

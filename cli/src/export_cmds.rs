@@ -1,6 +1,6 @@
 //! `export mitsuba`: a Mitsuba 3 scene of a grid under `voxtau render`'s view.
 
-use crate::shared::args::{GridRead, check_angles, parse_size};
+use crate::shared::args::{GridInput, check_angles, parse_size};
 use crate::shared::failure::{Result, bad_argument};
 use crate::shared::load::read_grid;
 use crate::shared::paths::check_distinct;
@@ -19,11 +19,8 @@ pub enum ExportCommand {
 
 #[derive(Args)]
 pub struct MitsubaArgs {
-    /// The grid, `.vol`, `.npy`, `.vdb` or `.vtx` (decoded).
-    #[arg(long)]
-    grid: PathBuf,
     #[command(flatten)]
-    read: GridRead,
+    input: GridInput,
     /// The scene file (`.xml`); the grid goes beside it, as the same name with `.vol`.
     #[arg(long)]
     out: PathBuf,
@@ -73,10 +70,10 @@ fn mitsuba(args: MitsubaArgs, ui: &Ui) -> Result<()> {
     }
     let volume = args.out.with_extension("vol");
     check_distinct(
-        &[("--grid", &args.grid)],
+        &[("--grid", &args.input.grid)],
         &[("--out", &args.out), ("--out (its .vol)", &volume)],
     )?;
-    let grid = read_grid(&args.grid, &args.read)?;
+    let grid = read_grid(&args.input.grid, &args.input.read)?;
     let file_name = volume.file_name().and_then(|n| n.to_str()).ok_or_else(|| {
         bad_argument(format!(
             "--out '{}' is not a UTF-8 name",

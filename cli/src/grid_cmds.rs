@@ -207,35 +207,31 @@ fn describe_compact(file: &compositor::vtx::CompactFile, summary: &GridSummary) 
     )
 }
 
-#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum ShapeArg {
-    Sphere,
-    Torus,
-    Menger,
-    Cloud,
-    /// A multi-octave cloud: wisps at every scale down to two voxels, hard density edges.
-    OctaveCloud,
-    Random,
-}
-
-impl From<ShapeArg> for Shape {
-    fn from(s: ShapeArg) -> Self {
-        match s {
-            ShapeArg::Sphere => Shape::Sphere,
-            ShapeArg::Torus => Shape::Torus,
-            ShapeArg::Menger => Shape::Menger,
-            ShapeArg::Cloud => Shape::Cloud,
-            ShapeArg::OctaveCloud => Shape::OctaveCloud,
-            ShapeArg::Random => Shape::Random,
+/// `--shape`: the generator's shapes by their names (the generator's docs say what each is).
+fn shape_parser() -> impl clap::builder::TypedValueParser<Value = Shape> {
+    use clap::builder::{PossibleValue, PossibleValuesParser, TypedValueParser};
+    let values = Shape::ALL.map(|shape| {
+        let value = PossibleValue::new(shape.name());
+        match shape {
+            Shape::OctaveCloud => value.help(
+                "A multi-octave cloud: wisps at every scale down to two voxels, hard density edges",
+            ),
+            _ => value,
         }
-    }
+    });
+    PossibleValuesParser::new(values).map(|name| {
+        Shape::ALL
+            .into_iter()
+            .find(|shape| shape.name() == name)
+            .expect("clap accepts only the listed names")
+    })
 }
 
 #[derive(Args)]
 pub struct GenerateArgs {
     /// Which shape (all fill the unit cube).
-    #[arg(long, value_enum)]
-    shape: ShapeArg,
+    #[arg(long, value_parser = shape_parser())]
+    shape: Shape,
     /// Voxels per axis.
     #[arg(long)]
     res: usize,
@@ -266,7 +262,7 @@ pub fn generate(args: GenerateArgs, ui: &Ui) -> Result<()> {
             "--res 0: a grid needs at least one voxel per axis",
         ));
     }
-    let sparse = format == io::GridFormat::Vdb && args.shape != ShapeArg::Random;
+    let sparse = format == io::GridFormat::Vdb && args.shape != Shape::Random;
     let bricks = (args.res as u128).div_ceil(8).pow(3);
     if sparse && bricks > voxel_grid::sparse::MAX_BRICKS as u128 {
         return Err(bad_argument(format!(
@@ -286,7 +282,7 @@ pub fn generate(args: GenerateArgs, ui: &Ui) -> Result<()> {
     if let Some(fraction) = args.occupancy {
         let settable = matches!(
             args.shape,
-            ShapeArg::Cloud | ShapeArg::OctaveCloud | ShapeArg::Random
+            Shape::Cloud | Shape::OctaveCloud | Shape::Random
         );
         if !(settable && fraction > 0.0 && fraction <= 1.0) {
             return Err(bad_argument(format!(
@@ -304,7 +300,7 @@ pub fn generate(args: GenerateArgs, ui: &Ui) -> Result<()> {
     let spinner = ui.spinner("generating");
     let summary = voxel_grid::generate::write_generated(
         &args.out,
-        args.shape.into(),
+        args.shape,
         args.res,
         args.sigma,
         args.seed,

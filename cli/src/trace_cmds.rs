@@ -1,6 +1,6 @@
 //! `trace` and `render`: throughput of rays from files, and images under a directional light.
 
-use crate::shared::args::{CacheArgs, GridRead, MethodArgs, check_angles, parse_size};
+use crate::shared::args::{CacheArgs, GridInput, MethodArgs, check_angles, parse_size};
 use crate::shared::failure::{Result, bad_argument};
 use crate::shared::images::{image_is_png, read_exr_tau, render_image, write_image};
 use crate::shared::load::read_volume;
@@ -14,11 +14,8 @@ use std::time::Instant;
 
 #[derive(Args)]
 pub struct TraceArgs {
-    /// The grid, `.vol`, `.npy`, `.vdb` or `.vtx`.
-    #[arg(long)]
-    grid: PathBuf,
     #[command(flatten)]
-    read: GridRead,
+    input: GridInput,
     #[command(flatten)]
     cache: CacheArgs,
     /// Rays: CSV with header `ox,oy,oz,dx,dy,dz`, or `.npy` `[n, 6]` float32/float64.
@@ -39,12 +36,15 @@ fn model_input(how: &MethodArgs) -> Option<Named<'_>> {
 pub fn trace(args: TraceArgs, ui: &Ui) -> Result<()> {
     let start = Instant::now();
     rays_io::RaysFormat::from_path(&args.out)?;
-    let mut inputs = vec![("--grid", args.grid.as_path()), ("--rays", &args.rays)];
+    let mut inputs = vec![
+        ("--grid", args.input.grid.as_path()),
+        ("--rays", &args.rays),
+    ];
     inputs.extend(model_input(&args.how));
     check_distinct(&inputs, &[("--out", &args.out)])?;
     let model = args.how.load_model()?;
     let (volume, rays) = rayon::join(
-        || read_volume(&args.grid, &args.read, args.cache.cache_bytes),
+        || read_volume(&args.input.grid, &args.input.read, args.cache.cache_bytes),
         || rays_io::read_rays(&args.rays),
     );
     let (volume, rays) = (volume?, rays?);
@@ -65,11 +65,8 @@ pub fn trace(args: TraceArgs, ui: &Ui) -> Result<()> {
 
 #[derive(Args)]
 pub struct RenderArgs {
-    /// The grid, `.vol`, `.npy`, `.vdb` or `.vtx`.
-    #[arg(long)]
-    grid: PathBuf,
     #[command(flatten)]
-    read: GridRead,
+    input: GridInput,
     #[command(flatten)]
     cache: CacheArgs,
     /// Azimuth of the light, degrees from +x towards +y.
@@ -113,7 +110,7 @@ pub fn render(args: RenderArgs, ui: &Ui) -> Result<()> {
         image_is_png(p)?;
         outputs.push(("--occlusion", p));
     }
-    let mut inputs = vec![("--grid", args.grid.as_path())];
+    let mut inputs = vec![("--grid", args.input.grid.as_path())];
     inputs.extend(model_input(&args.how));
     if let Some(p) = &args.against {
         inputs.push(("--against", p));
@@ -141,7 +138,7 @@ pub fn render(args: RenderArgs, ui: &Ui) -> Result<()> {
         )));
     }
     let model = args.how.load_model()?;
-    let volume = read_volume(&args.grid, &args.read, args.cache.cache_bytes)?;
+    let volume = read_volume(&args.input.grid, &args.input.read, args.cache.cache_bytes)?;
     let view = OrthoView::new(
         volume.bounds(),
         args.phi.to_radians(),

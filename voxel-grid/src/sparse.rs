@@ -288,13 +288,8 @@ impl SparseGrid {
 
 /// Builds a [`SparseGrid`] brick by brick (see the module docs).
 pub struct SparseBuilder {
-    resolution: [usize; 3],
-    bounds: Bounds,
-    phase: [usize; 3],
-    per_axis: [usize; 3],
-    table: Vec<u32>,
-    pool: Vec<f32>,
-    constant: Vec<bool>,
+    /// The grid so far (slots may still be unreferenced: [`SparseBuilder::finish`] drops them).
+    grid: SparseGrid,
     /// The shared slot of each constant value (by bits).
     constants: HashMap<u32, u32>,
 }
@@ -319,31 +314,33 @@ impl SparseBuilder {
         }
         crate::budget::check_items::<u32>("the brick table of a sparse grid", bricks as u128)?;
         Ok(Self {
-            resolution,
-            bounds,
-            phase,
-            per_axis,
-            table: vec![0; bricks as usize],
-            pool: vec![0.0; BRICK_VOXELS],
-            constant: vec![false],
+            grid: SparseGrid {
+                resolution,
+                bounds,
+                phase,
+                per_axis,
+                table: vec![0; bricks as usize],
+                pool: vec![0.0; BRICK_VOXELS],
+                constant: vec![false],
+            },
             constants: HashMap::new(),
         })
     }
 
     /// Bricks along x, y, z.
     pub fn bricks_per_axis(&self) -> [usize; 3] {
-        self.per_axis
+        self.grid.per_axis
     }
 
     /// The flat index of brick `b`, or the error when it lies outside the lattice.
     fn index(&self, b: [usize; 3]) -> Result<usize, SparseError> {
-        if b.iter().zip(self.per_axis).any(|(&i, n)| i >= n) {
+        if b.iter().zip(self.grid.per_axis).any(|(&i, n)| i >= n) {
             return Err(SparseError::BrickOutside {
                 brick: b,
-                per_axis: self.per_axis,
+                per_axis: self.grid.per_axis,
             });
         }
-        Ok((b[2] * self.per_axis[1] + b[1]) * self.per_axis[0] + b[0])
+        Ok((b[2] * self.grid.per_axis[1] + b[1]) * self.grid.per_axis[0] + b[0])
     }
 
     /// Whether voxel `v` of brick `b` (x fastest) lies inside the grid.
@@ -351,7 +348,7 @@ impl SparseBuilder {
         let local = [v % BRICK, (v / BRICK) % BRICK, v / (BRICK * BRICK)];
         (0..3).all(|a| {
             let g = b[a] * BRICK + local[a];
-            g >= self.phase[a] && g - self.phase[a] < self.resolution[a]
+            g >= self.grid.phase[a] && g - self.grid.phase[a] < self.grid.resolution[a]
         })
     }
 
@@ -373,7 +370,7 @@ impl SparseBuilder {
             if !(0.0..f32::INFINITY).contains(&s) {
                 let local = [v % BRICK, (v / BRICK) % BRICK, v / (BRICK * BRICK)];
                 return Err(GridError::InvalidSigma {
-                    voxel: std::array::from_fn(|a| b[a] * BRICK + local[a] - self.phase[a]),
+                    voxel: std::array::from_fn(|a| b[a] * BRICK + local[a] - self.grid.phase[a]),
                     value: s,
                 }
                 .into());
@@ -388,7 +385,7 @@ impl SparseBuilder {
         let Some(first) = first else {
             return Ok(());
         };
-        self.table[at] = if uniform {
+        self.grid.table[at] = if uniform {
             if first == 0.0 {
                 0
             } else {
@@ -396,13 +393,13 @@ impl SparseBuilder {
             }
         } else {
             // A brick written again keeps its own slot.
-            let own = self.table[at];
-            let slot = if own != 0 && !self.constant[own as usize] {
+            let own = self.grid.table[at];
+            let slot = if own != 0 && !self.grid.constant[own as usize] {
                 own
             } else {
                 self.new_slot(false)?
             };
-            let dst = &mut self.pool[slot as usize * BRICK_VOXELS..][..BRICK_VOXELS];
+            let dst = &mut self.grid.pool[slot as usize * BRICK_VOXELS..][..BRICK_VOXELS];
             for (d, &s) in dst.iter_mut().zip(values) {
                 // Canonical zero, and zeros (never read) beyond the grid.
                 *d = if s > 0.0 && s < f32::INFINITY { s } else { 0.0 };
@@ -415,8 +412,8 @@ impl SparseBuilder {
     /// The range of grid voxels brick `b` covers along each axis (clipped to the grid).
     fn covers(&self, b: [usize; 3]) -> [std::ops::Range<usize>; 3] {
         std::array::from_fn(|a| {
-            let start = (b[a] * BRICK).saturating_sub(self.phase[a]);
-            start..((b[a] + 1) * BRICK - self.phase[a]).min(self.resolution[a])
+            let start = (b[a] * BRICK).saturating_sub(self.grid.phase[a]);
+            start..((b[a] + 1) * BRICK - self.grid.phase[a]).min(self.grid.resolution[a])
         })
     }
 
@@ -425,7 +422,7 @@ impl SparseBuilder {
     /// made a slice at a time becomes sparse holding one layer. Panics if `slices` is not that
     /// many values (the caller's slicing, not input).
     pub fn insert_layer(&mut self, bz: usize, slices: &[f32]) -> Result<(), SparseError> {
-        let [nx, ny, _] = self.resolution;
+        let [nx, ny, _] = self.grid.resolution;
         let z = self.covers([0, 0, bz])[2].clone();
         assert_eq!(
             slices.len(),
@@ -433,19 +430,20 @@ impl SparseBuilder {
             "slices of brick layer {bz}"
         );
         let mut brick = [0.0f32; BRICK_VOXELS];
-        for by in 0..self.per_axis[1] {
-            for bx in 0..self.per_axis[0] {
+        for by in 0..self.grid.per_axis[1] {
+            for bx in 0..self.grid.per_axis[0] {
                 let b = [bx, by, bz];
                 let r = self.covers(b);
                 brick.fill(0.0);
-                let x0 = r[0].start + self.phase[0] - bx * BRICK;
+                let x0 = r[0].start + self.grid.phase[0] - bx * BRICK;
                 for gz in r[2].clone() {
                     for gy in r[1].clone() {
                         let src = ((gz - z.start) * ny + gy) * nx;
-                        let local =
-                            ((gz + self.phase[2] - bz * BRICK) * BRICK + gy + self.phase[1]
-                                - by * BRICK)
-                                * BRICK;
+                        let local = ((gz + self.grid.phase[2] - bz * BRICK) * BRICK
+                            + gy
+                            + self.grid.phase[1]
+                            - by * BRICK)
+                            * BRICK;
                         brick[local + x0..][..r[0].len()]
                             .copy_from_slice(&slices[src + r[0].start..src + r[0].end]);
                     }
@@ -468,13 +466,13 @@ impl SparseBuilder {
             return Err(GridError::InvalidSigmaValue { value: sigma_t }.into());
         }
         let region: [std::ops::Range<usize>; 3] =
-            std::array::from_fn(|a| region[a].start..region[a].end.min(self.resolution[a]));
+            std::array::from_fn(|a| region[a].start..region[a].end.min(self.grid.resolution[a]));
         if region.iter().any(|r| r.is_empty()) {
             return Ok(());
         }
         let brick_range: [std::ops::Range<usize>; 3] = std::array::from_fn(|a| {
-            (region[a].start + self.phase[a]) / BRICK
-                ..(region[a].end - 1 + self.phase[a]) / BRICK + 1
+            (region[a].start + self.grid.phase[a]) / BRICK
+                ..(region[a].end - 1 + self.grid.phase[a]) / BRICK + 1
         });
         for bz in brick_range[2].clone() {
             for by in brick_range[1].clone() {
@@ -486,7 +484,7 @@ impl SparseBuilder {
                     });
                     let at = self.index(b)?;
                     if whole {
-                        self.table[at] = if sigma_t == 0.0 {
+                        self.grid.table[at] = if sigma_t == 0.0 {
                             0
                         } else {
                             self.constant_slot(sigma_t)?
@@ -495,8 +493,8 @@ impl SparseBuilder {
                     }
                     // Part of the brick: its voxels, then the region's over them.
                     let mut values = [0.0f32; BRICK_VOXELS];
-                    let slot = self.table[at] as usize;
-                    values.copy_from_slice(&self.pool[slot * BRICK_VOXELS..][..BRICK_VOXELS]);
+                    let slot = self.grid.table[at] as usize;
+                    values.copy_from_slice(&self.grid.pool[slot * BRICK_VOXELS..][..BRICK_VOXELS]);
                     for z in covers[2].clone() {
                         for y in covers[1].clone() {
                             for x in covers[0].clone() {
@@ -506,7 +504,7 @@ impl SparseBuilder {
                                 {
                                     let g = [x, y, z];
                                     let local: [usize; 3] = std::array::from_fn(|a| {
-                                        g[a] + self.phase[a] - b[a] * BRICK
+                                        g[a] + self.grid.phase[a] - b[a] * BRICK
                                     });
                                     values[(local[2] * BRICK + local[1]) * BRICK + local[0]] =
                                         sigma_t;
@@ -515,8 +513,9 @@ impl SparseBuilder {
                         }
                     }
                     // A shared slot is never written over: the brick gets one of its own.
-                    if slot != 0 && !self.constant[slot] {
-                        self.pool[slot * BRICK_VOXELS..][..BRICK_VOXELS].copy_from_slice(&values);
+                    if slot != 0 && !self.grid.constant[slot] {
+                        self.grid.pool[slot * BRICK_VOXELS..][..BRICK_VOXELS]
+                            .copy_from_slice(&values);
                     } else {
                         self.insert(b, &values)?;
                     }
@@ -531,41 +530,41 @@ impl SparseBuilder {
             return Ok(slot);
         }
         let slot = self.new_slot(true)?;
-        self.pool[slot as usize * BRICK_VOXELS..][..BRICK_VOXELS].fill(sigma_t);
+        self.grid.pool[slot as usize * BRICK_VOXELS..][..BRICK_VOXELS].fill(sigma_t);
         self.constants.insert(sigma_t.to_bits(), slot);
         Ok(slot)
     }
 
     /// A new slot at the end of the pool, the pool checked against the budget as it grows.
     fn new_slot(&mut self, constant: bool) -> Result<u32, SparseError> {
-        let slots = self.constant.len();
+        let slots = self.grid.constant.len();
         if slots as u64 >= u32::MAX as u64 {
             return Err(SparseError::TooManyBricks {
-                resolution: self.resolution,
+                resolution: self.grid.resolution,
                 bricks: slots as u64 + 1,
             });
         }
-        if self.pool.len() == self.pool.capacity() {
+        if self.grid.pool.len() == self.grid.pool.capacity() {
             // Growth by an eighth: large pools are remapped by the allocator, not copied, so the
             // peak stays near the pool itself.
-            let more = (self.pool.len() / 8).max(64 * BRICK_VOXELS);
+            let more = (self.grid.pool.len() / 8).max(64 * BRICK_VOXELS);
             crate::budget::check_items::<f32>(
                 "the bricks of a sparse grid",
-                (self.pool.len() + more) as u128 + self.table.len() as u128,
+                (self.grid.pool.len() + more) as u128 + self.grid.table.len() as u128,
             )?;
-            self.pool.reserve_exact(more);
+            self.grid.pool.reserve_exact(more);
         }
-        self.pool.extend_from_slice(&[0.0; BRICK_VOXELS]);
-        self.constant.push(constant);
+        self.grid.pool.extend_from_slice(&[0.0; BRICK_VOXELS]);
+        self.grid.constant.push(constant);
         Ok(slots as u32)
     }
 
     /// The grid, without the slots no brick refers to any more (bricks made constant or empty
     /// after they were written).
     pub fn finish(mut self) -> SparseGrid {
-        let mut referenced = vec![false; self.constant.len()];
+        let mut referenced = vec![false; self.grid.constant.len()];
         referenced[0] = true;
-        for &slot in &self.table {
+        for &slot in &self.grid.table {
             referenced[slot as usize] = true;
         }
         if referenced.iter().any(|&r| !r) {
@@ -574,32 +573,24 @@ impl SparseBuilder {
             for (slot, &r) in referenced.iter().enumerate() {
                 if r {
                     if kept != slot {
-                        self.pool.copy_within(
+                        self.grid.pool.copy_within(
                             slot * BRICK_VOXELS..(slot + 1) * BRICK_VOXELS,
                             kept * BRICK_VOXELS,
                         );
-                        self.constant[kept] = self.constant[slot];
+                        self.grid.constant[kept] = self.grid.constant[slot];
                     }
                     remap[slot] = kept as u32;
                     kept += 1;
                 }
             }
-            self.pool.truncate(kept * BRICK_VOXELS);
-            self.pool.shrink_to_fit();
-            self.constant.truncate(kept);
-            for slot in self.table.iter_mut() {
+            self.grid.pool.truncate(kept * BRICK_VOXELS);
+            self.grid.pool.shrink_to_fit();
+            self.grid.constant.truncate(kept);
+            for slot in self.grid.table.iter_mut() {
                 *slot = remap[*slot as usize];
             }
         }
-        SparseGrid {
-            resolution: self.resolution,
-            bounds: self.bounds,
-            phase: self.phase,
-            per_axis: self.per_axis,
-            table: self.table,
-            pool: self.pool,
-            constant: self.constant,
-        }
+        self.grid
     }
 }
 

@@ -10,6 +10,17 @@ use neural_model::model::Model;
 use std::path::PathBuf;
 use voxel_grid::{Bounds, VoxelGrid};
 
+/// A grid named by `--grid`, and how to read it.
+#[derive(Args, Clone)]
+pub struct GridInput {
+    /// The grid: `.vol`, `.npy`, `.vdb` or `.vtx` (a `.vtx` is traced through its brick cache,
+    /// or decoded where a command needs every voxel).
+    #[arg(long)]
+    pub grid: PathBuf,
+    #[command(flatten)]
+    pub read: GridRead,
+}
+
 /// How a grid file is read besides its path: the bounds of a `.npy` (which has none) and the grid
 /// to take from a `.vdb` (which can hold several).
 #[derive(Args, Clone, Default)]

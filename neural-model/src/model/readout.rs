@@ -102,14 +102,8 @@ impl Model {
     ) -> Result<Tensor, ModelError> {
         use rayon::prelude::*;
         let cells = l * l * l;
-        let angles = angles
-            .to_dtype(DType::F32)?
-            .flatten_all()?
-            .to_vec1::<f32>()?;
-        let entry = entry
-            .to_dtype(DType::F32)?
-            .flatten_all()?
-            .to_vec1::<f32>()?;
+        let angles = f32_values(angles)?;
+        let entry = f32_values(entry)?;
         let q = angles.len() / 2;
         let mut out = vec![0.0f32; q * cells];
         out.par_chunks_mut(cells)
@@ -280,19 +274,10 @@ impl Model {
     ) -> Result<(Vec<f32>, Vec<bool>), ModelError> {
         use rayon::prelude::*;
         let cells = lattice.pow(3);
-        let codes = latents
-            .to_dtype(DType::F32)?
-            .flatten_all()?
-            .to_vec1::<f32>()?;
+        let codes = f32_values(latents)?;
         let volume = volume.to_vec1::<u32>()?;
-        let angles = angles
-            .to_dtype(DType::F32)?
-            .flatten_all()?
-            .to_vec1::<f32>()?;
-        let entry = entry
-            .to_dtype(DType::F32)?
-            .flatten_all()?
-            .to_vec1::<f32>()?;
+        let angles = f32_values(angles)?;
+        let entry = f32_values(entry)?;
         let q = volume.len();
         let b = codes.len() / cells;
         if let Some(&bad) = volume.iter().find(|&&v| v as usize >= b) {
@@ -446,4 +431,9 @@ impl Model {
             .collect();
         Ok(Some(answers))
     }
+}
+
+/// The values of `t`, any shape and float type, as f32s in row-major order.
+fn f32_values(t: &Tensor) -> Result<Vec<f32>, ModelError> {
+    Ok(t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?)
 }
