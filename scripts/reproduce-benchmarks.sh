@@ -18,6 +18,10 @@ cd "$out"
 "$voxtau" bench trace > trace.md
 "$voxtau" bench sparse --res 256 --seed 11 --occupancy 0.05,0.2,0.6 --rays 500000 --runs 5 > sparse.md
 
+# The voxeliser: whole commands.
+hyperfine -N -w 3 -r 30 -L res 64,128,256 --export-markdown voxelize.md \
+  "$voxtau -q voxelize --mesh $shared/stanford-bunny.obj --res {res} --mode solid --out bunny-{res}.vol"
+
 # The test volumes of the codec benchmark (validation volumes are not reported).
 "$voxtau" -q voxelize --mesh "$shared/stanford-bunny.obj" --res 64 --mode solid --sigma 30 --out bunny.vol
 for mesh in spot teapot suzanne; do
