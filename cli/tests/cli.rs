@@ -9,18 +9,10 @@ use std::path::Path;
 fn generate_writes_the_library_grid_and_info_describes_it() {
     let d = scratch("generate");
     let out = d.join("torus.vol");
-    let o = voxtau(&[
-        "-q",
-        "generate",
-        "--shape",
-        "torus",
-        "--res",
-        "24",
-        "--sigma",
-        "3",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let o = run(
+        "-q generate --shape torus --res 24 --sigma 3",
+        &[("--out", out.to_str().unwrap())],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(o.stdout.is_empty(), "quiet prints nothing");
     let grid = voxel_grid::io::read_vol(&out).unwrap();
@@ -50,17 +42,13 @@ fn voxelize_writes_a_solid_grid_in_both_formats() {
     .unwrap();
     for name in ["t.vol", "t.npy"] {
         let out = d.join(name);
-        let o = voxtau(&[
-            "voxelize",
-            "--mesh",
-            obj.to_str().unwrap(),
-            "--res",
-            "8",
-            "--sigma",
-            "2.5",
-            "--out",
-            out.to_str().unwrap(),
-        ]);
+        let o = run(
+            "voxelize --res 8 --sigma 2.5",
+            &[
+                ("--mesh", obj.to_str().unwrap()),
+                ("--out", out.to_str().unwrap()),
+            ],
+        );
         assert!(o.status.success(), "{}", stderr(&o));
         let grid = voxel_grid::io::read_grid(&out, None).unwrap();
         assert_eq!(grid.resolution(), [8, 8, 8]);
@@ -76,7 +64,7 @@ fn bad_inputs_exit_2_with_one_line_naming_the_file() {
     let d = scratch("bad");
     let out = d.join("out.vol");
     let out_s = out.to_str().unwrap();
-    let voxelize = |mesh: &str| voxtau(&["voxelize", "--mesh", mesh, "--res", "8", "--out", out_s]);
+    let voxelize = |mesh: &str| run("voxelize --res 8", &[("--mesh", mesh), ("--out", out_s)]);
 
     let nan = write(&d, "nan.obj", b"v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n");
     assert_bad_input(&voxelize(&nan), &["nan.obj", "non-finite"]);
@@ -99,23 +87,17 @@ fn bad_inputs_exit_2_with_one_line_naming_the_file() {
     let neg = write(&d, "neg.vol", &bytes);
     assert_bad_input(&voxtau(&["info", &neg]), &["neg.vol", "-2"]);
 
-    let o = voxtau(&[
-        "generate", "--shape", "cloud", "--res", "100000", "--out", out_s,
-    ]);
+    let o = run("generate --shape cloud --res 100000", &[("--out", out_s)]);
     assert_bad_input(&o, &["limit"]);
-    let o = voxtau(&[
-        "generate",
-        "--shape",
-        "cloud",
-        "--res",
-        "4",
-        "--out",
-        d.join("x.txt").to_str().unwrap(),
-    ]);
+    let o = run(
+        "generate --shape cloud --res 4",
+        &[("--out", d.join("x.txt").to_str().unwrap())],
+    );
     assert_bad_input(&o, &["x.txt", ".vol"]);
-    let o = voxtau(&[
-        "generate", "--shape", "sphere", "--res", "4", "--sigma", "NaN", "--out", out_s,
-    ]);
+    let o = run(
+        "generate --shape sphere --res 4 --sigma NaN",
+        &[("--out", out_s)],
+    );
     assert_bad_input(&o, &["NaN"]);
 }
 
@@ -130,15 +112,14 @@ fn trace_csv_gives_beer_lambert_per_row_in_order() {
         b"ox,oy,oz,dx,dy,dz\n-1,0.5,0.5,1,0,0\n-1,-1,-1,2,2,2\n5,5,5,1,0,0\n0.5,0.5,0.75,0,0,3\n",
     );
     let out = d.join("out.csv");
-    let o = voxtau(&[
+    let o = run(
         "trace",
-        "--grid",
-        &grid,
-        "--rays",
-        &rays,
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+        &[
+            ("--grid", &grid),
+            ("--rays", &rays),
+            ("--out", out.to_str().unwrap()),
+        ],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let text = std::fs::read_to_string(&out).unwrap();
     let mut lines = text.lines();
@@ -165,15 +146,14 @@ fn trace_csv_gives_beer_lambert_per_row_in_order() {
         }
     }
     let rays_npy_path = write(&d, "rays.npy", &rays_npy);
-    let o = voxtau(&[
+    let o = run(
         "trace",
-        "--grid",
-        &grid,
-        "--rays",
-        &rays_npy_path,
-        "--out",
-        npy_out.to_str().unwrap(),
-    ]);
+        &[
+            ("--grid", &grid),
+            ("--rays", &rays_npy_path),
+            ("--out", npy_out.to_str().unwrap()),
+        ],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let (rows, values) = voxel_grid::io::read_npy_matrix(&npy_out, 3).unwrap();
     assert_eq!(rows, 4);
@@ -202,17 +182,17 @@ fn trace_method_linear_uses_the_csv_columns_of_the_dda_and_is_exact_on_a_4_cube(
 ",
     );
     let (exact, neural) = (d.join("exact.csv"), d.join("neural.csv"));
-    let run = |extra: &[&str], out: &Path| {
+    let trace = |extra: &[&str], out: &Path| {
         let mut args = vec!["trace", "--grid", grid.to_str().unwrap(), "--rays", &rays];
         args.extend_from_slice(&["--out", out.to_str().unwrap()]);
         args.extend_from_slice(extra);
         voxtau(&args)
     };
-    let o = run(&[], &exact);
+    let o = trace(&[], &exact);
     assert!(o.status.success(), "{}", stderr(&o));
     // The linear code read as one volume holds a 4³ grid exactly, M included.
     let model = committed_model();
-    let o = run(&["--method", "linear", "--brick", "whole"], &neural);
+    let o = trace(&["--method", "linear", "--brick", "whole"], &neural);
     assert!(o.status.success(), "{}", stderr(&o));
     let (a, b) = (
         std::fs::read_to_string(&exact).unwrap(),
@@ -235,42 +215,36 @@ fn trace_method_linear_uses_the_csv_columns_of_the_dda_and_is_exact_on_a_4_cube(
     let odd = d.join("odd.vol");
     let g3 = voxel_grid::VoxelGrid::filled([3, 3, 3], voxel_grid::Bounds::unit(), 1.0).unwrap();
     voxel_grid::io::write_vol(&odd, &g3).unwrap();
-    let o = voxtau(&[
-        "trace",
-        "--grid",
-        odd.to_str().unwrap(),
-        "--rays",
-        &rays,
-        "--out",
-        neural.to_str().unwrap(),
-        "--method",
-        "neural",
-        "--model",
-        &model,
-        "--brick",
-        "whole",
-    ]);
+    let o = run(
+        "trace --method neural --brick whole",
+        &[
+            ("--grid", odd.to_str().unwrap()),
+            ("--rays", &rays),
+            ("--out", neural.to_str().unwrap()),
+            ("--model", &model),
+        ],
+    );
     assert_bad_input(&o, &["power of two", "3×3×3"]);
     // Without --model, --method neural reads the grid with the built-in learned brick model.
-    let o = run(&["--method", "neural"], &neural);
+    let o = trace(&["--method", "neural"], &neural);
     assert!(o.status.success(), "{}", stderr(&o));
     assert_eq!(
         std::fs::read_to_string(&neural).unwrap().lines().count(),
         a.lines().count()
     );
-    let o = run(&["--method", "linear", "--model", &model], &neural);
+    let o = trace(&["--method", "linear", "--model", &model], &neural);
     assert_bad_input(&o, &["--method linear", "--model"]);
     let junk = write(&d, "junk.safetensors", b"nonsense");
-    let o = run(&["--method", "neural", "--model", &junk], &neural);
+    let o = trace(&["--method", "neural", "--model", &junk], &neural);
     assert_bad_input(&o, &["junk.safetensors"]);
     // Without flags the neural methods composite at the demo's operating point: bricks of 8,
     // 8-bit latents, within a 25th of the dense bytes (4³ × 4 / 25 = 10 here).
     let explicit = d.join("explicit.csv");
     for method in ["neural", "linear"] {
-        let o = run(&["--method", method], &neural);
+        let o = trace(&["--method", method], &neural);
         assert!(o.status.success(), "{}", stderr(&o));
         let flags = ["--brick", "8", "--latent-bits", "8", "--max-bytes", "10"];
-        let o = run(&[&["--method", method][..], &flags].concat(), &explicit);
+        let o = trace(&[&["--method", method][..], &flags].concat(), &explicit);
         assert!(o.status.success(), "{}", stderr(&o));
         assert_eq!(
             std::fs::read_to_string(&neural).unwrap(),
@@ -279,11 +253,11 @@ fn trace_method_linear_uses_the_csv_columns_of_the_dda_and_is_exact_on_a_4_cube(
         );
     }
     // The built-in brick model reads bricks of 8 only; a cube command refuses a brick model.
-    let o = run(&["--method", "neural", "--brick", "4"], &neural);
+    let o = trace(&["--method", "neural", "--brick", "4"], &neural);
     assert_bad_input(&o, &["bricks of 8", "--brick 4"]);
-    let o = run(&["--method", "neural", "--brick", "whole"], &neural);
+    let o = trace(&["--method", "neural", "--brick", "whole"], &neural);
     assert_bad_input(&o, &["--brick whole", "bricks of 8"]);
-    let o = run(
+    let o = trace(
         &[
             "--method",
             "linear",
@@ -295,18 +269,14 @@ fn trace_method_linear_uses_the_csv_columns_of_the_dda_and_is_exact_on_a_4_cube(
         &neural,
     );
     assert_bad_input(&o, &["--brick whole", "--latent-bits"]);
-    let o = run(&["--method", "neural", "--brick", "eight"], &neural);
+    let o = trace(&["--method", "neural", "--brick", "eight"], &neural);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("whole"), "{}", stderr(&o));
     let brick_model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/default.safetensors");
-    let o = voxtau(&[
-        "bench",
-        "inference",
-        "--model",
-        brick_model.to_str().unwrap(),
-        "--queries",
-        "10",
-    ]);
+    let o = run(
+        "bench inference --queries 10",
+        &[("--model", brick_model.to_str().unwrap())],
+    );
     assert_bad_input(&o, &["brick model", "default.safetensors"]);
 }
 
@@ -438,7 +408,10 @@ fn trace_names_the_bad_row() {
         ("header.csv", "x,y,z\n", "header"),
     ] {
         let rays = write(&d, name, body.as_bytes());
-        let o = voxtau(&["trace", "--grid", &grid, "--rays", &rays, "--out", out_s]);
+        let o = run(
+            "trace",
+            &[("--grid", &grid), ("--rays", &rays), ("--out", out_s)],
+        );
         assert_bad_input(&o, &[name, mention]);
         assert!(!out.exists());
     }
@@ -452,22 +425,14 @@ fn render_writes_png_and_exr_with_the_documented_mapping() {
     let exr = d.join("tau.exr");
     let occ = d.join("occ.png");
     // Light from straight above: every pixel over the cube sees depth 1, τ = e^-2.
-    let o = voxtau(&[
-        "-q",
-        "render",
-        "--grid",
-        &grid,
-        "--phi",
-        "0",
-        "--theta",
-        "0",
-        "--size",
-        "16x8",
-        "--out",
-        png.to_str().unwrap(),
-        "--occlusion",
-        occ.to_str().unwrap(),
-    ]);
+    let o = run(
+        "-q render --phi 0 --theta 0 --size 16x8",
+        &[
+            ("--grid", &grid),
+            ("--out", png.to_str().unwrap()),
+            ("--occlusion", occ.to_str().unwrap()),
+        ],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let img = image::open(&png).unwrap().to_luma8();
     assert_eq!(img.dimensions(), (16, 8));
@@ -479,38 +444,17 @@ fn render_writes_png_and_exr_with_the_documented_mapping() {
         image::open(&occ).unwrap().to_luma8().get_pixel(8, 4).0[0],
         255
     );
-    let o = voxtau(&[
-        "-q",
-        "render",
-        "--grid",
-        &grid,
-        "--phi",
-        "0",
-        "--theta",
-        "0",
-        "--size",
-        "16x8",
-        "--samples",
-        "2",
-        "--out",
-        exr.to_str().unwrap(),
-    ]);
+    let o = run(
+        "-q render --phi 0 --theta 0 --size 16x8 --samples 2",
+        &[("--grid", &grid), ("--out", exr.to_str().unwrap())],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let img = image::open(&exr).unwrap().to_rgb32f();
     assert!((img.get_pixel(8, 4).0[0] - (-2.0f32).exp()).abs() < 1e-6);
-    let o = voxtau(&[
-        "render",
-        "--grid",
-        &grid,
-        "--phi",
-        "0",
-        "--theta",
-        "0",
-        "--size",
-        "0x8",
-        "--out",
-        png.to_str().unwrap(),
-    ]);
+    let o = run(
+        "render --phi 0 --theta 0 --size 0x8",
+        &[("--grid", &grid), ("--out", png.to_str().unwrap())],
+    );
     assert_bad_input(&o, &["0x8"]);
 }
 
@@ -518,22 +462,10 @@ fn render_writes_png_and_exr_with_the_documented_mapping() {
 fn dataset_writes_a_finished_shard_and_rejects_bad_arguments() {
     let d = scratch("dataset");
     let out = d.join("ds");
-    let o = voxtau(&[
-        "-q",
-        "dataset",
-        "--sizes",
-        "1,4",
-        "--volumes",
-        "9",
-        "--queries-per-volume",
-        "7",
-        "--seed",
-        "5",
-        "--shard",
-        "1/2",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let o = run(
+        "-q dataset --sizes 1,4 --volumes 9 --queries-per-volume 7 --seed 5 --shard 1/2",
+        &[("--out", out.to_str().unwrap())],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let shard = out.join("shard-001-of-002");
     let manifest = std::fs::read_to_string(shard.join("manifest.json")).unwrap();
@@ -569,45 +501,34 @@ fn dataset_writes_a_finished_shard_and_rejects_bad_arguments() {
 fn train_writes_a_loadable_model_and_names_bad_configs() {
     let d = scratch("train");
     let data = d.join("data");
-    let o = voxtau(&[
-        "-q",
-        "dataset",
-        "--sizes",
-        "1,2",
-        "--volumes",
-        "40",
-        "--queries-per-volume",
-        "16",
-        "--out",
-        data.to_str().unwrap(),
-    ]);
+    let o = run(
+        "-q dataset --sizes 1,2 --volumes 40 --queries-per-volume 16",
+        &[("--out", data.to_str().unwrap())],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let config = "[model]\nlatent = 8\nhidden = 16\nencoder = \"linear\"\nangle_encoding = \"fourier\"\nposition_encoding = \"fourier\"\nfrequencies = 2\n\n[training]\nsteps = 30\nlearning_rate = 1e-3\nweight_decay = 0.0\nbatch_volumes = 4\nqueries_per_volume = 8\nvalidation_percent = 20\nclip_norm = 1.0\nocclusion_weight = 0.1\ncheckpoint_every = 10\nseed = 3\n";
     let cfg = write(&d, "tiny.toml", config.as_bytes());
     let out = d.join("m.safetensors");
-    let o = voxtau(&[
-        "-q",
-        "train",
-        "--config",
-        &cfg,
-        "--data",
-        data.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let o = run(
+        "-q train",
+        &[
+            ("--config", &cfg),
+            ("--data", data.to_str().unwrap()),
+            ("--out", out.to_str().unwrap()),
+        ],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let model = neural_model::model::Model::load(&out).unwrap();
     assert_eq!(model.config.latent, 8);
     let json = d.join("report.json");
-    let o = voxtau(&[
+    let o = run(
         "eval",
-        "--model",
-        out.to_str().unwrap(),
-        "--data",
-        data.to_str().unwrap(),
-        "--json",
-        json.to_str().unwrap(),
-    ]);
+        &[
+            ("--model", out.to_str().unwrap()),
+            ("--data", data.to_str().unwrap()),
+            ("--json", json.to_str().unwrap()),
+        ],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let table = String::from_utf8(o.stdout).unwrap();
     assert!(
@@ -620,32 +541,33 @@ fn train_writes_a_loadable_model_and_names_bad_configs() {
             .contains("\"block_mean\"")
     );
     let junk = write(&d, "junk.safetensors", b"junk");
-    let o = voxtau(&["eval", "--model", &junk, "--data", data.to_str().unwrap()]);
+    let o = run(
+        "eval",
+        &[("--model", &junk), ("--data", data.to_str().unwrap())],
+    );
     assert_bad_input(&o, &["junk.safetensors"]);
     let bad = write(
         &d,
         "bad.toml",
         config.replace("latent = 8", "latent = 0").as_bytes(),
     );
-    let o = voxtau(&[
+    let o = run(
         "train",
-        "--config",
-        &bad,
-        "--data",
-        data.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+        &[
+            ("--config", &bad),
+            ("--data", data.to_str().unwrap()),
+            ("--out", out.to_str().unwrap()),
+        ],
+    );
     assert_bad_input(&o, &["bad.toml", "latent"]);
-    let o = voxtau(&[
+    let o = run(
         "train",
-        "--config",
-        &cfg,
-        "--data",
-        d.join("nothing").to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+        &[
+            ("--config", &cfg),
+            ("--data", d.join("nothing").to_str().unwrap()),
+            ("--out", out.to_str().unwrap()),
+        ],
+    );
     assert_bad_input(&o, &["nothing"]);
 }
 
@@ -660,24 +582,13 @@ fn compare_writes_images_and_a_summary_and_is_exact_with_bricks_of_4() {
     voxel_grid::io::write_vol(&grid, &g).unwrap();
     let out = d.join("cmp");
     // The linear code holds bricks of 4 exactly.
-    let o = voxtau(&[
-        "-q",
-        "compare",
-        "--grid",
-        grid.to_str().unwrap(),
-        "--method",
-        "linear",
-        "--brick",
-        "4",
-        "--latent-bits",
-        "32",
-        "--views",
-        "2",
-        "--size",
-        "64x48",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let o = run(
+        "-q compare --method linear --brick 4 --latent-bits 32 --views 2 --size 64x48",
+        &[
+            ("--grid", grid.to_str().unwrap()),
+            ("--out", out.to_str().unwrap()),
+        ],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
@@ -694,17 +605,14 @@ fn compare_writes_images_and_a_summary_and_is_exact_with_bricks_of_4() {
     assert!(out.join("view_phi30_theta60_error.exr").is_file());
     // A brick size that is not a power of two is a one-line error.
     let model = committed_model();
-    let o = voxtau(&[
-        "compare",
-        "--grid",
-        grid.to_str().unwrap(),
-        "--model",
-        &model,
-        "--brick",
-        "3",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let o = run(
+        "compare --brick 3",
+        &[
+            ("--grid", grid.to_str().unwrap()),
+            ("--model", &model),
+            ("--out", out.to_str().unwrap()),
+        ],
+    );
     assert_bad_input(&o, &["brick size 3"]);
 }
 
@@ -717,18 +625,10 @@ fn tsne_and_tradeoff_write_their_tables_and_plots() {
         .to_str()
         .unwrap()
         .to_owned();
-    let o = voxtau(&[
-        "-q",
-        "tsne",
-        "--model",
-        &model,
-        "--sizes",
-        "1,2",
-        "--volumes",
-        "4",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let o = run(
+        "-q tsne --sizes 1,2 --volumes 4",
+        &[("--model", &model), ("--out", out.to_str().unwrap())],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let scores: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("tsne.json")).unwrap()).unwrap();
@@ -748,21 +648,13 @@ fn tsne_and_tradeoff_write_their_tables_and_plots() {
     let g = voxel_grid::VoxelGrid::new([16; 3], voxel_grid::Bounds::unit(), sigma).unwrap();
     voxel_grid::io::write_vol(&grid, &g).unwrap();
     let t = d.join("tradeoff");
-    let o = voxtau(&[
-        "-q",
-        "bench",
-        "tradeoff",
-        "--grid",
-        grid.to_str().unwrap(),
-        "--bricks",
-        "4,8",
-        "--compression",
-        "25,50",
-        "--runs",
-        "1",
-        "--out",
-        t.to_str().unwrap(),
-    ]);
+    let o = run(
+        "-q bench tradeoff --bricks 4,8 --compression 25,50 --runs 1",
+        &[
+            ("--grid", grid.to_str().unwrap()),
+            ("--out", t.to_str().unwrap()),
+        ],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let rows: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(t.join("tradeoff.json")).unwrap()).unwrap();

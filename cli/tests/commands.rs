@@ -125,17 +125,14 @@ fn every_skipping_mode_gives_the_exact_answers_and_early_exit_bounds_tau() {
     let exact = DdaTracer::with_options(&dense, Skipping::None, None)
         .unwrap()
         .trace_rays(&rays);
-    let o = voxtau(&[
-        "trace",
-        "--grid",
-        dense_path.to_str().unwrap(),
-        "--rays",
-        &rays_path,
-        "--out",
-        out.to_str().unwrap(),
-        "--early-exit",
-        "0.01",
-    ]);
+    let o = run(
+        "trace --early-exit 0.01",
+        &[
+            ("--grid", dense_path.to_str().unwrap()),
+            ("--rays", &rays_path),
+            ("--out", out.to_str().unwrap()),
+        ],
+    );
     assert_ok(&o);
     let rows = read_rows(&out);
     let mut stopped = 0;
@@ -146,17 +143,14 @@ fn every_skipping_mode_gives_the_exact_answers_and_early_exit_bounds_tau() {
     }
     assert!(stopped > 10, "early exit never stopped a ray ({stopped})");
     assert_bad_input(
-        &voxtau(&[
-            "trace",
-            "--grid",
-            &path,
-            "--rays",
-            &rays_path,
-            "--out",
-            out.to_str().unwrap(),
-            "--early-exit",
-            "1.5",
-        ]),
+        &run(
+            "trace --early-exit 1.5",
+            &[
+                ("--grid", &path),
+                ("--rays", &rays_path),
+                ("--out", out.to_str().unwrap()),
+            ],
+        ),
         &["early-exit", "1.5"],
     );
 }
@@ -198,23 +192,15 @@ fn trace_and_render_with_bricks_composite_the_models_answers() {
         assert!(w < bound, "{method}, bricks of 4: wMAPE {w}");
     }
     // Bricks of 8 with 8-bit latents: a coarse reading, but close.
-    let o = voxtau(&[
-        "trace",
-        "--grid",
-        &path,
-        "--rays",
-        &rays_path,
-        "--out",
-        out.to_str().unwrap(),
-        "--method",
-        "neural",
-        "--model",
-        &model,
-        "--brick",
-        "8",
-        "--latent-bits",
-        "8",
-    ]);
+    let o = run(
+        "trace --method neural --brick 8 --latent-bits 8",
+        &[
+            ("--grid", &path),
+            ("--rays", &rays_path),
+            ("--out", out.to_str().unwrap()),
+            ("--model", &model),
+        ],
+    );
     assert_ok(&o);
     let got: Vec<f64> = read_rows(&out).iter().map(|r| r.0).collect();
     let w = metrics::wmape(&actual, &got).unwrap();
@@ -223,23 +209,10 @@ fn trace_and_render_with_bricks_composite_the_models_answers() {
     // A render with bricks (the linear code, exact at 4): every pixel against the library's exact
     // render of the same view.
     let png = d.join("n.png");
-    let o = voxtau(&[
-        "render",
-        "--grid",
-        &path,
-        "--phi",
-        "30",
-        "--theta",
-        "60",
-        "--size",
-        "24x16",
-        "--out",
-        png.to_str().unwrap(),
-        "--method",
-        "linear",
-        "--brick",
-        "4",
-    ]);
+    let o = run(
+        "render --phi 30 --theta 60 --size 24x16 --method linear --brick 4",
+        &[("--grid", &path), ("--out", png.to_str().unwrap())],
+    );
     assert_ok(&o);
     let img = image::open(&png).unwrap().to_luma8();
     assert_eq!(img.dimensions(), (24, 16));
@@ -265,7 +238,7 @@ fn trace_and_render_with_bricks_composite_the_models_answers() {
 fn the_demo_writes_its_report_images_and_grid() {
     let d = scratch("cmd-demo");
     let out = d.join("demo");
-    let o = voxtau(&["-q", "demo", "--out", out.to_str().unwrap()]);
+    let o = run("-q demo", &[("--out", out.to_str().unwrap())]);
     assert_ok(&o);
     assert!(
         o.stdout.is_empty(),
@@ -329,16 +302,10 @@ fn the_demo_writes_its_report_images_and_grid() {
 
 #[test]
 fn bench_trace_and_inference_print_their_tables() {
-    let o = voxtau(&[
-        "bench",
-        "trace",
-        "--scene",
-        "dense random 64",
-        "--rays",
-        "2000",
-        "--runs",
-        "1",
-    ]);
+    let o = run(
+        "bench trace --rays 2000 --runs 1",
+        &[("--scene", "dense random 64")],
+    );
     assert_ok(&o);
     let table = String::from_utf8_lossy(&o.stdout);
     let rows: Vec<&str> = table
@@ -353,18 +320,10 @@ fn bench_trace_and_inference_print_their_tables() {
         let rate: f64 = cells[5].trim_end_matches(" M").parse().unwrap();
         assert!(rate > 0.0, "{row}");
     }
-    let o = voxtau(&[
-        "bench",
-        "inference",
-        "--model",
-        &committed_model(),
-        "--queries",
-        "2000",
-        "--sizes",
-        "4",
-        "--runs",
-        "1",
-    ]);
+    let o = run(
+        "bench inference --queries 2000 --sizes 4 --runs 1",
+        &[("--model", &committed_model())],
+    );
     assert_ok(&o);
     let table = String::from_utf8_lossy(&o.stdout);
     assert_eq!(
@@ -379,24 +338,10 @@ fn compare_panels_hold_the_exact_and_neural_renders() {
     let d = scratch("cmd-compare");
     let (grid, path) = varied_grid(&d);
     let out = d.join("cmp");
-    let o = voxtau(&[
-        "-q",
-        "compare",
-        "--grid",
-        &path,
-        "--method",
-        "linear",
-        "--brick",
-        "4",
-        "--phi",
-        "30",
-        "--theta",
-        "60",
-        "--size",
-        "32x24",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let o = run(
+        "-q compare --method linear --brick 4 --phi 30 --theta 60 --size 32x24",
+        &[("--grid", &path), ("--out", out.to_str().unwrap())],
+    );
     assert_ok(&o);
     let png = image::open(out.join("view_phi30_theta60.png"))
         .unwrap()
@@ -432,15 +377,10 @@ fn compare_panels_hold_the_exact_and_neural_renders() {
 fn render_against_a_reference_prints_its_error_and_refuses_a_mismatch() {
     let d = scratch("render-against");
     let grid = d.join("c.vol");
-    assert_ok(&voxtau(&[
-        "generate",
-        "--shape",
-        "octave-cloud",
-        "--res",
-        "24",
-        "--out",
-        grid.to_str().unwrap(),
-    ]));
+    assert_ok(&run(
+        "generate --shape octave-cloud --res 24",
+        &[("--out", grid.to_str().unwrap())],
+    ));
     let render = |out: &str, size: &str, against: Option<&str>| {
         let mut args = vec![
             "render",

@@ -47,16 +47,14 @@ fn a_lossless_file_answers_every_grid_command_as_its_grid_does() {
     let vol = mixed_grid(&d);
     let vtx = d.join("mixed.vtx");
     let json = d.join("report.json");
-    let o = voxtau(&[
-        "encode",
-        "--grid",
-        path(&vol),
-        "--out",
-        path(&vtx),
-        "--lossless",
-        "--json",
-        path(&json),
-    ]);
+    let o = run(
+        "encode --lossless",
+        &[
+            ("--grid", path(&vol)),
+            ("--out", path(&vtx)),
+            ("--json", path(&json)),
+        ],
+    );
     assert_ok(&o);
     let file_len = std::fs::metadata(&vtx).unwrap().len();
     let report: serde_json::Value =
@@ -104,19 +102,10 @@ fn a_lossless_file_answers_every_grid_command_as_its_grid_does() {
     // render: the same image.
     let render = |grid: &Path, out: &str| {
         let out = d.join(out);
-        assert_ok(&voxtau(&[
-            "render",
-            "--grid",
-            path(grid),
-            "--phi",
-            "30",
-            "--theta",
-            "60",
-            "--size",
-            "48x40",
-            "--out",
-            path(&out),
-        ]));
+        assert_ok(&run(
+            "render --phi 30 --theta 60 --size 48x40",
+            &[("--grid", path(grid)), ("--out", path(&out))],
+        ));
         std::fs::read(out).unwrap()
     };
     assert_eq!(render(&vtx, "vtx.png"), render(&vol, "vol.png"));
@@ -128,14 +117,10 @@ fn a_lossless_file_answers_every_grid_command_as_its_grid_does() {
 
     // export mitsuba: the grid beside the scene is the grid.
     let scene = d.join("scene.xml");
-    assert_ok(&voxtau(&[
-        "export",
-        "mitsuba",
-        "--grid",
-        path(&vtx),
-        "--out",
-        path(&scene),
-    ]));
+    assert_ok(&run(
+        "export mitsuba",
+        &[("--grid", path(&vtx)), ("--out", path(&scene))],
+    ));
     assert_eq!(
         voxel_grid::io::read_vol(&d.join("scene.vol")).unwrap(),
         grid,
@@ -144,21 +129,10 @@ fn a_lossless_file_answers_every_grid_command_as_its_grid_does() {
 
     // compare: the exact renders come from the file, and match the .vol's.
     for (name, g) in [("cmp-vtx", &vtx), ("cmp-vol", &vol)] {
-        assert_ok(&voxtau(&[
-            "compare",
-            "--grid",
-            path(g),
-            "--phi",
-            "30",
-            "--theta",
-            "60",
-            "--size",
-            "32x32",
-            "--method",
-            "linear",
-            "--out",
-            path(&d.join(name)),
-        ]));
+        assert_ok(&run(
+            "compare --phi 30 --theta 60 --size 32x32 --method linear",
+            &[("--grid", path(g)), ("--out", path(&d.join(name)))],
+        ));
     }
     let exr = "view_phi30_theta60_exact.exr";
     let exr = |dir: &str| std::fs::read(d.join(dir).join(exr)).unwrap();
@@ -176,26 +150,21 @@ fn the_rate_controls_write_files_within_their_targets() {
     .unwrap();
     let grid = voxel_grid::io::read_vol(&vol).unwrap();
     let lossless = d.join("lossless.vtx");
-    assert_ok(&voxtau(&[
-        "encode",
-        "--grid",
-        path(&vol),
-        "--out",
-        path(&lossless),
-        "--lossless",
-    ]));
+    assert_ok(&run(
+        "encode --lossless",
+        &[("--grid", path(&vol)), ("--out", path(&lossless))],
+    ));
     let lossless_len = std::fs::metadata(&lossless).unwrap().len();
     let budget = lossless_len / 3;
     let small = d.join("small.vtx");
-    assert_ok(&voxtau(&[
+    assert_ok(&run(
         "encode",
-        "--grid",
-        path(&vol),
-        "--out",
-        path(&small),
-        "--max-bytes",
-        &budget.to_string(),
-    ]));
+        &[
+            ("--grid", path(&vol)),
+            ("--out", path(&small)),
+            ("--max-bytes", &budget.to_string()),
+        ],
+    ));
     let len = std::fs::metadata(&small).unwrap().len();
     assert!(
         len <= budget && len > budget / 2,
@@ -204,15 +173,14 @@ fn the_rate_controls_write_files_within_their_targets() {
     // The τ error of --max-error, measured here on rays the encoder never saw.
     let target = 0.002;
     let lossy = d.join("lossy.vtx");
-    assert_ok(&voxtau(&[
+    assert_ok(&run(
         "encode",
-        "--grid",
-        path(&vol),
-        "--out",
-        path(&lossy),
-        "--max-error",
-        &target.to_string(),
-    ]));
+        &[
+            ("--grid", path(&vol)),
+            ("--out", path(&lossy)),
+            ("--max-error", &target.to_string()),
+        ],
+    ));
     let decoded = d.join("lossy.vol");
     assert_ok(&voxtau(&["convert", path(&lossy), path(&decoded)]));
     let decoded = voxel_grid::io::read_vol(&decoded).unwrap();
@@ -243,14 +211,10 @@ fn damaged_files_and_bad_options_exit_2_with_one_line() {
     let d = scratch("vtx-bad");
     let vol = mixed_grid(&d);
     let vtx = d.join("good.vtx");
-    assert_ok(&voxtau(&[
-        "encode",
-        "--grid",
-        path(&vol),
-        "--out",
-        path(&vtx),
-        "--lossless",
-    ]));
+    assert_ok(&run(
+        "encode --lossless",
+        &[("--grid", path(&vol)), ("--out", path(&vtx))],
+    ));
     let good = std::fs::read(&vtx).unwrap();
     let rays = rays_csv(&d);
     let out = d.join("out.csv");
@@ -258,7 +222,10 @@ fn damaged_files_and_bad_options_exit_2_with_one_line() {
         let p = write(&d, name, bytes);
         assert_bad_input(&voxtau(&["info", &p]), &[name, mention]);
         assert_bad_input(
-            &voxtau(&["trace", "--grid", &p, "--rays", &rays, "--out", path(&out)]),
+            &run(
+                "trace",
+                &[("--grid", &p), ("--rays", &rays), ("--out", path(&out))],
+            ),
             &[name, mention],
         );
         assert!(!out.exists(), "{name}: no output after a failed run");
@@ -304,54 +271,40 @@ fn damaged_files_and_bad_options_exit_2_with_one_line() {
     assert_bad_input(&encode(&[]), &["--lossless"]);
     assert!(!new.exists(), "no output after a failed encode");
     assert_bad_input(
-        &voxtau(&[
-            "encode",
-            "--grid",
-            path(&vtx),
-            "--out",
-            path(&vtx),
-            "--lossless",
-        ]),
+        &run(
+            "encode --lossless",
+            &[("--grid", path(&vtx)), ("--out", path(&vtx))],
+        ),
         &["good.vtx"],
     );
     assert_eq!(std::fs::read(&vtx).unwrap(), good, "the input is untouched");
     assert_bad_input(
-        &voxtau(&[
-            "encode",
-            "--grid",
-            path(&vol),
-            "--out",
-            path(&d.join("x.vol")),
-            "--lossless",
-        ]),
+        &run(
+            "encode --lossless",
+            &[("--grid", path(&vol)), ("--out", path(&d.join("x.vol")))],
+        ),
         &["x.vol", ".vtx"],
     );
     assert_bad_input(
-        &voxtau(&[
-            "trace",
-            "--grid",
-            path(&vol),
-            "--rays",
-            &rays,
-            "--out",
-            path(&out),
-            "--cache-bytes",
-            "1M",
-        ]),
+        &run(
+            "trace --cache-bytes 1M",
+            &[
+                ("--grid", path(&vol)),
+                ("--rays", &rays),
+                ("--out", path(&out)),
+            ],
+        ),
         &["--cache-bytes", "mixed.vol"],
     );
     assert_bad_input(
-        &voxtau(&[
-            "trace",
-            "--grid",
-            path(&vtx),
-            "--rays",
-            &rays,
-            "--out",
-            path(&out),
-            "--cache-bytes",
-            "10",
-        ]),
+        &run(
+            "trace --cache-bytes 10",
+            &[
+                ("--grid", path(&vtx)),
+                ("--rays", &rays),
+                ("--out", path(&out)),
+            ],
+        ),
         &["cache"],
     );
 }

@@ -93,17 +93,10 @@ fn no_command_writes_over_its_inputs_or_twice_to_one_file() {
     std::fs::copy(&config, &config_copy).unwrap();
     let config_copy = config_copy.to_str().unwrap();
     let data = d.join("data");
-    assert_ok(&voxtau(&[
-        "dataset",
-        "--sizes",
-        "1",
-        "--volumes",
-        "4",
-        "--queries-per-volume",
-        "2",
-        "--out",
-        data.to_str().unwrap(),
-    ]));
+    assert_ok(&run(
+        "dataset --sizes 1 --volumes 4 --queries-per-volume 2",
+        &[("--out", data.to_str().unwrap())],
+    ));
     let manifest = data.join("shard-000-of-001/manifest.json");
     let model = committed_model();
     let model_copy = d.join("m.safetensors");
@@ -254,11 +247,11 @@ fn input_sized_allocations_are_refused_with_the_flag_and_the_bytes() {
     }
     // At the default budget, the hostile sizes are refused too (they need TiB).
     assert_bad_input(
-        &voxtau(&["bench", "inference", "--model", &model, "--sizes", "1024"]),
+        &run("bench inference --sizes 1024", &[("--model", &model)]),
         &["--sizes 1024", "TiB"],
     );
     assert_bad_input(
-        &voxtau(&["tsne", "--sizes", "1024", "--out", out_s]),
+        &run("tsne --sizes 1024", &[("--out", out_s)]),
         &["--sizes 1024"],
     );
     // Streaming: a 128³ grid (8 MiB) is generated and described within a 1 MiB budget, while
@@ -295,17 +288,10 @@ fn input_sized_allocations_are_refused_with_the_flag_and_the_bytes() {
 fn corrupt_datasets_are_one_line_errors_for_eval_and_train() {
     let d = scratch("rel-shards");
     let data = d.join("data");
-    assert_ok(&voxtau(&[
-        "dataset",
-        "--sizes",
-        "1,2",
-        "--volumes",
-        "8",
-        "--queries-per-volume",
-        "4",
-        "--out",
-        data.to_str().unwrap(),
-    ]));
+    assert_ok(&run(
+        "dataset --sizes 1,2 --volumes 8 --queries-per-volume 4",
+        &[("--out", data.to_str().unwrap())],
+    ));
     let shard = data.join("shard-000-of-001");
     let model = committed_model();
     let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/learned.toml");
@@ -326,19 +312,18 @@ fn corrupt_datasets_are_one_line_errors_for_eval_and_train() {
         std::fs::write(&path, &bytes).unwrap();
         let data_s = data.to_str().unwrap();
         assert_bad_input(
-            &voxtau(&["eval", "--model", &model, "--data", data_s]),
+            &run("eval", &[("--model", &model), ("--data", data_s)]),
             &[mention],
         );
         let out = d.join("m.safetensors");
-        let o = voxtau(&[
+        let o = run(
             "train",
-            "--config",
-            config.to_str().unwrap(),
-            "--data",
-            data_s,
-            "--out",
-            out.to_str().unwrap(),
-        ]);
+            &[
+                ("--config", config.to_str().unwrap()),
+                ("--data", data_s),
+                ("--out", out.to_str().unwrap()),
+            ],
+        );
         assert_bad_input(&o, &[mention]);
         std::fs::write(&path, &original).unwrap();
     }
@@ -347,7 +332,10 @@ fn corrupt_datasets_are_one_line_errors_for_eval_and_train() {
     let bytes = std::fs::read(&path).unwrap();
     std::fs::write(&path, &bytes[..bytes.len() - 3]).unwrap();
     assert_bad_input(
-        &voxtau(&["eval", "--model", &model, "--data", data.to_str().unwrap()]),
+        &run(
+            "eval",
+            &[("--model", &model), ("--data", data.to_str().unwrap())],
+        ),
         &["size1_labels.npy", "truncated"],
     );
 }
@@ -381,34 +369,23 @@ fn nonsense_models_configs_and_flags_are_refused() {
         model.save(&p).unwrap();
         var.set(&candle_core::Tensor::from_vec(keep, t.dims(), t.device()).unwrap())
             .unwrap();
-        let o = voxtau(&[
-            "trace",
-            "--grid",
-            &grid,
-            "--rays",
-            &rays,
-            "--out",
-            out_s,
-            "--method",
-            "neural",
-            "--model",
-            p.to_str().unwrap(),
-        ]);
+        let o = run(
+            "trace --method neural",
+            &[
+                ("--grid", &grid),
+                ("--rays", &rays),
+                ("--out", out_s),
+                ("--model", p.to_str().unwrap()),
+            ],
+        );
         assert_bad_input(&o, &[name, "finite"]);
     }
     // Config values without bounds.
     let data = d.join("data");
-    assert_ok(&voxtau(&[
-        "dataset",
-        "--sizes",
-        "1",
-        "--volumes",
-        "64",
-        "--queries-per-volume",
-        "2",
-        "--out",
-        data.to_str().unwrap(),
-    ]));
+    assert_ok(&run(
+        "dataset --sizes 1 --volumes 64 --queries-per-volume 2",
+        &[("--out", data.to_str().unwrap())],
+    ));
     let text = std::fs::read_to_string(
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/learned.toml"),
     )
@@ -432,15 +409,14 @@ fn nonsense_models_configs_and_flags_are_refused() {
     ] {
         assert!(text.contains(from), "{from}");
         let config = write_text(&d, &format!("{field}.toml"), &text.replace(from, to));
-        let o = voxtau(&[
+        let o = run(
             "train",
-            "--config",
-            &config,
-            "--data",
-            data.to_str().unwrap(),
-            "--out",
-            d.join("m.safetensors").to_str().unwrap(),
-        ]);
+            &[
+                ("--config", &config),
+                ("--data", data.to_str().unwrap()),
+                ("--out", d.join("m.safetensors").to_str().unwrap()),
+            ],
+        );
         assert_bad_input(&o, &[field]);
     }
     // --resume with a config the checkpoint was not made with.
@@ -453,15 +429,14 @@ fn nonsense_models_configs_and_flags_are_refused() {
             .replace("checkpoint_every = 1000", "checkpoint_every = 1"),
     );
     let trained = d.join("r.safetensors");
-    assert_ok(&voxtau(&[
+    assert_ok(&run(
         "train",
-        "--config",
-        &short,
-        "--data",
-        data.to_str().unwrap(),
-        "--out",
-        trained.to_str().unwrap(),
-    ]));
+        &[
+            ("--config", &short),
+            ("--data", data.to_str().unwrap()),
+            ("--out", trained.to_str().unwrap()),
+        ],
+    ));
     std::fs::copy(&trained, d.join("r.safetensors.checkpoint")).unwrap();
     let base = std::fs::read_to_string(&short).unwrap();
     for (from, to, table) in [
@@ -473,16 +448,14 @@ fn nonsense_models_configs_and_flags_are_refused() {
         ),
     ] {
         let changed = write_text(&d, "changed.toml", &base.replace(from, to));
-        let o = voxtau(&[
-            "train",
-            "--config",
-            &changed,
-            "--data",
-            data.to_str().unwrap(),
-            "--out",
-            trained.to_str().unwrap(),
-            "--resume",
-        ]);
+        let o = run(
+            "train --resume",
+            &[
+                ("--config", &changed),
+                ("--data", data.to_str().unwrap()),
+                ("--out", trained.to_str().unwrap()),
+            ],
+        );
         assert_bad_input(&o, &["r.safetensors.checkpoint", table]);
     }
     // Flags that need another flag, and values out of range.
@@ -525,30 +498,22 @@ fn exit_status_two_is_for_bad_input_and_messages_name_their_paths() {
     let out_s = out.to_str().unwrap();
     let missing = d.join("missing.safetensors");
     assert_bad_input(
-        &voxtau(&[
-            "trace",
-            "--grid",
-            &grid,
-            "--rays",
-            &rays,
-            "--out",
-            out_s,
-            "--method",
-            "neural",
-            "--model",
-            missing.to_str().unwrap(),
-        ]),
+        &run(
+            "trace --method neural",
+            &[
+                ("--grid", &grid),
+                ("--rays", &rays),
+                ("--out", out_s),
+                ("--model", missing.to_str().unwrap()),
+            ],
+        ),
         &["missing.safetensors"],
     );
     assert_bad_input(
-        &voxtau(&[
-            "bench",
-            "inference",
-            "--model",
-            &committed_model(),
-            "--sizes",
-            "3",
-        ]),
+        &run(
+            "bench inference --sizes 3",
+            &[("--model", &committed_model())],
+        ),
         &["size 3"],
     );
     // Bounds whose extent overflows say so, not "must be finite".
@@ -572,21 +537,15 @@ fn exit_status_two_is_for_bad_input_and_messages_name_their_paths() {
         voxel_grid::io::write_vol(&p, &g).unwrap();
         p
     };
-    let o = voxtau(&[
-        "trace",
-        "--grid",
-        odd.to_str().unwrap(),
-        "--rays",
-        &rays,
-        "--out",
-        out_s,
-        "--method",
-        "neural",
-        "--model",
-        &committed_model(),
-        "--brick",
-        "whole",
-    ]);
+    let o = run(
+        "trace --method neural --brick whole",
+        &[
+            ("--grid", odd.to_str().unwrap()),
+            ("--rays", &rays),
+            ("--out", out_s),
+            ("--model", &committed_model()),
+        ],
+    );
     assert_bad_input(&o, &["3×3×3"]);
     assert!(!stderr(&o).contains("configuration"), "{}", stderr(&o));
     // Write failures name the path: an output folder inside a file.
@@ -700,28 +659,29 @@ fn errors_name_the_flag_or_input_at_fault_not_the_output() {
         "bad-bricks.toml",
         &regex_free_replace(&text, "steps = ", "steps = 0 #"),
     );
-    let o = voxtau(&[
+    let o = run(
         "train-bricks",
-        "--config",
-        &bad,
-        "--out",
-        d.join("b.safetensors").to_str().unwrap(),
-    ]);
+        &[
+            ("--config", &bad),
+            ("--out", d.join("b.safetensors").to_str().unwrap()),
+        ],
+    );
     assert_bad_input(&o, &["bad-bricks.toml", "steps = 0"]);
     // --resume with no checkpoint names the checkpoint it looked for.
-    let o = voxtau(&[
-        "train",
-        "--config",
-        Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../configs/learned.toml")
-            .to_str()
-            .unwrap(),
-        "--data",
-        d.to_str().unwrap(),
-        "--out",
-        d.join("fresh.safetensors").to_str().unwrap(),
-        "--resume",
-    ]);
+    let o = run(
+        "train --resume",
+        &[
+            (
+                "--config",
+                Path::new(env!("CARGO_MANIFEST_DIR"))
+                    .join("../configs/learned.toml")
+                    .to_str()
+                    .unwrap(),
+            ),
+            ("--data", d.to_str().unwrap()),
+            ("--out", d.join("fresh.safetensors").to_str().unwrap()),
+        ],
+    );
     assert_bad_input(&o, &["--resume", "fresh.safetensors.checkpoint"]);
 }
 
@@ -754,17 +714,15 @@ fn the_neural_method_answers_grids_beyond_its_range_exactly() {
         let grid = grid_file(&d, "huge.vol", |_| sigma);
         let mut answers = Vec::new();
         for method in ["dda", "neural"] {
-            assert_ok(&voxtau(&[
+            assert_ok(&run(
                 "trace",
-                "--grid",
-                &grid,
-                "--rays",
-                &rays,
-                "--out",
-                out.to_str().unwrap(),
-                "--method",
-                method,
-            ]));
+                &[
+                    ("--grid", &grid),
+                    ("--rays", &rays),
+                    ("--out", out.to_str().unwrap()),
+                    ("--method", method),
+                ],
+            ));
             answers.push(read_results(&out));
         }
         // Analytic: σ times the length inside the unit cube (1 along each of these rays but the
@@ -793,16 +751,14 @@ fn outputs_write_through_links_and_refuse_devices() {
     std::fs::write(&real, "old").unwrap();
     let link = d.join("link.csv");
     std::os::unix::fs::symlink(&real, &link).unwrap();
-    assert_ok(&voxtau(&[
-        "-q",
-        "trace",
-        "--grid",
-        &grid,
-        "--rays",
-        &rays,
-        "--out",
-        link.to_str().unwrap(),
-    ]));
+    assert_ok(&run(
+        "-q trace",
+        &[
+            ("--grid", &grid),
+            ("--rays", &rays),
+            ("--out", link.to_str().unwrap()),
+        ],
+    ));
     assert!(
         std::fs::symlink_metadata(&link)
             .unwrap()
@@ -813,15 +769,14 @@ fn outputs_write_through_links_and_refuse_devices() {
     assert!((rows[0][1] - 1.0).abs() < 1e-12, "{rows:?}");
     let device = d.join("full.csv");
     std::os::unix::fs::symlink("/dev/full", &device).unwrap();
-    let o = voxtau(&[
+    let o = run(
         "trace",
-        "--grid",
-        &grid,
-        "--rays",
-        &rays,
-        "--out",
-        device.to_str().unwrap(),
-    ]);
+        &[
+            ("--grid", &grid),
+            ("--rays", &rays),
+            ("--out", device.to_str().unwrap()),
+        ],
+    );
     assert_bad_input(&o, &["full.csv", "/dev/full", "not a regular file"]);
     assert!(
         std::fs::symlink_metadata(&device)

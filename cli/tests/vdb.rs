@@ -115,19 +115,13 @@ fn a_vdb_written_by_openvdb_traces_as_the_grid_openvdb_reads() {
         }
         assert!(occluded > 50, "{file}: rays should cross the grid");
         let png = d.join("view.png");
-        assert_ok(&voxtau(&[
-            "render",
-            "--grid",
-            path.to_str().unwrap(),
-            "--phi",
-            "30",
-            "--theta",
-            "60",
-            "--size",
-            "32x32",
-            "--out",
-            png.to_str().unwrap(),
-        ]));
+        assert_ok(&run(
+            "render --phi 30 --theta 60 --size 32x32",
+            &[
+                ("--grid", path.to_str().unwrap()),
+                ("--out", png.to_str().unwrap()),
+            ],
+        ));
     }
 }
 
@@ -200,7 +194,7 @@ fn export_mitsuba_writes_the_scene_and_its_grid_and_refuses_bad_flags() {
     let src = source.to_str().unwrap();
     let scene = d.join("scene.xml");
     let s = scene.to_str().unwrap();
-    assert_ok(&voxtau(&["export", "mitsuba", "--grid", src, "--out", s]));
+    assert_ok(&run("export mitsuba", &[("--grid", src), ("--out", s)]));
     let xml = std::fs::read_to_string(&scene).unwrap();
     for part in [
         r#"type="heterogeneous""#,
@@ -232,7 +226,7 @@ fn export_mitsuba_writes_the_scene_and_its_grid_and_refuses_bad_flags() {
     let not_xml = d.join("scene.txt");
     let n = not_xml.to_str().unwrap();
     assert_bad_input(
-        &voxtau(&["export", "mitsuba", "--grid", src, "--out", n]),
+        &run("export mitsuba", &[("--grid", src), ("--out", n)]),
         &[".xml"],
     );
     // The grid's .vol would overwrite the input.
@@ -242,7 +236,7 @@ fn export_mitsuba_writes_the_scene_and_its_grid_and_refuses_bad_flags() {
     let v = vol.to_str().unwrap();
     let c = clash.to_str().unwrap();
     assert_bad_input(
-        &voxtau(&["export", "mitsuba", "--grid", v, "--out", c]),
+        &run("export mitsuba", &[("--grid", v), ("--out", c)]),
         &["in.vol"],
     );
     assert!(!other.exists() && !clash.exists() && !not_xml.exists());
@@ -322,30 +316,20 @@ fn generate_writes_grids_beyond_the_dense_limit_as_vdb_only() {
     assert_bad_input(&o, &["no active voxels"]);
     // An occupancy only for the shapes that have one, and within (0, 1].
     for (shape, value) in [("sphere", "0.5"), ("cloud", "0"), ("octave-cloud", "1.5")] {
-        let o = voxtau(&[
-            "generate",
-            "--shape",
-            shape,
-            "--res",
-            "16",
-            "--occupancy",
-            value,
-            "--out",
-            d.join("x.vdb").to_str().unwrap(),
-        ]);
+        let o = run(
+            "generate --res 16",
+            &[
+                ("--shape", shape),
+                ("--occupancy", value),
+                ("--out", d.join("x.vdb").to_str().unwrap()),
+            ],
+        );
         assert_bad_input(&o, &[&format!("--occupancy {value}")]);
     }
-    let o = voxtau(&[
-        "generate",
-        "--shape",
-        "octave-cloud",
-        "--res",
-        "64",
-        "--occupancy",
-        "0.2",
-        "--out",
-        d.join("c.vdb").to_str().unwrap(),
-    ]);
+    let o = run(
+        "generate --shape octave-cloud --res 64 --occupancy 0.2",
+        &[("--out", d.join("c.vdb").to_str().unwrap())],
+    );
     assert_ok(&o);
     let text = String::from_utf8_lossy(&o.stdout).to_string();
     let line = text.lines().find(|l| l.starts_with("occupancy")).unwrap();

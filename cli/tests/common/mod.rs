@@ -10,6 +10,16 @@ pub fn voxtau(args: &[&str]) -> Output {
     voxtau_with(args, &[])
 }
 
+/// Runs `voxtau` with the words of `words` (the subcommand and the flags and values the test
+/// writes out; never a path, which may hold spaces), then each `(flag, value)` of `values`.
+pub fn run(words: &str, values: &[(&str, &str)]) -> Output {
+    let mut args: Vec<&str> = words.split_whitespace().collect();
+    for &(flag, value) in values {
+        args.extend([flag, value]);
+    }
+    voxtau(&args)
+}
+
 /// Runs `voxtau` with `args` and extra environment variables.
 pub fn voxtau_with(args: &[&str], env: &[(&str, &str)]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_voxtau"))
