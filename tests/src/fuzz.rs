@@ -303,17 +303,37 @@ impl Mutator {
     }
 }
 
-/// Runs `cases` mutants of `corpus` through `check` (seeded by `seed`), catching panics; `text`
-/// turns on text-level mutations. Every tenth case is a corpus member unmutated, so valid inputs
-/// keep being checked too.
-pub fn run(
-    name: &str,
-    corpus: &[Vec<u8>],
-    text: bool,
-    cases: usize,
-    seed: u64,
-    check: impl Fn(&[u8]) -> Verdict,
-) -> Report {
+/// One fuzz target's run: its name (for reports and kept inputs), whether its inputs are text
+/// (which turns on text-level mutations), how many cases and the first seed.
+pub struct Target<'a> {
+    pub name: &'a str,
+    pub text: bool,
+    pub cases: usize,
+    pub seed: u64,
+}
+
+impl<'a> Target<'a> {
+    /// A target of `cases` cases from seed `seed`, unless the environment asks for others
+    /// ([`cases`], [`seed`]).
+    pub fn new(name: &'a str, text: bool, cases: usize, seed: u64) -> Self {
+        Target {
+            name,
+            text,
+            cases: self::cases(cases),
+            seed: self::seed(seed),
+        }
+    }
+}
+
+/// Runs the target's mutants of `corpus` through `check`, catching panics. Every tenth case is
+/// a corpus member unmutated, so valid inputs keep being checked too.
+pub fn run(target: &Target<'_>, corpus: &[Vec<u8>], check: impl Fn(&[u8]) -> Verdict) -> Report {
+    let &Target {
+        name,
+        text,
+        cases,
+        seed,
+    } = target;
     limit_memory();
     let mut mutator = Mutator::new(seed);
     let mut report = Report::default();

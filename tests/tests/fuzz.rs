@@ -9,10 +9,15 @@ use ground_truth::{DVec3, DdaTracer, Ray, Skipping};
 use std::path::Path;
 use voxel_grid::random::SplitMix64;
 use voxel_grid::{Bounds, GridSummary, Vec3, VoxelGrid, io};
-use voxtau_tests::fuzz::{self, Outcome, Report, Verdict, check_error};
+use voxtau_tests::fuzz::{self, Outcome, Report, Target, Verdict, check_error};
 
 /// Cases per target in CI.
 const DEFAULT_CASES: usize = 5000;
+
+/// Runs `target` over `corpus` and fails on any failure.
+fn campaign(target: Target<'_>, corpus: &[Vec<u8>], check: impl Fn(&[u8]) -> Verdict) {
+    finish(target.name, fuzz::run(&target, corpus, check));
+}
 
 fn finish(name: &str, report: Report) {
     eprintln!(
@@ -84,12 +89,9 @@ fn grid_target(name: &str, extension: &str, bounds: Option<Bounds>) {
             std::fs::read(&path).unwrap()
         })
         .collect();
-    let report = fuzz::run(
-        name,
+    campaign(
+        Target::new(name, false, DEFAULT_CASES, 1),
         &corpus,
-        false,
-        fuzz::cases(DEFAULT_CASES),
-        fuzz::seed(1),
         |input| {
             std::fs::write(&path, input).map_err(|e| e.to_string())?;
             let read = io::read_grid(&path, bounds);
@@ -106,7 +108,6 @@ fn grid_target(name: &str, extension: &str, bounds: Option<Bounds>) {
             }
         },
     );
-    finish(name, report);
 }
 
 #[test]
@@ -134,12 +135,9 @@ fn fuzz_vdb_grids() {
             corpus.push(std::fs::read(&path).unwrap());
         }
     }
-    let report = fuzz::run(
-        "vdb",
+    campaign(
+        Target::new("vdb", false, DEFAULT_CASES, 1),
         &corpus,
-        false,
-        fuzz::cases(DEFAULT_CASES),
-        fuzz::seed(1),
         |input| {
             std::fs::write(&path, input).map_err(|e| e.to_string())?;
             match io::read_grid(&path, None) {
@@ -148,7 +146,6 @@ fn fuzz_vdb_grids() {
             }
         },
     );
-    finish("vdb", report);
 }
 
 /// Rays as read: finite origins within the limit and unit directions.
@@ -176,18 +173,14 @@ fn fuzz_rays_csv() {
     .map(|s| s.as_bytes().to_vec())
     .collect();
     let path = Path::new("rays.csv");
-    let report = fuzz::run(
-        "csv",
+    campaign(
+        Target::new("csv", true, DEFAULT_CASES, 2),
         &corpus,
-        true,
-        fuzz::cases(DEFAULT_CASES),
-        fuzz::seed(2),
         |input| match ground_truth::rays_io::parse_rays_csv(input, path) {
             Ok(rays) => check_rays(&rays),
             Err(e) => check_error(&e),
         },
     );
-    finish("csv", report);
 }
 
 #[test]
@@ -202,12 +195,9 @@ fn fuzz_rays_npy() {
     let rows32: Vec<f32> = rows.iter().map(|&v| v as f32).collect();
     io::write_npy_matrix_f32(&path, 2, 6, &rows32).unwrap();
     corpus.push(std::fs::read(&path).unwrap());
-    let report = fuzz::run(
-        "rays-npy",
+    campaign(
+        Target::new("rays-npy", false, DEFAULT_CASES, 3),
         &corpus,
-        false,
-        fuzz::cases(DEFAULT_CASES),
-        fuzz::seed(3),
         |input| {
             std::fs::write(&path, input).map_err(|e| e.to_string())?;
             match ground_truth::rays_io::read_rays(&path) {
@@ -216,7 +206,6 @@ fn fuzz_rays_npy() {
             }
         },
     );
-    finish("rays-npy", report);
 }
 
 #[test]
@@ -230,12 +219,9 @@ fn fuzz_obj_meshes() {
     .iter()
     .map(|s| s.as_bytes().to_vec())
     .collect();
-    let report = fuzz::run(
-        "obj",
+    campaign(
+        Target::new("obj", true, DEFAULT_CASES, 4),
         &corpus,
-        true,
-        fuzz::cases(DEFAULT_CASES),
-        fuzz::seed(4),
         |input| {
             std::fs::write(&path, input).map_err(|e| e.to_string())?;
             let mesh = match voxel_grid::voxelize::load_obj(&path) {
@@ -274,7 +260,6 @@ fn fuzz_obj_meshes() {
             Ok(Outcome::Valid)
         },
     );
-    finish("obj", report);
 }
 
 #[test]
@@ -310,12 +295,9 @@ fn fuzz_safetensors_models() {
             })
             .collect()
     };
-    let report = fuzz::run(
-        "model",
+    campaign(
+        Target::new("model", false, DEFAULT_CASES / 2, 6),
         &corpus,
-        false,
-        fuzz::cases(DEFAULT_CASES / 2),
-        fuzz::seed(6),
         |input| {
             let model = match Model::from_bytes(input, Path::new("fuzz.safetensors")) {
                 Ok((m, _)) => m,
@@ -345,7 +327,6 @@ fn fuzz_safetensors_models() {
             Ok(Outcome::Valid)
         },
     );
-    finish("model", report);
 }
 
 #[test]
@@ -356,12 +337,9 @@ fn fuzz_toml_configs() {
         .map(|f| std::fs::read(dir.join(f)).unwrap())
         .collect();
     let path = fuzz::scratch_file("config", "toml");
-    let report = fuzz::run(
-        "config",
+    campaign(
+        Target::new("config", true, DEFAULT_CASES, 7),
         &corpus,
-        true,
-        fuzz::cases(DEFAULT_CASES),
-        fuzz::seed(7),
         |input| {
             std::fs::write(&path, input).map_err(|e| e.to_string())?;
             match neural_model::train::read_config(&path) {
@@ -384,7 +362,6 @@ fn fuzz_toml_configs() {
             }
         },
     );
-    finish("config", report);
 }
 
 #[test]
@@ -411,44 +388,43 @@ fn fuzz_dataset_manifests_and_shards() {
         let pristine = std::fs::read(file).unwrap();
         let text = file.extension().is_some_and(|e| e == "json");
         let name = format!("dataset-{}", file.file_name().unwrap().to_string_lossy());
-        let report = fuzz::run(
-            &name,
-            std::slice::from_ref(&pristine),
+        let target = Target {
+            name: &name,
             text,
-            per_file,
-            fuzz::seed(8 + k as u64),
-            |input| {
-                std::fs::write(file, input).map_err(|e| e.to_string())?;
-                let verdict = match read_shard(&dir) {
-                    Ok((manifest, blocks)) => {
-                        manifest
-                            .spec
-                            .validate((manifest.shard_index, manifest.shard_count))
-                            .map_err(|e| e.to_string())?;
-                        for b in &blocks {
-                            if b.volumes.iter().any(|s| !(s.is_finite() && *s >= 0.0)) {
-                                return Err("an invalid σ_t accepted".to_owned());
-                            }
-                            for q in &b.queries {
-                                if !(q.phi.is_finite()
-                                    && (0.0..=std::f64::consts::PI).contains(&q.theta))
-                                {
-                                    return Err(format!("query {q:?} accepted"));
-                                }
-                                q.ray();
-                            }
-                            if b.labels.iter().any(|l| !(0.0..=1.0).contains(&l.0)) {
-                                return Err("a label outside [0, 1] accepted".to_owned());
-                            }
+            cases: per_file,
+            seed: fuzz::seed(8 + k as u64),
+        };
+        let report = fuzz::run(&target, std::slice::from_ref(&pristine), |input| {
+            std::fs::write(file, input).map_err(|e| e.to_string())?;
+            let verdict = match read_shard(&dir) {
+                Ok((manifest, blocks)) => {
+                    manifest
+                        .spec
+                        .validate((manifest.shard_index, manifest.shard_count))
+                        .map_err(|e| e.to_string())?;
+                    for b in &blocks {
+                        if b.volumes.iter().any(|s| !(s.is_finite() && *s >= 0.0)) {
+                            return Err("an invalid σ_t accepted".to_owned());
                         }
-                        Ok(Outcome::Valid)
+                        for q in &b.queries {
+                            if !(q.phi.is_finite()
+                                && (0.0..=std::f64::consts::PI).contains(&q.theta))
+                            {
+                                return Err(format!("query {q:?} accepted"));
+                            }
+                            q.ray();
+                        }
+                        if b.labels.iter().any(|l| !(0.0..=1.0).contains(&l.0)) {
+                            return Err("a label outside [0, 1] accepted".to_owned());
+                        }
                     }
-                    Err(e) => check_error(&e),
-                };
-                std::fs::write(file, &pristine).map_err(|e| e.to_string())?;
-                verdict
-            },
-        );
+                    Ok(Outcome::Valid)
+                }
+                Err(e) => check_error(&e),
+            };
+            std::fs::write(file, &pristine).map_err(|e| e.to_string())?;
+            verdict
+        });
         total.cases += report.cases;
         total.valid += report.valid;
         total.rejected += report.rejected;
@@ -537,12 +513,9 @@ fn fuzz_the_tracer_against_the_plane_crossing_integrator() {
         ray(3, [0.5, 0.5, -10.0, 1e-30, 0.0, 1.0]),
         ray(3, [0.0, 0.0, 100.0, 0.0, 0.0, -1.0]),
     ];
-    let report = fuzz::run(
-        "tracer",
+    campaign(
+        Target::new("tracer", false, 2 * DEFAULT_CASES, 9),
         &corpus,
-        false,
-        fuzz::cases(2 * DEFAULT_CASES),
-        fuzz::seed(9),
         |input| {
             if input.len() < 49 {
                 return Ok(Outcome::Rejected);
@@ -586,7 +559,6 @@ fn fuzz_the_tracer_against_the_plane_crossing_integrator() {
             voxtau_tests::tracer_agrees(grid, &r, &r, false, &answers).map(|_| Outcome::Valid)
         },
     );
-    finish("tracer", report);
 }
 
 /// Grids of non-dyadic f32 bounds for the exactness targets, and every skipping mode's tracer.
@@ -628,12 +600,9 @@ fn fuzz_axis_rays_beside_voxel_planes() {
         vec![1, 0, 2, 2, 1, 0xfe, 1],
         vec![2, 1, 3, 0, 3, 0, 2],
     ];
-    let report = fuzz::run(
-        "axis rays beside planes",
+    campaign(
+        Target::new("axis rays beside planes", false, DEFAULT_CASES, 31),
         &corpus,
-        false,
-        fuzz::cases(DEFAULT_CASES),
-        fuzz::seed(31),
         |input| {
             if input.len() < 7 {
                 return Ok(Outcome::Rejected);
@@ -672,7 +641,6 @@ fn fuzz_axis_rays_beside_voxel_planes() {
             Ok(Outcome::Valid)
         },
     );
-    finish("axis rays beside planes", report);
 }
 
 /// Rays from far away (up to 1e6 box diagonals, along mutated directions, aimed at a mutated
@@ -696,12 +664,9 @@ fn fuzz_far_origins() {
         case(2, [0.1, 0.9, 0.4], [-0.7, 0.1, 0.7], 17.0),
         case(3, [0.8, 0.2, 0.6], [0.2, -1.0, 0.4], 9e5),
     ];
-    let report = fuzz::run(
-        "far origins",
+    campaign(
+        Target::new("far origins", false, DEFAULT_CASES, 37),
         &corpus,
-        false,
-        fuzz::cases(DEFAULT_CASES),
-        fuzz::seed(37),
         |input| {
             if input.is_empty() {
                 return Ok(Outcome::Rejected);
@@ -757,7 +722,6 @@ fn fuzz_far_origins() {
             Ok(Outcome::Valid)
         },
     );
-    finish("far origins", report);
 }
 
 /// The `.vtx` reader and decoder on mutated files: half the cases have their checksums
@@ -837,12 +801,9 @@ fn fuzz_vtx_files() {
         }
         Ok(Outcome::Valid)
     };
-    let report = fuzz::run(
-        "vtx",
+    campaign(
+        Target::new("vtx", false, DEFAULT_CASES, 5),
         &corpus,
-        false,
-        fuzz::cases(DEFAULT_CASES),
-        fuzz::seed(5),
         |input| {
             let mut sealed = input.to_vec();
             if input.len() % 2 == 0 && vtx::file::reseal(&mut sealed) {
@@ -852,5 +813,4 @@ fn fuzz_vtx_files() {
             }
         },
     );
-    finish("vtx", report);
 }
