@@ -183,7 +183,10 @@ fn trace_method_linear_uses_the_csv_columns_of_the_dda_and_is_exact_on_a_4_cube(
     );
     let (exact, neural) = (d.join("exact.csv"), d.join("neural.csv"));
     let trace = |extra: &[&str], out: &Path| {
-        let mut args = vec!["trace", "--grid", grid.to_str().unwrap(), "--rays", &rays];
+        let mut args = args(
+            "trace",
+            &[("--grid", grid.to_str().unwrap()), ("--rays", &rays)],
+        );
         args.extend_from_slice(&["--out", out.to_str().unwrap()]);
         args.extend_from_slice(extra);
         voxtau(&args)
@@ -478,21 +481,16 @@ fn dataset_writes_a_finished_shard_and_rejects_bad_arguments() {
             .chunks(2)
             .all(|l| (0.0..=1.0).contains(&l[0]) && (l[1] == 0.0 || l[1] == 1.0))
     );
-    for (args, mention) in [
+    for (extra, mention) in [
         (vec!["--sizes", "3"], "size 3"),
         (vec!["--shard", "2/2"], "shard 2/2"),
         (vec!["--shard", "x"], "shard 'x'"),
     ] {
-        let mut all = vec![
-            "dataset",
-            "--volumes",
-            "4",
-            "--queries-per-volume",
-            "2",
-            "--out",
-            out.to_str().unwrap(),
-        ];
-        all.extend(args);
+        let mut all = args(
+            "dataset --volumes 4 --queries-per-volume 2",
+            &[("--out", out.to_str().unwrap())],
+        );
+        all.extend(extra);
         assert_bad_input(&voxtau(&all), &[mention]);
     }
 }

@@ -88,17 +88,15 @@ fn every_skipping_mode_gives_the_exact_answers_and_early_exit_bounds_tau() {
         ("brick-bvh", Some("8")),
     ];
     for (skipping, brick) in modes {
-        let mut args = vec![
+        let mut args = args(
             "trace",
-            "--grid",
-            &path,
-            "--rays",
-            &rays_path,
-            "--out",
-            out.to_str().unwrap(),
-            "--skipping",
-            skipping,
-        ];
+            &[
+                ("--grid", &path),
+                ("--rays", &rays_path),
+                ("--out", out.to_str().unwrap()),
+                ("--skipping", skipping),
+            ],
+        );
         if let Some(b) = brick {
             args.extend(["--brick-size", b]);
         }
@@ -167,21 +165,15 @@ fn trace_and_render_with_bricks_composite_the_models_answers() {
     // close there.
     let actual: Vec<f64> = exact.iter().map(|t| t.tau).collect();
     for (method, bound) in [("linear", 1e-4), ("neural", 0.02)] {
-        let mut args = vec![
-            "trace",
-            "--grid",
-            &path,
-            "--rays",
-            &rays_path,
-            "--out",
-            out.to_str().unwrap(),
-            "--method",
-            method,
-            "--brick",
-            "4",
-            "--latent-bits",
-            "32",
-        ];
+        let mut args = args(
+            "trace --brick 4 --latent-bits 32",
+            &[
+                ("--grid", &path),
+                ("--rays", &rays_path),
+                ("--out", out.to_str().unwrap()),
+                ("--method", method),
+            ],
+        );
         if method == "neural" {
             args.extend(["--model", model.as_str()]);
         }
@@ -382,19 +374,14 @@ fn render_against_a_reference_prints_its_error_and_refuses_a_mismatch() {
         &[("--out", grid.to_str().unwrap())],
     ));
     let render = |out: &str, size: &str, against: Option<&str>| {
-        let mut args = vec![
-            "render",
-            "--grid",
-            grid.to_str().unwrap(),
-            "--phi",
-            "20",
-            "--theta",
-            "70",
-            "--size",
-            size,
-            "--out",
-            out,
-        ];
+        let mut args = args(
+            "render --phi 20 --theta 70",
+            &[
+                ("--grid", grid.to_str().unwrap()),
+                ("--size", size),
+                ("--out", out),
+            ],
+        );
         if let Some(a) = against {
             args.extend(["--against", a]);
         }

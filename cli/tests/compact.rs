@@ -82,15 +82,14 @@ fn a_lossless_file_answers_every_grid_command_as_its_grid_does() {
     let rays = rays_csv(&d);
     let trace = |grid: &Path, out: &str, extra: &[&str]| {
         let out = d.join(out);
-        let mut args = vec![
+        let mut args = args(
             "trace",
-            "--grid",
-            path(grid),
-            "--rays",
-            &rays,
-            "--out",
-            path(&out),
-        ];
+            &[
+                ("--grid", path(grid)),
+                ("--rays", &rays),
+                ("--out", path(&out)),
+            ],
+        );
         args.extend(extra);
         assert_ok(&voxtau(&args));
         std::fs::read_to_string(out).unwrap()
@@ -255,7 +254,7 @@ fn damaged_files_and_bad_options_exit_2_with_one_line() {
     // Options.
     let new = d.join("new.vtx");
     let encode = |extra: &[&str]| {
-        let mut args = vec!["encode", "--grid", path(&vol), "--out", path(&new)];
+        let mut args = args("encode", &[("--grid", path(&vol)), ("--out", path(&new))]);
         args.extend(extra);
         voxtau(&args)
     };

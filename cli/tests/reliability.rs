@@ -49,17 +49,15 @@ fn subnormal_direction_components_give_the_right_answer_in_every_mode() {
     let out_s = out.to_str().unwrap();
     for skipping in ["none", "auto", "brick-bvh", "brick-dda"] {
         for (grid, rays, depth) in [(&ones, &crash, 1.0), (&single, &wrong, 0.25)] {
-            let mut args = vec![
+            let mut args = args(
                 "trace",
-                "--grid",
-                grid,
-                "--rays",
-                rays,
-                "--out",
-                out_s,
-                "--skipping",
-                skipping,
-            ];
+                &[
+                    ("--grid", grid),
+                    ("--rays", rays),
+                    ("--out", out_s),
+                    ("--skipping", skipping),
+                ],
+            );
             if skipping.starts_with("brick") {
                 args.extend(["--brick-size", "1"]);
             }
@@ -106,75 +104,67 @@ fn no_command_writes_over_its_inputs_or_twice_to_one_file() {
     let png = png.to_str().unwrap();
     let cases: Vec<(Vec<&str>, [&str; 2], &str)> = vec![
         (
-            vec!["trace", "--grid", &grid, "--rays", &rays, "--out", &rays],
+            args(
+                "trace",
+                &[("--grid", &grid), ("--rays", &rays), ("--out", &rays)],
+            ),
             ["--out", "--rays"],
             &rays,
         ),
         (
-            vec!["trace", "--grid", npy, "--rays", &rays, "--out", npy],
+            args(
+                "trace",
+                &[("--grid", npy), ("--rays", &rays), ("--out", npy)],
+            ),
             ["--out", "--grid"],
             npy,
         ),
         (
-            vec![
+            args(
                 "eval",
-                "--model",
-                model_copy,
-                "--data",
-                data.to_str().unwrap(),
-                "--json",
-                model_copy,
-            ],
+                &[
+                    ("--model", model_copy),
+                    ("--data", data.to_str().unwrap()),
+                    ("--json", model_copy),
+                ],
+            ),
             ["--json", "--model"],
             model_copy,
         ),
         (
-            vec![
+            args(
                 "eval",
-                "--model",
-                model_copy,
-                "--data",
-                data.to_str().unwrap(),
-                "--json",
-                manifest.to_str().unwrap(),
-            ],
+                &[
+                    ("--model", model_copy),
+                    ("--data", data.to_str().unwrap()),
+                    ("--json", manifest.to_str().unwrap()),
+                ],
+            ),
             ["--json", "--data"],
             manifest.to_str().unwrap(),
         ),
         (
-            vec![
+            args(
                 "train",
-                "--config",
-                config_copy,
-                "--data",
-                data.to_str().unwrap(),
-                "--out",
-                config_copy,
-            ],
+                &[
+                    ("--config", config_copy),
+                    ("--data", data.to_str().unwrap()),
+                    ("--out", config_copy),
+                ],
+            ),
             ["--out", "--config"],
             config_copy,
         ),
         (
-            vec!["voxelize", "--mesh", &mesh, "--res", "4", "--out", &mesh],
+            args("voxelize --res 4", &[("--mesh", &mesh), ("--out", &mesh)]),
             ["--out", "--mesh"],
             &mesh,
         ),
         (
-            vec![
-                "render",
-                "--grid",
-                &grid,
-                "--phi",
-                "0",
-                "--theta",
-                "0",
-                "--size",
-                "4x4",
-                "--out",
-                png,
-                "--occlusion",
-                png,
-            ],
+            args(
+                "render --phi 0 --theta 0 --size 4x4",
+                &[("--grid", &grid), ("--out", png), ("--occlusion", png)],
+            ),
             ["--occlusion", "--out"],
             &grid,
         ),
@@ -204,39 +194,22 @@ fn input_sized_allocations_are_refused_with_the_flag_and_the_bytes() {
     let random_out = format!("{out_s}.vol");
     let cases: Vec<(Vec<&str>, &str)> = vec![
         (
-            vec![
-                "render",
-                "--grid",
-                &grid,
-                "--phi",
-                "0",
-                "--theta",
-                "0",
-                "--size",
-                "16384x16384",
-                "--out",
-                png.to_str().unwrap(),
-            ],
+            args(
+                "render --phi 0 --theta 0 --size 16384x16384",
+                &[("--grid", &grid), ("--out", png.to_str().unwrap())],
+            ),
             "--size 16384x16384",
         ),
         (
-            vec!["bench", "inference", "--model", &model, "--sizes", "256"],
+            args("bench inference --sizes 256", &[("--model", &model)]),
             "--sizes 256",
         ),
+        (args("tsne --sizes 128", &[("--out", out_s)]), "--sizes 128"),
         (
-            vec!["tsne", "--sizes", "128", "--out", out_s],
-            "--sizes 128",
-        ),
-        (
-            vec![
-                "generate",
-                "--shape",
-                "random",
-                "--res",
-                "512",
-                "--out",
-                &random_out,
-            ],
+            args(
+                "generate --shape random --res 512",
+                &[("--out", &random_out)],
+            ),
             "random grid",
         ),
     ];
@@ -459,7 +432,7 @@ fn nonsense_models_configs_and_flags_are_refused() {
         assert_bad_input(&o, &["r.safetensors.checkpoint", table]);
     }
     // Flags that need another flag, and values out of range.
-    for (args, mention) in [
+    for (extra, mention) in [
         (vec!["--brick-size", "0"], "--brick-size"),
         (vec!["--latent-bits", "8"], "--method"),
         (vec!["--max-bytes", "100"], "--method"),
@@ -468,8 +441,11 @@ fn nonsense_models_configs_and_flags_are_refused() {
         (vec!["--method", "linear", "--latent-bits", "4"], "4"),
         (vec!["--bounds", "0,0,0,1,1,1"], "--bounds"),
     ] {
-        let mut all = vec!["trace", "--grid", &grid, "--rays", &rays, "--out", out_s];
-        all.extend(args);
+        let mut all = args(
+            "trace",
+            &[("--grid", &grid), ("--rays", &rays), ("--out", out_s)],
+        );
+        all.extend(extra);
         assert_bad_input(&voxtau(&all), &[mention]);
     }
     // A .npy header NumPy itself rejects (an extra key), with a control byte in it.
@@ -551,27 +527,14 @@ fn exit_status_two_is_for_bad_input_and_messages_name_their_paths() {
     // Write failures name the path: an output folder inside a file.
     let blocked = Path::new(&grid).join("sub");
     for args in [
-        vec![
-            "bench",
-            "tradeoff",
-            "--grid",
-            &grid,
-            "--out",
-            blocked.to_str().unwrap(),
-            "--bricks",
-            "4",
-            "--runs",
-            "1",
-        ],
-        vec![
-            "tsne",
-            "--sizes",
-            "1",
-            "--volumes",
-            "4",
-            "--out",
-            blocked.to_str().unwrap(),
-        ],
+        args(
+            "bench tradeoff --bricks 4 --runs 1",
+            &[("--grid", &grid), ("--out", blocked.to_str().unwrap())],
+        ),
+        args(
+            "tsne --sizes 1 --volumes 4",
+            &[("--out", blocked.to_str().unwrap())],
+        ),
     ] {
         let o = voxtau(&args);
         assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
@@ -629,7 +592,7 @@ fn errors_name_the_flag_or_input_at_fault_not_the_output() {
         (vec!["--res", "16", "--sigma=nan"], "--sigma NaN"),
         (vec!["--res", "16", "--sigma=-1"], "--sigma -1"),
     ] {
-        let mut args = vec!["generate", "--shape", "cloud", "--out", g_s];
+        let mut args = args("generate --shape cloud", &[("--out", g_s)]);
         args.extend(flags);
         let o = voxtau(&args);
         assert_bad_input(&o, &[mention]);

@@ -86,13 +86,10 @@ fn a_vdb_written_by_openvdb_traces_as_the_grid_openvdb_reads() {
         let (rays, rays_csv) = rays_through(&d, grid.bounds());
         let out = d.join("out.csv");
         let path = fixture(&format!("{file}.vdb"));
-        let mut args = vec![
+        let mut args = args(
             "trace",
-            "--grid",
-            path.to_str().unwrap(),
-            "--rays",
-            &rays_csv,
-        ];
+            &[("--grid", path.to_str().unwrap()), ("--rays", &rays_csv)],
+        );
         args.extend(["--out", out.to_str().unwrap()]);
         if let Some(n) = name {
             args.extend(["--vdb-grid", n]);
@@ -219,7 +216,7 @@ fn export_mitsuba_writes_the_scene_and_its_grid_and_refuses_bad_flags() {
         (&["--spp", "0"], "--spp"),
         (&["--theta", "nan"], "finite"),
     ] {
-        let mut args = vec!["export", "mitsuba", "--grid", src, "--out", o];
+        let mut args = args("export mitsuba", &[("--grid", src), ("--out", o)]);
         args.extend(flags);
         assert_bad_input(&voxtau(&args), &[mention]);
     }

@@ -13,11 +13,16 @@ pub fn voxtau(args: &[&str]) -> Output {
 /// Runs `voxtau` with the words of `words` (the subcommand and the flags and values the test
 /// writes out; never a path, which may hold spaces), then each `(flag, value)` of `values`.
 pub fn run(words: &str, values: &[(&str, &str)]) -> Output {
+    voxtau(&args(words, values))
+}
+
+/// The arguments [`run`] passes: the words of `words`, then each `(flag, value)` of `values`.
+pub fn args<'a>(words: &'a str, values: &[(&'a str, &'a str)]) -> Vec<&'a str> {
     let mut args: Vec<&str> = words.split_whitespace().collect();
     for &(flag, value) in values {
         args.extend([flag, value]);
     }
-    voxtau(&args)
+    args
 }
 
 /// Runs `voxtau` with `args` and extra environment variables.
