@@ -268,17 +268,7 @@ mod tests {
 
     #[test]
     fn a_chord_model_traces_small_grids_in_any_cubic_box_exactly_and_misses_are_clear() {
-        let config = ModelConfig {
-            latent: 64,
-            hidden: 8,
-            encoder: Encoder::Linear,
-            angle_encoding: InputEncoding::Fourier,
-            position_encoding: InputEncoding::Fourier,
-            frequencies: 2,
-            readout: Readout::Chord,
-            lattice: None,
-        };
-        let model = Model::new(config, 1).unwrap();
+        let model = Model::new(ModelConfig::chord(64), 1).unwrap();
         let mut rng = SplitMix64::new(4);
         let sigma: Vec<f32> = (0..64).map(|_| 3.0 * rng.next_f64() as f32).collect();
         let bounds = Bounds::new([-1.0, 2.0, 0.5], [1.0, 4.0, 2.5]).unwrap();

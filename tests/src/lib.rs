@@ -66,6 +66,32 @@ pub fn reference_gt_cases(test: &str) -> Option<Vec<(String, PathBuf)>> {
 
 /// The generalised winding number of `mesh` at `p`: the sum of the signed solid angles of its
 /// triangles over 4π (van Oosterom–Strackee), by brute force in f64. 1 inside a closed outward
+/// `count` rays from a sphere around `bounds` (its radius the box's diagonal) towards random
+/// points of the box, each target then moved by up to ±`spill`/2 of the box's extent along its
+/// diagonal (so that with `spill > 0` a few rays miss); deterministic for `seed`.
+pub fn rays_into_box(
+    bounds: voxel_grid::Bounds,
+    count: usize,
+    seed: u64,
+    spill: f64,
+) -> Vec<ground_truth::Ray> {
+    let mut rng = voxel_grid::random::SplitMix64::new(seed);
+    let (lo, hi) = (bounds.min(), bounds.max());
+    let (c, r) = ((lo + hi) * 0.5, (hi - lo).length());
+    (0..count)
+        .map(|_| {
+            let u = DVec3::new(rng.next_f64(), rng.next_f64(), rng.next_f64());
+            let dir = (u - 0.5).normalize_or(DVec3::X);
+            let mut target =
+                lo + (hi - lo) * DVec3::new(rng.next_f64(), rng.next_f64(), rng.next_f64());
+            if spill > 0.0 {
+                target += (hi - lo) * spill * (rng.next_f64() - 0.5);
+            }
+            ground_truth::Ray::new(c + dir * r, target - (c + dir * r)).unwrap()
+        })
+        .collect()
+}
+
 /// mesh, 0 outside, fractional near holes.
 pub fn winding_number(mesh: &Mesh, p: DVec3) -> f64 {
     let mut total = 0.0;

@@ -3,22 +3,13 @@
 use compositor::{BrickSegment, Compositor};
 use ground_truth::{DVec3, DdaTracer, Ray, Skipping, clip_to_box};
 use neural_model::estimator::NeuralVolume;
-use neural_model::model::{Encoder, InputEncoding, Model, ModelConfig, Readout};
+use neural_model::model::{Model, ModelConfig};
 use voxel_grid::random::SplitMix64;
 use voxel_grid::{Bounds, VoxelGrid};
+use voxtau_tests::rays_into_box;
 
 fn chord_model() -> Model {
-    let config = ModelConfig {
-        latent: 64,
-        hidden: 8,
-        encoder: Encoder::Linear,
-        angle_encoding: InputEncoding::Fourier,
-        position_encoding: InputEncoding::Fourier,
-        frequencies: 2,
-        readout: Readout::Chord,
-        lattice: None,
-    };
-    Model::new(config, 1).unwrap()
+    Model::new(ModelConfig::chord(64), 1).unwrap()
 }
 
 /// A random grid with about `fill` of its voxels occupied, σ up to `sigma_max`.
@@ -34,23 +25,6 @@ fn random_grid(res: [usize; 3], bounds: Bounds, fill: f64, sigma_max: f64, seed:
     .unwrap()
 }
 
-/// Rays from a sphere around the box towards random points inside it (a few miss on purpose).
-fn rays(bounds: Bounds, count: usize, seed: u64) -> Vec<Ray> {
-    let mut rng = SplitMix64::new(seed);
-    let (lo, hi) = (bounds.min(), bounds.max());
-    let (c, r) = ((lo + hi) * 0.5, (hi - lo).length());
-    (0..count)
-        .map(|_| {
-            let u = DVec3::new(rng.next_f64(), rng.next_f64(), rng.next_f64());
-            let dir = DVec3::new(u.x - 0.5, u.y - 0.5, u.z - 0.5).normalize_or(DVec3::X);
-            let target =
-                lo + (hi - lo) * DVec3::new(rng.next_f64(), rng.next_f64(), rng.next_f64());
-            let target = target + (hi - lo) * 0.2 * (rng.next_f64() - 0.5);
-            Ray::new(c + dir * r, target - (c + dir * r)).unwrap()
-        })
-        .collect()
-}
-
 #[test]
 fn with_bricks_of_4_the_chord_model_composites_to_the_exact_answer() {
     let model = chord_model();
@@ -60,7 +34,7 @@ fn with_bricks_of_4_the_chord_model_composites_to_the_exact_answer() {
     let exact = DdaTracer::with_options(&grid, Skipping::None, None).unwrap();
     for brick in [1usize, 2, 4] {
         let comp = Compositor::new(&model, &grid, brick).unwrap();
-        let rays = rays(bounds, 2000, 7);
+        let rays = rays_into_box(bounds, 2000, 7, 0.2);
         let (got, _) = comp.trace_counted(&rays).unwrap();
         for (ray, g) in rays.iter().zip(&got) {
             let e = exact.trace_ray(ray);
@@ -78,7 +52,7 @@ fn a_grid_that_fits_one_brick_equals_the_single_volume_model() {
     let grid = random_grid([8; 3], Bounds::unit(), 0.5, 10.0, 5);
     let single = NeuralVolume::new(&model, &grid).unwrap();
     let comp = Compositor::new(&model, &grid, 8).unwrap();
-    let rays = rays(Bounds::unit(), 1000, 9);
+    let rays = rays_into_box(Bounds::unit(), 1000, 9, 0.2);
     let a = single.trace_rays(&rays).unwrap();
     let (b, _) = comp.trace_counted(&rays).unwrap();
     for (x, y) in a.iter().zip(&b) {
@@ -96,7 +70,7 @@ fn the_brick_walk_is_in_ray_order_and_splits_the_exact_answer() {
     let comp = Compositor::new(&model, &grid, 8).unwrap();
     let edge = 2.0 / 32.0 * 8.0;
     let mut segments: Vec<BrickSegment> = Vec::new();
-    let mut axis_aligned = rays(bounds, 3000, 13);
+    let mut axis_aligned = rays_into_box(bounds, 3000, 13, 0.2);
     axis_aligned.push(Ray::new(DVec3::new(-1.0, 0.5, 0.5), DVec3::X).unwrap());
     axis_aligned.push(Ray::new(DVec3::new(0.5, 0.5, 9.0), -DVec3::Z).unwrap());
     // Along a brick face.
@@ -158,7 +132,7 @@ fn empty_bricks_are_never_queried_and_deduplication_changes_nothing() {
         (stats.bricks, stats.occupied_bricks, stats.unique_latents),
         (64, 2, 1)
     );
-    let rays = rays(Bounds::unit(), 4000, 19);
+    let rays = rays_into_box(Bounds::unit(), 4000, 19, 0.2);
     let (got, queries) = comp.trace_counted(&rays).unwrap();
     // Count by the walk: one query per crossing of an occupied brick, none for empty ones.
     let occupied = [1 + 4 * (1 + 4), 2 + 4 * (1 + 4)];
@@ -215,7 +189,7 @@ fn bricks_outside_the_model_domain_are_traced_exactly_and_bad_settings_are_error
     let comp = Compositor::new(&model, &grid, 8).unwrap();
     assert_eq!(comp.stats().exact_bricks, comp.stats().occupied_bricks);
     let exact = DdaTracer::with_options(&grid, Skipping::None, None).unwrap();
-    let rays = rays(Bounds::unit(), 500, 29);
+    let rays = rays_into_box(Bounds::unit(), 500, 29, 0.2);
     let (got, queries) = comp.trace_counted(&rays).unwrap();
     assert_eq!(queries, 0);
     for (r, g) in rays.iter().zip(&got) {
@@ -252,7 +226,7 @@ fn splitting_within_a_budget_is_exact_when_unbounded_and_respects_the_budget_oth
         31,
     );
     let exact = DdaTracer::with_options(&grid, Skipping::None, None).unwrap();
-    let rays = rays(grid.bounds(), 2000, 37);
+    let rays = rays_into_box(grid.bounds(), 2000, 37, 0.2);
     // Unbounded: every brick with detail below its 4³ code is split into exact 4³ sub-bricks.
     let options = |bits, max_bytes| Options {
         brick_size: 8,
@@ -331,7 +305,7 @@ fn out_of_domain_bricks_can_be_split_into_the_domain() {
     assert_eq!(stats.split_bricks, stats.out_of_domain_bricks);
     // Sub-bricks of 4³ are exact for the chord model: the composite is the exact answer.
     let exact = DdaTracer::with_options(&grid, Skipping::None, None).unwrap();
-    let rays = rays(Bounds::unit(), 1000, 43);
+    let rays = rays_into_box(Bounds::unit(), 1000, 43, 0.2);
     let (got, queries) = comp.trace_counted(&rays).unwrap();
     assert!(queries > 0);
     for (r, g) in rays.iter().zip(&got) {

@@ -3,33 +3,17 @@
 //! non-learned linear code, on volumes it never saw.
 
 use compositor::{BrickCompositor, Compositor, Options};
-use ground_truth::{DVec3, DdaTracer, Ray, Skipping, ThroughputEstimator};
+use ground_truth::{DdaTracer, Ray, Skipping, ThroughputEstimator};
 use metrics::Scores;
 use neural_model::brick::{BrickModel, Scene, code_bytes};
 use neural_model::model::Model;
 use std::path::Path;
-use voxel_grid::random::SplitMix64;
 use voxel_grid::{Bounds, VoxelGrid};
+use voxtau_tests::rays_into_box;
 
 fn committed() -> BrickModel {
     BrickModel::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/default.safetensors"))
         .unwrap()
-}
-
-/// Rays from a sphere around the box towards random points inside it.
-fn rays(bounds: Bounds, count: usize, seed: u64) -> Vec<Ray> {
-    let mut rng = SplitMix64::new(seed);
-    let (lo, hi) = (bounds.min(), bounds.max());
-    let (c, r) = ((lo + hi) * 0.5, (hi - lo).length());
-    (0..count)
-        .map(|_| {
-            let u = DVec3::new(rng.next_f64(), rng.next_f64(), rng.next_f64());
-            let dir = (u - 0.5).normalize_or(DVec3::X);
-            let target =
-                lo + (hi - lo) * DVec3::new(rng.next_f64(), rng.next_f64(), rng.next_f64());
-            Ray::new(c + dir * r, target - (c + dir * r)).unwrap()
-        })
-        .collect()
 }
 
 /// wMAPE of τ over the rays the exact tracer finds occluded, and the M agreement over all rays.
@@ -94,7 +78,7 @@ fn composited_tau_and_occlusion_of_held_out_volumes_are_close_to_exact() {
             stats.representation_bytes * 25 <= stats.dense_bytes,
             "{name}: {stats:?}"
         );
-        let (wmape, agree) = scores(&grid, &comp, &rays(grid.bounds(), 4000, 11));
+        let (wmape, agree) = scores(&grid, &comp, &rays_into_box(grid.bounds(), 4000, 11, 0.0));
         assert!(wmape <= bound, "{name}: wMAPE {wmape} > {bound}");
         // Random rays from every direction graze the cloud's wisps far more than a view does.
         assert!(agree >= 0.97, "{name}: M agreement {agree}");
@@ -125,7 +109,7 @@ fn on_a_one_voxel_shell_occupancy_masks_make_the_composite_nearly_exact() {
     // Opaque-ish (σ 30) and at dense/50: at dense/25 the whole sparse shell fits stored and
     // every method is exact, which would test nothing.
     let grid = one_voxel_shell(64, 30.0);
-    let rays = rays(grid.bounds(), 4000, 21);
+    let rays = rays_into_box(grid.bounds(), 4000, 21, 0.0);
     let options = Options {
         max_bytes: Some(grid.sigma_t().len() * 4 / 50),
         ..demo_options(&grid)
@@ -170,7 +154,7 @@ fn the_learned_model_beats_the_linear_code_at_equal_bytes_on_held_out_bricks() {
         ),
         (3, voxel_grid::generate::sphere(40, 20.0).unwrap()),
     ] {
-        let rays = rays(grid.bounds(), 3000, seed);
+        let rays = rays_into_box(grid.bounds(), 3000, seed, 0.0);
         let learned = BrickCompositor::new(&model, &grid, options).unwrap();
         let code = Compositor::with_options(&linear, &grid, options).unwrap();
         let (a, _) = scores(&grid, &learned, &rays);
@@ -286,7 +270,7 @@ fn the_learned_model_beats_its_non_learned_control_where_bytes_are_scarce() {
         ("smooth cloud", &cloud, 40, 1.0),
     ] {
         let options = at(grid, compression);
-        let rays = rays(grid.bounds(), 4000, 5);
+        let rays = rays_into_box(grid.bounds(), 4000, 5, 0.0);
         let learned = BrickCompositor::new(&model, grid, options).unwrap();
         let control = BrickCompositor::block_mean(grid, options).unwrap();
         for c in [&learned, &control] {

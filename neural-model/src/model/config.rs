@@ -75,6 +75,22 @@ pub struct ModelConfig {
 }
 
 impl ModelConfig {
+    /// The chord readout over a linear code of `latent` numbers (a cube of them, `n³`): the
+    /// code read exactly along each ray's chords, no learned readout, so no hidden width and no
+    /// Fourier octaves.
+    pub fn chord(latent: usize) -> Self {
+        ModelConfig {
+            latent,
+            hidden: 1,
+            encoder: Encoder::Linear,
+            angle_encoding: InputEncoding::Fourier,
+            position_encoding: InputEncoding::Fourier,
+            frequencies: 0,
+            readout: Readout::Chord,
+            lattice: None,
+        }
+    }
+
     /// Checks every field's range and the combinations the readouts need.
     pub fn validate(&self) -> Result<(), ModelError> {
         let check = |ok: bool, field: &'static str, value: String, requirement: &'static str| {

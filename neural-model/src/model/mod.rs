@@ -256,19 +256,7 @@ impl Model {
     /// (64 numbers), read exactly along each ray's chords, with M̂ the rule "the ray crosses a
     /// cell with a positive code" — derived from ray geometry alone, no training, no file.
     pub fn linear_code() -> Result<Self, ModelError> {
-        Self::new(
-            ModelConfig {
-                latent: 64,
-                hidden: 1,
-                encoder: Encoder::Linear,
-                angle_encoding: InputEncoding::Fourier,
-                position_encoding: InputEncoding::Fourier,
-                frequencies: 0,
-                readout: Readout::Chord,
-                lattice: None,
-            },
-            LINEAR_CODE_SEED,
-        )
+        Self::new(ModelConfig::chord(64), LINEAR_CODE_SEED)
     }
 
     /// Bytes of decoder weights a user of this model must store beside the latents (f32): every

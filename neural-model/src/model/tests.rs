@@ -123,7 +123,7 @@ fn consistency_is_zero_for_a_block_averaging_coarsening_and_matches_a_hand_compu
 
 #[test]
 fn latents_and_predictions_have_the_right_shapes_for_every_size() -> Result<(), ModelError> {
-    let chord = chord_config(8);
+    let chord = ModelConfig::chord(8);
     for config in [
         config(Encoder::Linear, InputEncoding::Fourier),
         config(Encoder::Mlp, InputEncoding::Learned),
@@ -146,19 +146,6 @@ fn latents_and_predictions_have_the_right_shapes_for_every_size() -> Result<(), 
         ));
     }
     Ok(())
-}
-
-fn chord_config(latent: usize) -> ModelConfig {
-    ModelConfig {
-        latent,
-        hidden: 8,
-        encoder: Encoder::Linear,
-        angle_encoding: InputEncoding::Fourier,
-        position_encoding: InputEncoding::Fourier,
-        frequencies: 2,
-        readout: Readout::Chord,
-        lattice: None,
-    }
 }
 
 /// Optical depth and occlusion of the chord model for `queries` through one `n³` grid.
@@ -204,7 +191,7 @@ fn the_chord_code_is_exact_on_grids_its_lattice_holds_and_least_squares_beyond()
     // on the 2³ lattice's cells (M too: the ray crosses a positive cell exactly when it
     // crosses an occupied voxel); beyond, per grid, no worse in mean square than the 2³
     // block mean (the coarsening is least squares for any grid statistics).
-    let m = Model::new(chord_config(8), 3)?;
+    let m = Model::new(ModelConfig::chord(8), 3)?;
     let mut rng = voxel_grid::random::SplitMix64::new(12);
     for n in [1usize, 2, 4, 8] {
         let cells = n * n * n;
@@ -279,7 +266,7 @@ fn the_chord_code_is_exact_on_grids_its_lattice_holds_and_least_squares_beyond()
 
 #[test]
 fn chord_models_need_a_linear_encoder_and_a_cube_latent() {
-    let mut c = chord_config(27);
+    let mut c = ModelConfig::chord(27);
     assert!(matches!(
         Model::new(c.clone(), 1),
         Err(ModelError::InvalidConfig {
