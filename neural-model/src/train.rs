@@ -758,16 +758,7 @@ mod tests {
         let data = generate_shard(&spec(11), (0, 1), &|_| {})?;
         let held_out = generate_shard(&spec(12), (0, 1), &|_| {})?;
         let mut cfg = tiny();
-        cfg.model = ModelConfig {
-            latent: 8,
-            hidden: 8,
-            encoder: Encoder::Linear,
-            angle_encoding: InputEncoding::Fourier,
-            position_encoding: InputEncoding::Fourier,
-            frequencies: 1,
-            readout: Readout::Lattice,
-            lattice: Some(2),
-        };
+        cfg.model = crate::model::tests::lattice_config(8, 2);
         cfg.training.steps = 300;
         cfg.training.checkpoint_every = 300;
         cfg.training.optical_depth_weight = 1.0;

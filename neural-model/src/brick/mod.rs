@@ -678,13 +678,8 @@ impl BrickModel {
 
     /// A model from the bytes of a saved file; `path` names it in errors.
     pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Self, ModelError> {
-        let bad = |reason: String| ModelError::BadModelFile {
-            path: path.to_owned(),
-            reason,
-        };
-        let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
-            .map_err(|e| bad(format!("not a safetensors file ({e})")))?;
-        let info = meta.metadata().clone().unwrap_or_default();
+        let bad = crate::model::bad_model_file(path);
+        let info = crate::model::safetensors_metadata(bytes, &bad)?;
         if info.get("format").map(String::as_str) != Some(FORMAT) {
             return Err(bad(format!("no {FORMAT} format tag in its metadata")));
         }

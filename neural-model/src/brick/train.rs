@@ -84,16 +84,9 @@ impl BrickTrainingConfig {
 
     /// Checks every value's range.
     pub fn validate(&self) -> Result<(), TrainError> {
-        let check = |ok: bool, field: &'static str, value: String, requirement: &'static str| {
-            if ok {
-                Ok(())
-            } else {
-                Err(TrainError::Model(ModelError::InvalidConfig {
-                    field,
-                    value,
-                    requirement,
-                }))
-            }
+        let check = |ok, field, value, requirement| {
+            crate::model::check_config_value(ok, field, value, requirement)
+                .map_err(TrainError::Model)
         };
         check(
             (1..=1024).contains(&self.hidden),
@@ -606,30 +599,26 @@ mod tests {
             );
         }
         let set = BrickSet::held_out(5, 8, 16, [0.5, 4.0]);
-        // A doubled estimate: τ̂ = τ², so the error is Σ(τ − τ²) / Σ τ, computed apart.
+        // Σ|τ − τ̂| / Σ τ summed apart, with τ̂ from each line's true optical depth by `estimate`.
+        let expected = |estimate: fn(f64) -> f64| {
+            let (mut num, mut den) = (0.0, 0.0);
+            for (b, chords) in &set.lines {
+                let od: f64 = chords
+                    .iter()
+                    .map(|&(c, l)| l * set.sigma[b * WINDOW_VOXELS + c as usize] as f64)
+                    .sum();
+                num += ((-od).exp() - estimate(od)).abs();
+                den += (-od).exp();
+            }
+            num / den
+        };
+        // A doubled estimate: τ̂ = τ².
         let doubled: Vec<f32> = set.sigma.iter().map(|v| 2.0 * v).collect();
-        let (mut num, mut den) = (0.0, 0.0);
-        for (b, chords) in &set.lines {
-            let od: f64 = chords
-                .iter()
-                .map(|&(c, l)| l * set.sigma[b * WINDOW_VOXELS + c as usize] as f64)
-                .sum();
-            num += (-od).exp() - (-2.0 * od).exp();
-            den += (-od).exp();
-        }
-        assert!((set.wmape(&doubled) - num / den).abs() < 1e-9 * (num / den));
-        // An empty estimate: every τ̂ = 1, so the error is Σ(1 − τ) / Σ τ, computed apart.
+        let want = expected(|od| (-2.0 * od).exp());
+        assert!((set.wmape(&doubled) - want).abs() < 1e-9 * want);
+        // An empty estimate: every τ̂ = 1.
         let zero = vec![0.0f32; set.sigma.len()];
-        let (mut num, mut den) = (0.0, 0.0);
-        for (b, chords) in &set.lines {
-            let od: f64 = chords
-                .iter()
-                .map(|&(c, l)| l * set.sigma[b * WINDOW_VOXELS + c as usize] as f64)
-                .sum();
-            num += 1.0 - (-od).exp();
-            den += (-od).exp();
-        }
-        assert!((set.wmape(&zero) - num / den).abs() < 1e-12);
+        assert!((set.wmape(&zero) - expected(|_| 1.0)).abs() < 1e-12);
     }
 
     #[test]

@@ -93,17 +93,6 @@ impl ModelConfig {
 
     /// Checks every field's range and the combinations the readouts need.
     pub fn validate(&self) -> Result<(), ModelError> {
-        let check = |ok: bool, field: &'static str, value: String, requirement: &'static str| {
-            if ok {
-                Ok(())
-            } else {
-                Err(ModelError::InvalidConfig {
-                    field,
-                    value,
-                    requirement,
-                })
-            }
-        };
         check(
             (1..=1024).contains(&self.latent),
             "latent",
@@ -179,5 +168,23 @@ impl ModelConfig {
             InputEncoding::Fourier => dims * (1 + 2 * self.frequencies),
             InputEncoding::Learned => self.hidden,
         }
+    }
+}
+
+/// `Ok` when `ok`; otherwise the error that `field` holds `value`, which breaks `requirement`.
+pub(crate) fn check(
+    ok: bool,
+    field: &'static str,
+    value: String,
+    requirement: &'static str,
+) -> Result<(), ModelError> {
+    if ok {
+        Ok(())
+    } else {
+        Err(ModelError::InvalidConfig {
+            field,
+            value,
+            requirement,
+        })
     }
 }

@@ -51,13 +51,8 @@ impl Model {
         bytes: &[u8],
         path: &Path,
     ) -> Result<(Self, HashMap<String, String>), ModelError> {
-        let bad = |reason: String| ModelError::BadModelFile {
-            path: path.to_owned(),
-            reason,
-        };
-        let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
-            .map_err(|e| bad(format!("not a safetensors file ({e})")))?;
-        let info = meta.metadata().clone().unwrap_or_default();
+        let bad = bad_model_file(path);
+        let info = safetensors_metadata(bytes, &bad)?;
         if crate::brick::BrickModel::is_brick_model(bytes) {
             return Err(bad(
                 "it is a brick model (voxtau train-bricks), read by the compositor with --brick 8; this command needs a cube model (voxtau train)".to_owned(),
@@ -122,4 +117,22 @@ pub(crate) fn set_checked(
         var.set(&tensor)?;
     }
     Ok(())
+}
+
+/// The error of a model file at `path` that cannot be read, for each reason given.
+pub(crate) fn bad_model_file(path: &Path) -> impl Fn(String) -> ModelError + '_ {
+    move |reason| ModelError::BadModelFile {
+        path: path.to_owned(),
+        reason,
+    }
+}
+
+/// The metadata of a safetensors file's header (empty when it has none), or `bad`'s error.
+pub(crate) fn safetensors_metadata(
+    bytes: &[u8],
+    bad: &impl Fn(String) -> ModelError,
+) -> Result<HashMap<String, String>, ModelError> {
+    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
+        .map_err(|e| bad(format!("not a safetensors file ({e})")))?;
+    Ok(meta.metadata().clone().unwrap_or_default())
 }

@@ -27,11 +27,12 @@ mod file;
 mod layers;
 mod readout;
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;
 
+pub(crate) use config::check as check_config_value;
 pub use config::{Encoder, InputEncoding, ModelConfig, Readout};
 pub use error::ModelError;
-pub(crate) use file::set_checked;
+pub(crate) use file::{bad_model_file, safetensors_metadata, set_checked};
 pub use layers::MAX_WEIGHT;
 use layers::*;
 

@@ -110,16 +110,7 @@ impl Model {
             .enumerate()
             .with_min_len(256)
             .for_each_init(Vec::new, |ell, (i, row)| {
-                let dir = ground_truth::light_travel_direction(
-                    angles[2 * i] as f64,
-                    angles[2 * i + 1] as f64,
-                );
-                let x = ground_truth::DVec3::new(
-                    entry[3 * i] as f64,
-                    entry[3 * i + 1] as f64,
-                    entry[3 * i + 2] as f64,
-                );
-                crate::lattice::chords(x, dir, l, ell);
+                query_chords(&angles, &entry, i, l, ell);
                 for &(c, len) in ell.iter() {
                     row[c as usize] += len as f32;
                 }
@@ -302,16 +293,7 @@ impl Model {
                 let mut ell = Vec::new();
                 for (r, (od, crossed)) in od.iter_mut().zip(crossed.iter_mut()).enumerate() {
                     let i = chunk * CHUNK + r;
-                    let dir = ground_truth::light_travel_direction(
-                        angles[2 * i] as f64,
-                        angles[2 * i + 1] as f64,
-                    );
-                    let x = ground_truth::DVec3::new(
-                        entry[3 * i] as f64,
-                        entry[3 * i + 1] as f64,
-                        entry[3 * i + 2] as f64,
-                    );
-                    crate::lattice::chords(x, dir, lattice, &mut ell);
+                    query_chords(&angles, &entry, i, lattice, &mut ell);
                     let v = volume[i] as usize;
                     let code = &codes[v * cells..][..cells];
                     let mut depth = 0.0f64;
@@ -436,4 +418,22 @@ impl Model {
 /// The values of `t`, any shape and float type, as f32s in row-major order.
 fn f32_values(t: &Tensor) -> Result<Vec<f32>, ModelError> {
     Ok(t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?)
+}
+
+/// The chords of query `i` (its angles `(φ, θ)` at `angles[2i..]`, its entry point at
+/// `entry[3i..]`) through the `lattice³` cells, into `ell`.
+fn query_chords(
+    angles: &[f32],
+    entry: &[f32],
+    i: usize,
+    lattice: usize,
+    ell: &mut Vec<(u32, f64)>,
+) {
+    let dir = ground_truth::light_travel_direction(angles[2 * i] as f64, angles[2 * i + 1] as f64);
+    let x = ground_truth::DVec3::new(
+        entry[3 * i] as f64,
+        entry[3 * i + 1] as f64,
+        entry[3 * i + 2] as f64,
+    );
+    crate::lattice::chords(x, dir, lattice, ell);
 }

@@ -33,7 +33,8 @@ fn queries(q: usize, b: usize, dev: &Device) -> (Tensor, Tensor, Tensor) {
     (volume, angles, entry)
 }
 
-fn lattice_config(latent: usize, lattice: usize) -> ModelConfig {
+/// A small lattice-readout model config for tests: `latent` numbers read through `lattice³` cells.
+pub(crate) fn lattice_config(latent: usize, lattice: usize) -> ModelConfig {
     ModelConfig {
         latent,
         hidden: 8,
