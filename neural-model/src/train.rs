@@ -180,18 +180,40 @@ pub struct TrainingConfig {
     pub consistency_weight: f64,
 }
 
+/// What an optimiser step reads from a training config.
+pub(crate) trait Schedule {
+    /// The global gradient norm steps clip to.
+    fn clip_norm(&self) -> f64;
+    /// The learning rate at `step`.
+    fn learning_rate_at(&self, step: usize) -> f64;
+}
+
+/// The learning rate at `step` of `steps`: linear warm-up over `warmup` steps to `start`, then
+/// cosine decay to `end`.
+pub(crate) fn warmup_cosine(step: usize, steps: usize, warmup: usize, start: f64, end: f64) -> f64 {
+    if step < warmup {
+        return start * (step + 1) as f64 / warmup as f64;
+    }
+    let span = steps.saturating_sub(warmup).max(1) as f64;
+    let progress = ((step - warmup) as f64 / span).min(1.0);
+    end + 0.5 * (start - end) * (1.0 + (std::f64::consts::PI * progress).cos())
+}
+
 impl TrainingConfig {
-    /// The learning rate at `step`: linear warm-up, then cosine decay to the final rate.
+    /// The learning rate at `step`: linear warm-up, then cosine decay to the final rate (or
+    /// constant without one).
     pub fn learning_rate_at(&self, step: usize) -> f64 {
-        if step < self.warmup_steps {
-            return self.learning_rate * (step + 1) as f64 / self.warmup_steps as f64;
-        }
-        let Some(last) = self.final_learning_rate else {
-            return self.learning_rate;
-        };
-        let span = self.steps.saturating_sub(self.warmup_steps).max(1) as f64;
-        let progress = ((step - self.warmup_steps) as f64 / span).min(1.0);
-        last + 0.5 * (self.learning_rate - last) * (1.0 + (std::f64::consts::PI * progress).cos())
+        let end = self.final_learning_rate.unwrap_or(self.learning_rate);
+        warmup_cosine(step, self.steps, self.warmup_steps, self.learning_rate, end)
+    }
+}
+
+impl Schedule for TrainingConfig {
+    fn clip_norm(&self) -> f64 {
+        self.clip_norm
+    }
+    fn learning_rate_at(&self, step: usize) -> f64 {
+        TrainingConfig::learning_rate_at(self, step)
     }
 }
 
@@ -527,10 +549,10 @@ pub(crate) fn clipped_step(
     opt: &mut candle_nn::AdamW,
     vars: &[Var],
     loss: &Tensor,
-    clip_norm: f64,
-    learning_rate: f64,
+    schedule: &impl Schedule,
     step: usize,
 ) -> Result<(), TrainError> {
+    let (clip_norm, learning_rate) = (schedule.clip_norm(), schedule.learning_rate_at(step));
     let value = loss.to_scalar::<f32>()? as f64;
     if !value.is_finite() {
         return Err(TrainError::Diverged {
@@ -644,14 +666,7 @@ pub fn train(
             .map(|_| rng.below(config.batch_volumes as u64) as u32)
             .collect();
         let (total, l1, _) = loss(model, &b, config, &children)?;
-        clipped_step(
-            &mut opt,
-            &vars,
-            &total,
-            config.clip_norm,
-            config.learning_rate_at(step),
-            step,
-        )?;
+        clipped_step(&mut opt, &vars, &total, config, step)?;
         report(step + 1, l1);
         last.train_l1 = l1;
         if (step + 1) % config.checkpoint_every == 0 || step + 1 == config.steps {

@@ -168,13 +168,22 @@ impl BrickTrainingConfig {
 
     /// The learning rate at `step`: linear warm-up, then cosine decay to the final rate.
     pub fn learning_rate_at(&self, step: usize) -> f64 {
-        if step < self.warmup_steps {
-            return self.learning_rate * (step + 1) as f64 / self.warmup_steps as f64;
-        }
-        let span = (self.steps - self.warmup_steps).max(1) as f64;
-        let progress = ((step - self.warmup_steps) as f64 / span).min(1.0);
-        let (a, b) = (self.learning_rate, self.final_learning_rate);
-        b + 0.5 * (a - b) * (1.0 + (std::f64::consts::PI * progress).cos())
+        crate::train::warmup_cosine(
+            step,
+            self.steps,
+            self.warmup_steps,
+            self.learning_rate,
+            self.final_learning_rate,
+        )
+    }
+}
+
+impl crate::train::Schedule for BrickTrainingConfig {
+    fn clip_norm(&self) -> f64 {
+        self.clip_norm
+    }
+    fn learning_rate_at(&self, step: usize) -> f64 {
+        BrickTrainingConfig::learning_rate_at(self, step)
     }
 }
 
@@ -553,14 +562,7 @@ pub fn train_bricks(
         let softplus = (l.relu()? + l.abs()?.neg()?.exp()?.affine(1.0, 1.0)?.log()?)?;
         let bce = (softplus - (occupied * l)?)?.mean_all()?;
         let total = (&wmape + bce.affine(config.occupancy_weight, 0.0)?)?;
-        crate::train::clipped_step(
-            &mut opt,
-            &vars,
-            &total,
-            config.clip_norm,
-            config.learning_rate_at(step),
-            step,
-        )?;
+        crate::train::clipped_step(&mut opt, &vars, &total, config, step)?;
         if (step + 1) % config.report_every == 0 || step + 1 == config.steps {
             let decoded = validation.decoded(&model, 8)?;
             report(&BrickProgress {
