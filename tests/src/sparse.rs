@@ -2,6 +2,7 @@
 //! (dense, sparse, a `.vtx` file) bit for bit.
 
 use ground_truth::{DVec3, Ray, Throughput};
+use proptest::prelude::*;
 use voxel_grid::random::SplitMix64;
 use voxel_grid::sparse::{BRICK_VOXELS, SparseBuilder, SparseGrid};
 use voxel_grid::{Bounds, Vec3};
@@ -47,6 +48,45 @@ pub fn sparse_grid(
             .unwrap();
     }
     b.finish()
+}
+
+/// What [`sparse_grid`] draws a grid from, as property tests vary it: the resolution (1–39
+/// voxels per axis), the lattice phase, the fraction of random bricks, the constant tiles and the
+/// seed.
+#[derive(Debug, Clone)]
+pub struct GridDraw {
+    pub res: [usize; 3],
+    pub phase: [usize; 3],
+    pub fill: f64,
+    pub tiles: usize,
+    pub seed: u64,
+}
+
+/// The strategy of [`GridDraw`]s.
+pub fn grid_draws() -> impl Strategy<Value = GridDraw> {
+    (
+        prop::array::uniform3(1usize..40),
+        prop::array::uniform3(0usize..8),
+        0.0f64..0.9,
+        0usize..4,
+        any::<u64>(),
+    )
+        .prop_map(|(res, phase, fill, tiles, seed)| GridDraw {
+            res,
+            phase,
+            fill,
+            tiles,
+            seed,
+        })
+}
+
+impl GridDraw {
+    /// The grid drawn, its voxels' values from `value`.
+    pub fn grid(&self, value: impl FnMut(&mut SplitMix64) -> f32) -> SparseGrid {
+        sparse_grid(
+            self.res, self.phase, self.fill, self.tiles, self.seed, value,
+        )
+    }
 }
 
 /// `count` rays between random points of a box a fifth larger than the grid's on each side,

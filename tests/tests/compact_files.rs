@@ -7,7 +7,7 @@ use ground_truth::{DdaTracer, Skipping};
 use proptest::prelude::*;
 use voxel_grid::random::SplitMix64;
 use voxel_grid::sparse::SparseGrid;
-use voxtau_tests::sparse::{answer, rays, sparse_grid};
+use voxtau_tests::sparse::{answer, grid_draws, rays, sparse_grid};
 
 /// Voxel values of one of three kinds: any positive finite f32 (subnormals and huge values
 /// included), a few distinct values (a palette), or a smooth range.
@@ -38,15 +38,8 @@ proptest! {
     #![proptest_config(ProptestConfig::with_cases(48))]
 
     #[test]
-    fn lossless_files_give_every_voxel_back_bit_for_bit(
-        res in prop::array::uniform3(1usize..40),
-        phase in prop::array::uniform3(0usize..8),
-        fill in 0.0f64..0.9,
-        tiles in 0usize..4,
-        kind in any::<u8>(),
-        seed in any::<u64>(),
-    ) {
-        let grid = sparse_grid(res, phase, fill, tiles, seed, values(kind));
+    fn lossless_files_give_every_voxel_back_bit_for_bit(draw in grid_draws(), kind in any::<u8>()) {
+        let (grid, seed) = (draw.grid(values(kind)), draw.seed);
         let (bytes, report) = vtx::encode(&grid, Rate::Lossless).unwrap();
         prop_assert_eq!(report.bytes, bytes.len() as u64);
         prop_assert_eq!(report.step, 0.0);

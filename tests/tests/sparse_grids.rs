@@ -5,20 +5,14 @@ use ground_truth::{DVec3, Ray, Skipping, Tracer};
 use proptest::prelude::*;
 use voxel_grid::sparse::{BRICK_VOXELS, SparseBuilder};
 use voxel_grid::{Bounds, Vec3};
-use voxtau_tests::sparse::{answer, rays, sparse_grid};
+use voxtau_tests::sparse::{answer, grid_draws, rays};
 
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(40))]
 
     #[test]
-    fn sparse_and_dense_answers_are_bit_identical(
-        res in prop::array::uniform3(1usize..40),
-        phase in prop::array::uniform3(0usize..8),
-        fill in 0.0f64..0.9,
-        tiles in 0usize..4,
-        seed in any::<u64>(),
-    ) {
-        let sparse = sparse_grid(res, phase, fill, tiles, seed, |rng| (0.2 + 3.0 * rng.next_f64()) as f32);
+    fn sparse_and_dense_answers_are_bit_identical(draw in grid_draws()) {
+        let (sparse, seed) = (draw.grid(|rng| (0.2 + 3.0 * rng.next_f64()) as f32), draw.seed);
         let dense = sparse.to_dense().unwrap();
         let rays = rays(&sparse, 600, seed ^ 1);
         for skipping in [Skipping::Auto, Skipping::None, Skipping::BrickBvh { brick_size: 8 }, Skipping::BrickBvh { brick_size: 3 }, Skipping::BrickDda { brick_size: 8 }] {
