@@ -264,18 +264,12 @@ struct Mlp3 {
 }
 
 impl Mlp3 {
-    fn new(
-        input: usize,
-        hidden: usize,
-        output: usize,
-        vb: VarBuilder,
-    ) -> candle_core::Result<Self> {
+    /// Layers `input → hidden → hidden → output`, their variables `0`, `1` and `2` under `vb`.
+    fn new([input, hidden, output]: [usize; 3], vb: VarBuilder) -> candle_core::Result<Self> {
+        let widths = [input, hidden, hidden, output];
+        let layer = |k: usize| linear(widths[k], widths[k + 1], vb.pp(k.to_string()));
         Ok(Self {
-            layers: [
-                linear(input, hidden, vb.pp("0"))?,
-                linear(hidden, hidden, vb.pp("1"))?,
-                linear(hidden, output, vb.pp("2"))?,
-            ],
+            layers: [layer(0)?, layer(1)?, layer(2)?],
         })
     }
 
@@ -391,10 +385,10 @@ impl BrickModel {
         let device = Device::Cpu;
         let vb = VarBuilder::from_varmap(&vars, DType::F32, &device);
         let encoder = match encoder {
-            Encoder::Learned => Some(Mlp3::new(ENCODER_INPUT, hidden, 1, vb.pp("encoder"))?),
+            Encoder::Learned => Some(Mlp3::new([ENCODER_INPUT, hidden, 1], vb.pp("encoder"))?),
             Encoder::BlockMean => None,
         };
-        let decoder = Mlp3::new(DECODER_INPUT, hidden, DECODER_OUTPUT, vb.pp("decoder"))?;
+        let decoder = Mlp3::new([DECODER_INPUT, hidden, DECODER_OUTPUT], vb.pp("decoder"))?;
         Ok(Self {
             hidden,
             vars,
