@@ -15,7 +15,7 @@ cd "$out"
 
 # The exact tracer, and its sparse walk against the dense one (the 2048³ volume from file to
 # render is scripts/sparse-2048.sh: another hour, 10 GB of disk).
-"$voxtau" bench trace > trace.md
+"$voxtau" bench trace --rays 500000 --runs 5 --mesh "$shared/stanford-bunny.obj" > trace.md
 "$voxtau" bench sparse --res 256 --seed 11 --occupancy 0.05,0.2,0.6 --rays 500000 --runs 5 > sparse.md
 
 # The voxeliser: whole commands.
@@ -83,7 +83,12 @@ for n in 64 128 256; do
   "$voxtau" -q bench tradeoff --grid "oc$n-seed1.vol" --bricks 8 --runs 3 --compression 25,40,100 --out "tradeoff-$n"
 done
 
+# The brick compositor against the exact tracer, whole commands on a 1024² render.
+hyperfine -N -w 1 -r 9 --export-json render-neural.json \
+  "$voxtau -q render --grid oc256.vol --phi 30 --theta 60 --size 1024x1024 --out exact.png" \
+  "$voxtau -q render --grid oc256.vol --method neural --phi 30 --theta 60 --size 1024x1024 --out neural.png"
+
 # Fuzzing, long runs.
-cd ..
+cd "$root"
 VOXTAU_FUZZ_CASES=1000000 VOXTAU_FUZZ_SEED=77 cargo test --release -p voxtau-tests --test fuzz fuzz_vtx -- --nocapture
 VOXTAU_FUZZ_CASES=300000 VOXTAU_FUZZ_SEED=20261215 cargo test --release -p voxtau-tests --test fuzz -- --nocapture
