@@ -393,13 +393,39 @@ struct Storage {
     background: f32,
 }
 
-/// Per-node metadata of active-mask compression: which inactive values are stored.
-const NO_MASK_OR_INACTIVE_VALS: u8 = 0;
-// 1, NO_MASK_AND_MINUS_BG, needs no case: it is the default of the first inactive value.
-const NO_MASK_AND_ONE_INACTIVE_VAL: u8 = 2;
-const MASK_AND_NO_INACTIVE_VALS: u8 = 3;
-const MASK_AND_ONE_INACTIVE_VAL: u8 = 4;
-const MASK_AND_TWO_INACTIVE_VALS: u8 = 5;
+/// Per-node metadata of active-mask compression (OpenVDB's `NO_MASK_OR_INACTIVE_VALS` = 0 …
+/// `NO_MASK_AND_ALL_VALS` = 6): which inactive values are stored besides the active ones.
+#[derive(Clone, Copy)]
+struct NodeMetadata {
+    /// Inactive values stored after the byte (0, 1 or 2); without any, the first is the
+    /// background, negated unless the byte is 0.
+    inactive_values: u8,
+    /// Whether a selection mask follows (which inactive voxels take the second value).
+    selection_mask: bool,
+    /// Whether every value is stored, active or not.
+    all_values: bool,
+}
+
+impl NodeMetadata {
+    fn from_byte(byte: u8) -> Option<Self> {
+        let (inactive_values, selection_mask, all_values) = match byte {
+            0 | 1 => (0, false, false),
+            2 => (1, false, false),
+            3 => (0, true, false),
+            4 => (1, true, false),
+            5 => (2, true, false),
+            6 => (0, false, true),
+            _ => return None,
+        };
+        Some(Self {
+            inactive_values,
+            selection_mask,
+            all_values,
+        })
+    }
+}
+
+/// The metadata byte of a node whose values are all stored.
 const NO_MASK_AND_ALL_VALS: u8 = 6;
 
 /// A node's `count` values (`value_mask` selects the active ones), as OpenVDB's
@@ -430,42 +456,25 @@ impl StoredValues {
         count: usize,
     ) -> Result<Self, VdbError> {
         let at = cursor.pos();
-        let meta = cursor.u8("a node's compression metadata")?;
-        if meta > NO_MASK_AND_ALL_VALS {
+        let byte = cursor.u8("a node's compression metadata")?;
+        let Some(meta) = NodeMetadata::from_byte(byte) else {
             return Err(cursor.malformed_at(
                 "a node's compression metadata",
                 at,
-                format!("{meta}, not 0 to 6"),
+                format!("{byte}, not 0 to 6"),
             ));
-        }
+        };
         let bg = storage.background;
-        let mut inactive = [
-            if meta == NO_MASK_OR_INACTIVE_VALS {
-                bg
-            } else {
-                -bg
-            },
-            bg,
-        ];
-        if matches!(
-            meta,
-            NO_MASK_AND_ONE_INACTIVE_VAL | MASK_AND_ONE_INACTIVE_VAL | MASK_AND_TWO_INACTIVE_VALS
-        ) {
-            inactive[0] = cursor.f32("a node's inactive value")?;
-            if meta == MASK_AND_TWO_INACTIVE_VALS {
-                inactive[1] = cursor.f32("a node's inactive value")?;
-            }
+        let mut inactive = [if byte == 0 { bg } else { -bg }, bg];
+        for value in inactive.iter_mut().take(meta.inactive_values as usize) {
+            *value = cursor.f32("a node's inactive value")?;
         }
-        let selection = if matches!(
-            meta,
-            MASK_AND_NO_INACTIVE_VALS | MASK_AND_ONE_INACTIVE_VAL | MASK_AND_TWO_INACTIVE_VALS
-        ) {
+        let selection = if meta.selection_mask {
             Some(mask(cursor, count, "a node's selection mask")?)
         } else {
             None
         };
-        let active_only =
-            storage.compression & codec::ACTIVE_MASK != 0 && meta != NO_MASK_AND_ALL_VALS;
+        let active_only = storage.compression & codec::ACTIVE_MASK != 0 && !meta.all_values;
         let stored = if active_only {
             value_mask.iter().map(|w| w.count_ones() as usize).sum()
         } else {
