@@ -7,6 +7,7 @@ use crate::shared::load::{read_volume, summarise_grid};
 use crate::shared::paths::check_distinct;
 use crate::shared::progress::{Ui, print_line};
 use clap::{Args, ValueEnum};
+use compositor::volume::{Volume, VolumeError};
 use std::path::PathBuf;
 use std::time::Instant;
 use voxel_grid::generate::Shape;
@@ -110,17 +111,17 @@ pub fn convert(args: ConvertArgs, ui: &Ui) -> Result<()> {
             bytes.len(),
             start.elapsed().as_secs_f64() * 1e3
         ));
-        ui.say_with(|| describe(&volume.summary().expect("a volume just read has a summary")));
+        ui.say_with(|| describe(&sparse.summary()));
         return Ok(());
     }
-    // Held as read (dense, or sparse when large), and written without densifying.
-    let volume = read_volume(&args.input, &args.read, None)?;
-    let written = match &volume {
-        compositor::volume::Volume::Dense(grid) => io::write_grid(&args.output, grid),
-        _ => io::write_sparse_grid(&args.output, &*volume.sparse()?),
-    };
-    match written {
-        Err(io::IoError::VdbUnwritable { source, .. }) => {
+    // Held as read (dense, or sparse when large) and written without densifying; a `.vtx` is
+    // decoded once, for writing and describing.
+    let mut volume = read_volume(&args.input, &args.read, None)?;
+    if let Volume::Compact(_) = volume {
+        volume = Volume::Sparse(volume.sparse()?.into_owned());
+    }
+    match volume.write(&args.output) {
+        Err(VolumeError::Io(io::IoError::VdbUnwritable { source, .. })) => {
             return Err(bad_argument(format!(
                 "'{}' cannot be converted to .vdb: {source}",
                 args.input.display()
@@ -133,7 +134,11 @@ pub fn convert(args: ConvertArgs, ui: &Ui) -> Result<()> {
         args.output.display(),
         start.elapsed().as_secs_f64() * 1e3
     ));
-    ui.say_with(|| describe(&volume.summary().expect("a volume just read has a summary")));
+    ui.say_with(|| {
+        volume
+            .summary()
+            .map_or_else(|e| e.to_string(), |summary| describe(&summary))
+    });
     Ok(())
 }
 

@@ -197,6 +197,16 @@ impl Volume {
         })
     }
 
+    /// Writes the voxels to `path` (`.vol`, `.npy` or `.vdb` by extension), atomically: a dense
+    /// grid as it is, any other from its bricks, never densified (a `.vtx` decoded for it).
+    pub fn write(&self, path: &Path) -> Result<(), VolumeError> {
+        match self {
+            Volume::Dense(grid) => io::write_grid(path, grid)?,
+            _ => io::write_sparse_grid(path, &*self.sparse()?)?,
+        }
+        Ok(())
+    }
+
     /// What the voxels hold: resolution, box, occupancy, σ_t range.
     pub fn summary(&self) -> Result<GridSummary, VolumeError> {
         Ok(match self {

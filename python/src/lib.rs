@@ -253,12 +253,7 @@ impl Grid {
         if GridFormat::from_path(&path).map_err(py_err)? == GridFormat::Vtx {
             return self.encode(py, path, None, None, true).map(|_| ());
         }
-        py.allow_threads(|| match &self.inner {
-            Volume::Dense(grid) => io::write_grid(&path, grid).map_err(py_err),
-            _ => {
-                io::write_sparse_grid(&path, &*self.inner.sparse().map_err(py_err)?).map_err(py_err)
-            }
-        })
+        py.allow_threads(|| self.inner.write(&path).map_err(py_err))
     }
 
     /// Writes the grid as a compact `.vtx` file at exactly one rate control, as `voxtau encode`

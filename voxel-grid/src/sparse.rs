@@ -409,12 +409,10 @@ impl SparseBuilder {
         Ok(())
     }
 
-    /// The range of grid voxels brick `b` covers along each axis (clipped to the grid).
-    fn covers(&self, b: [usize; 3]) -> [std::ops::Range<usize>; 3] {
-        std::array::from_fn(|a| {
-            let start = (b[a] * BRICK).saturating_sub(self.grid.phase[a]);
-            start..((b[a] + 1) * BRICK - self.grid.phase[a]).min(self.grid.resolution[a])
-        })
+    /// The grid's z-slices that brick layer `bz` covers: the slices [`SparseBuilder::insert_layer`]
+    /// takes for it.
+    pub fn layer_slices(&self, bz: usize) -> std::ops::Range<usize> {
+        self.grid.brick_voxels([0, 0, bz])[2].clone()
     }
 
     /// Sets every brick of layer `bz` (the bricks with z index `bz`) from `slices`: the grid's
@@ -423,7 +421,7 @@ impl SparseBuilder {
     /// many values (the caller's slicing, not input).
     pub fn insert_layer(&mut self, bz: usize, slices: &[f32]) -> Result<(), SparseError> {
         let [nx, ny, _] = self.grid.resolution;
-        let z = self.covers([0, 0, bz])[2].clone();
+        let z = self.layer_slices(bz);
         assert_eq!(
             slices.len(),
             z.len() * nx * ny,
@@ -433,7 +431,7 @@ impl SparseBuilder {
         for by in 0..self.grid.per_axis[1] {
             for bx in 0..self.grid.per_axis[0] {
                 let b = [bx, by, bz];
-                let r = self.covers(b);
+                let r = self.grid.brick_voxels(b);
                 brick.fill(0.0);
                 let x0 = r[0].start + self.grid.phase[0] - bx * BRICK;
                 for gz in r[2].clone() {
@@ -478,7 +476,7 @@ impl SparseBuilder {
             for by in brick_range[1].clone() {
                 for bx in brick_range[0].clone() {
                     let b = [bx, by, bz];
-                    let covers = self.covers(b);
+                    let covers = self.grid.brick_voxels(b);
                     let whole = (0..3).all(|a| {
                         region[a].start <= covers[a].start && covers[a].end <= region[a].end
                     });

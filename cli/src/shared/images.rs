@@ -43,8 +43,8 @@ pub fn read_exr_tau(path: &Path, flag: &str) -> Result<(usize, usize, Vec<f32>)>
             path.display()
         )));
     }
-    let (_, len) = std::fs::metadata(path)
-        .map(|m| ((), m.len()))
+    let len = std::fs::metadata(path)
+        .map(|m| m.len())
         .map_err(|e| bad_argument(format!("{flag} '{}': {e}", path.display())))?;
     voxel_grid::budget::check(format!("{flag} '{}'", path.display()), len as u128 * 4)?;
     let img = image::open(path)

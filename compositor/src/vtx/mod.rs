@@ -316,7 +316,7 @@ fn encode_chunk(
     let predicted = e.finish();
     // One byte a voxel holds 0 (empty) and 255 palette values: a full palette of 256 keeps the
     // predicted stream.
-    if counts[0] > 0 && counts[1] + counts[2] == 0 && params.palette.len() < 256 {
+    if counts[0] > 0 && counts[1] + counts[2] == 0 && params.palette.len() <= u8::MAX as usize {
         // The chunk in raster order, which keeps the rows a dictionary coder finds repeats in.
         let indices: Vec<u8> = coder
             .sigma

@@ -363,10 +363,9 @@ pub fn read_grid_choosing(
     }
     let mut builder =
         crate::sparse::SparseBuilder::new(resolution, bounds, [0; 3]).map_err(sparse_err)?;
-    let [nx, ny, nz] = resolution;
-    let brick = crate::sparse::BRICK;
+    let [nx, ny, _] = resolution;
     for bz in 0..builder.bricks_per_axis()[2] {
-        let values = (bz * brick..((bz + 1) * brick).min(nz)).len() * nx * ny;
+        let values = builder.layer_slices(bz).len() * nx * ny;
         let layer = read_f32s(&mut file, values, path)?;
         builder.insert_layer(bz, &layer).map_err(sparse_err)?;
     }
@@ -571,13 +570,12 @@ pub fn write_grid_slices(
         };
         let mut builder =
             crate::sparse::SparseBuilder::new(resolution, bounds, [0; 3]).map_err(sparse_err)?;
-        let brick = crate::sparse::BRICK;
         let mut layer = Vec::new();
         for bz in 0..builder.bricks_per_axis()[2] {
-            let slices = (bz * brick..((bz + 1) * brick).min(nz)).len();
-            layer.resize(slices * nx * ny, 0.0);
-            for (k, out) in layer.chunks_exact_mut(nx * ny).enumerate() {
-                slice(bz * brick + k, out);
+            let slices = builder.layer_slices(bz);
+            layer.resize(slices.len() * nx * ny, 0.0);
+            for (z, out) in slices.zip(layer.chunks_exact_mut(nx * ny)) {
+                slice(z, out);
             }
             builder.insert_layer(bz, &layer).map_err(sparse_err)?;
         }

@@ -703,6 +703,11 @@ struct Tree {
 }
 
 impl Tree {
+    /// The active box's voxel count.
+    fn voxels(&self) -> u128 {
+        region_voxels(self.active.0, self.active.1)
+    }
+
     /// The voxels of the active box's resolution.
     fn resolution(&self) -> [usize; 3] {
         let (lo, hi) = self.active;
@@ -993,7 +998,7 @@ fn dense(source: &mut dyn Source, tree: &Tree) -> Result<VoxelGrid, VdbError> {
     let name = tree.name.as_str();
     let (lo, hi) = tree.active;
     let res = [0, 1, 2].map(|i| (hi[i] - lo[i] + 1) as u64);
-    let count = res.iter().fold(1u128, |a, &r| a * r as u128);
+    let count = tree.voxels();
     if count > crate::MAX_VOXELS as u128 {
         return Err(VdbError::Unsupported(format!(
             "grid '{name}' has an active bounding box of {res:?} voxels, more than the limit \
@@ -1062,7 +1067,7 @@ pub fn summarise_vdb(path: &Path, name: Option<&str>) -> Result<GridSummary, sup
         };
         let valid = |v: f32| (0.0..f32::INFINITY).contains(&v);
         let mut summary = GridSummary::start(resolution, bounds);
-        let total: u128 = resolution.iter().map(|&n| n as u128).product();
+        let total = tree.voxels();
         let mut covered = 0u128;
         for t in &tree.tiles {
             let Some((a, b)) = tree.clipped(t) else {
@@ -1146,8 +1151,7 @@ pub fn read_vdb_choosing(
                 active += region_voxels(a, b);
             }
         }
-        let voxels: u128 = resolution.iter().map(|&n| n as u128).product();
-        Ok(if dense(resolution, active as f64 / voxels as f64) {
+        Ok(if dense(resolution, active as f64 / tree.voxels() as f64) {
             super::HeldGrid::Dense(self::dense(source, tree)?)
         } else {
             super::HeldGrid::Sparse(sparse(source, tree)?)

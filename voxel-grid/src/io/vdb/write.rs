@@ -87,6 +87,14 @@ fn put_values(out: &mut Vec<u8>, values: &[f32]) {
 /// OpenVDB writes children in), and its lattice index.
 type Placed = ([usize; 3], u32, u32, [usize; 3]);
 
+/// How an occupied brick is written.
+enum Node {
+    /// An active tile of its lower internal node: the brick's one value.
+    Tile(f32),
+    /// A leaf: its active mask and its 512 values.
+    Leaf([u64; 8], Vec<f32>),
+}
+
 /// The tree of a grid, ready to be written.
 struct Plan<'a> {
     grid: &'a SparseGrid,
@@ -163,11 +171,11 @@ impl<'a> Plan<'a> {
         }
     }
 
-    /// A brick's mask and values as a leaf (OpenVDB order, x slowest), or its value when it is
-    /// a tile: constant and wholly inside the grid.
-    fn leaf(&self, b: [usize; 3]) -> Result<f32, ([u64; 8], Vec<f32>)> {
+    /// How brick `b` is written: a tile when it is constant and wholly inside the grid, else a
+    /// leaf of its mask and values (OpenVDB order, x slowest).
+    fn node(&self, b: [usize; 3]) -> Node {
         if let Some(v) = self.tile(b) {
-            return Ok(v);
+            return Node::Tile(v);
         }
         let covers = self.grid.brick_voxels(b);
         let content = self.grid.brick(b);
@@ -194,7 +202,7 @@ impl<'a> Plan<'a> {
                 }
             }
         }
-        Err((mask, values))
+        Node::Leaf(mask, values)
     }
 
     /// The grid's bytes up to its buffers: compression, metadata, transform and topology.
@@ -250,12 +258,12 @@ impl<'a> Plan<'a> {
                 let mut leaf_masks = Vec::new();
                 for &(_, _, n, b) in lower {
                     let bit = 1u64 << (n & 63);
-                    match self.leaf(b) {
-                        Ok(v) => {
+                    match self.node(b) {
+                        Node::Tile(v) => {
                             tile_mask[(n >> 6) as usize] |= bit;
                             tiles[n as usize] = v;
                         }
-                        Err((mask, _)) => {
+                        Node::Leaf(mask, _) => {
                             child_mask[(n >> 6) as usize] |= bit;
                             leaf_masks.push(mask);
                         }
@@ -313,7 +321,7 @@ impl<'a> Plan<'a> {
                 .par_iter()
                 .map(|&b| {
                     let mut bytes = Vec::new();
-                    if let Err((mask, values)) = self.leaf(b) {
+                    if let Node::Leaf(mask, values) = self.node(b) {
                         put_mask(&mut bytes, &mask);
                         put_values(&mut bytes, &values);
                     }
