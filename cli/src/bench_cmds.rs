@@ -171,9 +171,9 @@ fn bench_sparse(args: BenchSparseArgs, ui: &Ui) -> Result<()> {
             "--occupancy {bad}: occupancies are fractions in (0, 1]"
         )));
     }
-    voxel_grid::budget::check_items::<[u8; 96]>(
+    voxel_grid::budget::check(
         format!("{} rays (--rays)", args.rays),
-        args.rays as u128,
+        args.rays as u128 * ground_truth::BYTES_PER_TRACED_RAY,
     )?;
     let res = args.res as usize;
     print_line(&format!(
@@ -367,9 +367,9 @@ fn bench_trace(args: BenchTraceArgs, ui: &Ui) -> Result<()> {
             )));
         }
     }
-    voxel_grid::budget::check_items::<[u8; 96]>(
+    voxel_grid::budget::check(
         format!("{} rays per scene (--rays)", args.rays),
-        args.rays as u128,
+        args.rays as u128 * ground_truth::BYTES_PER_TRACED_RAY,
     )?;
     print_line(&format!(
         "{} random rays per scene (from a sphere around the box towards uniform points inside it), median of {} runs\n",

@@ -135,6 +135,10 @@ impl TraceError {
     }
 }
 
+/// Bytes of memory the budget charges a ray being traced: the ray, its answer and their share of
+/// the batch's buffers.
+pub const BYTES_PER_TRACED_RAY: u128 = 96;
+
 /// The largest origin coordinate a [`Ray`] accepts, world units. Beyond it the distance from the
 /// origin to a grid (at most 3.4e38 from zero, f32 bounds) could overflow f64 along a slanted ray;
 /// within it every entry and exit distance of a box is finite.

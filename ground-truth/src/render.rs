@@ -156,7 +156,7 @@ pub fn render_with_progress(
     let band_rays = (pixels * per_pixel as u128).min(RAYS_PER_BAND as u128);
     voxel_grid::budget::check(
         format!("a {}x{} image", view.width, view.height),
-        pixels * 8 + band_rays * 96,
+        pixels * 8 + band_rays * crate::BYTES_PER_TRACED_RAY,
     )?;
     let per_row = (view.width * per_pixel).max(1);
     let band = (RAYS_PER_BAND / per_row).max(1);
