@@ -390,27 +390,17 @@ fn trace_names_the_bad_row() {
     let grid = cube_grid(&d);
     let out = d.join("out.csv");
     let out_s = out.to_str().unwrap();
-    for (name, body, mention) in [
-        (
-            "short.csv",
-            "ox,oy,oz,dx,dy,dz\n0,0,0,1,0,0\n0,0,0,1\n",
-            "line 3",
-        ),
-        (
-            "nan.csv",
-            "ox,oy,oz,dx,dy,dz\n0,0,0,1,0,0\n0,0,0,1,0,0\nnan,0,0,1,0,0\n",
-            "line 4",
-        ),
-        ("inf.csv", "ox,oy,oz,dx,dy,dz\n0,0,0,inf,0,0\n", "line 2"),
-        ("zero.csv", "ox,oy,oz,dx,dy,dz\n0,0,0,0,0,0\n", "zero"),
-        (
-            "text.csv",
-            "ox,oy,oz,dx,dy,dz\n0,0,zero,1,0,0\n",
-            "not a number",
-        ),
-        ("header.csv", "x,y,z\n", "header"),
+    // Each file is a header line, then rows.
+    let h = "ox,oy,oz,dx,dy,dz\n";
+    for (name, header, rows, mention) in [
+        ("short.csv", h, "0,0,0,1,0,0\n0,0,0,1\n", "line 3"),
+        ("nan.csv", h, "0,0,0,1,0,0\nnan,0,0,1,0,0\n", "line 3"),
+        ("inf.csv", h, "0,0,0,inf,0,0\n", "line 2"),
+        ("zero.csv", h, "0,0,0,0,0,0\n", "zero"),
+        ("text.csv", h, "0,0,zero,1,0,0\n", "not a number"),
+        ("header.csv", "x,y,z\n", "", "header"),
     ] {
-        let rays = write(&d, name, body.as_bytes());
+        let rays = write(&d, name, format!("{header}{rows}").as_bytes());
         let o = run(
             "trace",
             &[("--grid", &grid), ("--rays", &rays), ("--out", out_s)],

@@ -394,21 +394,18 @@ pub fn markdown(rows: &[Row]) -> String {
             number(r.map(|r| r.wmape), 3),
         ]
     };
+    let tau = |s: &Scores| [number(s.concordance, 3), number(s.wmape, 3)];
     for r in rows {
         let mut cells = vec![
             r.size.to_string(),
             r.family.clone(),
             r.model.count.to_string(),
-            number(r.model.concordance, 3),
-            number(r.model.wmape, 3),
-            number(r.model.occlusion_agreement, 3),
-            number(r.model.occlusion_f1, 3),
-            number(r.linear_code.concordance, 3),
-            number(r.linear_code.wmape, 3),
-            number(r.linear_code.occlusion_agreement, 3),
-            number(r.block_mean.concordance, 3),
-            number(r.block_mean.wmape, 3),
         ];
+        cells.extend(tau(&r.model));
+        cells.extend([r.model.occlusion_agreement, r.model.occlusion_f1].map(|m| number(m, 3)));
+        cells.extend(tau(&r.linear_code));
+        cells.push(number(r.linear_code.occlusion_agreement, 3));
+        cells.extend(tau(&r.block_mean));
         cells.extend(pair(r.uncorrelated_reference));
         cells.extend(pair(r.data_aware_reference));
         cells.extend(pair(r.paper));

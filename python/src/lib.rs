@@ -136,39 +136,65 @@ fn trace_with<'py>(
     Ok(results_array(py, &results))
 }
 
-/// Renders τ of an orthographic view with `estimator`, without the GIL: `(height, width)`
-/// float32, as `voxtau render` writes to EXR.
-#[allow(clippy::too_many_arguments)]
-fn render_with<'py>(
-    py: Python<'py>,
-    estimator: &(dyn ThroughputEstimator + Sync),
-    bounds: Bounds,
-    phi: f64,
-    theta: f64,
-    width: usize,
-    height: usize,
-    samples: usize,
-) -> PyResult<Bound<'py, PyArray2<f32>>> {
-    if !(phi.is_finite() && theta.is_finite()) {
-        return Err(bad(format!(
-            "angles phi {phi} and theta {theta} must be finite"
-        )));
-    }
-    if !(1..=MAX_IMAGE_EDGE).contains(&width) || !(1..=MAX_IMAGE_EDGE).contains(&height) {
-        return Err(bad(format!(
-            "image size {width}x{height}: both must be in 1..={MAX_IMAGE_EDGE}"
-        )));
-    }
-    if !(1..=16).contains(&samples) {
-        return Err(bad(format!("samples {samples} must lie in 1..=16")));
-    }
-    let view = OrthoView::new(bounds, phi.to_radians(), theta.to_radians(), width, height);
-    let image = py
-        .allow_threads(|| ground_truth::render::render(estimator, &view, samples))
-        .map_err(py_err)?;
-    Ok(Array2::from_shape_vec((height, width), image.tau)
-        .expect("one value per pixel")
-        .into_pyarray(py))
+/// `trace` and `render` on a class that answers rays, one Python API wherever it appears:
+/// `$this` is `self` in `$estimator` (how the class reaches its estimator) and `$bounds` (the
+/// box a view frames); `$what` says, in the docs, what answers.
+macro_rules! ray_methods {
+    ($class:ty, $what:literal, |$this:ident| $estimator:expr, $bounds:expr) => {
+        #[pymethods]
+        impl $class {
+            #[doc = concat!("Throughput of `rays` (`(n, 6)`: origin, direction) ", $what, ": ")]
+            #[doc = "an `(n, 3)` float64 array of τ, optical depth and occluded (0/1), the"]
+            #[doc = "answers of `voxtau trace`."]
+            fn trace<'py>(
+                &self,
+                py: Python<'py>,
+                rays: &Bound<'py, PyAny>,
+            ) -> PyResult<Bound<'py, PyArray2<f64>>> {
+                let $this = self;
+                trace_with(py, &*$estimator, rays)
+            }
+
+            #[doc = "τ of an orthographic view under a directional light from (φ, θ) degrees, "]
+            #[doc = concat!($what, ", as `voxtau render` computes it: a `(height, width)`")]
+            #[doc = "float32 array."]
+            #[pyo3(signature = (phi, theta, width, height, samples = 1))]
+            fn render<'py>(
+                &self,
+                py: Python<'py>,
+                phi: f64,
+                theta: f64,
+                width: usize,
+                height: usize,
+                samples: usize,
+            ) -> PyResult<Bound<'py, PyArray2<f32>>> {
+                let $this = self;
+                let estimator = &*$estimator;
+                if !(phi.is_finite() && theta.is_finite()) {
+                    return Err(bad(format!(
+                        "angles phi {phi} and theta {theta} must be finite"
+                    )));
+                }
+                if !(1..=MAX_IMAGE_EDGE).contains(&width) || !(1..=MAX_IMAGE_EDGE).contains(&height)
+                {
+                    return Err(bad(format!(
+                        "image size {width}x{height}: both must be in 1..={MAX_IMAGE_EDGE}"
+                    )));
+                }
+                if !(1..=16).contains(&samples) {
+                    return Err(bad(format!("samples {samples} must lie in 1..=16")));
+                }
+                let view =
+                    OrthoView::new($bounds, phi.to_radians(), theta.to_radians(), width, height);
+                let image = py
+                    .allow_threads(|| ground_truth::render::render(estimator, &view, samples))
+                    .map_err(py_err)?;
+                Ok(Array2::from_shape_vec((height, width), image.tau)
+                    .expect("one value per pixel")
+                    .into_pyarray(py))
+            }
+        }
+    };
 }
 
 /// A σ_t grid: `(nz, ny, nx)` voxels of extinction (1/world units) over an axis-aligned box,
@@ -301,42 +327,6 @@ impl Grid {
         .collect())
     }
 
-    /// Exact throughput of `rays` (`(n, 6)`: origin, direction): an `(n, 3)` float64 array of
-    /// τ, optical depth and occluded (0/1), the answers of `voxtau trace`.
-    fn trace<'py>(
-        &self,
-        py: Python<'py>,
-        rays: &Bound<'py, PyAny>,
-    ) -> PyResult<Bound<'py, PyArray2<f64>>> {
-        let tracer = self.exact_tracer()?;
-        trace_with(py, &*tracer, rays)
-    }
-
-    /// τ of an orthographic view under a directional light from (φ, θ) degrees, as
-    /// `voxtau render` computes it: a `(height, width)` float32 array.
-    #[pyo3(signature = (phi, theta, width, height, samples = 1))]
-    fn render<'py>(
-        &self,
-        py: Python<'py>,
-        phi: f64,
-        theta: f64,
-        width: usize,
-        height: usize,
-        samples: usize,
-    ) -> PyResult<Bound<'py, PyArray2<f32>>> {
-        let tracer = self.exact_tracer()?;
-        render_with(
-            py,
-            &*tracer,
-            self.inner.bounds(),
-            phi,
-            theta,
-            width,
-            height,
-            samples,
-        )
-    }
-
     fn __repr__(&self) -> String {
         let b = self.inner.bounds();
         format!(
@@ -348,6 +338,13 @@ impl Grid {
         )
     }
 }
+
+ray_methods!(
+    Grid,
+    "traced exactly",
+    |grid| grid.exact_tracer()?,
+    grid.inner.bounds()
+);
 
 impl Grid {
     /// The CLI's default exact tracer of however the grid is held (empty-space skipping chosen
@@ -529,40 +526,6 @@ impl Compositor {
         Ok(Compositor { built })
     }
 
-    /// Throughput of `rays` through the representation: `(n, 3)` float64, τ, optical depth,
-    /// occluded (0/1), the answers of `voxtau trace --method neural|linear`.
-    fn trace<'py>(
-        &self,
-        py: Python<'py>,
-        rays: &Bound<'py, PyAny>,
-    ) -> PyResult<Bound<'py, PyArray2<f64>>> {
-        trace_with(py, self.built.borrow_dependent(), rays)
-    }
-
-    /// τ of an orthographic view, as [`Grid::render`], through the representation.
-    #[pyo3(signature = (phi, theta, width, height, samples = 1))]
-    fn render<'py>(
-        &self,
-        py: Python<'py>,
-        phi: f64,
-        theta: f64,
-        width: usize,
-        height: usize,
-        samples: usize,
-    ) -> PyResult<Bound<'py, PyArray2<f32>>> {
-        let bounds = self.built.borrow_owner().grid.bounds();
-        render_with(
-            py,
-            self.built.borrow_dependent(),
-            bounds,
-            phi,
-            theta,
-            width,
-            height,
-            samples,
-        )
-    }
-
     /// What the representation holds: bricks, distinct latents, bytes (the representation's,
     /// the dense grid's, the decoder weights').
     #[getter]
@@ -582,6 +545,13 @@ impl Compositor {
         ])
     }
 }
+
+ray_methods!(
+    Compositor,
+    "through the representation",
+    |c| c.built.borrow_dependent(),
+    c.built.borrow_owner().grid.bounds()
+);
 
 /// The voxtau module.
 #[pymodule]

@@ -14,7 +14,7 @@
 //! The answers are the exact tracer's on the decoded voxels, bit for bit whatever the cache's
 //! size or eviction order (tested against the decoded sparse grid).
 
-use super::file::CODED;
+use super::file::{CODED, Header};
 use super::{CompactFile, VtxError};
 use ground_truth::{BrickTable, Ray, Skipping, Throughput, TraceError, Tracer};
 use rayon::prelude::*;
@@ -30,10 +30,11 @@ const POISON: u32 = 1;
 
 /// The bricks a cache holds, as the tracer reads them.
 pub(crate) struct ResidentBricks {
-    resolution: [usize; 3],
-    bounds: Bounds,
-    phase: [usize; 3],
+    /// The file's header: the lattice the bricks sit on.
+    header: Header,
+    /// Bricks along x, y, z (from the header, kept for the walk).
     bricks: [usize; 3],
+    /// Per lattice brick, its slot: 0 empty, [`POISON`] not resident.
     table: Vec<u32>,
     pool: Vec<f32>,
     /// Per lattice brick, whether it is not empty (from the index).
@@ -42,13 +43,13 @@ pub(crate) struct ResidentBricks {
 
 impl BrickTable for ResidentBricks {
     fn resolution(&self) -> [usize; 3] {
-        self.resolution
+        self.header.resolution
     }
     fn bounds(&self) -> Bounds {
-        self.bounds
+        self.header.bounds
     }
     fn phase(&self) -> [usize; 3] {
-        self.phase
+        self.header.phase
     }
     fn bricks_per_axis(&self) -> [usize; 3] {
         self.bricks
@@ -62,7 +63,8 @@ impl BrickTable for ResidentBricks {
 
     /// From the index: every cell overlapping a brick that is not empty may be occupied.
     fn occupied_bricks(&self, size: usize) -> Vec<bool> {
-        let per_axis = self.resolution.map(|n| n.div_ceil(size));
+        let (resolution, phase) = (self.header.resolution, self.header.phase);
+        let per_axis = resolution.map(|n| n.div_ceil(size));
         let mut out = vec![false; per_axis.iter().product()];
         let [nx, ny, nz] = self.bricks;
         for bz in 0..nz {
@@ -73,8 +75,8 @@ impl BrickTable for ResidentBricks {
                     }
                     let b = [bx, by, bz];
                     let cells: [std::ops::Range<usize>; 3] = std::array::from_fn(|a| {
-                        let first = (b[a] * BRICK).saturating_sub(self.phase[a]);
-                        let last = ((b[a] + 1) * BRICK - self.phase[a]).min(self.resolution[a]) - 1;
+                        let first = (b[a] * BRICK).saturating_sub(phase[a]);
+                        let last = ((b[a] + 1) * BRICK - phase[a]).min(resolution[a]) - 1;
                         first / size..last / size + 1
                     });
                     for z in cells[2].clone() {
@@ -152,9 +154,7 @@ impl CompactGrid {
             .collect();
         let occupied = file.index.classes.iter().map(|&c| c != 0).collect();
         let store = ResidentBricks {
-            resolution: header.resolution,
-            bounds: header.bounds,
-            phase: header.phase,
+            header: header.clone(),
             bricks: header.bricks(),
             table,
             pool,

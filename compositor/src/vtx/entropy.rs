@@ -11,7 +11,7 @@
 //! Decoding garbage never panics: the range decoder reports invalid data as an error, and every
 //! decoded integer is bounded by its binarisation.
 
-use constriction::stream::model::{DecoderModel, EncoderModel, EntropyModel};
+use constriction::stream::model::{DecoderModel, EncoderModel, EntropyModel, UniformModel};
 use constriction::stream::queue::{DefaultRangeDecoder, DefaultRangeEncoder};
 use constriction::stream::{Decode, Encode};
 use std::num::NonZeroU32;
@@ -60,39 +60,8 @@ impl DecoderModel<PRECISION> for BitProbability {
 }
 
 /// `bits` raw bits (1 ..= 16) as one symbol, each value equally likely.
-#[derive(Clone, Copy)]
-struct Uniform {
-    bits: u32,
-}
-
-impl EntropyModel<PRECISION> for Uniform {
-    type Symbol = u32;
-    type Probability = u32;
-}
-
-impl EncoderModel<PRECISION> for Uniform {
-    fn left_cumulative_and_probability(
-        &self,
-        symbol: impl std::borrow::Borrow<u32>,
-    ) -> Option<(u32, NonZeroU32)> {
-        let width = 1u32 << (PRECISION as u32 - self.bits);
-        Some((
-            *symbol.borrow() * width,
-            NonZeroU32::new(width).expect("bits ≤ 16"),
-        ))
-    }
-}
-
-impl DecoderModel<PRECISION> for Uniform {
-    fn quantile_function(&self, quantile: u32) -> (u32, u32, NonZeroU32) {
-        let shift = PRECISION as u32 - self.bits;
-        let symbol = quantile >> shift;
-        (
-            symbol,
-            symbol << shift,
-            NonZeroU32::new(1 << shift).expect("bits ≤ 16"),
-        )
-    }
+fn raw_symbol(bits: u32) -> UniformModel<u32, PRECISION> {
+    UniformModel::new(1 << bits)
 }
 
 /// An adaptive probability of a one: the mean of a fast and a slow running estimate.
@@ -167,9 +136,9 @@ impl Encoder {
         while left > 0 {
             let bits = left.min(16);
             left -= bits;
-            let symbol = ((value >> left) & ((1 << bits) - 1)) as u32;
+            let symbol = ((value >> left) & ((1 << bits) - 1)) as usize;
             self.coder
-                .encode_symbol(symbol, Uniform { bits })
+                .encode_symbol(symbol, raw_symbol(bits))
                 .expect("a uniform model gives every symbol a probability");
         }
     }
@@ -225,7 +194,7 @@ impl Decoder {
             left -= bits;
             let symbol = self
                 .coder
-                .decode_symbol(Uniform { bits })
+                .decode_symbol(raw_symbol(bits))
                 .map_err(|_| InvalidData)?;
             value = (value << bits) | symbol as u64;
         }
