@@ -215,12 +215,15 @@ impl CompactGrid {
     pub fn trace(&self, rays: &[Ray]) -> Result<Vec<Throughput>, VtxError> {
         let mut guard = self.lock();
         let (tracer, state) = &mut *guard;
+        if state.resident.len() == self.coded_chunks {
+            // Every brick is resident: the rays go to the tracer at once, so its threads balance
+            // over all of them rather than wait at the end of each batch.
+            return Ok(tracer.trace_rays(rays));
+        }
         let mut out = Vec::with_capacity(rays.len());
         let mut rest = rays;
         while !rest.is_empty() {
             if state.resident.len() == self.coded_chunks {
-                // Every brick is resident: the rest go to the tracer at once, so its threads
-                // balance over all of them rather than wait at the end of each batch.
                 out.extend(tracer.trace_rays(rest));
                 break;
             }
