@@ -143,7 +143,7 @@ macro_rules! ray_methods {
     ($class:ty, $what:literal, |$this:ident| $estimator:expr, $bounds:expr) => {
         #[pymethods]
         impl $class {
-            #[doc = concat!("Throughput of `rays` (`(n, 6)`: origin, direction) ", $what, ": ")]
+            #[doc = concat!("Throughput of `rays` (`(n, 6)`: origin, direction) ", $what, ":")]
             #[doc = "an `(n, 3)` float64 array of τ, optical depth and occluded (0/1), the"]
             #[doc = "answers of `voxtau trace`."]
             fn trace<'py>(
@@ -155,7 +155,7 @@ macro_rules! ray_methods {
                 trace_with(py, &*$estimator, rays)
             }
 
-            #[doc = "τ of an orthographic view under a directional light from (φ, θ) degrees, "]
+            #[doc = "τ of an orthographic view under a directional light from (φ, θ) degrees,"]
             #[doc = concat!($what, ", as `voxtau render` computes it: a `(height, width)`")]
             #[doc = "float32 array."]
             #[pyo3(signature = (phi, theta, width, height, samples = 1))]
