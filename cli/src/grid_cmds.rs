@@ -98,8 +98,9 @@ pub fn convert(args: ConvertArgs, ui: &Ui) -> Result<()> {
     let start = Instant::now();
     let format = io::GridFormat::from_path(&args.output)?;
     check_distinct(&[("INPUT", &args.input)], &[("OUTPUT", &args.output)])?;
+    // Held as read (dense, or sparse when large) and written without densifying.
+    let mut volume = read_volume(&args.input, &args.read, None)?;
     if format == io::GridFormat::Vtx {
-        let volume = read_volume(&args.input, &args.read, None)?;
         let sparse = volume.sparse()?;
         let (bytes, _) = compositor::vtx::encode(&sparse, compositor::vtx::Rate::Lossless)?;
         voxel_grid::files::write_atomically(&args.output, |w| {
@@ -114,9 +115,7 @@ pub fn convert(args: ConvertArgs, ui: &Ui) -> Result<()> {
         ui.say_with(|| describe(&sparse.summary()));
         return Ok(());
     }
-    // Held as read (dense, or sparse when large) and written without densifying; a `.vtx` is
-    // decoded once, for writing and describing.
-    let mut volume = read_volume(&args.input, &args.read, None)?;
+    // A `.vtx` is decoded once, for writing and describing.
     if let Volume::Compact(_) = volume {
         volume = Volume::Sparse(volume.sparse()?.into_owned());
     }

@@ -168,8 +168,6 @@ macro_rules! ray_methods {
                 height: usize,
                 samples: usize,
             ) -> PyResult<Bound<'py, PyArray2<f32>>> {
-                let $this = self;
-                let estimator = &*$estimator;
                 if !(phi.is_finite() && theta.is_finite()) {
                     return Err(bad(format!(
                         "angles phi {phi} and theta {theta} must be finite"
@@ -184,6 +182,8 @@ macro_rules! ray_methods {
                 if !(1..=16).contains(&samples) {
                     return Err(bad(format!("samples {samples} must lie in 1..=16")));
                 }
+                let $this = self;
+                let estimator = &*$estimator;
                 let view =
                     OrthoView::new($bounds, phi.to_radians(), theta.to_radians(), width, height);
                 let image = py

@@ -215,16 +215,18 @@ impl CompactGrid {
     pub fn trace(&self, rays: &[Ray]) -> Result<Vec<Throughput>, VtxError> {
         let mut guard = self.lock();
         let (tracer, state) = &mut *guard;
-        if state.resident.len() == self.coded_chunks {
-            // Every brick is resident: the rays go to the tracer at once, so its threads balance
-            // over all of them rather than wait at the end of each batch.
-            return Ok(tracer.trace_rays(rays));
-        }
-        let mut out = Vec::with_capacity(rays.len());
+        let mut out = Vec::new();
         let mut rest = rays;
         while !rest.is_empty() {
             if state.resident.len() == self.coded_chunks {
-                out.extend(tracer.trace_rays(rest));
+                // Every brick is resident: the rest go to the tracer at once, so its threads
+                // balance over all of them rather than wait at the end of each batch (and a call
+                // that needed no decoding returns the tracer's answers as they are).
+                let answers = tracer.trace_rays(rest);
+                if out.is_empty() {
+                    return Ok(answers);
+                }
+                out.extend(answers);
                 break;
             }
             let (batch, later) = rest.split_at(rest.len().min(BATCH));

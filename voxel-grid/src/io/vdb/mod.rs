@@ -997,7 +997,7 @@ fn sparse(source: &mut dyn Source, tree: &Tree) -> Result<SparseGrid, VdbError> 
 fn dense(source: &mut dyn Source, tree: &Tree) -> Result<VoxelGrid, VdbError> {
     let name = tree.name.as_str();
     let (lo, hi) = tree.active;
-    let res = [0, 1, 2].map(|i| (hi[i] - lo[i] + 1) as u64);
+    let res = tree.resolution();
     let count = tree.voxels();
     if count > crate::MAX_VOXELS as u128 {
         return Err(VdbError::Unsupported(format!(
@@ -1006,7 +1006,6 @@ fn dense(source: &mut dyn Source, tree: &Tree) -> Result<VoxelGrid, VdbError> {
             crate::MAX_VOXELS
         )));
     }
-    let res = res.map(|r| r as usize);
     crate::budget::check_items::<f32>("the .vdb grid's voxels", count)?;
     let mut sigma = vec![tree.background; count as usize];
     let index = |p: [i64; 3]| -> Option<usize> {
