@@ -7,7 +7,10 @@
 //! poison. Rays are traced in batches; before a batch, every chunk its rays cross (found from
 //! the tracer's own plane times, [`ground_truth::Tracer::cells_crossed`]) is made resident,
 //! evicting the least recently used chunks the batch does not need, and a batch that needs more
-//! than the cache holds is split. A walk reads a brick over a positive length only where the
+//! than the cache holds is split. Batches follow the rays' order (a view's rows) until a call
+//! starts decoding again chunks it had evicted; its remaining rays then go in batches of rays
+//! that enter the grid near each other, along a Hilbert curve, so a small cache decodes each
+//! chunk a few times rather than once per row. A walk reads a brick over a positive length only where the
 //! planner saw its chunk, so the poison is never summed; if it were (a bug), the ray's optical
 //! depth would be NaN, and the batch is refused as an internal failure rather than answered.
 //!
@@ -18,7 +21,7 @@ use super::file::{CODED, Header};
 use super::{CompactFile, VtxError};
 use ground_truth::{BrickTable, Ray, Skipping, Throughput, TraceError, Tracer};
 use rayon::prelude::*;
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::sync::Mutex;
 use voxel_grid::Bounds;
 use voxel_grid::sparse::{BRICK, BRICK_VOXELS};
@@ -102,6 +105,10 @@ struct CacheState {
     batch: u64,
     /// Chunks decoded so far (a chunk evicted and needed again counts twice).
     decoded: usize,
+    /// The chunks the current call to [`CompactGrid::trace`] has decoded, and how many times it
+    /// decoded one of them again.
+    decoded_in_call: HashSet<usize>,
+    decoded_again: usize,
 }
 
 /// A compact file traced exactly through a bounded cache of decoded bricks.
@@ -166,6 +173,8 @@ impl CompactGrid {
             free: (fixed as u32..(fixed + slots) as u32).rev().collect(),
             batch: 0,
             decoded: 0,
+            decoded_in_call: HashSet::new(),
+            decoded_again: 0,
         };
         let coded_chunks = file.index.chunks.iter().filter(|c| c.1 > 0).count();
         Ok(CompactGrid {
@@ -215,6 +224,8 @@ impl CompactGrid {
     pub fn trace(&self, rays: &[Ray]) -> Result<Vec<Throughput>, VtxError> {
         let mut guard = self.lock();
         let (tracer, state) = &mut *guard;
+        state.decoded_in_call.clear();
+        state.decoded_again = 0;
         let mut out = Vec::new();
         let mut rest = rays;
         while !rest.is_empty() {
@@ -230,10 +241,76 @@ impl CompactGrid {
                 break;
             }
             let (batch, later) = rest.split_at(rest.len().min(BATCH));
+            if state.decoded_again * 8 > state.decoded_in_call.len() {
+                // Consecutive rays keep needing chunks this call has already decoded and
+                // evicted: from here on, rays that enter the grid near each other go together.
+                out.extend(self.trace_coherently(tracer, state, rest)?);
+                break;
+            }
             self.trace_batch(tracer, state, batch, &mut out)?;
             rest = later;
         }
         Ok(out)
+    }
+
+    /// Traces `rays` in batches of rays that enter the grid near each other (see
+    /// [`CompactGrid::coherent_order`]), so a batch crosses few chunks and the next one finds
+    /// most of them still resident. Consecutive rays of a view are a band of its rows, each row
+    /// a sheet through the grid; when one band crosses more chunks than the cache holds, its
+    /// halves (fewer rows) need nearly the same chunks and each decodes them again, which can
+    /// cost several times the tracing itself.
+    fn trace_coherently(
+        &self,
+        tracer: &mut Tracer<ResidentBricks>,
+        state: &mut CacheState,
+        rays: &[Ray],
+    ) -> Result<Vec<Throughput>, VtxError> {
+        let order = Self::coherent_order(tracer, rays);
+        let mut out = vec![Throughput::CLEAR; rays.len()];
+        let mut batch = Vec::with_capacity(BATCH);
+        let mut answers = Vec::with_capacity(BATCH);
+        for keyed in order.chunks(BATCH) {
+            batch.clear();
+            batch.extend(keyed.iter().map(|&(_, i)| rays[i]));
+            answers.clear();
+            self.trace_batch(tracer, state, &batch, &mut answers)?;
+            for (&(_, i), answer) in keyed.iter().zip(&answers) {
+                out[i] = *answer;
+            }
+        }
+        Ok(out)
+    }
+
+    /// The indices of `rays` (with their sort keys) ordered by where each enters the grid: along
+    /// a Hilbert curve over cells of one chunk's edge (32 voxels), by the cell it enters; rays
+    /// that miss the grid first, ties in input order. Rays entering near each other along
+    /// similar directions cross mostly the same chunks.
+    fn coherent_order(tracer: &Tracer<ResidentBricks>, rays: &[Ray]) -> Vec<(u64, usize)> {
+        let header = &tracer.store().header;
+        let (lo, hi) = (header.bounds.min(), header.bounds.max());
+        let cells = header.resolution.map(|n| n.div_ceil(SPAN));
+        let bits = cells
+            .iter()
+            .map(|&n| usize::BITS - (n.max(2) - 1).leading_zeros())
+            .max()
+            .unwrap_or(1)
+            .min(21);
+        // Cells per world unit along each axis.
+        let scale = ground_truth::DVec3::from_array(cells.map(|n| n as f64)) / (hi - lo);
+        let mut keyed: Vec<(u64, usize)> = rays
+            .par_iter()
+            .enumerate()
+            .map(|(i, ray)| {
+                let key = ground_truth::clip_to_box(ray, lo, hi).map_or(0, |(t0, _)| {
+                    let at = ((ray.origin() + ray.direction() * t0 - lo) * scale).to_array();
+                    let cell = std::array::from_fn(|a| (at[a].max(0.0) as usize).min(cells[a] - 1));
+                    1 + hilbert_index(cell, bits)
+                });
+                (key, i)
+            })
+            .collect();
+        keyed.par_sort_unstable();
+        keyed
     }
 
     /// Traces `rays` after making the chunks they cross resident, splitting them when those do
@@ -383,10 +460,52 @@ impl CompactGrid {
                 slots.push((i, slot));
             }
             state.decoded += 1;
+            if !state.decoded_in_call.insert(c) {
+                state.decoded_again += 1;
+            }
             state.resident.insert(c, (slots, state.batch));
         }
         Ok(())
     }
+}
+
+/// The index of `cell` along a 3D Hilbert curve over a lattice of `2^bits` cells per axis
+/// (`bits` from 1 to 21; coordinates beyond are cut to their low bits, which only changes the
+/// order). Cells one step apart on the curve are neighbours in space, so a walk along it never
+/// jumps, unlike raster or Morton order. Skilling's construction ("Programming the Hilbert
+/// curve", 2004): undo the curve's rotations and reflections level by level, Gray-code the
+/// result, then interleave the axes' bits.
+fn hilbert_index(cell: [usize; 3], bits: u32) -> u64 {
+    let mask = (1u64 << bits) - 1;
+    let mut x = cell.map(|c| c as u64 & mask);
+    let mut q = 1u64 << (bits - 1);
+    while q > 1 {
+        let low = q - 1;
+        for i in 0..3 {
+            if x[i] & q != 0 {
+                x[0] ^= low;
+            } else {
+                let swap = (x[0] ^ x[i]) & low;
+                x[0] ^= swap;
+                x[i] ^= swap;
+            }
+        }
+        q >>= 1;
+    }
+    x[1] ^= x[0];
+    x[2] ^= x[1];
+    let mut flip = 0;
+    let mut q = 1u64 << (bits - 1);
+    while q > 1 {
+        if x[2] & q != 0 {
+            flip ^= q - 1;
+        }
+        q >>= 1;
+    }
+    let x = x.map(|v| v ^ flip);
+    (0..bits).rev().fold(0u64, |index, b| {
+        (0..3).fold(index, |index, a| (index << 1) | ((x[a] >> b) & 1))
+    })
 }
 
 /// An internal failure, as a source for [`TraceError::estimator`].
@@ -413,5 +532,100 @@ impl ground_truth::ThroughputEstimator for CompactGrid {
                 },
             ),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::hilbert_index;
+    use crate::vtx::{CompactFile, CompactGrid, Rate, encode};
+    use ground_truth::render::{OrthoView, view_rays};
+    use voxel_grid::sparse::SparseGrid;
+
+    #[test]
+    fn a_view_through_a_cache_smaller_than_one_row_needs_decodes_each_chunk_about_once() {
+        let dense = voxel_grid::generate::octave_cloud(128, 3.0, 43).unwrap();
+        let grid = SparseGrid::from_dense(&dense).unwrap();
+        let (bytes, _) = encode(&grid, Rate::Step(0.05)).unwrap();
+        let decoded = CompactFile::from_bytes(bytes.clone())
+            .unwrap()
+            .to_sparse()
+            .unwrap();
+        let file = CompactFile::from_bytes(bytes.clone()).unwrap();
+        let cache = CompactGrid::minimum_cache_bytes(&file);
+        let by_rows = CompactGrid::new(CompactFile::from_bytes(bytes).unwrap(), cache).unwrap();
+        let cached = CompactGrid::new(file, cache).unwrap();
+        let view = OrthoView::new(
+            grid.bounds(),
+            30f64.to_radians(),
+            60f64.to_radians(),
+            192,
+            192,
+        );
+        let rays = view_rays(&view, 1);
+        let got = cached.trace(&rays).unwrap();
+        let want = ground_truth::Tracer::build(&decoded, ground_truth::Skipping::Auto, None)
+            .unwrap()
+            .trace_rays(&rays);
+        for (i, (a, b)) in got.iter().zip(&want).enumerate() {
+            assert_eq!(
+                (a.tau.to_bits(), a.optical_depth.to_bits(), a.occluded),
+                (b.tau.to_bits(), b.optical_depth.to_bits(), b.occluded),
+                "ray {i}"
+            );
+        }
+        // The cache cannot hold the chunks one row of the view crosses (else the rows in order
+        // would decode each chunk about once anyway)...
+        let row = &rays[96 * 192..97 * 192];
+        let guard = cached.lock();
+        let row_slots: usize = cached
+            .chunks_needed(&guard.0, row)
+            .iter()
+            .map(|&c| cached.coded_in_chunk(c))
+            .sum();
+        drop(guard);
+        assert!(
+            row_slots > cached.slots,
+            "{row_slots} slots for a row, {}",
+            cached.slots
+        );
+        // Traced a row at a time, the rows' pieces evict each other's chunks; traced as one
+        // call, the view's rays go in an order that keeps a few chunks busy at a time.
+        for row in rays.chunks(192) {
+            by_rows.trace(row).unwrap();
+        }
+        let (decodes, row_decodes) = (cached.chunks_decoded(), by_rows.chunks_decoded());
+        assert!(
+            2 * decodes < row_decodes,
+            "{decodes} decodes for the view, {row_decodes} row by row, {} chunks",
+            cached.coded_chunks
+        );
+    }
+
+    #[test]
+    fn the_hilbert_order_visits_every_cell_once_each_next_to_the_last() {
+        for bits in 1..=4u32 {
+            let n = 1usize << bits;
+            let mut cells: Vec<(u64, [usize; 3])> = (0..n * n * n)
+                .map(|i| {
+                    let c = [i % n, (i / n) % n, i / (n * n)];
+                    (hilbert_index(c, bits), c)
+                })
+                .collect();
+            cells.sort_unstable();
+            for (k, (index, _)) in cells.iter().enumerate() {
+                assert_eq!(
+                    *index, k as u64,
+                    "bits {bits}: the indices are 0..n³ once each"
+                );
+            }
+            for pair in cells.windows(2) {
+                let (a, b) = (pair[0].1, pair[1].1);
+                let steps: usize = (0..3).map(|i| a[i].abs_diff(b[i])).sum();
+                assert_eq!(steps, 1, "bits {bits}: {a:?} then {b:?}");
+            }
+        }
+        // The top bits: a coordinate past the lattice is cut to it.
+        assert_eq!(hilbert_index([9, 1, 2], 3), hilbert_index([1, 1, 2], 3));
     }
 }
