@@ -120,6 +120,9 @@ pub struct CompactGrid {
     coded_chunks: usize,
 }
 
+/// Chunks decoded in parallel before their bricks go into the pool (at most 128 KB each).
+const DECODED_AT_ONCE: usize = 16;
+
 /// Rays traced between two looks at the cache.
 const BATCH: usize = 8192;
 
@@ -226,7 +229,7 @@ impl CompactGrid {
         let (tracer, state) = &mut *guard;
         state.decoded_in_call.clear();
         state.decoded_again = 0;
-        let mut out = Vec::new();
+        let mut out = Vec::with_capacity(rays.len());
         let mut rest = rays;
         while !rest.is_empty() {
             if state.resident.len() == self.coded_chunks {
@@ -244,7 +247,7 @@ impl CompactGrid {
             if state.decoded_again * 8 > state.decoded_in_call.len() {
                 // Consecutive rays keep needing chunks this call has already decoded and
                 // evicted: from here on, rays that enter the grid near each other go together.
-                out.extend(self.trace_coherently(tracer, state, rest)?);
+                self.trace_coherently(tracer, state, rest, &mut out)?;
                 break;
             }
             self.trace_batch(tracer, state, batch, &mut out)?;
@@ -253,9 +256,9 @@ impl CompactGrid {
         Ok(out)
     }
 
-    /// Traces `rays` in batches of rays that enter the grid near each other (see
-    /// [`CompactGrid::coherent_order`]), so a batch crosses few chunks and the next one finds
-    /// most of them still resident. Consecutive rays of a view are a band of its rows, each row
+    /// Traces `rays` onto the end of `out`, in batches of rays that enter the grid near each
+    /// other (see [`CompactGrid::coherent_order`]), so a batch crosses few chunks and the next
+    /// one finds most of them still resident. Consecutive rays of a view are a band of its rows, each row
     /// a sheet through the grid; when one band crosses more chunks than the cache holds, its
     /// halves (fewer rows) need nearly the same chunks and each decodes them again, which can
     /// cost several times the tracing itself.
@@ -264,28 +267,36 @@ impl CompactGrid {
         tracer: &mut Tracer<ResidentBricks>,
         state: &mut CacheState,
         rays: &[Ray],
-    ) -> Result<Vec<Throughput>, VtxError> {
-        let order = Self::coherent_order(tracer, rays);
-        let mut out = vec![Throughput::CLEAR; rays.len()];
+        out: &mut Vec<Throughput>,
+    ) -> Result<(), VtxError> {
+        let start = out.len();
+        out.resize(start + rays.len(), Throughput::CLEAR);
         let mut batch = Vec::with_capacity(BATCH);
         let mut answers = Vec::with_capacity(BATCH);
-        for keyed in order.chunks(BATCH) {
-            batch.clear();
-            batch.extend(keyed.iter().map(|&(_, i)| rays[i]));
-            answers.clear();
-            self.trace_batch(tracer, state, &batch, &mut answers)?;
-            for (&(_, i), answer) in keyed.iter().zip(&answers) {
-                out[i] = *answer;
+        // The order packs each ray's index in 32 bits.
+        for (part, part_rays) in rays.chunks(u32::MAX as usize).enumerate() {
+            let offset = start + part * u32::MAX as usize;
+            let order = Self::coherent_order(tracer, part_rays);
+            for keyed in order.chunks(BATCH) {
+                let index = |packed: u64| (packed & u64::from(u32::MAX)) as usize;
+                batch.clear();
+                batch.extend(keyed.iter().map(|&p| part_rays[index(p)]));
+                answers.clear();
+                self.trace_batch(tracer, state, &batch, &mut answers)?;
+                for (&p, answer) in keyed.iter().zip(&answers) {
+                    out[offset + index(p)] = *answer;
+                }
             }
         }
-        Ok(out)
+        Ok(())
     }
 
-    /// The indices of `rays` (with their sort keys) ordered by where each enters the grid: along
-    /// a Hilbert curve over cells of one chunk's edge (32 voxels), by the cell it enters; rays
-    /// that miss the grid first, ties in input order. Rays entering near each other along
-    /// similar directions cross mostly the same chunks.
-    fn coherent_order(tracer: &Tracer<ResidentBricks>, rays: &[Ray]) -> Vec<(u64, usize)> {
+    /// The rays (at most `u32::MAX` of them) ordered by where each enters the grid: along a
+    /// Hilbert curve over cells of one chunk's edge (32 voxels, coarser beyond 1024 cells along
+    /// an axis), by the cell it enters; rays that miss the grid first, ties in input order. Rays
+    /// entering near each other along similar directions cross mostly the same chunks. Each is
+    /// its sort key (below 2³¹) above its index (32 bits), 8 bytes a ray.
+    fn coherent_order(tracer: &Tracer<ResidentBricks>, rays: &[Ray]) -> Vec<u64> {
         let header = &tracer.store().header;
         let (lo, hi) = (header.bounds.min(), header.bounds.max());
         let cells = header.resolution.map(|n| n.div_ceil(SPAN));
@@ -293,24 +304,28 @@ impl CompactGrid {
             .iter()
             .map(|&n| usize::BITS - (n.max(2) - 1).leading_zeros())
             .max()
-            .unwrap_or(1)
-            .min(21);
+            .unwrap_or(1);
+        // At most 10 bits an axis, so a key (one more than a 30-bit index) fits in 31 bits.
+        let coarser = bits.saturating_sub(10);
+        let bits = bits - coarser;
         // Cells per world unit along each axis.
         let scale = ground_truth::DVec3::from_array(cells.map(|n| n as f64)) / (hi - lo);
-        let mut keyed: Vec<(u64, usize)> = rays
+        let mut order: Vec<u64> = rays
             .par_iter()
             .enumerate()
             .map(|(i, ray)| {
                 let key = ground_truth::clip_to_box(ray, lo, hi).map_or(0, |(t0, _)| {
                     let at = ((ray.origin() + ray.direction() * t0 - lo) * scale).to_array();
-                    let cell = std::array::from_fn(|a| (at[a].max(0.0) as usize).min(cells[a] - 1));
+                    let cell = std::array::from_fn(|a| {
+                        (at[a].max(0.0) as usize).min(cells[a] - 1) >> coarser
+                    });
                     1 + hilbert_index(cell, bits)
                 });
-                (key, i)
+                (key << 32) | i as u64
             })
             .collect();
-        keyed.par_sort_unstable();
-        keyed
+        order.par_sort_unstable();
+        order
     }
 
     /// Traces `rays` after making the chunks they cross resident, splitting them when those do
@@ -439,31 +454,35 @@ impl CompactGrid {
                 }
             }
         }
-        let decoded: Vec<_> = missing
-            .par_iter()
-            .map(|&c| {
-                let cc = voxel_grid::unflatten(c, dims);
-                self.file.decode_chunk(cc).map(|bricks| (c, bricks))
-            })
-            .collect::<Result<_, _>>()?;
-        let store = tracer.store_mut();
-        for (c, bricks) in decoded {
-            let mut slots = Vec::with_capacity(bricks.len());
-            for (i, voxels) in bricks {
-                let slot = state
-                    .free
-                    .pop()
-                    .expect("slots were freed for every missing brick");
-                store.pool[slot as usize * BRICK_VOXELS..][..BRICK_VOXELS]
-                    .copy_from_slice(&voxels[..]);
-                store.table[i] = slot;
-                slots.push((i, slot));
+        // A few chunks at a time, so the decoded bricks waiting for their slots stay small
+        // beside the cache.
+        for group in missing.chunks(DECODED_AT_ONCE) {
+            let decoded: Vec<_> = group
+                .par_iter()
+                .map(|&c| {
+                    let cc = voxel_grid::unflatten(c, dims);
+                    self.file.decode_chunk(cc).map(|bricks| (c, bricks))
+                })
+                .collect::<Result<_, _>>()?;
+            let store = tracer.store_mut();
+            for (c, bricks) in decoded {
+                let mut slots = Vec::with_capacity(bricks.len());
+                for (i, voxels) in bricks {
+                    let slot = state
+                        .free
+                        .pop()
+                        .expect("slots were freed for every missing brick");
+                    store.pool[slot as usize * BRICK_VOXELS..][..BRICK_VOXELS]
+                        .copy_from_slice(&voxels[..]);
+                    store.table[i] = slot;
+                    slots.push((i, slot));
+                }
+                state.decoded += 1;
+                if !state.decoded_in_call.insert(c) {
+                    state.decoded_again += 1;
+                }
+                state.resident.insert(c, (slots, state.batch));
             }
-            state.decoded += 1;
-            if !state.decoded_in_call.insert(c) {
-                state.decoded_again += 1;
-            }
-            state.resident.insert(c, (slots, state.batch));
         }
         Ok(())
     }
