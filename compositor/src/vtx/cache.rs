@@ -224,6 +224,14 @@ impl CompactGrid {
     }
 
     /// Throughput of each ray, in input order.
+    ///
+    /// Batches follow the rays' order while that decodes each chunk about once. Consecutive rays
+    /// of a view are a band of its rows, each row a sheet through the grid; when one band crosses
+    /// more chunks than the cache holds, its halves (fewer rows) need nearly the same chunks and
+    /// each decodes them again, which can cost several times the tracing itself. So once the call
+    /// has decoded again more than one in eight of the chunks it decoded, the rest go in batches
+    /// of rays that enter the grid near each other ([`CompactGrid::coherent_order`]): a batch
+    /// crosses few chunks, and the next one finds most of them still resident.
     pub fn trace(&self, rays: &[Ray]) -> Result<Vec<Throughput>, VtxError> {
         let mut guard = self.lock();
         let (tracer, state) = &mut *guard;
@@ -231,7 +239,7 @@ impl CompactGrid {
         state.decoded_again = 0;
         let mut out = Vec::with_capacity(rays.len());
         let mut rest = rays;
-        while !rest.is_empty() {
+        while !rest.is_empty() && state.decoded_again * 8 <= state.decoded_in_call.len() {
             if state.resident.len() == self.coded_chunks {
                 // Every brick is resident: the rest go to the tracer at once, so its threads
                 // balance over all of them rather than wait at the end of each batch (and a call
@@ -241,44 +249,20 @@ impl CompactGrid {
                     return Ok(answers);
                 }
                 out.extend(answers);
-                break;
+                return Ok(out);
             }
             let (batch, later) = rest.split_at(rest.len().min(BATCH));
-            if state.decoded_again * 8 > state.decoded_in_call.len() {
-                // Consecutive rays keep needing chunks this call has already decoded and
-                // evicted: from here on, rays that enter the grid near each other go together.
-                self.trace_coherently(tracer, state, rest, &mut out)?;
-                break;
-            }
             self.trace_batch(tracer, state, batch, &mut out)?;
             rest = later;
         }
-        Ok(out)
-    }
-
-    /// Traces `rays` onto the end of `out`, in batches of rays that enter the grid near each
-    /// other (see [`CompactGrid::coherent_order`]), so a batch crosses few chunks and the next
-    /// one finds most of them still resident. Consecutive rays of a view are a band of its rows, each row
-    /// a sheet through the grid; when one band crosses more chunks than the cache holds, its
-    /// halves (fewer rows) need nearly the same chunks and each decodes them again, which can
-    /// cost several times the tracing itself.
-    fn trace_coherently(
-        &self,
-        tracer: &mut Tracer<ResidentBricks>,
-        state: &mut CacheState,
-        rays: &[Ray],
-        out: &mut Vec<Throughput>,
-    ) -> Result<(), VtxError> {
         let start = out.len();
-        out.resize(start + rays.len(), Throughput::CLEAR);
-        let mut batch = Vec::with_capacity(BATCH);
-        let mut answers = Vec::with_capacity(BATCH);
+        out.resize(rays.len(), Throughput::CLEAR);
+        let (mut batch, mut answers) = (Vec::with_capacity(BATCH), Vec::with_capacity(BATCH));
         // The order packs each ray's index in 32 bits.
-        for (part, part_rays) in rays.chunks(u32::MAX as usize).enumerate() {
+        for (part, part_rays) in rest.chunks(u32::MAX as usize).enumerate() {
             let offset = start + part * u32::MAX as usize;
-            let order = Self::coherent_order(tracer, part_rays);
-            for keyed in order.chunks(BATCH) {
-                let index = |packed: u64| (packed & u64::from(u32::MAX)) as usize;
+            let index = |packed: u64| (packed & u64::from(u32::MAX)) as usize;
+            for keyed in Self::coherent_order(tracer, part_rays).chunks(BATCH) {
                 batch.clear();
                 batch.extend(keyed.iter().map(|&p| part_rays[index(p)]));
                 answers.clear();
@@ -288,7 +272,7 @@ impl CompactGrid {
                 }
             }
         }
-        Ok(())
+        Ok(out)
     }
 
     /// The rays (at most `u32::MAX` of them) ordered by where each enters the grid: along a
