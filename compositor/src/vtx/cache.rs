@@ -4,15 +4,15 @@
 //! The cache is a brick table ([`ground_truth::BrickTable`]) whose pool has a fixed number of
 //! slots: slot 0 is the empty brick, slot 1 is *poison* (every voxel NaN), then one slot per
 //! constant value, then the decoded bricks. A coded brick that is not resident points at the
-//! poison. Rays are traced in batches; before a batch, every chunk its rays cross (found from
-//! the tracer's own plane times, [`ground_truth::Tracer::cells_crossed`]) is made resident,
-//! evicting the least recently used chunks the batch does not need, and a batch that needs more
-//! than the cache holds is split. Batches follow the rays' order (a view's rows) until a call
-//! starts decoding again chunks it had evicted; its remaining rays then go in batches of rays
-//! that enter the grid near each other, along a Hilbert curve, so a small cache decodes each
-//! chunk a few times rather than once per row. A walk reads a brick over a positive length only where the
-//! planner saw its chunk, so the poison is never summed; if it were (a bug), the ray's optical
-//! depth would be NaN, and the batch is refused as an internal failure rather than answered.
+//! poison. Rays are traced in batches; before a batch, every chunk its rays cross (found from the
+//! tracer's own plane times, [`ground_truth::Tracer::cells_crossed`]) is made resident, evicting
+//! the least recently used chunks the batch does not need, and a batch that needs more than the
+//! cache holds is split. Batches follow the rays' order (a view's rows) until a call starts
+//! decoding again chunks it had evicted; its remaining rays then go in batches of rays that enter
+//! the grid near each other, along a Hilbert curve, so a small cache decodes each chunk a few times
+//! rather than once per row. A walk reads a brick over a positive length only where the planner saw
+//! its chunk, so the poison is never summed; if it were (a bug), the ray's optical depth would be
+//! NaN, and the batch is refused as an internal failure rather than answered.
 //!
 //! The answers are the exact tracer's on the decoded voxels, bit for bit whatever the cache's
 //! size or eviction order (tested against the decoded sparse grid).
