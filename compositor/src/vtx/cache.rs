@@ -546,7 +546,7 @@ mod tests {
     use voxel_grid::sparse::SparseGrid;
 
     #[test]
-    fn a_view_through_a_cache_smaller_than_one_row_needs_decodes_each_chunk_about_once() {
+    fn a_view_through_a_cache_smaller_than_one_row_decodes_under_half_what_its_rows_do() {
         let dense = voxel_grid::generate::octave_cloud(128, 3.0, 43).unwrap();
         let grid = SparseGrid::from_dense(&dense).unwrap();
         let (bytes, _) = encode(&grid, Rate::Step(0.05)).unwrap();
