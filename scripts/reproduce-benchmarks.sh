@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Reruns the benchmarks BENCHMARKS.md reports, into bench-out/ (a release build first). The
-# peers of the codec benchmark need `apt-get install libnanovdb-tools xz-utils zstd hyperfine time`;
+# peers of the codec benchmark need `apt-get install libnanovdb-tools xz-utils zstd zfp hyperfine time`
+# and `pip install pysz` (SZ3, for the `python3` on the PATH);
 # the meshes come from ../shared/models and scripts/test-meshes.py (NumPy). About an hour on a
 # 2-core machine; the cube-model training it does not rerun (see docs/models.md).
 set -euo pipefail

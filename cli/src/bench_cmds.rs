@@ -25,8 +25,9 @@ pub enum BenchCommand {
     /// Run time against error on one fixed set of rays: exact DDA with and without skipping,
     /// downsampled grids, early exit, and the neural compositor at several brick sizes.
     Tradeoff(BenchTradeoffArgs),
-    /// The compact file against the volume compressors (NanoVDB's quantised codecs zipped, xz,
-    /// zstd, OpenVDB) on one set of rays: bytes on disk against τ error, with a plot.
+    /// The compact file against the volume compressors (NanoVDB's quantised codecs zipped, the
+    /// error-bounded ZFP and SZ3, xz, zstd, OpenVDB) on one set of rays: bytes on disk against τ
+    /// error, with a plot.
     Codec(crate::bench_codec::BenchCodecArgs),
     /// The sparse walk against the dense one: exact rays/s on the same rays, same run, over
     /// octave clouds at several occupancies, with their memory and a check that the answers are

@@ -1,8 +1,9 @@
 //! `voxtau bench codec`: the compact file against the volume compressors a user already has, on
 //! one set of rays — bytes on disk, τ error, encode time.
 //!
-//! The peers are external programs (`nanovdb_convert`, `xz`, `zstd`) run on files this command
-//! writes; a missing program is skipped with the package that provides it, so the command runs
+//! The peers are external programs run on files this command writes: `nanovdb_convert`, `xz`,
+//! `zstd`, and the error-bounded float compressors ZFP (the `zfp` program) and SZ3 (`pysz`, run by
+//! `python3`). A missing program is skipped with the package that provides it, so the command runs
 //! (with voxtau's own rows) on a machine without them.
 
 use crate::shared::args::GridInput;
@@ -93,8 +94,34 @@ const NANOVDB_CODECS: [(&str, &[&str]); 6] = [
     ("fpN -a 0.5", &["--fpN", "-a", "0.5"]),
 ];
 
-/// What a peer needs installed.
-const INSTALL_HINT: &str = "apt-get install libnanovdb-tools xz-utils zstd";
+/// The absolute error bounds ZFP (`-a`) and SZ3 (`ABS`) are run at, as fractions of the grid's
+/// largest σ_t: from about NanoVDB fp4's error to below fp8's.
+const ERROR_BOUNDS: [f64; 6] = [0.1, 0.03, 0.01, 0.003, 0.001, 0.0003];
+
+/// What the peers need installed.
+pub const INSTALL_HINT: &str =
+    "apt-get install libnanovdb-tools xz-utils zstd zfp; pip install pysz";
+
+/// SZ3 through `pysz`: `python3 -c SZ3_SCRIPT raw nx ny nz bound packed back` compresses the raw
+/// f32 grid (x fastest) at the absolute bound into `packed` and decodes that file into `back`.
+const SZ3_SCRIPT: &str = "
+import sys
+try:
+    import numpy as np
+    from pysz import sz, szConfig, szErrorBoundMode
+except ImportError:
+    sys.exit('pysz is not installed (pip install pysz)')
+raw, nx, ny, nz, bound, packed, back = sys.argv[1:]
+shape = (int(nz), int(ny), int(nx))
+grid = np.fromfile(raw, dtype='<f4').reshape(shape)
+config = szConfig()
+config.errorBoundMode = szErrorBoundMode.ABS
+config.absErrorBound = float(bound)
+stream, _ = sz.compress(grid, config)
+stream.tofile(packed)
+decoded, _ = sz.decompress(np.fromfile(packed, dtype=np.uint8), np.float32, shape)
+decoded.astype('<f4').tofile(back)
+";
 
 pub fn run(args: BenchCodecArgs, ui: &Ui) -> Result<()> {
     let written: Vec<PathBuf> = CODEC_FILES.iter().map(|f| args.out.join(f)).collect();
@@ -234,6 +261,8 @@ pub fn measure(
         ui.say(format!("NanoVDB {name} done"));
     }
 
+    error_bounded_rows(grid, &files, &bench, &mut rows, &mut notes, ui)?;
+
     // voxtau: lossless, at error targets, and at each peer's bytes.
     let mut rates: Vec<(String, Rate)> = vec![("--lossless".to_owned(), Rate::Lossless)];
     rates.extend(
@@ -348,6 +377,108 @@ impl Bench<'_> {
             trace_seconds,
         })
     }
+}
+
+/// ZFP and SZ3 at each of [`ERROR_BOUNDS`]: the compressed file's size, decoded back by the same
+/// tool and traced exactly. Both bound each voxel's error, so a voxel that was 0 decodes to a
+/// small σ_t of either sign; a negative one is read as 0, as a renderer would.
+fn error_bounded_rows(
+    grid: &VoxelGrid,
+    files: &Path,
+    bench: &Bench,
+    rows: &mut Vec<CodecRow>,
+    notes: &mut Vec<String>,
+    ui: &Ui,
+) -> Result<()> {
+    let largest = grid.sigma_t().iter().fold(0.0f32, |m, &s| m.max(s)) as f64;
+    if largest <= 0.0 {
+        return Ok(());
+    }
+    let raw = files.join("grid.f32");
+    let bytes: Vec<u8> = grid
+        .sigma_t()
+        .iter()
+        .flat_map(|s| s.to_le_bytes())
+        .collect();
+    write_atomically(&raw, |w| w.write_all(&bytes))?;
+    drop(bytes);
+    let [nx, ny, nz] = grid.resolution().map(|n| n.to_string());
+    let back = files.join("decoded.f32");
+    let (raw_str, back_str) = (path_str(&raw)?, path_str(&back)?);
+    for (tool, program) in [("ZFP", "zfp"), ("SZ3", "python3")] {
+        for fraction in ERROR_BOUNDS {
+            let bound = format!("{:e}", fraction * largest);
+            let setting = format!("absolute error {fraction} × max σ_t");
+            let packed = files.join(format!("grid.{}{fraction}", tool.to_lowercase()));
+            let packed_str = path_str(&packed)?;
+            let start = Instant::now();
+            let ran = match tool {
+                "ZFP" => run_tool(
+                    program,
+                    &[
+                        "-q", "-h", "-f", "-3", &nx, &ny, &nz, "-a", &bound, "-i", raw_str, "-z",
+                        packed_str,
+                    ],
+                    None,
+                    None,
+                ),
+                _ => run_tool(
+                    program,
+                    &[
+                        "-c", SZ3_SCRIPT, raw_str, &nx, &ny, &nz, &bound, packed_str, back_str,
+                    ],
+                    None,
+                    None,
+                ),
+            };
+            if let Err(reason) = ran {
+                notes.push(format!("{tool} skipped: {reason}"));
+                break;
+            }
+            let seconds = start.elapsed().as_secs_f64();
+            if tool == "ZFP" {
+                run_tool(
+                    program,
+                    &["-q", "-h", "-z", packed_str, "-o", back_str],
+                    None,
+                    None,
+                )
+                .map_err(|reason| anyhow!("decoding {} back failed: {reason}", packed.display()))?;
+            }
+            let decoded = read_decoded(&back, grid)?;
+            rows.push(
+                bench.row(tool, &setting, (file_len(&packed)?, true), seconds, || {
+                    Ok(DdaTracer::with_options(&decoded, Skipping::Auto, None)?
+                        .trace_rays(bench.rays))
+                })?,
+            );
+            std::fs::remove_file(&back).ok();
+            ui.say(format!("{tool} {fraction} done"));
+        }
+    }
+    std::fs::remove_file(&raw).ok();
+    Ok(())
+}
+
+/// The grid a peer decoded into `path` (raw f32, `like`'s layout), negative and NaN σ_t read as 0.
+fn read_decoded(path: &Path, like: &VoxelGrid) -> Result<VoxelGrid> {
+    let bytes =
+        std::fs::read(path).with_context(|| format!("reading the decoded {}", path.display()))?;
+    if bytes.len() != like.sigma_t().len() * 4 {
+        return Err(anyhow!(
+            "{} holds {} bytes, not the {} of the grid's voxels",
+            path.display(),
+            bytes.len(),
+            like.sigma_t().len() * 4
+        )
+        .into());
+    }
+    let sigma: Vec<f32> = bytes
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]).max(0.0))
+        .map(|s| if s.is_finite() { s } else { 0.0 })
+        .collect();
+    Ok(VoxelGrid::new(like.resolution(), like.bounds(), sigma)?)
 }
 
 /// The built-in learned brick decoder at dense/25 and dense/50 (its codes' bytes in memory),
@@ -589,6 +720,8 @@ fn plot(r: &CodecReport, png: &Path, svg: &Path) -> Result<()> {
         "NanoVDB + zip",
         "lossless (xz, zstd, OpenVDB, dense)",
         "learned brick decoder (in memory)",
+        "ZFP",
+        "SZ3",
     ];
     let smallest = r
         .rows
@@ -601,6 +734,8 @@ fn plot(r: &CodecReport, png: &Path, svg: &Path) -> Result<()> {
         "voxtau .vtx" => 0,
         "NanoVDB + zip" => 1,
         "learned brick decoder" => 3,
+        "ZFP" => 4,
+        "SZ3" => 5,
         _ => 2,
     };
     // One "exact" label per series, at its smallest exact file.

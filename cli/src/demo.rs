@@ -126,13 +126,14 @@ pub fn run(args: DemoArgs, ui: &Ui) -> Result<()> {
         ui,
     )?;
     let text = format!(
-        "# voxtau demo\n\nScene: {} ({}).\n\n{}\n## Run time against error\n\nOn the 262,144 rays of a 512×512 view at (φ, θ) = (30°, 60°); errors against the exact DDA over the rays it finds occluded.\n\n{}\n## The compact file against the volume compressors\n\n`{}` is the scene at `voxtau encode --max-error 0.001`: {} bytes. The peers are measured when their tools are installed (`apt-get install libnanovdb-tools xz-utils zstd`); the plot is `codec/codec.png`.\n\n{}\n\nFiles: `view_*.png` (exact | learned bricks | linear code | both |error| heat maps with their colour bar, each panel labelled), `view_*_{{exact,neural,error}}.exr` (linear f32), `summary.json`, `tradeoff.json`, `codec/` (the files measured and their table), the grid itself and its compact file.\n",
+        "# voxtau demo\n\nScene: {} ({}).\n\n{}\n## Run time against error\n\nOn the 262,144 rays of a 512×512 view at (φ, θ) = (30°, 60°); errors against the exact DDA over the rays it finds occluded.\n\n{}\n## The compact file against the volume compressors\n\n`{}` is the scene at `voxtau encode --max-error 0.001`: {} bytes. The peers are measured when their tools are installed (`{}`); the plot is `codec/codec.png`.\n\n{}\n\nFiles: `view_*.png` (exact | learned bricks | linear code | both |error| heat maps with their colour bar, each panel labelled), `view_*_{{exact,neural,error}}.exr` (linear f32), `summary.json`, `tradeoff.json`, `codec/` (the files measured and their table), the grid itself and its compact file.\n",
         path.display(),
         description.lines().next().unwrap_or(""),
         markdown(&report),
         tradeoff_markdown(&rows),
         compact_path.display(),
         encoded.bytes,
+        crate::bench_codec::INSTALL_HINT,
         codec,
     );
     let report_path = args.out.join("report.md");

@@ -359,7 +359,7 @@ fn bench_codec_measures_the_files_it_writes_and_skips_missing_tools() {
     assert_eq!(row("learned brick decoder", "dense/25")["file"], false);
     row("voxtau .vtx", "--max-bytes");
     let notes = report["notes"].as_array().unwrap();
-    for tool in ["xz", "zstd", "NanoVDB fp4"] {
+    for tool in ["xz", "zstd", "NanoVDB fp4", "ZFP", "SZ3"] {
         assert!(
             notes.iter().any(|n| {
                 let n = n.as_str().unwrap();
@@ -370,5 +370,93 @@ fn bench_codec_measures_the_files_it_writes_and_skips_missing_tools() {
     }
     for f in ["codec.md", "codec.png", "codec.svg"] {
         assert!(out.join(f).metadata().unwrap().len() > 100, "{f}");
+    }
+}
+
+/// Whether `program` runs here (the peers are optional: not installed, their test has nothing to
+/// check).
+fn installed(program: &str, probe: &[&str]) -> bool {
+    std::process::Command::new(program)
+        .args(probe)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success())
+}
+
+#[test]
+fn bench_codec_traces_what_zfp_and_sz3_decode_back() {
+    let d = scratch("vtx-bench-codec-peers");
+    let probe = d.join("probe.f32");
+    std::fs::write(&probe, [0u8; 4]).unwrap();
+    let packed = d.join("probe.zfp");
+    let zfp = installed(
+        "zfp",
+        &[
+            "-q",
+            "-f",
+            "-1",
+            "1",
+            "-a",
+            "0.1",
+            "-i",
+            path(&probe),
+            "-z",
+            path(&packed),
+        ],
+    );
+    let sz3 = installed("python3", &["-c", "import pysz"]);
+    if !zfp && !sz3 {
+        eprintln!("neither zfp nor pysz is installed: nothing to check");
+        return;
+    }
+    let vol = mixed_grid(&d);
+    let out = d.join("codec");
+    let o = voxtau(&[
+        "-q",
+        "bench",
+        "codec",
+        "--grid",
+        path(&vol),
+        "--out",
+        path(&out),
+        "--view",
+        "24",
+        "--max-error",
+        "0.01",
+    ]);
+    assert_ok(&o);
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("codec.json")).unwrap()).unwrap();
+    let rows = report["rows"].as_array().unwrap();
+    let sizes: Vec<u64> = std::fs::read_dir(out.join("files"))
+        .unwrap()
+        .map(|e| e.unwrap().metadata().unwrap().len())
+        .collect();
+    for (tool, present) in [("ZFP", zfp), ("SZ3", sz3)] {
+        if !present {
+            continue;
+        }
+        let ours: Vec<&serde_json::Value> = rows.iter().filter(|r| r["tool"] == tool).collect();
+        assert_eq!(ours.len(), 6, "{tool}: {rows:?}");
+        let wmape = |r: &serde_json::Value| r["scores"]["wmape"].as_f64().unwrap();
+        for r in &ours {
+            // Each row is a file on disk, and the file at its bytes is measured beside it.
+            assert!(sizes.contains(&r["bytes"].as_u64().unwrap()), "{tool}: {r}");
+            assert!(rows.iter().any(|v| {
+                v["tool"] == "voxtau .vtx"
+                    && v["setting"]
+                        .as_str()
+                        .unwrap()
+                        .ends_with(&format!("{tool} {})", r["setting"].as_str().unwrap()))
+            }));
+        }
+        // Bounds from a tenth of the largest σ_t down to 0.0003 of it: the loosest file is the
+        // smallest, and the tightest is within 0.0003·σ_max per voxel, which over at most 40·√3
+        // voxels of σ_t ≤ 6 keeps τ within a few parts in a thousand.
+        let (loose, tight) = (ours[0], ours[5]);
+        assert!(loose["bytes"].as_u64() < tight["bytes"].as_u64(), "{tool}");
+        assert!(wmape(tight) < 5e-3, "{tool}: {}", wmape(tight));
+        assert!(wmape(loose) > wmape(tight), "{tool}");
     }
 }
