@@ -745,10 +745,20 @@ fn fuzz_vtx_files() {
     for g in &grids {
         let sparse = SparseGrid::from_dense(g).unwrap();
         corpus.push(vtx::encode(&sparse, Rate::Lossless).unwrap().0);
-        if let Ok((bytes, _)) = vtx::encode(&sparse, Rate::Step(0.05)) {
-            corpus.push(bytes);
+        // A fine step (chunks coded by causal prediction) and a coarse one (coarse to fine).
+        for step in [0.05, 4.0] {
+            if let Ok((bytes, _)) = vtx::encode(&sparse, Rate::Step(step)) {
+                corpus.push(bytes);
+            }
         }
     }
+    assert!(
+        corpus.iter().any(|b| {
+            let (_, _, interpolated) = CompactFile::from_bytes(b.clone()).unwrap().chunk_counts();
+            interpolated > 0
+        }),
+        "the corpus has no interpolated chunk"
+    );
     let rays: Vec<Ray> = (0..24)
         .map(|k| {
             let t = k as f64 * 0.37;

@@ -26,6 +26,8 @@
 use super::entropy::{Bit, Decoder, Encoder, IntegerModel, InvalidData, magnitude_context};
 use voxel_grid::sparse::{BRICK, BRICK_VOXELS};
 
+mod interpolate;
+
 /// Bricks per chunk edge.
 pub(crate) const CHUNK: usize = 4;
 /// Voxels per chunk edge.
@@ -137,7 +139,15 @@ pub(crate) struct ChunkCoder {
     palette_index: IntegerModel,
     /// Whether the last coded brick was full.
     last_full: bool,
+    /// Per chunk voxel: occupied, in a coded brick, and its value not yet coded (interpolated
+    /// chunks).
+    pub(crate) pending: Vec<bool>,
+    residuals_interpolated: IntegerModel,
 }
+
+/// σ_t an occupied voxel of an interpolated chunk holds in the buffer between its occupancy and
+/// its value (only "occupied" is read of it).
+const STAND_IN: f32 = 1.0;
 
 /// A brick of the chunk: its place (brick coordinates inside the chunk) and which of its voxels
 /// lie in the grid.
@@ -200,6 +210,8 @@ impl ChunkCoder {
             residuals: IntegerModel::new(RESIDUAL_CONTEXTS),
             palette_index: IntegerModel::new(4),
             last_full: false,
+            pending: vec![false; CHUNK_VOXELS],
+            residuals_interpolated: IntegerModel::new(interpolate::CONTEXTS),
         }
     }
 
@@ -214,6 +226,8 @@ impl ChunkCoder {
         self.residuals = IntegerModel::new(RESIDUAL_CONTEXTS);
         self.palette_index = IntegerModel::new(4);
         self.last_full = false;
+        self.pending.fill(false);
+        self.residuals_interpolated = IntegerModel::new(interpolate::CONTEXTS);
     }
 
     /// Runs `f` with this thread's coder, reset: chunks are decoded many at a time, and a fresh
@@ -364,6 +378,60 @@ impl ChunkCoder {
             Mode::Float => [false, true],
             Mode::Quantised => [true, false],
         }
+    }
+
+    /// Codes which of a brick's voxels are occupied, as [`ChunkCoder::encode_brick`] does (a flag
+    /// for a full brick, else a bit per voxel under its neighbours' context), and marks the
+    /// occupied ones pending, their values to be coded by the interpolated coder; `truth` gets
+    /// their σ_t (chunk-indexed).
+    pub(crate) fn encode_occupancy(
+        &mut self,
+        e: &mut Encoder,
+        place: &Place,
+        values: &[f32; BRICK_VOXELS],
+        truth: &mut [f32],
+    ) {
+        let mut full = true;
+        let _ = place.for_each(|v, _, _| {
+            full &= values[v] > 0.0;
+            Ok::<(), ()>(())
+        });
+        e.bit(&mut self.full[self.last_full as usize], full);
+        self.last_full = full;
+        let _ = place.for_each(|v, i, c| {
+            let occupied = values[v] > 0.0;
+            if !full {
+                let ctx = self.occupancy_context(i, c);
+                e.bit(&mut self.occupancy[ctx], occupied);
+            }
+            self.mark(i, occupied);
+            truth[i] = values[v];
+            Ok::<(), ()>(())
+        });
+    }
+
+    /// Decodes what [`ChunkCoder::encode_occupancy`] coded.
+    pub(crate) fn decode_occupancy(
+        &mut self,
+        d: &mut Decoder,
+        place: &Place,
+    ) -> Result<(), InvalidData> {
+        let full = d.bit(&mut self.full[self.last_full as usize])?;
+        self.last_full = full;
+        place.for_each(|_, i, c| {
+            let occupied = full || {
+                let ctx = self.occupancy_context(i, c);
+                d.bit(&mut self.occupancy[ctx])?
+            };
+            self.mark(i, occupied);
+            Ok(())
+        })
+    }
+
+    #[inline(always)]
+    fn mark(&mut self, i: usize, occupied: bool) {
+        self.sigma[i] = if occupied { STAND_IN } else { 0.0 };
+        self.pending[i] = occupied;
     }
 
     /// Codes one brick's voxels (`values`, 512, brick-local, x fastest; only those inside the

@@ -6,7 +6,7 @@
 //! | bytes | what |
 //! | --- | --- |
 //! | 8 | magic `VOXTAUvx` |
-//! | 2, 2 | format version (1), flags (0) |
+//! | 2, 2 | format version (2; files of version 1, which have no interpolated chunks, are read too), flags (0) |
 //! | 3 × 4 | resolution (voxels along x, y, z) |
 //! | 3, 1, 1, 3 | the brick lattice's phase, brick edge (8), chunk edge in bricks (4), zeros |
 //! | 6 × 8 | bounds `xmin ymin zmin xmax ymax zmax`, f64 |
@@ -33,8 +33,10 @@ use voxel_grid::sparse::{BRICK, SparseError};
 
 /// The file's first eight bytes.
 pub const MAGIC: &[u8; 8] = b"VOXTAUvx";
-/// The format version this build writes and reads.
-pub const VERSION: u16 = 1;
+/// The format version this build writes.
+pub const VERSION: u16 = 2;
+/// The oldest format version this build reads.
+pub const OLDEST_VERSION: u16 = 1;
 /// Bytes of the fixed part of the header (before the palette).
 const FIXED: usize = 8 + 4 + 12 + 8 + 48 + 8 + 16 + 8;
 
@@ -53,11 +55,16 @@ pub(crate) enum ChunkKind {
     /// zstd: for regular structures (a Menger sponge, say) whose repeats a dictionary coder finds
     /// and a voxel's neighbourhood does not predict.
     Zstd,
+    /// Quantised bricks: their occupancy, then their values coarse to fine, each a residual
+    /// against an interpolation of decoded voxels (`codec::interpolate`). From version 2.
+    Interpolated,
 }
 
 /// What the header says.
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) struct Header {
+    /// The format version the file was written in.
+    pub(crate) version: u16,
     pub(crate) resolution: [usize; 3],
     pub(crate) phase: [usize; 3],
     pub(crate) bounds: Bounds,
@@ -93,7 +100,7 @@ pub(crate) fn assemble(
             + chunks.iter().map(|c| c.1.len() + 4).sum::<usize>(),
     );
     out.extend_from_slice(MAGIC);
-    out.extend_from_slice(&VERSION.to_le_bytes());
+    out.extend_from_slice(&header.version.to_le_bytes());
     out.extend_from_slice(&0u16.to_le_bytes());
     for n in header.resolution {
         out.extend_from_slice(&(n as u32).to_le_bytes());
@@ -134,6 +141,7 @@ struct IndexModels {
     coded: [Bit; 4],
     constant: IntegerModel,
     kind: Bit,
+    interpolated: Bit,
     length: IntegerModel,
 }
 
@@ -144,6 +152,7 @@ impl IndexModels {
             coded: [Bit::default(); 4],
             constant: IntegerModel::new(1),
             kind: Bit::default(),
+            interpolated: Bit::default(),
             length: IntegerModel::new(1),
         }
     }
@@ -194,6 +203,9 @@ fn encode_index(header: &Header, classes: &[Class], chunks: &[(ChunkKind, Vec<u8
     }
     for (kind, c) in chunks {
         e.bit(&mut m.kind, *kind == ChunkKind::Zstd);
+        if *kind != ChunkKind::Zstd && header.version >= 2 {
+            e.bit(&mut m.interpolated, *kind == ChunkKind::Interpolated);
+        }
         m.length.encode(&mut e, 0, c.len() as i64);
     }
     e.finish()
@@ -232,7 +244,7 @@ pub(crate) fn read_header(
     let u64_at = |o: usize| u64::from_le_bytes(bytes[o..o + 8].try_into().expect("8 bytes"));
     let f64_at = |o: usize| f64::from_le_bytes(bytes[o..o + 8].try_into().expect("8 bytes"));
     let version = u16_at(8);
-    if version != VERSION {
+    if !(OLDEST_VERSION..=VERSION).contains(&version) {
         return Err(VtxError::UnsupportedVersion { version });
     }
     let palette_len = u32_at(FIXED - 8) as usize;
@@ -309,6 +321,7 @@ pub(crate) fn read_header(
     }
     Ok((
         Header {
+            version,
             resolution,
             phase,
             bounds,
@@ -381,6 +394,8 @@ pub(crate) fn decode_index(
         }
         let kind = if d.bit(&mut m.kind).map_err(invalid)? {
             ChunkKind::Zstd
+        } else if header.version >= 2 && d.bit(&mut m.interpolated).map_err(invalid)? {
+            ChunkKind::Interpolated
         } else {
             ChunkKind::Predicted
         };

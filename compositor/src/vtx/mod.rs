@@ -55,7 +55,8 @@ pub enum VtxError {
         found: Vec<u8>,
     },
     #[error(
-        "format version {version} is not supported (this build reads version {})",
+        "format version {version} is not supported (this build reads versions {} to {})",
+        file::OLDEST_VERSION,
         file::VERSION
     )]
     /// A format version this build does not read.
@@ -228,6 +229,7 @@ fn brick_coords(header: &Header, i: usize) -> [usize; 3] {
 /// One encode of `grid` at `params` (Δ = 0: lossless): the file and its mode counts.
 fn encode_once(grid: &SparseGrid, params: &Params, constants: &[f32]) -> (Vec<u8>, [usize; 3]) {
     let header = Header {
+        version: file::VERSION,
         resolution: grid.resolution(),
         phase: grid.phase(),
         bounds: grid.bounds(),
@@ -314,6 +316,15 @@ fn encode_chunk(
         }
     }
     let predicted = e.finish();
+    // A chunk of quantised bricks is also coded coarse to fine (`codec::interpolate`), and keeps
+    // whichever stream is shorter.
+    if counts[2] > 0
+        && counts[0] + counts[1] == 0
+        && let Some(interpolated) = encode_interpolated_chunk(grid, header, cc, &members)
+        && interpolated.len() < predicted.len()
+    {
+        return Some(((ChunkKind::Interpolated, interpolated), counts));
+    }
     // One byte a voxel holds 0 (empty) and 255 palette values: a full palette of 256 keeps the
     // predicted stream.
     if counts[0] > 0 && counts[1] + counts[2] == 0 && params.palette.len() <= u8::MAX as usize {
@@ -329,6 +340,49 @@ fn encode_chunk(
         }
     }
     Some(((ChunkKind::Predicted, predicted), counts))
+}
+
+/// The interpolated stream of chunk `cc` (bricks `members`, every coded one quantised): the
+/// constant bricks into the buffer, the coded bricks' occupancy, then their values coarse to
+/// fine. `None` where a residual is beyond what the coder codes.
+fn encode_interpolated_chunk(
+    grid: &SparseGrid,
+    header: &Header,
+    cc: [usize; 3],
+    members: &[usize],
+) -> Option<Vec<u8>> {
+    let mut coder = ChunkCoder::new();
+    let mut e = Encoder::new();
+    let places = chunk_places(header, cc, members);
+    for (b, place) in &places {
+        if let BrickContent::Constant(v) = grid.brick(*b) {
+            coder.fill(place, v, &header.params);
+        }
+    }
+    let mut truth = vec![0.0f32; codec::CHUNK_VOXELS];
+    for (b, place) in &places {
+        if let BrickContent::Voxels(values) = grid.brick(*b) {
+            coder.encode_occupancy(&mut e, place, values, &mut truth);
+        }
+    }
+    coder
+        .encode_interpolated(&mut e, &truth, header.params.step)
+        .then(|| e.finish())
+}
+
+/// The lattice coordinates and chunk places of bricks `members` of chunk `cc`.
+fn chunk_places(header: &Header, cc: [usize; 3], members: &[usize]) -> Vec<([usize; 3], Place)> {
+    members
+        .iter()
+        .map(|&i| {
+            let b = brick_coords(header, i);
+            let place = Place {
+                at: std::array::from_fn(|a| b[a] - CHUNK * cc[a]),
+                inside: inside(header, b),
+            };
+            (b, place)
+        })
+        .collect()
 }
 
 /// zstd's level for chunks of palette bricks (its slowest, strongest: they are small).
@@ -733,16 +787,27 @@ impl CompactFile {
         self.header.bricks()
     }
 
-    /// Chunks holding coded bricks, and how many of them zstd compressed.
-    pub fn chunk_counts(&self) -> (usize, usize) {
-        let coded = self.index.chunks.iter().filter(|c| c.1 > 0);
-        let zstd = self
+    /// Chunks holding coded bricks; how many of them zstd compressed; how many coded coarse to
+    /// fine (interpolated).
+    pub fn chunk_counts(&self) -> (usize, usize, usize) {
+        let coded: Vec<ChunkKind> = self
             .index
             .chunks
             .iter()
-            .filter(|c| c.1 > 0 && c.2 == ChunkKind::Zstd)
-            .count();
-        (coded.count(), zstd)
+            .filter(|c| c.1 > 0)
+            .map(|c| c.2)
+            .collect();
+        let count = |kind: ChunkKind| coded.iter().filter(|&&k| k == kind).count();
+        (
+            coded.len(),
+            count(ChunkKind::Zstd),
+            count(ChunkKind::Interpolated),
+        )
+    }
+
+    /// The format version the file was written in.
+    pub fn version(&self) -> u16 {
+        self.header.version
     }
 
     /// The palette of palette bricks (empty when there is none).
@@ -816,21 +881,45 @@ impl CompactFile {
         let header = &self.header;
         ChunkCoder::with_thread_coder(|coder| {
             let mut out = Vec::new();
-            for i in file::chunk_bricks(header, c) {
-                let b = brick_coords(header, i);
-                let place = Place {
-                    at: std::array::from_fn(|a| b[a] - CHUNK * c[a]),
-                    inside: inside(header, b),
-                };
-                match self.index.classes[i] {
-                    EMPTY => {}
-                    CODED => {
-                        coder
-                            .decode_brick(&mut d, &place, &header.params)
-                            .map_err(invalid)?;
-                        out.push((i, place));
+            if kind == ChunkKind::Interpolated {
+                if header.params.step <= 0.0 {
+                    return Err(VtxError::Corrupt {
+                        reason: format!("chunk {c:?} is interpolated in a file without a step"),
+                    });
+                }
+                let members: Vec<usize> = file::chunk_bricks(header, c).collect();
+                let places = chunk_places(header, c, &members);
+                for (&i, (_, place)) in members.iter().zip(&places) {
+                    if let k @ 2.. = self.index.classes[i] {
+                        coder.fill(place, header.constants[(k - 2) as usize], &header.params);
                     }
-                    k => coder.fill(&place, header.constants[(k - 2) as usize], &header.params),
+                }
+                for (&i, (_, place)) in members.iter().zip(&places) {
+                    if self.index.classes[i] == CODED {
+                        coder.decode_occupancy(&mut d, place).map_err(invalid)?;
+                        out.push((i, *place));
+                    }
+                }
+                coder
+                    .decode_interpolated(&mut d, header.params.step)
+                    .map_err(invalid)?;
+            } else {
+                for i in file::chunk_bricks(header, c) {
+                    let b = brick_coords(header, i);
+                    let place = Place {
+                        at: std::array::from_fn(|a| b[a] - CHUNK * c[a]),
+                        inside: inside(header, b),
+                    };
+                    match self.index.classes[i] {
+                        EMPTY => {}
+                        CODED => {
+                            coder
+                                .decode_brick(&mut d, &place, &header.params)
+                                .map_err(invalid)?;
+                            out.push((i, place));
+                        }
+                        k => coder.fill(&place, header.constants[(k - 2) as usize], &header.params),
+                    }
                 }
             }
             Ok(out
@@ -1066,6 +1155,116 @@ mod tests {
                 file.to_sparse().unwrap().to_dense().unwrap(),
                 grid.to_dense().unwrap()
             );
+        }
+    }
+
+    /// Every occupied voxel of `back` within the step of a lossy file of `grid`: `Δ/2` (and a
+    /// part in 10⁶ for rounding), or `(0, Δ]` where σ_t is below `Δ/2`; and the same voxels
+    /// occupied.
+    fn assert_within_the_step(grid: &SparseGrid, back: &SparseGrid, step: f64) {
+        let (want, got) = (grid.to_dense().unwrap(), back.to_dense().unwrap());
+        for (&w, &g) in want.sigma_t().iter().zip(got.sigma_t()) {
+            assert_eq!(w > 0.0, g > 0.0, "occupancy: {w} against {g}");
+            if w > 0.0 {
+                let error = (g as f64 - w as f64).abs();
+                assert!(
+                    error <= step / 2.0 * (1.0 + 1e-6) + w as f64 * 1e-6
+                        || ((w as f64) < step / 2.0 && g as f64 <= step * (1.0 + 1e-6)),
+                    "{w} read back as {g} at step {step}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn coarse_steps_code_smooth_media_coarse_to_fine_within_the_step() {
+        // A smooth cloud whose grid ends inside a chunk, with a constant block among its bricks.
+        let smooth = voxel_grid::generate::cloud(45, 6.0, 4).unwrap();
+        let dense = VoxelGrid::from_fn([45, 40, 37], Bounds::unit(), |[x, y, z]| {
+            if (8..16).contains(&x) && (8..16).contains(&y) && (16..24).contains(&z) {
+                4.0
+            } else {
+                smooth.sigma_t()[(z * 45 + y) * 45 + x]
+            }
+        })
+        .unwrap();
+        let grid = SparseGrid::from_dense(&dense).unwrap();
+        let mut interpolated_at_some_step = false;
+        for step in [0.02, 0.2, 1.0, 3.0] {
+            let (bytes, report) = encode(&grid, Rate::Step(step)).unwrap();
+            assert!(report.quantised_bricks > 0);
+            let file = CompactFile::from_bytes(bytes).unwrap();
+            interpolated_at_some_step |= file.chunk_counts().2 > 0;
+            let back = file.to_sparse().unwrap();
+            assert_within_the_step(&grid, &back, step);
+            // Through the cache, the same voxels.
+            let cached = CompactGrid::new(file, 1 << 30).unwrap();
+            let rays = probe_lines(grid.bounds(), 256);
+            let want = ground_truth::Tracer::build(&back, ground_truth::Skipping::Auto, None)
+                .unwrap()
+                .trace_rays(&rays);
+            let got = cached.trace(&rays).unwrap();
+            assert!(
+                want.iter()
+                    .zip(&got)
+                    .all(|(a, b)| a.tau.to_bits() == b.tau.to_bits())
+            );
+        }
+        assert!(interpolated_at_some_step);
+    }
+
+    #[test]
+    fn version_1_files_are_read() {
+        // A version 1 file is a version 2 file without the index's interpolated flags: a
+        // lossless one (no chunk is interpolated) with its index written as version 1 wrote it.
+        let grid = cloud(40, 3);
+        let header_of = |bytes: &[u8]| file::read_header(bytes, bytes.len() as u64).unwrap().0;
+        let (bytes, _) = encode(&grid, Rate::Lossless).unwrap();
+        let file = CompactFile::from_bytes(bytes.clone()).unwrap();
+        assert_eq!(file.chunk_counts().2, 0);
+        let mut header = header_of(&bytes);
+        header.version = 1;
+        let classes = file.index.classes.clone();
+        let chunks: Vec<(ChunkKind, Vec<u8>)> = file
+            .index
+            .chunks
+            .iter()
+            .filter(|c| c.1 > 0)
+            .map(|&(offset, len, kind)| {
+                (
+                    kind,
+                    bytes[offset as usize..(offset + len as u64) as usize].to_vec(),
+                )
+            })
+            .collect();
+        let old = file::assemble(&header, &classes, &chunks);
+        assert_eq!(&old[8..10], &1u16.to_le_bytes());
+        let back = CompactFile::from_bytes(old).unwrap();
+        assert_eq!(back.version(), 1);
+        assert_eq!(
+            back.to_sparse().unwrap().to_dense().unwrap(),
+            file.to_sparse().unwrap().to_dense().unwrap()
+        );
+    }
+
+    #[test]
+    fn a_huge_constant_beside_quantised_bricks_still_codes_within_the_step() {
+        // A constant brick far beyond the quantised range predicts its neighbours' voxels: the
+        // coarse-to-fine coder must give way, not hang or write what does not decode.
+        let smooth = voxel_grid::generate::cloud(32, 6.0, 2).unwrap();
+        let dense = VoxelGrid::from_fn([32, 32, 32], Bounds::unit(), |[x, y, z]| {
+            if x < 8 && y < 8 && z < 8 {
+                1e30
+            } else {
+                smooth.sigma_t()[(z * 32 + y) * 32 + x].max(0.5)
+            }
+        })
+        .unwrap();
+        let grid = SparseGrid::from_dense(&dense).unwrap();
+        for step in [1e-3, 1.0] {
+            let (bytes, _) = encode(&grid, Rate::Step(step)).unwrap();
+            let back = CompactFile::from_bytes(bytes).unwrap().to_sparse().unwrap();
+            assert_within_the_step(&grid, &back, step);
         }
     }
 }
