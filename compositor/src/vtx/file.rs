@@ -178,6 +178,12 @@ fn index_contexts(
     (occupied, coded.min(3))
 }
 
+/// Whether the index flags which predicted chunks are interpolated: from version 2, in files
+/// with a quantisation step (a lossless file has no interpolated chunk, and spends no bit on it).
+fn interpolation_flags(header: &Header) -> bool {
+    header.version >= 2 && header.params.step > 0.0
+}
+
 fn encode_index(header: &Header, classes: &[Class], chunks: &[(ChunkKind, Vec<u8>)]) -> Vec<u8> {
     let mut e = Encoder::new();
     let mut m = IndexModels::new();
@@ -203,7 +209,7 @@ fn encode_index(header: &Header, classes: &[Class], chunks: &[(ChunkKind, Vec<u8
     }
     for (kind, c) in chunks {
         e.bit(&mut m.kind, *kind == ChunkKind::Zstd);
-        if *kind != ChunkKind::Zstd && header.version >= 2 {
+        if *kind != ChunkKind::Zstd && interpolation_flags(header) {
             e.bit(&mut m.interpolated, *kind == ChunkKind::Interpolated);
         }
         m.length.encode(&mut e, 0, c.len() as i64);
@@ -394,7 +400,7 @@ pub(crate) fn decode_index(
         }
         let kind = if d.bit(&mut m.kind).map_err(invalid)? {
             ChunkKind::Zstd
-        } else if header.version >= 2 && d.bit(&mut m.interpolated).map_err(invalid)? {
+        } else if interpolation_flags(header) && d.bit(&mut m.interpolated).map_err(invalid)? {
             ChunkKind::Interpolated
         } else {
             ChunkKind::Predicted

@@ -228,8 +228,19 @@ fn brick_coords(header: &Header, i: usize) -> [usize; 3] {
 
 /// One encode of `grid` at `params` (Δ = 0: lossless): the file and its mode counts.
 fn encode_once(grid: &SparseGrid, params: &Params, constants: &[f32]) -> (Vec<u8>, [usize; 3]) {
+    encode_in_version(grid, params, constants, file::VERSION)
+}
+
+/// [`encode_once`] in format `version` (from 1, which has no interpolated chunks, to
+/// [`file::VERSION`]).
+fn encode_in_version(
+    grid: &SparseGrid,
+    params: &Params,
+    constants: &[f32],
+    version: u16,
+) -> (Vec<u8>, [usize; 3]) {
     let header = Header {
-        version: file::VERSION,
+        version,
         resolution: grid.resolution(),
         phase: grid.phase(),
         bounds: grid.bounds(),
@@ -318,7 +329,8 @@ fn encode_chunk(
     let predicted = e.finish();
     // A chunk of quantised bricks is also coded coarse to fine (`codec::interpolate`), and keeps
     // whichever stream is shorter.
-    if counts[2] > 0
+    if header.version >= 2
+        && counts[2] > 0
         && counts[0] + counts[1] == 0
         && let Some(interpolated) = encode_interpolated_chunk(grid, header, cc, &members)
         && interpolated.len() < predicted.len()
@@ -1215,36 +1227,26 @@ mod tests {
 
     #[test]
     fn version_1_files_are_read() {
-        // A version 1 file is a version 2 file without the index's interpolated flags: a
-        // lossless one (no chunk is interpolated) with its index written as version 1 wrote it.
+        // The same lossy grid written in version 1 (no interpolated chunk, no index flags for
+        // them) and in version 2, where coarse-to-fine chunks make it smaller.
         let grid = cloud(40, 3);
-        let header_of = |bytes: &[u8]| file::read_header(bytes, bytes.len() as u64).unwrap().0;
-        let (bytes, _) = encode(&grid, Rate::Lossless).unwrap();
-        let file = CompactFile::from_bytes(bytes.clone()).unwrap();
-        assert_eq!(file.chunk_counts().2, 0);
-        let mut header = header_of(&bytes);
-        header.version = 1;
-        let classes = file.index.classes.clone();
-        let chunks: Vec<(ChunkKind, Vec<u8>)> = file
-            .index
-            .chunks
-            .iter()
-            .filter(|c| c.1 > 0)
-            .map(|&(offset, len, kind)| {
-                (
-                    kind,
-                    bytes[offset as usize..(offset + len as u64) as usize].to_vec(),
-                )
-            })
-            .collect();
-        let old = file::assemble(&header, &classes, &chunks);
+        let params = Params {
+            step: 0.3,
+            palette: Vec::new(),
+        };
+        let constants = constants_of(&grid);
+        let (old, _) = encode_in_version(&grid, &params, &constants, 1);
+        let (new, _) = encode_in_version(&grid, &params, &constants, 2);
         assert_eq!(&old[8..10], &1u16.to_le_bytes());
-        let back = CompactFile::from_bytes(old).unwrap();
-        assert_eq!(back.version(), 1);
-        assert_eq!(
-            back.to_sparse().unwrap().to_dense().unwrap(),
-            file.to_sparse().unwrap().to_dense().unwrap()
+        let (old, new) = (
+            CompactFile::from_bytes(old).unwrap(),
+            CompactFile::from_bytes(new).unwrap(),
         );
+        assert_eq!((old.version(), old.chunk_counts().2), (1, 0));
+        assert!(new.chunk_counts().2 > 0 && new.len() < old.len());
+        let back = old.to_sparse().unwrap();
+        assert_within_the_step(&grid, &back, params.step);
+        assert_within_the_step(&grid, &new.to_sparse().unwrap(), params.step);
     }
 
     #[test]

@@ -94,13 +94,15 @@ impl ChunkCoder {
         c: [usize; 3],
         (level, axis, h): (usize, usize, usize),
         previous: Option<f64>,
-        mean: f64,
+        (sum, count): (f64, u64),
     ) -> (f64, usize) {
+        // The chunk's mean so far (1 before any voxel), for voxels with no known neighbour.
+        let mean = || if count > 0 { sum / count as f64 } else { 1.0 };
         let context = |both: bool, magnitude: u64| {
             (level * 2 + both as usize) * MAGNITUDES + magnitude_context(magnitude, MAGNITUDES)
         };
         if h == 0 {
-            return (previous.unwrap_or(mean), context(false, 0));
+            return (previous.unwrap_or_else(mean), context(false, 0));
         }
         let h = h as isize;
         let magnitude = |offset: isize| -> u64 {
@@ -128,16 +130,20 @@ impl ChunkCoder {
             (Some(v), None) | (None, Some(v)) => (v, context(false, m)),
             (None, None) => {
                 // The known voxels nearest across the other axes, else the chunk's mean so far.
-                let (mut sum, mut count) = (0.0, 0u32);
+                let (mut near, mut known) = (0.0, 0u32);
                 for a in 0..3 {
                     for offset in [-h, h, -2 * h, 2 * h] {
                         if let Some(v) = self.known_at(i, c, a, offset) {
-                            sum += v;
-                            count += 1;
+                            near += v;
+                            known += 1;
                         }
                     }
                 }
-                let prediction = if count > 0 { sum / count as f64 } else { mean };
+                let prediction = if known > 0 {
+                    near / known as f64
+                } else {
+                    mean()
+                };
                 (prediction, context(false, 0))
             }
         }
@@ -159,8 +165,8 @@ impl ChunkCoder {
             if !coded || !self.pending[i] {
                 return;
             }
-            let mean = if count > 0 { sum / count as f64 } else { 1.0 };
-            let (prediction, ctx) = self.interpolation(i, c, (level, axis, h), previous, mean);
+            let (prediction, ctx) =
+                self.interpolation(i, c, (level, axis, h), previous, (sum, count));
             let want = truth[i] as f64;
             let mut k = ((want - prediction) / step).round();
             let mut sigma = (prediction + k * step) as f32;
@@ -203,8 +209,8 @@ impl ChunkCoder {
             if failed || !self.pending[i] {
                 return;
             }
-            let mean = if count > 0 { sum / count as f64 } else { 1.0 };
-            let (prediction, ctx) = self.interpolation(i, c, (level, axis, h), previous, mean);
+            let (prediction, ctx) =
+                self.interpolation(i, c, (level, axis, h), previous, (sum, count));
             let Ok(k) = self.residuals_interpolated.decode(d, ctx) else {
                 failed = true;
                 return;
