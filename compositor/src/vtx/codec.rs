@@ -139,15 +139,12 @@ pub(crate) struct ChunkCoder {
     palette_index: IntegerModel,
     /// Whether the last coded brick was full.
     last_full: bool,
-    /// Per chunk voxel: occupied, in a coded brick, and its value not yet coded (interpolated
-    /// chunks).
-    pub(crate) pending: Vec<bool>,
     residuals_interpolated: IntegerModel,
 }
 
-/// σ_t an occupied voxel of an interpolated chunk holds in the buffer between its occupancy and
-/// its value (only "occupied" is read of it).
-const STAND_IN: f32 = 1.0;
+/// What the buffer holds for an occupied voxel of an interpolated chunk between its occupancy
+/// and its value: "pending" (below 0), and occupied to the occupancy contexts (not 0).
+const PENDING: f32 = -1.0;
 
 /// A brick of the chunk: its place (brick coordinates inside the chunk) and which of its voxels
 /// lie in the grid.
@@ -210,7 +207,6 @@ impl ChunkCoder {
             residuals: IntegerModel::new(RESIDUAL_CONTEXTS),
             palette_index: IntegerModel::new(4),
             last_full: false,
-            pending: vec![false; CHUNK_VOXELS],
             residuals_interpolated: IntegerModel::new(interpolate::CONTEXTS),
         }
     }
@@ -226,7 +222,6 @@ impl ChunkCoder {
         self.residuals = IntegerModel::new(RESIDUAL_CONTEXTS);
         self.palette_index = IntegerModel::new(4);
         self.last_full = false;
-        self.pending.fill(false);
         self.residuals_interpolated = IntegerModel::new(interpolate::CONTEXTS);
     }
 
@@ -269,13 +264,13 @@ impl ChunkCoder {
             // Every neighbour inside the chunk: no checks.
             let mut ctx = 0;
             for (bit, &(dz, dy, dx)) in OCCUPANCY_NEIGHBOURS.iter().enumerate() {
-                ctx |= ((self.sigma[i - (dz * SPAN + dy) * SPAN - dx] > 0.0) as usize) << bit;
+                ctx |= ((self.sigma[i - (dz * SPAN + dy) * SPAN - dx] != 0.0) as usize) << bit;
             }
             return ctx;
         }
         let occupied = |dz: usize, dy: usize, dx: usize| -> Option<bool> {
             (c[0] >= dx && c[1] >= dy && c[2] >= dz)
-                .then(|| self.sigma[i - (dz * SPAN + dy) * SPAN - dx] > 0.0)
+                .then(|| self.sigma[i - (dz * SPAN + dy) * SPAN - dx] != 0.0)
         };
         let stand_in = occupied(0, 0, 1)
             .or(occupied(0, 1, 0))
@@ -382,7 +377,7 @@ impl ChunkCoder {
 
     /// Codes which of a brick's voxels are occupied, as [`ChunkCoder::encode_brick`] does (a flag
     /// for a full brick, else a bit per voxel under its neighbours' context), and marks the
-    /// occupied ones pending, their values to be coded by the interpolated coder; `truth` gets
+    /// occupied ones pending ([`PENDING`]), their values to be coded by the interpolated coder; `truth` gets
     /// their σ_t (chunk-indexed).
     pub(crate) fn encode_occupancy(
         &mut self,
@@ -430,8 +425,7 @@ impl ChunkCoder {
 
     #[inline(always)]
     fn mark(&mut self, i: usize, occupied: bool) {
-        self.sigma[i] = if occupied { STAND_IN } else { 0.0 };
-        self.pending[i] = occupied;
+        self.sigma[i] = if occupied { PENDING } else { 0.0 };
     }
 
     /// Codes one brick's voxels (`values`, 512, brick-local, x fastest; only those inside the

@@ -74,7 +74,8 @@ impl ChunkCoder {
     /// σ_t of chunk voxel `i` if it is known (occupied and decoded, or in a constant brick).
     #[inline(always)]
     fn known(&self, i: usize) -> Option<f64> {
-        (self.sigma[i] > 0.0 && !self.pending[i]).then_some(self.sigma[i] as f64)
+        let sigma = self.sigma[i];
+        (sigma > 0.0).then_some(sigma as f64)
     }
 
     /// The neighbour of `c` at `offset` voxels along `axis`, if inside the chunk and known.
@@ -88,6 +89,7 @@ impl ChunkCoder {
     }
 
     /// The prediction of voxel `i` (coordinates `c`) in its pass, and its residual context.
+    #[inline(always)]
     fn interpolation(
         &self,
         i: usize,
@@ -162,7 +164,7 @@ impl ChunkCoder {
         let (mut sum, mut count, mut previous) = (0.0f64, 0u64, None);
         let mut coded = true;
         for_each_in_order(|i, c, level, axis, h| {
-            if !coded || !self.pending[i] {
+            if !coded || self.sigma[i] >= 0.0 {
                 return;
             }
             let (prediction, ctx) =
@@ -206,7 +208,7 @@ impl ChunkCoder {
         let (mut sum, mut count, mut previous) = (0.0f64, 0u64, None);
         let mut failed = false;
         for_each_in_order(|i, c, level, axis, h| {
-            if failed || !self.pending[i] {
+            if failed || self.sigma[i] >= 0.0 {
                 return;
             }
             let (prediction, ctx) =
@@ -229,7 +231,6 @@ impl ChunkCoder {
     #[inline(always)]
     fn finish_voxel(&mut self, i: usize, sigma: f32, k: i64) {
         self.sigma[i] = sigma;
-        self.pending[i] = false;
         self.magnitude[i] = magnitude_context(k.unsigned_abs(), 16) as u8;
     }
 }
