@@ -308,6 +308,29 @@ fn damaged_files_and_bad_options_exit_2_with_one_line() {
     );
 }
 
+/// `voxtau bench codec` of `vol` into `out` (24² rays a view, one error target) with `env`, and
+/// the report it writes.
+fn bench_codec(vol: &Path, out: &Path, env: &[(&str, &str)]) -> serde_json::Value {
+    let o = voxtau_with(
+        &[
+            "-q",
+            "bench",
+            "codec",
+            "--grid",
+            path(vol),
+            "--out",
+            path(out),
+            "--view",
+            "24",
+            "--max-error",
+            "0.01",
+        ],
+        env,
+    );
+    assert_ok(&o);
+    serde_json::from_slice(&std::fs::read(out.join("codec.json")).unwrap()).unwrap()
+}
+
 #[test]
 fn bench_codec_measures_the_files_it_writes_and_skips_missing_tools() {
     let d = scratch("vtx-bench-codec");
@@ -316,25 +339,7 @@ fn bench_codec_measures_the_files_it_writes_and_skips_missing_tools() {
     // No external tool on the PATH: the peers are skipped with what to install.
     let empty = d.join("no-tools");
     std::fs::create_dir_all(&empty).unwrap();
-    let o = voxtau_with(
-        &[
-            "-q",
-            "bench",
-            "codec",
-            "--grid",
-            path(&vol),
-            "--out",
-            path(&out),
-            "--view",
-            "24",
-            "--max-error",
-            "0.01",
-        ],
-        &[("PATH", path(&empty))],
-    );
-    assert_ok(&o);
-    let report: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(out.join("codec.json")).unwrap()).unwrap();
+    let report = bench_codec(&vol, &out, &[("PATH", path(&empty))]);
     let rows = report["rows"].as_array().unwrap();
     let row = |tool: &str, setting: &str| {
         rows.iter()
@@ -412,22 +417,7 @@ fn bench_codec_traces_what_zfp_and_sz3_decode_back() {
     }
     let vol = mixed_grid(&d);
     let out = d.join("codec");
-    let o = voxtau(&[
-        "-q",
-        "bench",
-        "codec",
-        "--grid",
-        path(&vol),
-        "--out",
-        path(&out),
-        "--view",
-        "24",
-        "--max-error",
-        "0.01",
-    ]);
-    assert_ok(&o);
-    let report: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(out.join("codec.json")).unwrap()).unwrap();
+    let report = bench_codec(&vol, &out, &[]);
     let rows = report["rows"].as_array().unwrap();
     let sizes: Vec<u64> = std::fs::read_dir(out.join("files"))
         .unwrap()

@@ -386,19 +386,10 @@ impl ChunkCoder {
         values: &[f32; BRICK_VOXELS],
         truth: &mut [f32],
     ) {
-        let mut full = true;
-        let _ = place.for_each(|v, _, _| {
-            full &= values[v] > 0.0;
-            Ok::<(), ()>(())
-        });
-        e.bit(&mut self.full[self.last_full as usize], full);
-        self.last_full = full;
+        let full = self.encode_full(e, place, values);
         let _ = place.for_each(|v, i, c| {
             let occupied = values[v] > 0.0;
-            if !full {
-                let ctx = self.occupancy_context(i, c);
-                e.bit(&mut self.occupancy[ctx], occupied);
-            }
+            self.encode_occupied(e, full, i, c, occupied);
             self.mark(i, occupied);
             truth[i] = values[v];
             Ok::<(), ()>(())
@@ -411,15 +402,64 @@ impl ChunkCoder {
         d: &mut Decoder,
         place: &Place,
     ) -> Result<(), InvalidData> {
-        let full = d.bit(&mut self.full[self.last_full as usize])?;
-        self.last_full = full;
+        let full = self.decode_full(d)?;
         place.for_each(|_, i, c| {
-            let occupied = full || {
-                let ctx = self.occupancy_context(i, c);
-                d.bit(&mut self.occupancy[ctx])?
-            };
+            let occupied = self.decode_occupied(d, full, i, c)?;
             self.mark(i, occupied);
             Ok(())
+        })
+    }
+
+    /// Codes whether every voxel of the brick inside the grid is occupied, and returns it.
+    fn encode_full(
+        &mut self,
+        e: &mut Encoder,
+        place: &Place,
+        values: &[f32; BRICK_VOXELS],
+    ) -> bool {
+        let mut full = true;
+        let _ = place.for_each(|v, _, _| {
+            full &= values[v] > 0.0;
+            Ok::<(), ()>(())
+        });
+        e.bit(&mut self.full[self.last_full as usize], full);
+        self.last_full = full;
+        full
+    }
+
+    fn decode_full(&mut self, d: &mut Decoder) -> Result<bool, InvalidData> {
+        let full = d.bit(&mut self.full[self.last_full as usize])?;
+        self.last_full = full;
+        Ok(full)
+    }
+
+    /// Codes whether chunk voxel `i` (coordinates `c`) is occupied: nothing in a full brick.
+    #[inline(always)]
+    fn encode_occupied(
+        &mut self,
+        e: &mut Encoder,
+        full: bool,
+        i: usize,
+        c: [usize; 3],
+        occupied: bool,
+    ) {
+        if !full {
+            let ctx = self.occupancy_context(i, c);
+            e.bit(&mut self.occupancy[ctx], occupied);
+        }
+    }
+
+    #[inline(always)]
+    fn decode_occupied(
+        &mut self,
+        d: &mut Decoder,
+        full: bool,
+        i: usize,
+        c: [usize; 3],
+    ) -> Result<bool, InvalidData> {
+        Ok(full || {
+            let ctx = self.occupancy_context(i, c);
+            d.bit(&mut self.occupancy[ctx])?
         })
     }
 
@@ -443,19 +483,10 @@ impl ChunkCoder {
         if !m0 {
             e.bit(&mut self.mode[1], m1);
         }
-        let mut full = true;
-        let _ = place.for_each(|v, _, _| {
-            full &= values[v] > 0.0;
-            Ok::<(), ()>(())
-        });
-        e.bit(&mut self.full[self.last_full as usize], full);
-        self.last_full = full;
+        let full = self.encode_full(e, place, values);
         let _ = place.for_each(|v, i, c| {
             let occupied = values[v] > 0.0;
-            if !full {
-                let ctx = self.occupancy_context(i, c);
-                e.bit(&mut self.occupancy[ctx], occupied);
-            }
+            self.encode_occupied(e, full, i, c, occupied);
             if !occupied {
                 self.sigma[i] = 0.0;
                 return Ok::<(), ()>(());
@@ -516,13 +547,9 @@ impl ChunkCoder {
         {
             return Err(InvalidData);
         }
-        let full = d.bit(&mut self.full[self.last_full as usize])?;
-        self.last_full = full;
+        let full = self.decode_full(d)?;
         place.for_each(|_, i, c| {
-            let occupied = full || {
-                let ctx = self.occupancy_context(i, c);
-                d.bit(&mut self.occupancy[ctx])?
-            };
+            let occupied = self.decode_occupied(d, full, i, c)?;
             if !occupied {
                 self.sigma[i] = 0.0;
                 return Ok(());
