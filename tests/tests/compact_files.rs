@@ -76,17 +76,16 @@ proptest! {
                 prop_assert_eq!(a, b, "voxel {}: occupancy changed", i);
                 continue;
             }
-            // Exact (a palette or constant brick), or the nearest multiple of the step, the
-            // smallest positive one for values below half a step.
-            let q = ((a as f64 / step).round()).max(1.0);
-            let nearest = (q * step) as f32;
+            // Exact (a palette or constant brick), or within half a step: a quantised value
+            // q·Δ, or a residual against an interpolation read back as prediction + k·Δ. A value
+            // below half a step may read back anywhere in (0, Δ], never as 0.
+            let (a64, b64) = (a as f64, b as f64);
+            let within_half = (a64 - b64).abs() <= step / 2.0 * (1.0 + 1e-6) + a64 * 1e-7;
+            let small = a64 < step / 2.0 && b64 <= step * (1.0 + 1e-6);
             prop_assert!(
-                a == b || b == nearest,
-                "voxel {}: σ {} decoded as {}, step {} (nearest multiple {})", i, a, b, step, nearest
+                a == b || within_half || small,
+                "voxel {}: σ {} decoded as {}, step {}", i, a, b, step
             );
-            if a as f64 >= step / 2.0 && a != b {
-                prop_assert!(((a as f64) - (b as f64)).abs() <= step / 2.0 * (1.0 + 1e-6) + (a as f64) * 1e-7);
-            }
         }
     }
 
