@@ -22,6 +22,10 @@
 //! Occupancy is one bit per voxel under a context of ten causal neighbours (after a flag for
 //! bricks whose voxels are all occupied); residuals are integers ([`IntegerModel`]) under the
 //! magnitude of the neighbours' residuals.
+//!
+//! A chunk whose coded bricks are all quantised may instead be coded coarse to fine
+//! ([`interpolate`]): the same occupancy, brick by brick, then every value as a residual against
+//! an interpolation of decoded voxels on both sides of it.
 
 use super::entropy::{Bit, Decoder, Encoder, IntegerModel, InvalidData, magnitude_context};
 use voxel_grid::sparse::{BRICK, BRICK_VOXELS};
