@@ -381,8 +381,8 @@ impl ChunkCoder {
 
     /// Codes which of a brick's voxels are occupied, as [`ChunkCoder::encode_brick`] does (a flag
     /// for a full brick, else a bit per voxel under its neighbours' context), and marks the
-    /// occupied ones pending ([`PENDING`]), their values to be coded by the interpolated coder; `truth` gets
-    /// their σ_t (chunk-indexed).
+    /// occupied ones [`PENDING`], their values to be coded by the interpolated coder; `truth`
+    /// gets their σ_t (chunk-indexed).
     pub(crate) fn encode_occupancy(
         &mut self,
         e: &mut Encoder,

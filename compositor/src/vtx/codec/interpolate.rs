@@ -8,7 +8,8 @@
 //! `2h`, along x, then y, then z. A voxel is predicted from its neighbours at `±h` along the
 //! axis of its pass (cubic through `±h` and `±3h` where all four are known, their mean where
 //! only the two are), and read back as `prediction + k·Δ` with `k` the rounded residual: an
-//! error of at most `Δ/2` (less than `Δ` where that would leave an occupied voxel at σ_t ≤ 0).
+//! error of at most `Δ/2`, or of at most `Δ` for σ_t below `Δ/2` where the rounded residual
+//! would leave the voxel at σ_t ≤ 0 (the next one up is coded: occupied voxels stay occupied).
 //!
 //! Why a second coding of the same quantised chunk: quantising σ_t itself (`q·Δ`) and
 //! predicting `q` causally is the better coder at fine steps, but at coarse ones it leaves
@@ -63,8 +64,8 @@ fn for_each_in_order(mut visit: impl FnMut(usize, [usize; 3], usize, usize, usiz
     }
 }
 
-/// Residuals at least this large are not coded (an [`IntegerModel`](crate::vtx::entropy::IntegerModel)
-/// codes magnitudes below 2³⁹).
+/// Residuals at least this large are not coded (an
+/// [`IntegerModel`](crate::vtx::entropy::IntegerModel) codes magnitudes below 2³⁹).
 const MAX_RESIDUAL: f64 = (1u64 << 37) as f64;
 
 /// Strides of the chunk buffer along x, y, z.
