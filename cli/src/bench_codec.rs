@@ -395,13 +395,7 @@ fn error_bounded_rows(
         return Ok(());
     }
     let raw = files.join("grid.f32");
-    let bytes: Vec<u8> = grid
-        .sigma_t()
-        .iter()
-        .flat_map(|s| s.to_le_bytes())
-        .collect();
-    write_atomically(&raw, |w| w.write_all(&bytes))?;
-    drop(bytes);
+    write_atomically(&raw, |w| voxel_grid::io::write_f32s(w, grid.sigma_t()))?;
     let [nx, ny, nz] = grid.resolution().map(|n| n.to_string());
     let back = files.join("decoded.f32");
     let (raw_str, back_str) = (path_str(&raw)?, path_str(&back)?);
@@ -411,39 +405,32 @@ fn error_bounded_rows(
             let setting = format!("absolute error {fraction} × max σ_t");
             let packed = files.join(format!("grid.{}{fraction}", tool.to_lowercase()));
             let packed_str = path_str(&packed)?;
-            let start = Instant::now();
-            let ran = match tool {
-                "ZFP" => run_tool(
-                    program,
-                    &[
+            // What writes the file, and what decodes it back (SZ3's script does both).
+            let (compress, decode): (Vec<&str>, Option<Vec<&str>>) = match tool {
+                "ZFP" => (
+                    vec![
                         "-q", "-h", "-f", "-3", &nx, &ny, &nz, "-a", &bound, "-i", raw_str, "-z",
                         packed_str,
                     ],
-                    None,
-                    None,
+                    Some(vec!["-q", "-h", "-z", packed_str, "-o", back_str]),
                 ),
-                _ => run_tool(
-                    program,
-                    &[
+                _ => (
+                    vec![
                         "-c", SZ3_SCRIPT, raw_str, &nx, &ny, &nz, &bound, packed_str, back_str,
                     ],
                     None,
-                    None,
                 ),
             };
-            if let Err(reason) = ran {
+            let start = Instant::now();
+            if let Err(reason) = run_tool(program, &compress, None, None) {
                 notes.push(format!("{tool} skipped: {reason}"));
                 break;
             }
             let seconds = start.elapsed().as_secs_f64();
-            if tool == "ZFP" {
-                run_tool(
-                    program,
-                    &["-q", "-h", "-z", packed_str, "-o", back_str],
-                    None,
-                    None,
-                )
-                .map_err(|reason| anyhow!("decoding {} back failed: {reason}", packed.display()))?;
+            if let Some(decode) = decode {
+                run_tool(program, &decode, None, None).map_err(|reason| {
+                    anyhow!("decoding {} back failed: {reason}", packed.display())
+                })?;
             }
             let decoded = read_decoded(&back, grid)?;
             rows.push(
@@ -462,22 +449,25 @@ fn error_bounded_rows(
 
 /// The grid a peer decoded into `path` (raw f32, `like`'s layout), negative and NaN σ_t read as 0.
 fn read_decoded(path: &Path, like: &VoxelGrid) -> Result<VoxelGrid> {
-    let bytes =
-        std::fs::read(path).with_context(|| format!("reading the decoded {}", path.display()))?;
-    if bytes.len() != like.sigma_t().len() * 4 {
+    let count = like.sigma_t().len();
+    let mut file = std::fs::File::open(path)
+        .with_context(|| format!("reading the decoded {}", path.display()))?;
+    let len = file
+        .metadata()
+        .with_context(|| format!("reading the size of {}", path.display()))?
+        .len();
+    if len != count as u64 * 4 {
         return Err(anyhow!(
-            "{} holds {} bytes, not the {} of the grid's voxels",
+            "{} holds {len} bytes, not the {} of the grid's voxels",
             path.display(),
-            bytes.len(),
-            like.sigma_t().len() * 4
+            count * 4
         )
         .into());
     }
-    let sigma: Vec<f32> = bytes
-        .chunks_exact(4)
-        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]).max(0.0))
-        .map(|s| if s.is_finite() { s } else { 0.0 })
-        .collect();
+    let mut sigma = voxel_grid::io::read_f32s(&mut file, count, path)?;
+    for s in &mut sigma {
+        *s = if s.is_finite() { s.max(0.0) } else { 0.0 };
+    }
     Ok(VoxelGrid::new(like.resolution(), like.bounds(), sigma)?)
 }
 

@@ -178,9 +178,10 @@ fn index_contexts(
     (occupied, coded.min(3))
 }
 
-/// Whether the index flags which predicted chunks are interpolated: from version 2, in files
-/// with a quantisation step (a lossless file has no interpolated chunk, and spends no bit on it).
-fn interpolation_flags(header: &Header) -> bool {
+/// Whether a file may hold interpolated chunks, and its index flags which ones are: from
+/// version 2, in files with a quantisation step (a lossless file has none, and spends no bit on
+/// them).
+pub(crate) fn interpolation_flags(header: &Header) -> bool {
     header.version >= 2 && header.params.step > 0.0
 }
 

@@ -300,12 +300,7 @@ fn encode_chunk(
     let mut e = Encoder::new();
     let params = &header.params;
     let mut counts = [0usize; 3];
-    for &i in &members {
-        let b = brick_coords(header, i);
-        let place = Place {
-            at: std::array::from_fn(|a| b[a] - CHUNK * cc[a]),
-            inside: inside(header, b),
-        };
+    for (b, place) in chunk_places(header, cc, &members) {
         match grid.brick(b) {
             BrickContent::Empty => {}
             BrickContent::Constant(v) => coder.fill(&place, v, params),
@@ -329,7 +324,7 @@ fn encode_chunk(
     let predicted = e.finish();
     // A chunk of quantised bricks is also coded coarse to fine (`codec::interpolate`), and keeps
     // whichever stream is shorter.
-    if header.version >= 2
+    if file::interpolation_flags(header)
         && counts[2] > 0
         && counts[0] + counts[1] == 0
         && let Some(interpolated) = encode_interpolated_chunk(grid, header, cc, &members)
@@ -893,14 +888,14 @@ impl CompactFile {
         let header = &self.header;
         ChunkCoder::with_thread_coder(|coder| {
             let mut out = Vec::new();
+            let members: Vec<usize> = file::chunk_bricks(header, c).collect();
+            let places = chunk_places(header, c, &members);
             if kind == ChunkKind::Interpolated {
                 if header.params.step <= 0.0 {
                     return Err(VtxError::Corrupt {
                         reason: format!("chunk {c:?} is interpolated in a file without a step"),
                     });
                 }
-                let members: Vec<usize> = file::chunk_bricks(header, c).collect();
-                let places = chunk_places(header, c, &members);
                 for (&i, (_, place)) in members.iter().zip(&places) {
                     if let k @ 2.. = self.index.classes[i] {
                         coder.fill(place, header.constants[(k - 2) as usize], &header.params);
@@ -916,21 +911,16 @@ impl CompactFile {
                     .decode_interpolated(&mut d, header.params.step)
                     .map_err(invalid)?;
             } else {
-                for i in file::chunk_bricks(header, c) {
-                    let b = brick_coords(header, i);
-                    let place = Place {
-                        at: std::array::from_fn(|a| b[a] - CHUNK * c[a]),
-                        inside: inside(header, b),
-                    };
+                for (&i, (_, place)) in members.iter().zip(&places) {
                     match self.index.classes[i] {
                         EMPTY => {}
                         CODED => {
                             coder
-                                .decode_brick(&mut d, &place, &header.params)
+                                .decode_brick(&mut d, place, &header.params)
                                 .map_err(invalid)?;
-                            out.push((i, place));
+                            out.push((i, *place));
                         }
-                        k => coder.fill(&place, header.constants[(k - 2) as usize], &header.params),
+                        k => coder.fill(place, header.constants[(k - 2) as usize], &header.params),
                     }
                 }
             }

@@ -460,8 +460,8 @@ pub(super) fn check_length(
 }
 
 /// Reads `count` little-endian `f32` values from the file's current position, straight into the
-/// returned buffer (in pieces of 1 MiB), after checking the memory budget.
-pub(super) fn read_f32s(file: &mut File, count: usize, path: &Path) -> Result<Vec<f32>, IoError> {
+/// returned buffer (in pieces of 1 MiB), after checking the memory budget. Errors name `path`.
+pub fn read_f32s(file: &mut File, count: usize, path: &Path) -> Result<Vec<f32>, IoError> {
     crate::budget::check_items::<f32>("the voxels", count as u128).map_err(|source| {
         IoError::Memory {
             path: path.to_owned(),
@@ -489,8 +489,9 @@ pub(super) fn grid_err(path: &Path) -> impl FnOnce(GridError) -> IoError + '_ {
     }
 }
 
-/// Writes σ_t values as little-endian f32, through the writer's buffer.
-pub(super) fn write_f32s(w: &mut impl Write, values: &[f32]) -> std::io::Result<()> {
+/// Writes σ_t values as little-endian f32, through the writer's buffer (a MiB at a time, never
+/// a copy of them all).
+pub fn write_f32s(w: &mut impl Write, values: &[f32]) -> std::io::Result<()> {
     let mut bytes = Vec::with_capacity(4 * values.len().min(1 << 18));
     for chunk in values.chunks(1 << 18) {
         bytes.clear();
