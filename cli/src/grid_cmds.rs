@@ -182,7 +182,7 @@ pub fn info(args: InfoArgs, _ui: &Ui) -> Result<()> {
 /// How a compact file is coded, in words.
 fn describe_compact(file: &compositor::vtx::CompactFile, summary: &GridSummary) -> String {
     let [bx, by, bz] = file.bricks_per_axis();
-    let (chunks, zstd, interpolated) = file.chunk_counts();
+    let chunks = file.chunk_counts();
     let quality = if file.step() > 0.0 {
         format!(
             "lossy: σ_t quantised at Δ = {:e} (1/world units) where not exact",
@@ -194,7 +194,7 @@ fn describe_compact(file: &compositor::vtx::CompactFile, summary: &GridSummary) 
     format!(
         "vtx format   version {}, {} bytes on disk ({:.1}× smaller than the dense f32 grid)\n\
          quality      {quality}\n\
-         bricks       {bx} x {by} x {bz} of 8³: {} coded, {} constant, the rest empty; {chunks} chunks of 4³ bricks ({zstd} zstd, {interpolated} interpolated)\n\
+         bricks       {bx} x {by} x {bz} of 8³: {} coded, {} constant, the rest empty; {} chunks of 4³ bricks ({} zstd of palette bytes, {} zstd of f32, {} interpolated)\n\
          palette      {}\n\
          decoder      none (no model weights)\n\
          decoded      {} bytes of bricks for a cache holding all of them",
@@ -203,6 +203,10 @@ fn describe_compact(file: &compositor::vtx::CompactFile, summary: &GridSummary) 
         summary.memory_bytes() as f64 / file.len().max(1) as f64,
         file.coded_bricks(),
         file.constant_bricks(),
+        chunks.coded,
+        chunks.zstd_palette,
+        chunks.zstd_float,
+        chunks.interpolated,
         match file.palette().len() {
             0 => "none".to_owned(),
             n => format!("{n} values"),

@@ -740,6 +740,12 @@ fn fuzz_vtx_files() {
             if z < 16 { 2.5 } else { (x + y) as f32 * 0.25 }
         })
         .unwrap(),
+        // A diagonal ramp with more values than a palette holds: its rows recur shifted, and
+        // its chunks are f32 compressed by zstd.
+        VoxelGrid::from_fn([40, 24, 20], Bounds::unit(), |[x, y, z]| {
+            (1.0 + 2.0 * x as f32 + y as f32 + z as f32 / 4.0) / 10.0
+        })
+        .unwrap(),
     ];
     let mut corpus = Vec::new();
     for g in &grids {
@@ -754,10 +760,21 @@ fn fuzz_vtx_files() {
     }
     assert!(
         corpus.iter().any(|b| {
-            let (_, _, interpolated) = CompactFile::from_bytes(b.clone()).unwrap().chunk_counts();
-            interpolated > 0
+            CompactFile::from_bytes(b.clone())
+                .unwrap()
+                .chunk_counts()
+                .interpolated
+                > 0
         }),
         "the corpus has no interpolated chunk"
+    );
+    assert!(
+        corpus.iter().any(|b| CompactFile::from_bytes(b.clone())
+            .unwrap()
+            .chunk_counts()
+            .zstd_float
+            > 0),
+        "the corpus has no zstd chunk of f32"
     );
     let rays: Vec<Ray> = (0..24)
         .map(|k| {

@@ -6,7 +6,7 @@
 //! | bytes | what |
 //! | --- | --- |
 //! | 8 | magic `VOXTAUvx` |
-//! | 2, 2 | format version (2; files of version 1, which have no interpolated chunks, are read too), flags (0) |
+//! | 2, 2 | format version (3; files of versions 1 and 2 are read too: version 1 has no interpolated chunks, neither has zstd chunks of f32 voxels), flags (0) |
 //! | 3 × 4 | resolution (voxels along x, y, z) |
 //! | 3, 1, 1, 3 | the brick lattice's phase, brick edge (8), chunk edge in bricks (4), zeros |
 //! | 6 × 8 | bounds `xmin ymin zmin xmax ymax zmax`, f64 |
@@ -34,7 +34,7 @@ use voxel_grid::sparse::{BRICK, SparseError};
 /// The file's first eight bytes.
 pub const MAGIC: &[u8; 8] = b"VOXTAUvx";
 /// The format version this build writes.
-pub const VERSION: u16 = 2;
+pub const VERSION: u16 = 3;
 /// The oldest format version this build reads.
 pub const OLDEST_VERSION: u16 = 1;
 /// Bytes of the fixed part of the header (before the palette).
@@ -58,6 +58,11 @@ pub(crate) enum ChunkKind {
     /// Quantised bricks: their occupancy, then their values coarse to fine, each a residual
     /// against an interpolation of decoded voxels (`codec::interpolate`). From version 2.
     Interpolated,
+    /// Exact bricks as the chunk's f32 σ_t in raster order (little endian, 0 where empty),
+    /// compressed by zstd: for fields whose values recur exactly along shifted rows (a linear
+    /// ramp, a centred Gaussian), which a dictionary coder finds and a causal prediction, which
+    /// leaves a few bits of residual per voxel, does not. From version 3.
+    FloatZstd,
 }
 
 /// What the header says.
@@ -142,6 +147,7 @@ struct IndexModels {
     constant: IntegerModel,
     kind: Bit,
     interpolated: Bit,
+    float: Bit,
     length: IntegerModel,
 }
 
@@ -153,6 +159,7 @@ impl IndexModels {
             constant: IntegerModel::new(1),
             kind: Bit::default(),
             interpolated: Bit::default(),
+            float: Bit::default(),
             length: IntegerModel::new(1),
         }
     }
@@ -185,6 +192,12 @@ pub(crate) fn interpolation_flags(header: &Header) -> bool {
     header.version >= 2 && header.params.step > 0.0
 }
 
+/// Whether a file may hold zstd chunks of f32 voxels, and its index says which zstd chunks
+/// are: from version 3.
+pub(crate) fn float_zstd_flags(header: &Header) -> bool {
+    header.version >= 3
+}
+
 fn encode_index(header: &Header, classes: &[Class], chunks: &[(ChunkKind, Vec<u8>)]) -> Vec<u8> {
     let mut e = Encoder::new();
     let mut m = IndexModels::new();
@@ -209,8 +222,11 @@ fn encode_index(header: &Header, classes: &[Class], chunks: &[(ChunkKind, Vec<u8
         }
     }
     for (kind, c) in chunks {
-        e.bit(&mut m.kind, *kind == ChunkKind::Zstd);
-        if *kind != ChunkKind::Zstd && interpolation_flags(header) {
+        let zstd = matches!(kind, ChunkKind::Zstd | ChunkKind::FloatZstd);
+        e.bit(&mut m.kind, zstd);
+        if zstd && float_zstd_flags(header) {
+            e.bit(&mut m.float, *kind == ChunkKind::FloatZstd);
+        } else if !zstd && interpolation_flags(header) {
             e.bit(&mut m.interpolated, *kind == ChunkKind::Interpolated);
         }
         m.length.encode(&mut e, 0, c.len() as i64);
@@ -400,7 +416,11 @@ pub(crate) fn decode_index(
             continue;
         }
         let kind = if d.bit(&mut m.kind).map_err(invalid)? {
-            ChunkKind::Zstd
+            if float_zstd_flags(header) && d.bit(&mut m.float).map_err(invalid)? {
+                ChunkKind::FloatZstd
+            } else {
+                ChunkKind::Zstd
+            }
         } else if interpolation_flags(header) && d.bit(&mut m.interpolated).map_err(invalid)? {
             ChunkKind::Interpolated
         } else {

@@ -332,6 +332,19 @@ fn encode_chunk(
     {
         return Some(((ChunkKind::Interpolated, interpolated), counts));
     }
+    // Exact bricks whose values recur are also compressed as raw f32 by zstd. zstd is slow
+    // beside the range coder, so only chunks where it can find repeats are tried.
+    if file::float_zstd_flags(header)
+        && counts[1] > 0
+        && counts[2] == 0
+        && values_recur(&coder.sigma)
+    {
+        let raw: Vec<u8> = coder.sigma.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let packed = zstd::bulk::compress(&raw, FLOAT_ZSTD_LEVEL).expect("zstd compresses bytes");
+        if packed.len() < predicted.len() {
+            return Some(((ChunkKind::FloatZstd, packed), counts));
+        }
+    }
     // One byte a voxel holds 0 (empty) and 255 palette values: a full palette of 256 keeps the
     // predicted stream.
     if counts[0] > 0 && counts[1] + counts[2] == 0 && params.palette.len() <= u8::MAX as usize {
@@ -394,6 +407,22 @@ fn chunk_places(header: &Header, cc: [usize; 3], members: &[usize]) -> Vec<([usi
 
 /// zstd's level for chunks of palette bricks (its slowest, strongest: they are small).
 const ZSTD_LEVEL: i32 = 19;
+/// zstd's level for chunks of f32 voxels (four times the bytes of a palette chunk).
+const FLOAT_ZSTD_LEVEL: i32 = 17;
+
+/// Whether a chunk's occupied voxels (σ_t, raster order) take at most half as many distinct
+/// values as there are of them: below that a dictionary coder has repeats to find.
+fn values_recur(sigma: &[f32]) -> bool {
+    let mut bits: Vec<u32> = sigma
+        .iter()
+        .filter(|&&v| v > 0.0)
+        .map(|v| v.to_bits())
+        .collect();
+    let occupied = bits.len();
+    bits.sort_unstable();
+    bits.dedup();
+    2 * bits.len() <= occupied
+}
 
 /// A voxel of a palette grid as one byte: 0 empty, `k + 1` for palette value `k`.
 fn palette_byte(palette: &[f32], v: f32) -> u8 {
@@ -690,6 +719,19 @@ enum Source {
     File(std::fs::File, PathBuf),
 }
 
+/// How many of a file's chunks (those holding coded bricks) are coded each way.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ChunkCounts {
+    /// Chunks holding coded bricks.
+    pub coded: usize,
+    /// Of them, palette bricks compressed by zstd.
+    pub zstd_palette: usize,
+    /// Exact f32 voxels compressed by zstd.
+    pub zstd_float: usize,
+    /// Quantised values coded coarse to fine.
+    pub interpolated: usize,
+}
+
 /// A compact file opened for reading: its header and index in memory, its chunks read and
 /// decoded on demand.
 pub struct CompactFile {
@@ -794,22 +836,22 @@ impl CompactFile {
         self.header.bricks()
     }
 
-    /// Chunks holding coded bricks; how many of them zstd compressed; how many coded coarse to
-    /// fine (interpolated).
-    pub fn chunk_counts(&self) -> (usize, usize, usize) {
-        let coded: Vec<ChunkKind> = self
-            .index
-            .chunks
-            .iter()
-            .filter(|c| c.1 > 0)
-            .map(|c| c.2)
-            .collect();
-        let count = |kind: ChunkKind| coded.iter().filter(|&&k| k == kind).count();
-        (
-            coded.len(),
-            count(ChunkKind::Zstd),
-            count(ChunkKind::Interpolated),
-        )
+    /// How the file's chunks holding coded bricks are coded.
+    pub fn chunk_counts(&self) -> ChunkCounts {
+        let mut counts = ChunkCounts::default();
+        for &(_, len, kind) in &self.index.chunks {
+            if len == 0 {
+                continue;
+            }
+            counts.coded += 1;
+            match kind {
+                ChunkKind::Predicted => {}
+                ChunkKind::Zstd => counts.zstd_palette += 1,
+                ChunkKind::FloatZstd => counts.zstd_float += 1,
+                ChunkKind::Interpolated => counts.interpolated += 1,
+            }
+        }
+        counts
     }
 
     /// The format version the file was written in.
@@ -881,8 +923,8 @@ impl CompactFile {
         let invalid = |_| VtxError::Corrupt {
             reason: format!("chunk {c:?} does not decode"),
         };
-        if kind == ChunkKind::Zstd {
-            return self.decode_zstd_chunk(c, data);
+        if matches!(kind, ChunkKind::Zstd | ChunkKind::FloatZstd) {
+            return self.decode_zstd_chunk(c, data, kind == ChunkKind::FloatZstd);
         }
         let mut d = Decoder::new(data).map_err(invalid)?;
         let header = &self.header;
@@ -947,18 +989,44 @@ impl CompactFile {
         })
     }
 
-    /// A chunk of palette bricks compressed by zstd.
-    fn decode_zstd_chunk(&self, c: [usize; 3], data: &[u8]) -> Result<Vec<DecodedBrick>, VtxError> {
+    /// A chunk compressed by zstd: palette bricks as one byte a voxel, or (`float`) exact bricks
+    /// as f32 voxels.
+    fn decode_zstd_chunk(
+        &self,
+        c: [usize; 3],
+        data: &[u8],
+        float: bool,
+    ) -> Result<Vec<DecodedBrick>, VtxError> {
         let header = &self.header;
         let corrupt = |what: &str| VtxError::Corrupt {
             reason: format!("chunk {c:?} {what}"),
         };
-        let bytes = zstd::bulk::decompress(data, codec::CHUNK_VOXELS)
+        let width = if float { 4 } else { 1 };
+        let bytes = zstd::bulk::decompress(data, width * codec::CHUNK_VOXELS)
             .map_err(|_| corrupt("does not decompress"))?;
-        if bytes.len() != codec::CHUNK_VOXELS {
+        if bytes.len() != width * codec::CHUNK_VOXELS {
             return Err(corrupt("decompresses to the wrong length"));
         }
         let palette = &header.params.palette;
+        let voxel = |k: usize| -> Result<f32, VtxError> {
+            if float {
+                let v = f32::from_le_bytes(bytes[4 * k..4 * k + 4].try_into().expect("4 bytes"));
+                // σ_t is finite and at least 0 (+0 where empty).
+                if v.is_finite() && v.is_sign_positive() {
+                    Ok(v)
+                } else {
+                    Err(corrupt(&format!("holds σ_t {v}")))
+                }
+            } else {
+                match bytes[k] {
+                    0 => Ok(0.0),
+                    k => palette
+                        .get(k as usize - 1)
+                        .copied()
+                        .ok_or_else(|| corrupt("names a value beyond the palette")),
+                }
+            }
+        };
         file::chunk_bricks(header, c)
             .filter(|&i| self.index.classes[i] == CODED)
             .map(|i| {
@@ -971,12 +1039,8 @@ impl CompactFile {
                         for x in r[0].0..r[0].1 {
                             let g = [x, y, z];
                             let cc: [usize; 3] = std::array::from_fn(|a| at[a] * BRICK + g[a]);
-                            let k = bytes[(cc[2] * codec::SPAN + cc[1]) * codec::SPAN + cc[0]];
-                            if k > 0 {
-                                voxels[(z * BRICK + y) * BRICK + x] = *palette
-                                    .get(k as usize - 1)
-                                    .ok_or_else(|| corrupt("names a value beyond the palette"))?;
-                            }
+                            voxels[(z * BRICK + y) * BRICK + x] =
+                                voxel((cc[2] * codec::SPAN + cc[1]) * codec::SPAN + cc[0])?;
                         }
                     }
                 }
@@ -1196,7 +1260,7 @@ mod tests {
             let (bytes, report) = encode(&grid, Rate::Step(step)).unwrap();
             assert!(report.quantised_bricks > 0);
             let file = CompactFile::from_bytes(bytes).unwrap();
-            interpolated_at_some_step |= file.chunk_counts().2 > 0;
+            interpolated_at_some_step |= file.chunk_counts().interpolated > 0;
             let back = file.to_sparse().unwrap();
             assert_within_the_step(&grid, &back, step);
             // Through the cache, the same voxels.
@@ -1232,11 +1296,114 @@ mod tests {
             CompactFile::from_bytes(old).unwrap(),
             CompactFile::from_bytes(new).unwrap(),
         );
-        assert_eq!((old.version(), old.chunk_counts().2), (1, 0));
-        assert!(new.chunk_counts().2 > 0 && new.len() < old.len());
+        assert_eq!((old.version(), old.chunk_counts().interpolated), (1, 0));
+        assert!(new.chunk_counts().interpolated > 0 && new.len() < old.len());
         let back = old.to_sparse().unwrap();
         assert_within_the_step(&grid, &back, params.step);
         assert_within_the_step(&grid, &new.to_sparse().unwrap(), params.step);
+    }
+
+    /// A diagonal ramp, whose rows recur shifted by a voxel, empty below `x = 5`.
+    fn ramp(n: [usize; 3]) -> SparseGrid {
+        let dense = VoxelGrid::from_fn(n, Bounds::unit(), |[x, y, z]| {
+            if x < 5 {
+                0.0
+            } else {
+                (1.0 + x as f32 + y as f32 / 2.0 + z as f32 / 4.0) / 10.0
+            }
+        })
+        .unwrap();
+        SparseGrid::from_dense(&dense).unwrap()
+    }
+
+    /// Every voxel of `b` has the bits of the voxel of `a`.
+    fn assert_bit_identical(a: &SparseGrid, b: &SparseGrid) {
+        let (a, b) = (a.to_dense().unwrap(), b.to_dense().unwrap());
+        assert_eq!(a.resolution(), b.resolution());
+        for (i, (x, y)) in a.sigma_t().iter().zip(b.sigma_t()).enumerate() {
+            assert_eq!(x.to_bits(), y.to_bits(), "voxel {i}");
+        }
+    }
+
+    #[test]
+    fn recurring_exact_values_are_compressed_by_zstd_and_read_back_bit_for_bit() {
+        // Chunks cut by the grid's edges too: 72 × 40 × 36 voxels.
+        let grid = ramp([72, 40, 36]);
+        let constants = constants_of(&grid);
+        let lossless = Params {
+            step: 0.0,
+            palette: Vec::new(),
+        };
+        let (new, _) = encode_in_version(&grid, &lossless, &constants, 3);
+        let (old, _) = encode_in_version(&grid, &lossless, &constants, 2);
+        let (new, old) = (
+            CompactFile::from_bytes(new).unwrap(),
+            CompactFile::from_bytes(old).unwrap(),
+        );
+        assert!(
+            new.chunk_counts().zstd_float > 0,
+            "{:?}",
+            new.chunk_counts()
+        );
+        assert_eq!(old.chunk_counts().zstd_float, 0);
+        // Causal prediction leaves bits of residual per voxel; zstd finds the shifted rows.
+        assert!(
+            4 * new.len() < old.len(),
+            "{} against {}",
+            new.len(),
+            old.len()
+        );
+        assert_bit_identical(&grid, &new.to_sparse().unwrap());
+        assert_bit_identical(&grid, &old.to_sparse().unwrap());
+        // And through the chunk cache, against the exact trace of the original grid.
+        let rays = probe_lines(grid.bounds(), 500);
+        let want = ground_truth::Tracer::build(&grid, ground_truth::Skipping::Auto, None)
+            .unwrap()
+            .trace_rays(&rays);
+        let cache = CompactGrid::minimum_cache_bytes(&new);
+        let got = CompactGrid::new(new, cache).unwrap().trace(&rays).unwrap();
+        for (a, b) in got.iter().zip(&want) {
+            assert_eq!(a.optical_depth.to_bits(), b.optical_depth.to_bits());
+        }
+    }
+
+    #[test]
+    fn a_zstd_chunk_of_f32_that_is_not_sigma_t_is_corrupt() {
+        // One coded 8³ brick; its chunk replaced by zstd-compressed f32 voxels of our making.
+        let grid = ramp([8, 8, 8]);
+        let good = CompactFile::from_bytes(encode(&grid, Rate::Lossless).unwrap().0).unwrap();
+        let with_voxel = |header: &Header, v: f32| {
+            let mut sigma = vec![0.0f32; codec::CHUNK_VOXELS];
+            sigma[(3 * codec::SPAN + 2) * codec::SPAN + 6] = 1.5;
+            sigma[(4 * codec::SPAN + 4) * codec::SPAN + 4] = v;
+            let raw: Vec<u8> = sigma.iter().flat_map(|v| v.to_le_bytes()).collect();
+            let chunk = (ChunkKind::FloatZstd, zstd::bulk::compress(&raw, 3).unwrap());
+            let file =
+                CompactFile::from_bytes(file::assemble(header, &good.index.classes, &[chunk]));
+            file.and_then(|f| f.to_sparse())
+        };
+        let back = with_voxel(&good.header, 0.25).unwrap().to_dense().unwrap();
+        assert_eq!(back.sigma_t()[(3 * 8 + 2) * 8 + 6], 1.5);
+        assert_eq!(back.sigma_t()[(4 * 8 + 4) * 8 + 4], 0.25);
+        assert_eq!(back.sigma_t().iter().filter(|&&v| v > 0.0).count(), 2);
+        for bad in [f32::NAN, f32::INFINITY, -1.0, -0.0] {
+            let err = with_voxel(&good.header, bad).unwrap_err();
+            assert!(
+                matches!(&err, VtxError::Corrupt { reason } if reason.contains("holds σ_t")),
+                "{bad}: {err}"
+            );
+            assert!(err.is_bad_input());
+        }
+        // A version 2 file has no such chunks: its zstd chunks are palette bytes.
+        let old = Header {
+            version: 2,
+            ..good.header.clone()
+        };
+        let err = with_voxel(&old, 0.25).unwrap_err();
+        assert!(
+            matches!(&err, VtxError::Corrupt { reason } if reason.contains("decompress")),
+            "{err}"
+        );
     }
 
     #[test]
