@@ -618,6 +618,7 @@ fn value_fallback(mode: Mode, params: &Params) -> i64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::vtx::entropy::Adaptation;
 
     fn place(at: [usize; 3]) -> Place {
         Place {
@@ -664,13 +665,13 @@ mod tests {
             ),
         ];
         let mut coder = ChunkCoder::new();
-        let mut e = Encoder::new();
+        let mut e = Encoder::new(Adaptation::Counting);
         for (p, values, mode) in &bricks {
             coder.encode_brick(&mut e, p, values, *mode, &params);
         }
         let bytes = e.finish();
         let mut decoder = ChunkCoder::new();
-        let mut d = Decoder::new(&bytes).unwrap();
+        let mut d = Decoder::new(&bytes, Adaptation::Counting).unwrap();
         for (p, values, mode) in &bricks {
             assert_eq!(decoder.decode_brick(&mut d, p, &params).unwrap(), *mode);
             for (v, local) in p.voxels() {

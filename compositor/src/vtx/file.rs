@@ -6,7 +6,7 @@
 //! | bytes | what |
 //! | --- | --- |
 //! | 8 | magic `VOXTAUvx` |
-//! | 2, 2 | format version (3; files of versions 1 and 2 are read too: version 1 has no interpolated chunks, neither has zstd chunks of f32 voxels), flags (0) |
+//! | 2, 2 | format version (3; files of versions 1 and 2 are read too: version 1 has no interpolated chunks, neither has zstd chunks of f32 voxels, and both adapt their models at fixed rates), flags (0) |
 //! | 3 × 4 | resolution (voxels along x, y, z) |
 //! | 3, 1, 1, 3 | the brick lattice's phase, brick edge (8), chunk edge in bricks (4), zeros |
 //! | 6 × 8 | bounds `xmin ymin zmin xmax ymax zmax`, f64 |
@@ -27,7 +27,7 @@
 
 use super::VtxError;
 use super::codec::{CHUNK, Params};
-use super::entropy::{Bit, Decoder, Encoder, IntegerModel};
+use super::entropy::{Adaptation, Bit, Decoder, Encoder, IntegerModel};
 use voxel_grid::Bounds;
 use voxel_grid::sparse::{BRICK, SparseError};
 
@@ -78,6 +78,11 @@ pub(crate) struct Header {
 }
 
 impl Header {
+    /// How the file's adaptive models adapt (by its version).
+    pub(crate) fn adaptation(&self) -> Adaptation {
+        Adaptation::of_version(self.version)
+    }
+
     /// Bricks along each axis.
     pub(crate) fn bricks(&self) -> [usize; 3] {
         std::array::from_fn(|a| (self.resolution[a] + self.phase[a]).div_ceil(BRICK))
@@ -199,7 +204,7 @@ pub(crate) fn float_zstd_flags(header: &Header) -> bool {
 }
 
 fn encode_index(header: &Header, classes: &[Class], chunks: &[(ChunkKind, Vec<u8>)]) -> Vec<u8> {
-    let mut e = Encoder::new();
+    let mut e = Encoder::new(header.adaptation());
     let mut m = IndexModels::new();
     let bricks = header.bricks();
     let mut last_constant = 0i64;
@@ -377,8 +382,8 @@ pub(crate) fn decode_index(
     voxel_grid::budget::check_items::<Class>("the brick index of a .vtx file", count)
         .map_err(|e| VtxError::Grid(SparseError::Memory(e)))?;
     let count = count as usize;
-    let mut d =
-        Decoder::new(bytes).map_err(|_| corrupt("the index is not whole words".to_owned()))?;
+    let mut d = Decoder::new(bytes, header.adaptation())
+        .map_err(|_| corrupt("the index is not whole words".to_owned()))?;
     let mut m = IndexModels::new();
     let mut classes = vec![EMPTY; count];
     let invalid = |_| corrupt("the brick index does not decode".to_owned());

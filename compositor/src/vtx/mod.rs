@@ -297,7 +297,7 @@ fn encode_chunk(
         return None;
     }
     let mut coder = ChunkCoder::new();
-    let mut e = Encoder::new();
+    let mut e = Encoder::new(header.adaptation());
     let params = &header.params;
     let mut counts = [0usize; 3];
     for (b, place) in chunk_places(header, cc, &members) {
@@ -372,7 +372,7 @@ fn encode_interpolated_chunk(
     members: &[usize],
 ) -> Option<Vec<u8>> {
     let mut coder = ChunkCoder::new();
-    let mut e = Encoder::new();
+    let mut e = Encoder::new(header.adaptation());
     let places = chunk_places(header, cc, members);
     for (b, place) in &places {
         if let BrickContent::Constant(v) = grid.brick(*b) {
@@ -926,8 +926,8 @@ impl CompactFile {
         if matches!(kind, ChunkKind::Zstd | ChunkKind::FloatZstd) {
             return self.decode_zstd_chunk(c, data, kind == ChunkKind::FloatZstd);
         }
-        let mut d = Decoder::new(data).map_err(invalid)?;
         let header = &self.header;
+        let mut d = Decoder::new(data, header.adaptation()).map_err(invalid)?;
         ChunkCoder::with_thread_coder(|coder| {
             let mut out = Vec::new();
             let members: Vec<usize> = file::chunk_bricks(header, c).collect();
@@ -1280,7 +1280,7 @@ mod tests {
     }
 
     #[test]
-    fn version_1_files_are_read() {
+    fn files_of_older_versions_are_read() {
         // The same lossy grid written in version 1 (no interpolated chunk, no index flags for
         // them) and in version 2, where coarse-to-fine chunks make it smaller.
         let grid = cloud(40, 3);
@@ -1301,6 +1301,16 @@ mod tests {
         let back = old.to_sparse().unwrap();
         assert_within_the_step(&grid, &back, params.step);
         assert_within_the_step(&grid, &new.to_sparse().unwrap(), params.step);
+        // Version 3's models adapt by counting, in fewer bytes for the same step.
+        let (current, _) = encode_in_version(&grid, &params, &constants, 3);
+        let current = CompactFile::from_bytes(current).unwrap();
+        assert!(
+            current.len() < new.len(),
+            "{} against {}",
+            current.len(),
+            new.len()
+        );
+        assert_within_the_step(&grid, &current.to_sparse().unwrap(), params.step);
     }
 
     /// A diagonal ramp, whose rows recur shifted by a voxel, empty below `x = 5`.

@@ -239,6 +239,7 @@ impl ChunkCoder {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::vtx::entropy::Adaptation;
 
     #[test]
     fn the_levels_visit_every_chunk_voxel_once_after_its_neighbours() {
@@ -313,7 +314,7 @@ mod tests {
         };
         let mut coder = ChunkCoder::new();
         coder.fill(&constant, 0.75, &params);
-        let mut e = Encoder::new();
+        let mut e = Encoder::new(Adaptation::Counting);
         let mut truth = vec![0.0f32; SPAN * SPAN * SPAN];
         for (p, values) in places.iter().zip(&bricks) {
             coder.encode_occupancy(&mut e, p, values, &mut truth);
@@ -322,7 +323,7 @@ mod tests {
         let bytes = e.finish();
         let mut decoder = ChunkCoder::new();
         decoder.fill(&constant, 0.75, &params);
-        let mut d = Decoder::new(&bytes).unwrap();
+        let mut d = Decoder::new(&bytes, Adaptation::Counting).unwrap();
         for p in &places {
             decoder.decode_occupancy(&mut d, p).unwrap();
         }
@@ -346,7 +347,7 @@ mod tests {
         let mut cut = ChunkCoder::new();
         cut.fill(&constant, 0.75, &params);
         let short = &bytes[..bytes.len() / 2 / 4 * 4];
-        if let Ok(mut d) = Decoder::new(short) {
+        if let Ok(mut d) = Decoder::new(short, Adaptation::Counting) {
             let occupancy: Result<Vec<()>, _> = places
                 .iter()
                 .map(|p| cut.decode_occupancy(&mut d, p))
