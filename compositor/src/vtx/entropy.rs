@@ -72,10 +72,11 @@ fn raw_symbol(bits: u32) -> UniformModel<u32, PRECISION> {
 pub(crate) enum Adaptation {
     /// Format versions 1 and 2: by 1/16 (fast) and 1/128 (slow) of the way, from the first bit.
     FixedRates,
-    /// From format version 3: by `1/(n + 1.5)` after the model's `n`-th bit (the running mean,
-    /// up to the start), until that rate is 1/16.5 (fast) or 1/256.5 (slow). Chosen on the
-    /// validation clouds (64³ seed 21, 128³ octave seed 8): 3–14 % fewer bytes than the fixed
-    /// rates, lossless and at steps from 0.05 to 0.8, within 1 % of the other limits tried.
+    /// From format version 3: by `1/(n + 2)` after the model's `n`-th bit (the running mean,
+    /// with the start counting as one bit), until that rate is the fixed one, 1/16 (fast) or
+    /// 1/128 (slow). Chosen on the validation clouds (64³ seed 21, 128³ octave seed 8): 3–14 %
+    /// fewer bytes than the fixed rates, lossless and at steps from 0.05 to 0.8, within 1 % of
+    /// the other limits tried.
     Counting,
 }
 
@@ -90,14 +91,21 @@ impl Adaptation {
     }
 }
 
-/// The bits after which a [`Adaptation::Counting`] estimate moves at its fixed rate.
-const FAST_LIMIT: usize = 16;
-const SLOW_LIMIT: usize = 256;
+/// The bits after which a [`Adaptation::Counting`] estimate moves at its fixed rate: those of
+/// [`Adaptation::FixedRates`], 1/16 and 1/128.
+const FAST_LIMIT: usize = 14;
+const SLOW_LIMIT: usize = 126;
 
-/// `round(2¹⁶ / (n + 1.5))` for `n` = 0 ..= [`SLOW_LIMIT`]: the rate after a model's `n`-th bit.
-static RATES: std::sync::LazyLock<[u32; SLOW_LIMIT + 1]> = std::sync::LazyLock::new(|| {
-    std::array::from_fn(|n| (65536.0 / (n as f64 + 1.5)).round() as u32)
-});
+/// `round(2¹⁶ / (n + 2))` for `n` = 0 ..= [`SLOW_LIMIT`]: the rate after a model's `n`-th bit.
+const RATES: [u32; SLOW_LIMIT + 1] = {
+    let mut rates = [0; SLOW_LIMIT + 1];
+    let mut n = 0;
+    while n <= SLOW_LIMIT {
+        rates[n] = (65536.0 / (n as f64 + 2.0) + 0.5) as u32;
+        n += 1;
+    }
+    rates
+};
 
 /// An adaptive probability of a one: the mean of a fast and a slow running estimate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -143,13 +151,23 @@ impl Bit {
             }
             Adaptation::Counting => {
                 let n = self.seen as usize;
+                // |target − p| < 2¹⁶ and rate ≤ 2¹⁵: the step stays within [0, 65535].
                 let toward = |p: i32, rate: u32| -> u16 {
-                    // |target − p| < 2¹⁶ and rate ≤ 2¹⁶/1.5: the step stays within [0, 65535].
                     (p as i64 + (((target - p) as i64 * rate as i64) >> 16)) as u16
                 };
-                self.fast = toward(f, RATES[n.min(FAST_LIMIT)]);
-                self.slow = toward(s, RATES[n]);
-                self.seen = (n + 1).min(SLOW_LIMIT) as u16;
+                if n >= SLOW_LIMIT {
+                    // Both at their limits: the fixed rates.
+                    self.fast = (f + ((target - f) >> 4)) as u16;
+                    self.slow = (s + ((target - s) >> 7)) as u16;
+                } else {
+                    self.fast = if n >= FAST_LIMIT {
+                        (f + ((target - f) >> 4)) as u16
+                    } else {
+                        toward(f, RATES[n])
+                    };
+                    self.slow = toward(s, RATES[n]);
+                    self.seen += 1;
+                }
             }
         }
     }
@@ -392,8 +410,8 @@ mod tests {
 
     #[test]
     fn counting_estimates_are_the_running_mean_until_their_limit_then_a_fixed_rate() {
-        // With the start p₀ counting as half a bit, after n bits of which k are ones the
-        // estimate is (p₀/2 + k)/(n + 1/2); past the limit L it moves by 1/(L + 1.5).
+        // With the start p₀ counting as one bit, after n bits of which k are ones the estimate
+        // is (p₀ + k)/(n + 1); past its limit it moves by 1/16 (fast) or 1/128 (slow).
         let mut rng = voxel_grid::random::SplitMix64::new(9);
         let p0 = 0.3;
         let mut model = Bit::with_probability(p0);
@@ -404,16 +422,16 @@ mod tests {
             ones += bit as usize;
             model.update(bit, Adaptation::Counting);
             let target = if bit { 1.0 } else { 0.0 };
-            let mean = (p0 / 2.0 + ones as f64) / (n as f64 + 0.5);
-            fast = if n <= FAST_LIMIT + 1 {
+            let mean = (p0 + ones as f64) / (n as f64 + 1.0);
+            fast = if n <= FAST_LIMIT {
                 mean
             } else {
-                fast + (target - fast) / 17.5
+                fast + (target - fast) / 16.0
             };
-            slow = if n <= SLOW_LIMIT + 1 {
+            slow = if n <= SLOW_LIMIT {
                 mean
             } else {
-                slow + (target - slow) / 257.5
+                slow + (target - slow) / 128.0
             };
             // Each update rounds down by less than one unit in 2¹⁶.
             let tolerance = (n as f64 + 1.0) / 65535.0;
