@@ -106,6 +106,9 @@ const RATES: [u32; SLOW_LIMIT + 1] = {
     }
     rates
 };
+// At their limits the counting rates are the fixed ones, exactly: a step of
+// `(Δ · 2¹⁶⁻ᵏ) >> 16` is the `Δ >> k` of the fixed rates.
+const _: () = assert!(RATES[FAST_LIMIT] == 1 << 12 && RATES[SLOW_LIMIT] == 1 << 9);
 
 /// An adaptive probability of a one: the mean of a fast and a slow running estimate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -142,34 +145,24 @@ impl Bit {
 
     #[inline]
     fn update(&mut self, bit: bool, adaptation: Adaptation) {
-        let target: i32 = if bit { 65535 } else { 0 };
-        let (f, s) = (self.fast as i32, self.slow as i32);
-        match adaptation {
-            Adaptation::FixedRates => {
-                self.fast = (f + ((target - f) >> 4)) as u16;
-                self.slow = (s + ((target - s) >> 7)) as u16;
-            }
+        let (fast_rate, slow_rate) = match adaptation {
+            Adaptation::FixedRates => (RATES[FAST_LIMIT], RATES[SLOW_LIMIT]),
             Adaptation::Counting => {
                 let n = self.seen as usize;
-                // |target − p| < 2¹⁶ and rate ≤ 2¹⁵: the step stays within [0, 65535].
-                let toward = |p: i32, rate: u32| -> u16 {
-                    (p as i64 + (((target - p) as i64 * rate as i64) >> 16)) as u16
-                };
-                if n >= SLOW_LIMIT {
-                    // Both at their limits: the fixed rates.
-                    self.fast = (f + ((target - f) >> 4)) as u16;
-                    self.slow = (s + ((target - s) >> 7)) as u16;
-                } else {
-                    self.fast = if n >= FAST_LIMIT {
-                        (f + ((target - f) >> 4)) as u16
-                    } else {
-                        toward(f, RATES[n])
-                    };
-                    self.slow = toward(s, RATES[n]);
+                if n < SLOW_LIMIT {
                     self.seen += 1;
                 }
+                (RATES[n.min(FAST_LIMIT)], RATES[n])
             }
-        }
+        };
+        let target: i64 = if bit { 65535 } else { 0 };
+        // |target − p| < 2¹⁶ and rate ≤ 2¹⁵: the step stays within [0, 65535].
+        let toward = |p: u16, rate: u32| -> u16 {
+            let p = p as i64;
+            (p + (((target - p) * rate as i64) >> 16)) as u16
+        };
+        self.fast = toward(self.fast, fast_rate);
+        self.slow = toward(self.slow, slow_rate);
     }
 }
 

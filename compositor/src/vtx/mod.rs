@@ -1020,8 +1020,8 @@ impl CompactFile {
             } else {
                 match bytes[k] {
                     0 => Ok(0.0),
-                    k => palette
-                        .get(k as usize - 1)
+                    index => palette
+                        .get(index as usize - 1)
                         .copied()
                         .ok_or_else(|| corrupt("names a value beyond the palette")),
                 }
