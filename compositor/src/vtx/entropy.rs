@@ -8,8 +8,8 @@
 //! seen (a chunk's stream starts its models afresh, and most contexts see few bits), then settles
 //! to a fixed rate. Integers are binarised as a zero flag, a sign
 //! and an exponent (unary, each position its own adaptive bit), then the mantissa (its top bits
-//! adaptive, the rest at one half). The coder also prices bits without coding them
-//! ([`Bit::cost`]), which is how the encoder compares ways of coding a brick.
+//! adaptive, the rest at one half). The encoder compares ways of coding a chunk by the lengths
+//! of the streams they give.
 //!
 //! Decoding garbage never panics: the range decoder reports invalid data as an error, and every
 //! decoded integer is bounded by its binarisation.
