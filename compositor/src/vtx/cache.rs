@@ -17,7 +17,7 @@
 //! The answers are the exact tracer's on the decoded voxels, bit for bit whatever the cache's
 //! size or eviction order (tested against the decoded sparse grid).
 
-use super::file::{CODED, Header};
+use super::file::{CODED, Class, Header};
 use super::{CompactFile, VtxError};
 use ground_truth::{BrickTable, Ray, Skipping, Throughput, TraceError, Tracer};
 use rayon::prelude::*;
@@ -96,6 +96,53 @@ impl BrickTable for ResidentBricks {
     }
 }
 
+/// Slots at the start of every pool: the empty brick, the poison, one per constant value.
+pub(crate) fn fixed_slots(header: &Header) -> usize {
+    2 + header.constants.len()
+}
+
+/// A pool of the fixed slots of `header` (see [`fixed_slots`]) filled, then `slots` more,
+/// checked against the memory budget as `what`.
+pub(crate) fn new_pool(header: &Header, slots: usize, what: &str) -> Result<Vec<f32>, VtxError> {
+    let fixed = fixed_slots(header);
+    voxel_grid::budget::check_items::<f32>(what, ((fixed + slots) * BRICK_VOXELS) as u128)
+        .map_err(voxel_grid::sparse::SparseError::from)?;
+    let mut pool = vec![0.0f32; (fixed + slots) * BRICK_VOXELS];
+    pool[BRICK_VOXELS..2 * BRICK_VOXELS].fill(f32::NAN);
+    for (k, &v) in header.constants.iter().enumerate() {
+        pool[(2 + k) * BRICK_VOXELS..(3 + k) * BRICK_VOXELS].fill(v);
+    }
+    Ok(pool)
+}
+
+impl ResidentBricks {
+    /// The bricks of a file whose index gives `classes`, over `pool` (from [`new_pool`]): each
+    /// coded brick (by lattice index) in slot `coded_slot(index)`.
+    pub(crate) fn new(
+        header: &Header,
+        classes: &[Class],
+        pool: Vec<f32>,
+        mut coded_slot: impl FnMut(usize) -> u32,
+    ) -> ResidentBricks {
+        let table = classes
+            .iter()
+            .enumerate()
+            .map(|(i, &c)| match c {
+                0 => 0,
+                CODED => coded_slot(i),
+                k => k,
+            })
+            .collect();
+        ResidentBricks {
+            header: header.clone(),
+            bricks: header.bricks(),
+            table,
+            pool,
+            occupied: classes.iter().map(|&c| c != 0).collect(),
+        }
+    }
+}
+
 /// What the cache knows besides the bricks: which chunks are resident, in which slots, and
 /// when they were last used.
 struct CacheState {
@@ -141,35 +188,9 @@ impl CompactGrid {
         let coded = file.index.classes.iter().filter(|&&c| c == CODED).count();
         // Never more slots than the file has coded bricks.
         let slots = ((cache_bytes / (BRICK_VOXELS as u64 * 4)) as usize).min(coded);
-        let fixed = 2 + header.constants.len();
-        voxel_grid::budget::check_items::<f32>(
-            "the brick cache (--cache-bytes)",
-            ((fixed + slots) * BRICK_VOXELS) as u128,
-        )
-        .map_err(voxel_grid::sparse::SparseError::from)?;
-        let mut pool = vec![0.0f32; (fixed + slots) * BRICK_VOXELS];
-        pool[BRICK_VOXELS..2 * BRICK_VOXELS].fill(f32::NAN);
-        for (k, &v) in header.constants.iter().enumerate() {
-            pool[(2 + k) * BRICK_VOXELS..(3 + k) * BRICK_VOXELS].fill(v);
-        }
-        let table: Vec<u32> = file
-            .index
-            .classes
-            .iter()
-            .map(|&c| match c {
-                0 => 0,
-                CODED => POISON,
-                k => k,
-            })
-            .collect();
-        let occupied = file.index.classes.iter().map(|&c| c != 0).collect();
-        let store = ResidentBricks {
-            header: header.clone(),
-            bricks: header.bricks(),
-            table,
-            pool,
-            occupied,
-        };
+        let fixed = fixed_slots(header);
+        let pool = new_pool(header, slots, "the brick cache (--cache-bytes)")?;
+        let store = ResidentBricks::new(header, &file.index.classes, pool, |_| POISON);
         let tracer = Tracer::build(store, Skipping::Auto, None)?;
         let state = CacheState {
             resident: HashMap::new(),

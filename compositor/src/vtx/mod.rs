@@ -24,7 +24,9 @@ pub(crate) mod entropy;
 pub mod file;
 
 pub use cache::CompactGrid;
+use cache::ResidentBricks;
 pub use file::{MAGIC, VERSION};
+use ground_truth::{Skipping, Tracer};
 
 use codec::{CHUNK, ChunkCoder, Mode, Params, Place};
 use entropy::{Decoder, Encoder};
@@ -227,18 +229,28 @@ fn brick_coords(header: &Header, i: usize) -> [usize; 3] {
 }
 
 /// One encode of `grid` at `params` (Δ = 0: lossless): the file and its mode counts.
-fn encode_once(grid: &SparseGrid, params: &Params, constants: &[f32]) -> (Vec<u8>, [usize; 3]) {
-    encode_in_version(grid, params, constants, file::VERSION)
+fn encode_once(grid: &SparseGrid, params: &Params, constants: &[f32], keep: bool) -> Encoded {
+    encode_in_version(grid, params, constants, file::VERSION, keep)
+}
+
+/// One encode of a grid: the file's bytes, its coded bricks per mode, and (when asked for) its
+/// bricks as a reader decodes them, all resident: the encoder reconstructs what the decoder
+/// will, voxel for voxel.
+struct Encoded {
+    bytes: Vec<u8>,
+    counts: [usize; 3],
+    decoded: Option<ResidentBricks>,
 }
 
 /// [`encode_once`] in format `version` (from 1, which has no interpolated chunks, to
-/// [`file::VERSION`]).
+/// [`file::VERSION`]); with the decoded bricks if `keep`.
 fn encode_in_version(
     grid: &SparseGrid,
     params: &Params,
     constants: &[f32],
     version: u16,
-) -> (Vec<u8>, [usize; 3]) {
+    keep: bool,
+) -> Encoded {
     let header = Header {
         version,
         resolution: grid.resolution(),
@@ -261,11 +273,43 @@ fn encode_in_version(
         })
         .collect();
     let chunk_dims = header.chunks();
-    let coded: Vec<(CodedChunk, [usize; 3])> = (0..chunk_dims.iter().product::<usize>())
+    let chunk_count = chunk_dims.iter().product::<usize>();
+    // Kept, the decoded bricks go into one pool, chunk after chunk, each chunk's coded bricks in
+    // coding order.
+    let mut pool = Vec::new();
+    let mut outputs: Vec<Option<&mut [f32]>> = Vec::with_capacity(chunk_count);
+    let mut slots = vec![0u32; if keep { classes.len() } else { 0 }];
+    if keep {
+        let fixed = cache::fixed_slots(&header);
+        let mut next = fixed;
+        for c in 0..chunk_count {
+            for i in file::chunk_bricks(&header, voxel_grid::unflatten(c, chunk_dims)) {
+                if classes[i] == CODED {
+                    slots[i] = next as u32;
+                    next += 1;
+                }
+            }
+        }
+        pool = cache::new_pool(&header, next - fixed, "the decoded bricks")
+            .expect("the caller checked their size against the budget");
+        let mut rest = &mut pool[fixed * BRICK_VOXELS..];
+        for c in 0..chunk_count {
+            let coded = file::chunk_bricks(&header, voxel_grid::unflatten(c, chunk_dims))
+                .filter(|&i| classes[i] == CODED)
+                .count();
+            let (out, later) = std::mem::take(&mut rest).split_at_mut(coded * BRICK_VOXELS);
+            outputs.push(Some(out));
+            rest = later;
+        }
+    } else {
+        outputs.resize_with(chunk_count, || None);
+    }
+    let coded: Vec<(CodedChunk, [usize; 3])> = outputs
         .into_par_iter()
-        .filter_map(|c| {
+        .enumerate()
+        .filter_map(|(c, out)| {
             let cc = voxel_grid::unflatten(c, chunk_dims);
-            encode_chunk(grid, &header, &classes, cc)
+            encode_chunk(grid, &header, &classes, cc, out)
         })
         .collect();
     let mut counts = [0usize; 3];
@@ -275,22 +319,43 @@ fn encode_in_version(
         }
     }
     let chunks: Vec<CodedChunk> = coded.into_iter().map(|(c, _)| c).collect();
-    (file::assemble(&header, &classes, &chunks), counts)
+    Encoded {
+        bytes: file::assemble(&header, &classes, &chunks),
+        counts,
+        decoded: keep.then(|| ResidentBricks::new(&header, &classes, pool, |i| slots[i])),
+    }
 }
 
 /// A chunk's stream and how it is coded.
 type CodedChunk = (ChunkKind, Vec<u8>);
 
+/// Copies the voxels of the brick at `place` out of a chunk's buffer (`sigma`, chunk voxels,
+/// x fastest) into `voxels` (brick voxels, x fastest; those beyond the grid stay as they are).
+fn copy_brick(sigma: &[f32], place: &Place, voxels: &mut [f32]) {
+    let (x0, x1) = place.inside[0];
+    for z in place.inside[2].0..place.inside[2].1 {
+        for y in place.inside[1].0..place.inside[1].1 {
+            let row = ((place.at[2] * BRICK + z) * codec::SPAN + place.at[1] * BRICK + y)
+                * codec::SPAN
+                + place.at[0] * BRICK;
+            let brick_row = (z * BRICK + y) * BRICK;
+            voxels[brick_row + x0..brick_row + x1].copy_from_slice(&sigma[row + x0..row + x1]);
+        }
+    }
+}
+
 /// A decoded brick: its index in the brick lattice and its σ_t (1/length unit), x fastest.
 pub(crate) type DecodedBrick = (usize, Box<[f32; BRICK_VOXELS]>);
 
-/// The stream of chunk `cc`, or `None` when it holds no coded brick; and its bricks per mode.
-/// A chunk of palette bricks is also compressed by zstd, and keeps whichever stream is smaller.
+/// The stream of chunk `cc`, or `None` when it holds no coded brick, and its bricks per mode;
+/// its coded bricks as they decode go into `out` (one after another, in coding order). A chunk
+/// of palette bricks is also compressed by zstd, and keeps whichever stream is smaller.
 fn encode_chunk(
     grid: &SparseGrid,
     header: &Header,
     classes: &[Class],
     cc: [usize; 3],
+    out: Option<&mut [f32]>,
 ) -> Option<(CodedChunk, [usize; 3])> {
     let members: Vec<usize> = file::chunk_bricks(header, cc).collect();
     if !members.iter().any(|&i| classes[i] == CODED) {
@@ -300,6 +365,7 @@ fn encode_chunk(
     let mut e = Encoder::new(header.adaptation());
     let params = &header.params;
     let mut counts = [0usize; 3];
+    let mut coded = Vec::new();
     for (b, place) in chunk_places(header, cc, &members) {
         match grid.brick(b) {
             BrickContent::Empty => {}
@@ -318,19 +384,29 @@ fn encode_chunk(
                 };
                 counts[mode.code() as usize] += 1;
                 coder.encode_brick(&mut e, &place, values, mode, params);
+                coded.push(place);
             }
         }
     }
     let predicted = e.finish();
+    let chunk = |kind, bytes, sigma: &[f32]| {
+        if let Some(out) = out {
+            for (place, voxels) in coded.iter().zip(out.chunks_exact_mut(BRICK_VOXELS)) {
+                copy_brick(sigma, place, voxels);
+            }
+        }
+        Some(((kind, bytes), counts))
+    };
     // A chunk of quantised bricks is also coded coarse to fine (`codec::interpolate`), and keeps
     // whichever stream is shorter.
     if file::interpolation_flags(header)
         && counts[2] > 0
         && counts[0] + counts[1] == 0
-        && let Some(interpolated) = encode_interpolated_chunk(grid, header, cc, &members)
+        && let Some((interpolated, coarse_to_fine)) =
+            encode_interpolated_chunk(grid, header, cc, &members)
         && interpolated.len() < predicted.len()
     {
-        return Some(((ChunkKind::Interpolated, interpolated), counts));
+        return chunk(ChunkKind::Interpolated, interpolated, &coarse_to_fine.sigma);
     }
     // Exact bricks whose values recur are also compressed as raw f32 by zstd. zstd is slow
     // beside the range coder, so only chunks where it can find repeats are tried.
@@ -342,7 +418,7 @@ fn encode_chunk(
         let raw: Vec<u8> = coder.sigma.iter().flat_map(|v| v.to_le_bytes()).collect();
         let packed = zstd::bulk::compress(&raw, FLOAT_ZSTD_LEVEL).expect("zstd compresses bytes");
         if packed.len() < predicted.len() {
-            return Some(((ChunkKind::FloatZstd, packed), counts));
+            return chunk(ChunkKind::FloatZstd, packed, &coder.sigma);
         }
     }
     // One byte a voxel holds 0 (empty) and 255 palette values: a full palette of 256 keeps the
@@ -356,21 +432,22 @@ fn encode_chunk(
             .collect();
         let packed = zstd::bulk::compress(&indices, ZSTD_LEVEL).expect("zstd compresses bytes");
         if packed.len() < predicted.len() {
-            return Some(((ChunkKind::Zstd, packed), counts));
+            return chunk(ChunkKind::Zstd, packed, &coder.sigma);
         }
     }
-    Some(((ChunkKind::Predicted, predicted), counts))
+    chunk(ChunkKind::Predicted, predicted, &coder.sigma)
 }
 
-/// The interpolated stream of chunk `cc` (bricks `members`, every coded one quantised): the
-/// constant bricks into the buffer, the coded bricks' occupancy, then their values coarse to
-/// fine. `None` where a residual is beyond what the coder codes.
+/// The interpolated stream of chunk `cc` (bricks `members`, every coded one quantised), and the
+/// coder holding the chunk as it decodes: the constant bricks into the buffer, the coded
+/// bricks' occupancy, then their values coarse to fine. `None` where a residual is beyond what
+/// the coder codes.
 fn encode_interpolated_chunk(
     grid: &SparseGrid,
     header: &Header,
     cc: [usize; 3],
     members: &[usize],
-) -> Option<Vec<u8>> {
+) -> Option<(Vec<u8>, ChunkCoder)> {
     let mut coder = ChunkCoder::new();
     let mut e = Encoder::new(header.adaptation());
     let places = chunk_places(header, cc, members);
@@ -387,7 +464,7 @@ fn encode_interpolated_chunk(
     }
     coder
         .encode_interpolated(&mut e, &truth, header.params.step)
-        .then(|| e.finish())
+        .then(|| (e.finish(), coder))
 }
 
 /// The lattice coordinates and chunk places of bricks `members` of chunk `cc`.
@@ -505,17 +582,31 @@ fn probe_truth(
     Ok((rays, want))
 }
 
-/// The wMAPE of τ over the probe lines of the file `bytes` against `want`, read back through a
-/// cache as a reader would.
+/// The wMAPE of τ over the probe lines, against `want`, of the file `bytes` as a reader traces
+/// it: through `decoded`, its bricks as they decode, if the encoder kept them (they are the
+/// reader's bricks voxel for voxel, and the reader's cache traces them bit for bit), else read
+/// back through a cache.
 fn probe_error(
     bytes: &[u8],
+    decoded: Option<ResidentBricks>,
     rays: &[ground_truth::Ray],
     want: &[ground_truth::Throughput],
 ) -> Result<f64, VtxError> {
-    let file = CompactFile::from_bytes(bytes.to_vec())?;
-    let cache = (voxel_grid::budget::limit() / 8).max(CompactGrid::minimum_cache_bytes(&file));
-    let grid = CompactGrid::new(file, cache)?;
-    Ok(tau_wmape(want, &grid.trace(rays)?))
+    let got = match decoded {
+        Some(bricks) => Tracer::build(bricks, Skipping::Auto, None)?.trace_rays(rays),
+        None => {
+            let file = CompactFile::from_bytes(bytes.to_vec())?;
+            let cache = decoded_bytes_kept().max(CompactGrid::minimum_cache_bytes(&file));
+            CompactGrid::new(file, cache)?.trace(rays)?
+        }
+    };
+    Ok(tau_wmape(want, &got))
+}
+
+/// The bytes of decoded bricks the rate control holds at most (the whole file's, or those of a
+/// cache reading it back).
+fn decoded_bytes_kept() -> u64 {
+    voxel_grid::budget::limit() / 8
 }
 
 /// One encode's file, its step and its counts.
@@ -531,29 +622,56 @@ struct Attempt {
 /// and cheap whatever the rate), the others quantised at one step Δ. For a byte budget, the
 /// smallest Δ whose file fits (a lossless file if one does); for an error target, the largest Δ
 /// whose wMAPE of τ over [`PROBE_LINES`] probe lines is within it. Both search Δ on a log scale,
-/// doubling or halving to bracket the target and then bisecting, each try a whole encode.
+/// doubling or halving to bracket the target and then bisecting, each try a whole encode,
+/// measured on its bricks as the encoder reconstructs them (where they fit a fraction of the
+/// memory budget; else read back from the try's file through a cache).
 pub fn encode(grid: &SparseGrid, rate: Rate) -> Result<(Vec<u8>, EncodeReport), VtxError> {
+    encode_keeping(grid, rate, decoded_bytes_kept())
+}
+
+/// [`encode`], keeping a try's decoded bricks if they take at most `kept_bytes`.
+fn encode_keeping(
+    grid: &SparseGrid,
+    rate: Rate,
+    kept_bytes: u64,
+) -> Result<(Vec<u8>, EncodeReport), VtxError> {
     let palette = palette_of(grid).unwrap_or_default();
     let constants = constants_of(grid);
-    let attempt = |step: f64| -> Attempt {
+    let keep =
+        ((2 + constants.len() + grid.voxel_bricks()) * BRICK_VOXELS * 4) as u64 <= kept_bytes;
+    // One encode, and (where kept) its bricks as a reader decodes them.
+    let encode_at = |step: f64, keep: bool| -> (Attempt, Option<ResidentBricks>) {
         let params = Params {
             step,
             palette: palette.clone(),
         };
-        let (bytes, counts) = encode_once(grid, &params, &constants);
-        Attempt {
+        let Encoded {
             bytes,
-            step,
             counts,
-        }
+            decoded,
+        } = encode_once(grid, &params, &constants, keep);
+        (
+            Attempt {
+                bytes,
+                step,
+                counts,
+            },
+            decoded,
+        )
     };
+    let attempt = |step: f64| encode_at(step, false).0;
     if let Rate::Step(step) = rate {
         // One encode: exact where no brick was quantised.
         if !(step > 0.0 && step.is_finite()) {
             return Err(VtxError::InvalidStep { step });
         }
-        let chosen = attempt(step);
-        let error = measured_error(grid, &chosen)?;
+        let (chosen, decoded) = encode_at(step, keep);
+        let error = if chosen.counts[2] == 0 {
+            0.0
+        } else {
+            let (rays, want) = probe_truth(grid)?;
+            probe_error(&chosen.bytes, decoded, &rays, &want)?
+        };
         return Ok(finish(grid, chosen, error, 1));
     }
     let lossless = attempt(0.0);
@@ -616,10 +734,14 @@ pub fn encode(grid: &SparseGrid, rate: Rate) -> Result<(Vec<u8>, EncodeReport), 
                 lossless
             } else {
                 let (rays, want) = probe_truth(grid)?;
-                let error_of = |a: &Attempt| probe_error(&a.bytes, &rays, &want);
+                // An encode and its error, measured on the bricks as they decode.
+                let measured = |step: f64| -> Result<(Attempt, f64), VtxError> {
+                    let (a, decoded) = encode_at(step, keep);
+                    let e = probe_error(&a.bytes, decoded, &rays, &want)?;
+                    Ok((a, e))
+                };
                 // Bracket [fine (within the target), coarse (beyond)], then bisect.
-                let mut fine = attempt(target * peak);
-                let mut fine_error = error_of(&fine)?;
+                let (mut fine, mut fine_error) = measured(target * peak)?;
                 attempts += 1;
                 let mut coarse_step = fine.step;
                 if fine_error <= target {
@@ -628,9 +750,8 @@ pub fn encode(grid: &SparseGrid, rate: Rate) -> Result<(Vec<u8>, EncodeReport), 
                         if coarse_step > coarsest {
                             break;
                         }
-                        let a = attempt(coarse_step);
+                        let (a, e) = measured(coarse_step)?;
                         attempts += 1;
-                        let e = error_of(&a)?;
                         if e > target {
                             break;
                         }
@@ -643,9 +764,8 @@ pub fn encode(grid: &SparseGrid, rate: Rate) -> Result<(Vec<u8>, EncodeReport), 
                         if step < peak * 1e-9 {
                             return Ok(finish(grid, lossless, 0.0, attempts));
                         }
-                        fine = attempt(step);
+                        (fine, fine_error) = measured(step)?;
                         attempts += 1;
-                        fine_error = error_of(&fine)?;
                         if fine_error <= target {
                             break;
                         }
@@ -653,9 +773,8 @@ pub fn encode(grid: &SparseGrid, rate: Rate) -> Result<(Vec<u8>, EncodeReport), 
                 }
                 while coarse_step / fine.step > 1.05 && attempts < 40 {
                     let step = (fine.step * coarse_step).sqrt();
-                    let a = attempt(step);
+                    let (a, e) = measured(step)?;
                     attempts += 1;
-                    let e = error_of(&a)?;
                     if e <= target {
                         (fine, fine_error) = (a, e);
                     } else {
@@ -687,7 +806,7 @@ fn measured_error(grid: &SparseGrid, attempt: &Attempt) -> Result<f64, VtxError>
         return Ok(0.0);
     }
     let (rays, want) = probe_truth(grid)?;
-    probe_error(&attempt.bytes, &rays, &want)
+    probe_error(&attempt.bytes, None, &rays, &want)
 }
 
 /// The file of `attempt` and its report.
@@ -970,19 +1089,7 @@ impl CompactFile {
                 .into_iter()
                 .map(|(i, place)| {
                     let mut voxels = Box::new([0.0f32; BRICK_VOXELS]);
-                    for z in place.inside[2].0..place.inside[2].1 {
-                        for y in place.inside[1].0..place.inside[1].1 {
-                            let c: [usize; 3] = [
-                                place.at[0] * BRICK,
-                                place.at[1] * BRICK + y,
-                                place.at[2] * BRICK + z,
-                            ];
-                            let row = (c[2] * codec::SPAN + c[1]) * codec::SPAN + c[0];
-                            let (x0, x1) = place.inside[0];
-                            voxels[(z * BRICK + y) * BRICK + x0..(z * BRICK + y) * BRICK + x1]
-                                .copy_from_slice(&coder.sigma[row + x0..row + x1]);
-                        }
-                    }
+                    copy_brick(&coder.sigma, &place, &mut voxels[..]);
                     (i, voxels)
                 })
                 .collect())
@@ -1155,6 +1262,91 @@ mod tests {
     }
 
     #[test]
+    fn the_rate_control_measures_the_bricks_a_reader_decodes() {
+        use ground_truth::BrickTable;
+        let sponge = SparseGrid::from_dense(&voxel_grid::generate::menger(54, 2.0).unwrap());
+        let cases = [
+            // Predicted and interpolated chunks at a step; exact floats; zstd chunks of f32
+            // cut by the grid's edges; a palette.
+            (cloud(64, 3), 0.05),
+            (cloud(64, 3), 0.6),
+            (cloud(48, 4), 0.0),
+            (ramp([72, 40, 36]), 0.0),
+            (sponge.unwrap(), 0.0),
+        ];
+        let mut kinds = ChunkCounts::default();
+        for (n, (grid, step)) in cases.iter().enumerate() {
+            let params = Params {
+                step: *step,
+                palette: palette_of(grid).unwrap_or_default(),
+            };
+            let encoded = encode_once(grid, &params, &constants_of(grid), true);
+            let store = encoded.decoded.expect("kept");
+            let file = CompactFile::from_bytes(encoded.bytes.clone()).unwrap();
+            let counts = file.chunk_counts();
+            kinds.interpolated += counts.interpolated;
+            kinds.zstd_float += counts.zstd_float;
+            kinds.zstd_palette += counts.zstd_palette;
+            kinds.coded += counts.coded - counts.interpolated - counts.zstd_float;
+            // Every voxel, as the decoder reads it from the file.
+            let decoded = file.to_sparse().unwrap().to_dense().unwrap();
+            let [rx, ry, rz] = grid.resolution();
+            let (phase, bricks) = (store.phase(), store.bricks_per_axis());
+            for z in 0..rz {
+                for y in 0..ry {
+                    for x in 0..rx {
+                        let v = [x + phase[0], y + phase[1], z + phase[2]];
+                        let b =
+                            (v[2] / BRICK * bricks[1] + v[1] / BRICK) * bricks[0] + v[0] / BRICK;
+                        let local = ((v[2] % BRICK) * BRICK + v[1] % BRICK) * BRICK + v[0] % BRICK;
+                        let kept = store.pool()[store.table()[b] as usize * BRICK_VOXELS + local];
+                        let read = decoded.sigma_t()[(z * ry + y) * rx + x];
+                        assert_eq!(
+                            kept.to_bits(),
+                            read.to_bits(),
+                            "case {n}, voxel {x} {y} {z}"
+                        );
+                    }
+                }
+            }
+            // And the probe lines traced through it, against the reader's cache.
+            let rays = probe_lines(grid.bounds(), 2000);
+            let kept = Tracer::build(store, Skipping::Auto, None)
+                .unwrap()
+                .trace_rays(&rays);
+            let read = CompactGrid::new(file, 1 << 30)
+                .unwrap()
+                .trace(&rays)
+                .unwrap();
+            for (a, b) in kept.iter().zip(&read) {
+                assert_eq!(
+                    (a.tau.to_bits(), a.optical_depth.to_bits(), a.occluded),
+                    (b.tau.to_bits(), b.optical_depth.to_bits(), b.occluded),
+                    "case {n}"
+                );
+            }
+        }
+        // The rate control chooses the same files whether it keeps the bricks or reads them
+        // back from each try's file.
+        let grid = cloud(64, 3);
+        for rate in [Rate::MaxError(0.003), Rate::Step(0.05)] {
+            let (kept, kept_report) = encode_keeping(&grid, rate, u64::MAX).unwrap();
+            let (read, read_report) = encode_keeping(&grid, rate, 0).unwrap();
+            assert_eq!(kept, read, "{rate:?}");
+            assert_eq!(kept_report, read_report);
+            assert!(kept_report.attempts > 3 || matches!(rate, Rate::Step(_)));
+        }
+        // The cases hold every kind of chunk.
+        assert!(
+            kinds.interpolated > 0
+                && kinds.zstd_float > 0
+                && kinds.zstd_palette > 0
+                && kinds.coded > 0,
+            "{kinds:?}"
+        );
+    }
+
+    #[test]
     fn the_rate_control_meets_its_targets() {
         let grid = cloud(48, 7);
         let (lossless, _) = encode(&grid, Rate::Lossless).unwrap();
@@ -1289,8 +1481,8 @@ mod tests {
             palette: Vec::new(),
         };
         let constants = constants_of(&grid);
-        let (old, _) = encode_in_version(&grid, &params, &constants, 1);
-        let (new, _) = encode_in_version(&grid, &params, &constants, 2);
+        let old = encode_in_version(&grid, &params, &constants, 1, false).bytes;
+        let new = encode_in_version(&grid, &params, &constants, 2, false).bytes;
         assert_eq!(&old[8..10], &1u16.to_le_bytes());
         let (old, new) = (
             CompactFile::from_bytes(old).unwrap(),
@@ -1302,7 +1494,7 @@ mod tests {
         assert_within_the_step(&grid, &back, params.step);
         assert_within_the_step(&grid, &new.to_sparse().unwrap(), params.step);
         // Version 3's models adapt by counting, in fewer bytes for the same step.
-        let (current, _) = encode_in_version(&grid, &params, &constants, 3);
+        let current = encode_in_version(&grid, &params, &constants, 3, false).bytes;
         let current = CompactFile::from_bytes(current).unwrap();
         assert!(
             current.len() < new.len(),
@@ -1344,8 +1536,8 @@ mod tests {
             step: 0.0,
             palette: Vec::new(),
         };
-        let (new, _) = encode_in_version(&grid, &lossless, &constants, 3);
-        let (old, _) = encode_in_version(&grid, &lossless, &constants, 2);
+        let new = encode_in_version(&grid, &lossless, &constants, 3, false).bytes;
+        let old = encode_in_version(&grid, &lossless, &constants, 2, false).bytes;
         let (new, old) = (
             CompactFile::from_bytes(new).unwrap(),
             CompactFile::from_bytes(old).unwrap(),
