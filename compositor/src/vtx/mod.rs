@@ -275,34 +275,28 @@ fn encode_in_version(
     let chunk_dims = header.chunks();
     let chunk_count = chunk_dims.iter().product::<usize>();
     // Kept, the decoded bricks go into one pool, chunk after chunk, each chunk's coded bricks in
-    // coding order.
-    let mut pool = Vec::new();
+    // coding order (not kept where the pool would pass the memory budget).
+    let coded_of = |c: usize| {
+        file::chunk_bricks(&header, voxel_grid::unflatten(c, chunk_dims))
+            .filter(|&i| classes[i] == CODED)
+    };
+    let fixed = cache::fixed_slots(&header);
+    let coded_bricks = classes.iter().filter(|&&c| c == CODED).count();
+    let mut pool = keep
+        .then(|| cache::new_pool(&header, coded_bricks, "the decoded bricks").ok())
+        .flatten();
     let mut outputs: Vec<Option<&mut [f32]>> = Vec::with_capacity(chunk_count);
-    let mut slots = vec![0u32; if keep { classes.len() } else { 0 }];
-    if keep {
-        let fixed = cache::fixed_slots(&header);
-        let mut next = fixed;
-        for c in 0..chunk_count {
-            for i in file::chunk_bricks(&header, voxel_grid::unflatten(c, chunk_dims)) {
-                if classes[i] == CODED {
-                    slots[i] = next as u32;
-                    next += 1;
-                }
+    match pool.as_mut() {
+        Some(pool) => {
+            let mut rest = &mut pool[fixed * BRICK_VOXELS..];
+            for c in 0..chunk_count {
+                let (out, later) =
+                    std::mem::take(&mut rest).split_at_mut(coded_of(c).count() * BRICK_VOXELS);
+                outputs.push(Some(out));
+                rest = later;
             }
         }
-        pool = cache::new_pool(&header, next - fixed, "the decoded bricks")
-            .expect("the caller checked their size against the budget");
-        let mut rest = &mut pool[fixed * BRICK_VOXELS..];
-        for c in 0..chunk_count {
-            let coded = file::chunk_bricks(&header, voxel_grid::unflatten(c, chunk_dims))
-                .filter(|&i| classes[i] == CODED)
-                .count();
-            let (out, later) = std::mem::take(&mut rest).split_at_mut(coded * BRICK_VOXELS);
-            outputs.push(Some(out));
-            rest = later;
-        }
-    } else {
-        outputs.resize_with(chunk_count, || None);
+        None => outputs.resize_with(chunk_count, || None),
     }
     let coded: Vec<(CodedChunk, [usize; 3])> = outputs
         .into_par_iter()
@@ -322,7 +316,13 @@ fn encode_in_version(
     Encoded {
         bytes: file::assemble(&header, &classes, &chunks),
         counts,
-        decoded: keep.then(|| ResidentBricks::new(&header, &classes, pool, |i| slots[i])),
+        decoded: pool.map(|pool| {
+            let mut slots = vec![0u32; classes.len()];
+            for (slot, i) in (fixed..).zip((0..chunk_count).flat_map(coded_of)) {
+                slots[i] = slot as u32;
+            }
+            ResidentBricks::new(&header, &classes, pool, |i| slots[i])
+        }),
     }
 }
 
