@@ -791,7 +791,7 @@ fn fuzz_vtx_files() {
         })
         .collect();
     let check = |bytes: Vec<u8>| -> Verdict {
-        let file = match CompactFile::from_bytes(bytes) {
+        let file = match CompactFile::from_bytes(bytes.clone()) {
             Ok(f) => f,
             Err(e) if e.is_bad_input() => return check_error(&e),
             Err(e) => return Err(format!("an internal error on open: {e}")),
@@ -799,14 +799,39 @@ fn fuzz_vtx_files() {
         let decoded = match file.to_sparse() {
             Ok(g) => g,
             Err(e) if e.is_bad_input() => {
-                // The chunk cache must fail the same way, not trace garbage.
-                let traced = CompactGrid::new(file, 0).and_then(|g| g.trace(&rays));
-                return match traced {
-                    Ok(_) => Err(format!(
-                        "decoding fails ({e}) but tracing the file succeeds"
-                    )),
-                    Err(_) => check_error(&e),
-                };
+                // The chunk cache must fail the same way, not trace garbage, whether it holds
+                // every brick or as few as a ray needs, and again when asked again. (A corrupt
+                // chunk no ray crosses is not read: tracing may then succeed.)
+                let whole = file.decoded_bytes();
+                let minimum = CompactGrid::minimum_cache_bytes(&file);
+                for cache in [whole.max(minimum), minimum] {
+                    let grid = CompactFile::from_bytes(bytes.clone())
+                        .and_then(|f| CompactGrid::new(f, cache))
+                        .map_err(|e| format!("the file opened once but not twice: {e}"))?;
+                    let first = grid.trace(&rays).map(|t| {
+                        t.iter()
+                            .map(voxtau_tests::sparse::answer)
+                            .collect::<Vec<_>>()
+                    });
+                    let again = grid.trace(&rays).map(|t| {
+                        t.iter()
+                            .map(voxtau_tests::sparse::answer)
+                            .collect::<Vec<_>>()
+                    });
+                    match (&first, &again) {
+                        (Err(a), Err(b)) if a.is_bad_input() && b.is_bad_input() => {}
+                        (Ok(a), Ok(b)) if a == b => {}
+                        _ => {
+                            return Err(format!(
+                                "decoding fails ({e}); tracing through a {cache}-byte cache \
+                                 gives {:?} then {:?}",
+                                first.as_ref().err(),
+                                again.as_ref().err()
+                            ));
+                        }
+                    }
+                }
+                return check_error(&e);
             }
             Err(e) => return Err(format!("an internal error on decode: {e}")),
         };

@@ -163,12 +163,11 @@ pub struct CompactGrid {
     file: CompactFile,
     inner: Mutex<(Tracer<ResidentBricks>, CacheState)>,
     slots: usize,
+    /// Coded bricks of the file.
+    coded_bricks: usize,
     /// Chunks of the file with coded bricks.
     coded_chunks: usize,
 }
-
-/// Chunks decoded in parallel before their bricks go into the pool (at most 128 KB each).
-const DECODED_AT_ONCE: usize = 16;
 
 /// Rays traced between two looks at the cache.
 const BATCH: usize = 8192;
@@ -205,6 +204,7 @@ impl CompactGrid {
             file,
             inner: Mutex::new((tracer, state)),
             slots,
+            coded_bricks: coded,
             coded_chunks,
         })
     }
@@ -258,6 +258,13 @@ impl CompactGrid {
         let (tracer, state) = &mut *guard;
         state.decoded_in_call.clear();
         state.decoded_again = 0;
+        if self.slots == self.coded_bricks && state.resident.len() < self.coded_chunks {
+            // The cache holds every brick: the chunks the call's rays cross are decoded in one
+            // parallel pass, then the rays traced in one, rather than batch by batch.
+            let mut out = Vec::with_capacity(rays.len());
+            self.trace_batch(tracer, state, rays, &mut out)?;
+            return Ok(out);
+        }
         let mut out = Vec::with_capacity(rays.len());
         let mut rest = rays;
         while !rest.is_empty() && state.decoded_again * 8 <= state.decoded_in_call.len() {
@@ -369,12 +376,8 @@ impl CompactGrid {
     }
 
     fn coded_in_chunk(&self, c: usize) -> usize {
-        let header = &self.file.header;
-        let dims = header.chunks();
-        let cc = voxel_grid::unflatten(c, dims);
-        super::file::chunk_bricks(header, cc)
-            .filter(|&i| self.file.index.classes[i] == CODED)
-            .count()
+        let cc = voxel_grid::unflatten(c, self.file.header.chunks());
+        self.file.coded_bricks_of(cc).count()
     }
 
     /// The chunks with coded bricks that `rays` cross, sorted.
@@ -459,35 +462,64 @@ impl CompactGrid {
                 }
             }
         }
-        // A few chunks at a time, so the decoded bricks waiting for their slots stay small
-        // beside the cache.
-        for group in missing.chunks(DECODED_AT_ONCE) {
-            let decoded: Vec<_> = group
-                .par_iter()
-                .map(|&c| {
-                    let cc = voxel_grid::unflatten(c, dims);
-                    self.file.decode_chunk(cc).map(|bricks| (c, bricks))
+        // Every missing chunk decoded in parallel straight into its slots, taken from the free
+        // list: no decoded brick waits outside the cache.
+        let assigned: Vec<(usize, Vec<u32>)> = missing
+            .iter()
+            .map(|&c| {
+                let slots = (0..self.coded_in_chunk(c))
+                    .map(|_| {
+                        state
+                            .free
+                            .pop()
+                            .expect("slots were freed for every missing brick")
+                    })
+                    .collect();
+                (c, slots)
+            })
+            .collect();
+        let store = tracer.store_mut();
+        let decoded = {
+            let mut slot_voxels: Vec<Option<&mut [f32]>> = store
+                .pool
+                .chunks_exact_mut(BRICK_VOXELS)
+                .map(Some)
+                .collect();
+            let work: Vec<(usize, Vec<&mut [f32]>)> = assigned
+                .iter()
+                .map(|(c, slots)| {
+                    let out = slots
+                        .iter()
+                        .map(|&slot| slot_voxels[slot as usize].take().expect("one owner a slot"))
+                        .collect();
+                    (*c, out)
                 })
-                .collect::<Result<_, _>>()?;
-            let store = tracer.store_mut();
-            for (c, bricks) in decoded {
-                let mut slots = Vec::with_capacity(bricks.len());
-                for (i, voxels) in bricks {
-                    let slot = state
-                        .free
-                        .pop()
-                        .expect("slots were freed for every missing brick");
-                    store.pool[slot as usize * BRICK_VOXELS..][..BRICK_VOXELS]
-                        .copy_from_slice(&voxels[..]);
-                    store.table[i] = slot;
-                    slots.push((i, slot));
-                }
-                state.decoded += 1;
-                if !state.decoded_in_call.insert(c) {
-                    state.decoded_again += 1;
-                }
-                state.resident.insert(c, (slots, state.batch));
+                .collect();
+            work.into_par_iter()
+                .map(|(c, mut out)| {
+                    self.file
+                        .decode_chunk(voxel_grid::unflatten(c, dims), &mut out)
+                })
+                .collect::<Result<Vec<()>, _>>()
+        };
+        if let Err(e) = decoded {
+            // The slots go back to the free list; the table still points at the poison.
+            for (_, slots) in assigned {
+                state.free.extend(slots);
             }
+            return Err(e);
+        }
+        for (c, slots) in assigned {
+            let cc = voxel_grid::unflatten(c, dims);
+            let bricks: Vec<(usize, u32)> = self.file.coded_bricks_of(cc).zip(slots).collect();
+            for &(i, slot) in &bricks {
+                store.table[i] = slot;
+            }
+            state.decoded += 1;
+            if !state.decoded_in_call.insert(c) {
+                state.decoded_again += 1;
+            }
+            state.resident.insert(c, (bricks, state.batch));
         }
         Ok(())
     }

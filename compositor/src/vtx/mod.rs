@@ -344,9 +344,6 @@ fn copy_brick(sigma: &[f32], place: &Place, voxels: &mut [f32]) {
     }
 }
 
-/// A decoded brick: its index in the brick lattice and its σ_t (1/length unit), x fastest.
-pub(crate) type DecodedBrick = (usize, Box<[f32; BRICK_VOXELS]>);
-
 /// The stream of chunk `cc`, or `None` when it holds no coded brick, and its bricks per mode;
 /// its coded bricks as they decode go into `out` (one after another, in coding order). A chunk
 /// of palette bricks is also compressed by zstd, and keeps whichever stream is smaller.
@@ -1025,12 +1022,29 @@ impl CompactFile {
         self.header.params.step
     }
 
-    /// Decodes chunk `c` (chunk coordinates): the lattice index and voxels of each coded brick.
-    pub(crate) fn decode_chunk(&self, c: [usize; 3]) -> Result<Vec<DecodedBrick>, VtxError> {
+    /// The lattice indices of chunk `c`'s coded bricks, in coding order.
+    pub(crate) fn coded_bricks_of(&self, c: [usize; 3]) -> impl Iterator<Item = usize> + '_ {
+        file::chunk_bricks(&self.header, c).filter(|&i| self.index.classes[i] == CODED)
+    }
+
+    /// Decodes chunk `c` (chunk coordinates) into `out`, one brick (BRICK_VOXELS, x fastest;
+    /// 0 beyond the grid) for each of its [`CompactFile::coded_bricks_of`], in their order.
+    /// Panics if `out` does not hold that many (the caller's count, not input).
+    pub(crate) fn decode_chunk(
+        &self,
+        c: [usize; 3],
+        out: &mut [&mut [f32]],
+    ) -> Result<(), VtxError> {
+        assert_eq!(
+            out.len(),
+            self.coded_bricks_of(c).count(),
+            "one brick for each coded brick"
+        );
         let dims = self.header.chunks();
         let (offset, len, kind) = self.index.chunks[(c[2] * dims[1] + c[1]) * dims[0] + c[0]];
         if len == 0 {
-            return Ok(Vec::new());
+            // (The index gives no chunk coded bricks without bytes.)
+            return Ok(());
         }
         let bytes = read_at(&self.source, offset, len as usize + 4)?;
         let (data, crc) = bytes.split_at(len as usize);
@@ -1043,12 +1057,12 @@ impl CompactFile {
             reason: format!("chunk {c:?} does not decode"),
         };
         if matches!(kind, ChunkKind::Zstd | ChunkKind::FloatZstd) {
-            return self.decode_zstd_chunk(c, data, kind == ChunkKind::FloatZstd);
+            return self.decode_zstd_chunk(c, data, kind == ChunkKind::FloatZstd, out);
         }
         let header = &self.header;
         let mut d = Decoder::new(data, header.adaptation()).map_err(invalid)?;
         ChunkCoder::with_thread_coder(|coder| {
-            let mut out = Vec::new();
+            let mut coded = Vec::with_capacity(out.len());
             let members: Vec<usize> = file::chunk_bricks(header, c).collect();
             let places = chunk_places(header, c, &members);
             if kind == ChunkKind::Interpolated {
@@ -1065,7 +1079,7 @@ impl CompactFile {
                 for (&i, (_, place)) in members.iter().zip(&places) {
                     if self.index.classes[i] == CODED {
                         coder.decode_occupancy(&mut d, place).map_err(invalid)?;
-                        out.push((i, *place));
+                        coded.push(*place);
                     }
                 }
                 coder
@@ -1079,20 +1093,17 @@ impl CompactFile {
                             coder
                                 .decode_brick(&mut d, place, &header.params)
                                 .map_err(invalid)?;
-                            out.push((i, *place));
+                            coded.push(*place);
                         }
                         k => coder.fill(place, header.constants[(k - 2) as usize], &header.params),
                     }
                 }
             }
-            Ok(out
-                .into_iter()
-                .map(|(i, place)| {
-                    let mut voxels = Box::new([0.0f32; BRICK_VOXELS]);
-                    copy_brick(&coder.sigma, &place, &mut voxels[..]);
-                    (i, voxels)
-                })
-                .collect())
+            for (place, voxels) in coded.iter().zip(out.iter_mut()) {
+                voxels.fill(0.0);
+                copy_brick(&coder.sigma, place, voxels);
+            }
+            Ok(())
         })
     }
 
@@ -1103,7 +1114,8 @@ impl CompactFile {
         c: [usize; 3],
         data: &[u8],
         float: bool,
-    ) -> Result<Vec<DecodedBrick>, VtxError> {
+        out: &mut [&mut [f32]],
+    ) -> Result<(), VtxError> {
         let header = &self.header;
         let corrupt = |what: &str| VtxError::Corrupt {
             reason: format!("chunk {c:?} {what}"),
@@ -1134,26 +1146,23 @@ impl CompactFile {
                 }
             }
         };
-        file::chunk_bricks(header, c)
-            .filter(|&i| self.index.classes[i] == CODED)
-            .map(|i| {
-                let b = brick_coords(header, i);
-                let r = inside(header, b);
-                let at: [usize; 3] = std::array::from_fn(|a| b[a] - CHUNK * c[a]);
-                let mut voxels = Box::new([0.0f32; BRICK_VOXELS]);
-                for z in r[2].0..r[2].1 {
-                    for y in r[1].0..r[1].1 {
-                        for x in r[0].0..r[0].1 {
-                            let g = [x, y, z];
-                            let cc: [usize; 3] = std::array::from_fn(|a| at[a] * BRICK + g[a]);
-                            voxels[(z * BRICK + y) * BRICK + x] =
-                                voxel((cc[2] * codec::SPAN + cc[1]) * codec::SPAN + cc[0])?;
-                        }
+        for (i, voxels) in self.coded_bricks_of(c).zip(out.iter_mut()) {
+            let b = brick_coords(header, i);
+            let r = inside(header, b);
+            let at: [usize; 3] = std::array::from_fn(|a| b[a] - CHUNK * c[a]);
+            voxels.fill(0.0);
+            for z in r[2].0..r[2].1 {
+                for y in r[1].0..r[1].1 {
+                    for x in r[0].0..r[0].1 {
+                        let g = [x, y, z];
+                        let cc: [usize; 3] = std::array::from_fn(|a| at[a] * BRICK + g[a]);
+                        voxels[(z * BRICK + y) * BRICK + x] =
+                            voxel((cc[2] * codec::SPAN + cc[1]) * codec::SPAN + cc[0])?;
                     }
                 }
-                Ok((i, voxels))
-            })
-            .collect()
+            }
+        }
+        Ok(())
     }
 
     /// Every brick decoded into a sparse grid (checked against the memory budget as it grows).
@@ -1182,12 +1191,20 @@ impl CompactFile {
             .map(|c| voxel_grid::unflatten(c, dims))
             .collect();
         for batch in all.chunks(64) {
-            let decoded: Vec<_> = batch
+            let decoded: Vec<(Vec<usize>, Vec<f32>)> = batch
                 .par_iter()
-                .map(|&c| self.decode_chunk(c))
-                .collect::<Result<_, _>>()?;
-            for (i, voxels) in decoded.into_iter().flatten() {
-                each(i, &voxels)?;
+                .map(|&c| {
+                    let indices: Vec<usize> = self.coded_bricks_of(c).collect();
+                    let mut voxels = vec![0.0f32; indices.len() * BRICK_VOXELS];
+                    let mut out: Vec<&mut [f32]> = voxels.chunks_exact_mut(BRICK_VOXELS).collect();
+                    self.decode_chunk(c, &mut out)?;
+                    Ok((indices, voxels))
+                })
+                .collect::<Result<_, VtxError>>()?;
+            for (indices, voxels) in decoded {
+                for (i, brick) in indices.into_iter().zip(voxels.chunks_exact(BRICK_VOXELS)) {
+                    each(i, brick.try_into().expect("a brick's voxels"))?;
+                }
             }
         }
         Ok(())
