@@ -24,6 +24,7 @@ use ground_truth::{BrickTable, Ray, Skipping, Throughput, TraceError, Tracer};
 use rayon::prelude::*;
 use std::collections::{HashMap, HashSet};
 use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, Ordering};
 use voxel_grid::Bounds;
 use voxel_grid::sparse::{BRICK, BRICK_VOXELS};
 
@@ -387,35 +388,34 @@ impl CompactGrid {
         let dims = header.chunks();
         let phase = header.phase;
         let coded = &self.file.index.chunks;
-        let mut needed: Vec<usize> = rays
-            .par_iter()
-            .fold(Vec::new, |mut list, ray| {
-                tracer.cells_crossed(ray, SPAN, |cell| {
-                    // A cell of 32 voxels from voxel 0 overlaps the chunks holding its first and
-                    // last voxel (the lattice starts `phase` voxels before voxel 0).
-                    let first: [usize; 3] =
-                        std::array::from_fn(|a| (cell[a] * SPAN + phase[a]) / SPAN);
-                    let last: [usize; 3] = std::array::from_fn(|a| {
-                        ((cell[a] * SPAN + SPAN - 1 + phase[a]) / SPAN).min(dims[a] - 1)
-                    });
-                    for z in first[2]..=last[2] {
-                        for y in first[1]..=last[1] {
-                            for x in first[0]..=last[0] {
-                                let c = (z * dims[1] + y) * dims[0] + x;
-                                if coded[c].1 > 0 {
-                                    list.push(c);
-                                }
+        // One flag a chunk, set by whichever ray crosses it first: memory in chunks, not rays.
+        let crossed: Vec<AtomicBool> = (0..coded.len()).map(|_| AtomicBool::new(false)).collect();
+        rays.par_iter().for_each(|ray| {
+            tracer.cells_crossed(ray, SPAN, |cell| {
+                // A cell of 32 voxels from voxel 0 overlaps the chunks holding its first and
+                // last voxel (the lattice starts `phase` voxels before voxel 0).
+                let first: [usize; 3] = std::array::from_fn(|a| (cell[a] * SPAN + phase[a]) / SPAN);
+                let last: [usize; 3] = std::array::from_fn(|a| {
+                    ((cell[a] * SPAN + SPAN - 1 + phase[a]) / SPAN).min(dims[a] - 1)
+                });
+                for z in first[2]..=last[2] {
+                    for y in first[1]..=last[1] {
+                        for x in first[0]..=last[0] {
+                            let c = (z * dims[1] + y) * dims[0] + x;
+                            if coded[c].1 > 0 && !crossed[c].load(Ordering::Relaxed) {
+                                crossed[c].store(true, Ordering::Relaxed);
                             }
                         }
                     }
-                });
-                list
-            })
-            .flatten_iter()
-            .collect();
-        needed.sort_unstable();
-        needed.dedup();
-        needed
+                }
+            });
+        });
+        crossed
+            .iter()
+            .enumerate()
+            .filter(|(_, flag)| flag.load(Ordering::Relaxed))
+            .map(|(c, _)| c)
+            .collect()
     }
 
     /// Decodes the chunks of `needed` that are not resident into free slots, evicting the
