@@ -8,10 +8,11 @@
 //! tracer's own plane times, [`ground_truth::Tracer::cells_crossed`]) is made resident, evicting
 //! the least recently used chunks the batch does not need, and a batch that needs more than the
 //! cache holds is split. Missing chunks are decoded in parallel, each straight into the slots it
-//! is given. A cache that holds every brick of the file makes a whole call one batch. Batches follow the rays' order (a view's rows) until a call starts
-//! decoding again chunks it had evicted; its remaining rays then go in batches of rays that enter
-//! the grid near each other, along a Hilbert curve, so a small cache decodes each chunk a few times
-//! rather than once per row. A walk reads a brick over a positive length only where the planner saw
+//! is given. A cache that holds every brick of the file makes a whole call one batch. Otherwise
+//! batches follow the rays' order (a view's rows) until a call starts decoding again chunks it
+//! had evicted; its remaining rays then go in batches of rays that enter the grid near each
+//! other, along a Hilbert curve, so a small cache decodes each chunk a few times rather than once
+//! per row. A walk reads a brick over a positive length only where the planner saw
 //! its chunk, so the poison is never summed; if it were (a bug), the ray's optical depth would be
 //! NaN, and the batch is refused as an internal failure rather than answered.
 //!
