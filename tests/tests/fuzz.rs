@@ -808,16 +808,14 @@ fn fuzz_vtx_files() {
                     let grid = CompactFile::from_bytes(bytes.clone())
                         .and_then(|f| CompactGrid::new(f, cache))
                         .map_err(|e| format!("the file opened once but not twice: {e}"))?;
-                    let first = grid.trace(&rays).map(|t| {
-                        t.iter()
-                            .map(voxtau_tests::sparse::answer)
-                            .collect::<Vec<_>>()
-                    });
-                    let again = grid.trace(&rays).map(|t| {
-                        t.iter()
-                            .map(voxtau_tests::sparse::answer)
-                            .collect::<Vec<_>>()
-                    });
+                    let answers = || {
+                        grid.trace(&rays).map(|t| {
+                            t.iter()
+                                .map(voxtau_tests::sparse::answer)
+                                .collect::<Vec<_>>()
+                        })
+                    };
+                    let (first, again) = (answers(), answers());
                     match (&first, &again) {
                         (Err(a), Err(b)) if a.is_bad_input() && b.is_bad_input() => {}
                         (Ok(a), Ok(b)) if a == b => {}

@@ -187,7 +187,7 @@ impl CompactGrid {
                 minimum,
             });
         }
-        let coded = file.index.classes.iter().filter(|&&c| c == CODED).count();
+        let coded = file.coded_bricks();
         // Never more slots than the file has coded bricks.
         let slots = ((cache_bytes / (BRICK_VOXELS as u64 * 4)) as usize).min(coded);
         let fixed = fixed_slots(header);
@@ -261,14 +261,13 @@ impl CompactGrid {
         let (tracer, state) = &mut *guard;
         state.decoded_in_call.clear();
         state.decoded_again = 0;
+        let mut out = Vec::with_capacity(rays.len());
         if self.slots == self.coded_bricks && state.resident.len() < self.coded_chunks {
             // The cache holds every brick: the chunks the call's rays cross are decoded in one
             // parallel pass, then the rays traced in one, rather than batch by batch.
-            let mut out = Vec::with_capacity(rays.len());
             self.trace_batch(tracer, state, rays, &mut out)?;
             return Ok(out);
         }
-        let mut out = Vec::with_capacity(rays.len());
         let mut rest = rays;
         while !rest.is_empty() && state.decoded_again * 8 <= state.decoded_in_call.len() {
             if state.resident.len() == self.coded_chunks {
@@ -465,19 +464,20 @@ impl CompactGrid {
             }
         }
         // Every missing chunk decoded in parallel straight into its slots, taken from the free
-        // list: no decoded brick waits outside the cache.
-        let assigned: Vec<(usize, Vec<u32>)> = missing
+        // list: no decoded brick waits outside the cache. Each chunk's coded bricks (lattice
+        // index) with their slots, in coding order.
+        let assigned: Vec<(usize, Vec<(usize, u32)>)> = missing
             .iter()
             .map(|&c| {
-                let slots = (0..self.coded_in_chunk(c))
-                    .map(|_| {
-                        state
-                            .free
-                            .pop()
-                            .expect("slots were freed for every missing brick")
+                let bricks = self
+                    .file
+                    .coded_bricks_of(voxel_grid::unflatten(c, dims))
+                    .map(|i| {
+                        let slot = state.free.pop();
+                        (i, slot.expect("slots were freed for every missing brick"))
                     })
                     .collect();
-                (c, slots)
+                (c, bricks)
             })
             .collect();
         let store = tracer.store_mut();
@@ -489,10 +489,12 @@ impl CompactGrid {
                 .collect();
             let work: Vec<(usize, Vec<&mut [f32]>)> = assigned
                 .iter()
-                .map(|(c, slots)| {
-                    let out = slots
+                .map(|(c, bricks)| {
+                    let out = bricks
                         .iter()
-                        .map(|&slot| slot_voxels[slot as usize].take().expect("one owner a slot"))
+                        .map(|&(_, slot)| {
+                            slot_voxels[slot as usize].take().expect("one owner a slot")
+                        })
                         .collect();
                     (*c, out)
                 })
@@ -506,14 +508,12 @@ impl CompactGrid {
         };
         if let Err(e) = decoded {
             // The slots go back to the free list; the table still points at the poison.
-            for (_, slots) in assigned {
-                state.free.extend(slots);
+            for (_, bricks) in assigned {
+                state.free.extend(bricks.into_iter().map(|(_, slot)| slot));
             }
             return Err(e);
         }
-        for (c, slots) in assigned {
-            let cc = voxel_grid::unflatten(c, dims);
-            let bricks: Vec<(usize, u32)> = self.file.coded_bricks_of(cc).zip(slots).collect();
+        for (c, bricks) in assigned {
             for &(i, slot) in &bricks {
                 store.table[i] = slot;
             }

@@ -228,9 +228,10 @@ fn brick_coords(header: &Header, i: usize) -> [usize; 3] {
     [i % n[0], (i / n[0]) % n[1], i / (n[0] * n[1])]
 }
 
-/// One encode of `grid` at `params` (Δ = 0: lossless): the file and its mode counts.
-fn encode_once(grid: &SparseGrid, params: &Params, constants: &[f32], keep: bool) -> Encoded {
-    encode_in_version(grid, params, constants, file::VERSION, keep)
+/// One encode of `grid` at `params` (Δ = 0: lossless): the file and its mode counts, and its
+/// decoded bricks where their pool takes at most `kept_bytes`.
+fn encode_once(grid: &SparseGrid, params: &Params, constants: &[f32], kept_bytes: u64) -> Encoded {
+    encode_in_version(grid, params, constants, file::VERSION, kept_bytes)
 }
 
 /// One encode of a grid: the file's bytes, its coded bricks per mode, and (when asked for) its
@@ -243,13 +244,13 @@ struct Encoded {
 }
 
 /// [`encode_once`] in format `version` (from 1, which has no interpolated chunks, to
-/// [`file::VERSION`]); with the decoded bricks if `keep`.
+/// [`file::VERSION`]).
 fn encode_in_version(
     grid: &SparseGrid,
     params: &Params,
     constants: &[f32],
     version: u16,
-    keep: bool,
+    kept_bytes: u64,
 ) -> Encoded {
     let header = Header {
         version,
@@ -275,23 +276,30 @@ fn encode_in_version(
     let chunk_dims = header.chunks();
     let chunk_count = chunk_dims.iter().product::<usize>();
     // Kept, the decoded bricks go into one pool, chunk after chunk, each chunk's coded bricks in
-    // coding order (not kept where the pool would pass the memory budget).
-    let coded_of = |c: usize| {
-        file::chunk_bricks(&header, voxel_grid::unflatten(c, chunk_dims))
-            .filter(|&i| classes[i] == CODED)
-    };
+    // coding order: `slots` gives each its slot (not kept where the pool would take more than
+    // `kept_bytes`, or pass the memory budget).
     let fixed = cache::fixed_slots(&header);
     let coded_bricks = classes.iter().filter(|&&c| c == CODED).count();
-    let mut pool = keep
+    let mut pool = ((fixed + coded_bricks) as u64 * (BRICK_VOXELS * 4) as u64 <= kept_bytes)
         .then(|| cache::new_pool(&header, coded_bricks, "the decoded bricks").ok())
         .flatten();
+    let mut slots = Vec::new();
     let mut outputs: Vec<Option<&mut [f32]>> = Vec::with_capacity(chunk_count);
     match pool.as_mut() {
         Some(pool) => {
+            slots = vec![0u32; classes.len()];
+            let mut next = fixed;
             let mut rest = &mut pool[fixed * BRICK_VOXELS..];
             for c in 0..chunk_count {
+                let first = next;
+                for i in file::chunk_bricks(&header, voxel_grid::unflatten(c, chunk_dims)) {
+                    if classes[i] == CODED {
+                        slots[i] = next as u32;
+                        next += 1;
+                    }
+                }
                 let (out, later) =
-                    std::mem::take(&mut rest).split_at_mut(coded_of(c).count() * BRICK_VOXELS);
+                    std::mem::take(&mut rest).split_at_mut((next - first) * BRICK_VOXELS);
                 outputs.push(Some(out));
                 rest = later;
             }
@@ -316,13 +324,7 @@ fn encode_in_version(
     Encoded {
         bytes: file::assemble(&header, &classes, &chunks),
         counts,
-        decoded: pool.map(|pool| {
-            let mut slots = vec![0u32; classes.len()];
-            for (slot, i) in (fixed..).zip((0..chunk_count).flat_map(coded_of)) {
-                slots[i] = slot as u32;
-            }
-            ResidentBricks::new(&header, &classes, pool, |i| slots[i])
-        }),
+        decoded: pool.map(|pool| ResidentBricks::new(&header, &classes, pool, |i| slots[i])),
     }
 }
 
@@ -634,10 +636,8 @@ fn encode_keeping(
 ) -> Result<(Vec<u8>, EncodeReport), VtxError> {
     let palette = palette_of(grid).unwrap_or_default();
     let constants = constants_of(grid);
-    let keep =
-        ((2 + constants.len() + grid.voxel_bricks()) * BRICK_VOXELS * 4) as u64 <= kept_bytes;
     // One encode, and (where kept) its bricks as a reader decodes them.
-    let encode_at = |step: f64, keep: bool| -> (Attempt, Option<ResidentBricks>) {
+    let encode_at = |step: f64, kept_bytes: u64| -> (Attempt, Option<ResidentBricks>) {
         let params = Params {
             step,
             palette: palette.clone(),
@@ -646,7 +646,7 @@ fn encode_keeping(
             bytes,
             counts,
             decoded,
-        } = encode_once(grid, &params, &constants, keep);
+        } = encode_once(grid, &params, &constants, kept_bytes);
         (
             Attempt {
                 bytes,
@@ -656,19 +656,14 @@ fn encode_keeping(
             decoded,
         )
     };
-    let attempt = |step: f64| encode_at(step, false).0;
+    let attempt = |step: f64| encode_at(step, 0).0;
     if let Rate::Step(step) = rate {
         // One encode: exact where no brick was quantised.
         if !(step > 0.0 && step.is_finite()) {
             return Err(VtxError::InvalidStep { step });
         }
-        let (chosen, decoded) = encode_at(step, keep);
-        let error = if chosen.counts[2] == 0 {
-            0.0
-        } else {
-            let (rays, want) = probe_truth(grid)?;
-            probe_error(&chosen.bytes, decoded, &rays, &want)?
-        };
+        let (chosen, decoded) = encode_at(step, kept_bytes);
+        let error = measured_error(grid, &chosen, decoded)?;
         return Ok(finish(grid, chosen, error, 1));
     }
     let lossless = attempt(0.0);
@@ -733,7 +728,7 @@ fn encode_keeping(
                 let (rays, want) = probe_truth(grid)?;
                 // An encode and its error, measured on the bricks as they decode.
                 let measured = |step: f64| -> Result<(Attempt, f64), VtxError> {
-                    let (a, decoded) = encode_at(step, keep);
+                    let (a, decoded) = encode_at(step, kept_bytes);
                     let e = probe_error(&a.bytes, decoded, &rays, &want)?;
                     Ok((a, e))
                 };
@@ -791,19 +786,23 @@ fn encode_keeping(
     };
     let error = match probe {
         Some(e) => e,
-        None => measured_error(grid, &chosen)?,
+        None => measured_error(grid, &chosen, None)?,
     };
     Ok(finish(grid, chosen, error, attempts))
 }
 
 /// The wMAPE of τ over the probe lines of `attempt`'s file: 0 without a quantised brick (every
-/// voxel is then exact), else traced.
-fn measured_error(grid: &SparseGrid, attempt: &Attempt) -> Result<f64, VtxError> {
+/// voxel is then exact), else traced (through `decoded`, its bricks as they decode, if kept).
+fn measured_error(
+    grid: &SparseGrid,
+    attempt: &Attempt,
+    decoded: Option<ResidentBricks>,
+) -> Result<f64, VtxError> {
     if attempt.counts[2] == 0 {
         return Ok(0.0);
     }
     let (rays, want) = probe_truth(grid)?;
-    probe_error(&attempt.bytes, None, &rays, &want)
+    probe_error(&attempt.bytes, decoded, &rays, &want)
 }
 
 /// The file of `attempt` and its report.
@@ -1297,7 +1296,7 @@ mod tests {
                 step: *step,
                 palette: palette_of(grid).unwrap_or_default(),
             };
-            let encoded = encode_once(grid, &params, &constants_of(grid), true);
+            let encoded = encode_once(grid, &params, &constants_of(grid), u64::MAX);
             let store = encoded.decoded.expect("kept");
             let file = CompactFile::from_bytes(encoded.bytes.clone()).unwrap();
             let counts = file.chunk_counts();
@@ -1498,8 +1497,8 @@ mod tests {
             palette: Vec::new(),
         };
         let constants = constants_of(&grid);
-        let old = encode_in_version(&grid, &params, &constants, 1, false).bytes;
-        let new = encode_in_version(&grid, &params, &constants, 2, false).bytes;
+        let old = encode_in_version(&grid, &params, &constants, 1, 0).bytes;
+        let new = encode_in_version(&grid, &params, &constants, 2, 0).bytes;
         assert_eq!(&old[8..10], &1u16.to_le_bytes());
         let (old, new) = (
             CompactFile::from_bytes(old).unwrap(),
@@ -1511,7 +1510,7 @@ mod tests {
         assert_within_the_step(&grid, &back, params.step);
         assert_within_the_step(&grid, &new.to_sparse().unwrap(), params.step);
         // Version 3's models adapt by counting, in fewer bytes for the same step.
-        let current = encode_in_version(&grid, &params, &constants, 3, false).bytes;
+        let current = encode_in_version(&grid, &params, &constants, 3, 0).bytes;
         let current = CompactFile::from_bytes(current).unwrap();
         assert!(
             current.len() < new.len(),
@@ -1553,8 +1552,8 @@ mod tests {
             step: 0.0,
             palette: Vec::new(),
         };
-        let new = encode_in_version(&grid, &lossless, &constants, 3, false).bytes;
-        let old = encode_in_version(&grid, &lossless, &constants, 2, false).bytes;
+        let new = encode_in_version(&grid, &lossless, &constants, 3, 0).bytes;
+        let old = encode_in_version(&grid, &lossless, &constants, 2, 0).bytes;
         let (new, old) = (
             CompactFile::from_bytes(new).unwrap(),
             CompactFile::from_bytes(old).unwrap(),
