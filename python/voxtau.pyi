@@ -48,8 +48,10 @@ class Grid:
         lossless: bool = False,
     ) -> Dict[str, float]:
         """Writes a compact .vtx at exactly one rate control, as `voxtau encode`; its report."""
-    def trace(self, rays: _Rays) -> npt.NDArray[np.float64]:
-        """Exact throughput of (n, 6) rays: (n, 3) of τ, optical depth, occluded (0/1)."""
+    def trace(self, rays: _Rays, samples: int = 1) -> npt.NDArray[np.float64]:
+        """Exact throughput of (n, 6) rays: (n, 3) of τ, optical depth, occluded (0/1). For
+        (n, 7) beams (the width last): the mean τ of samples × samples stratified rays, −ln of
+        it and the occluded fraction."""
     def render(
         self, phi: float, theta: float, width: int, height: int, samples: int = 1
     ) -> npt.NDArray[np.float32]:
@@ -68,12 +70,34 @@ class Compositor:
         max_bytes: Optional[int] = None,
         out_of_domain: str = "exact",
     ) -> None: ...
-    def trace(self, rays: _Rays) -> npt.NDArray[np.float64]: ...
+    def trace(self, rays: _Rays, samples: int = 1) -> npt.NDArray[np.float64]: ...
     def render(
         self, phi: float, theta: float, width: int, height: int, samples: int = 1
     ) -> npt.NDArray[np.float32]: ...
     @property
     def stats(self) -> Dict[str, int]: ...
+
+class Lod:
+    """A level-of-detail method over a grid, as `voxtau trace --method METHOD`: "lod" (learned:
+    the built-in model, or `model`), "lod-mip", "lod-table" or "lod-gamma" (non-learned). A grid
+    read from a .vtx with stored levels is read from them."""
+
+    def __init__(self, grid: Grid, method: str = "lod", model: Optional[_Path] = None) -> None: ...
+    def trace(self, rays: _Rays, samples: int = 1) -> npt.NDArray[np.float64]:
+        """(n, 7) beams: (n, 3) of mean τ, −ln τ, occluded fraction, each beam split into
+        samples × samples sub-beams; (n, 6) rays are traced exactly."""
+    def render(
+        self,
+        phi: float,
+        theta: float,
+        width: Optional[int] = None,
+        height: Optional[int] = None,
+        *,
+        footprint: Optional[float] = None,
+        samples: int = 1,
+    ) -> npt.NDArray[np.float32]:
+        """τ of a view, each pixel a beam: width × height pixels, or pixels footprint voxels
+        wide covering the grid."""
 
 def read_grid(
     path: _Path, bounds: Optional[_Box] = None, vdb_grid: Optional[str] = None

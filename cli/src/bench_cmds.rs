@@ -29,6 +29,10 @@ pub enum BenchCommand {
     /// error-bounded ZFP and SZ3, xz, zstd, OpenVDB) on one set of rays: bytes on disk against τ
     /// error, with a plot.
     Codec(crate::bench_codec::BenchCodecArgs),
+    /// Level of detail: time against error of exact rays per pixel, the non-learned and learned
+    /// level-of-detail methods and the mip-map through finer levels, as whole `render`
+    /// commands on three views at several footprints, with a Pareto plot per footprint.
+    Lod(crate::bench_lod::BenchLodArgs),
     /// The sparse walk against the dense one: exact rays/s on the same rays, same run, over
     /// octave clouds at several occupancies, with their memory and a check that the answers are
     /// bit-identical.
@@ -161,6 +165,7 @@ pub fn run(command: BenchCommand, ui: &Ui) -> Result<()> {
         BenchCommand::Inference(args) => bench_inference(args, ui),
         BenchCommand::Tradeoff(args) => bench_tradeoff(args, ui),
         BenchCommand::Codec(args) => crate::bench_codec::run(args, ui),
+        BenchCommand::Lod(args) => crate::bench_lod::run(args, ui),
         BenchCommand::Sparse(args) => bench_sparse(args, ui),
     }
 }

@@ -18,6 +18,10 @@ use voxel_grid::GridSummary;
 use voxel_grid::files::write_atomically;
 use voxel_grid::voxelize::{Mode, Placement, SigmaT};
 
+/// The far view's image, and its pixels' width in voxels.
+const FAR_VIEW: &str = "far_view.png";
+const FAR_FOOTPRINT: f64 = 4.0;
+
 #[derive(Args)]
 pub struct DemoArgs {
     /// Voxelise this OBJ mesh (64 voxels along its longest axis, σ_t 30) instead of the built-in
@@ -45,7 +49,7 @@ pub fn run(args: DemoArgs, ui: &Ui) -> Result<()> {
         .iter()
         .map(String::as_str)
         .chain(TRADEOFF_FILES)
-        .chain([grid_name, compact_name, "report.md"])
+        .chain([grid_name, compact_name, "report.md", FAR_VIEW])
         .map(|f| args.out.join(f))
         .chain(CODEC_FILES.iter().map(|f| args.out.join("codec").join(f)))
         .collect();
@@ -125,6 +129,31 @@ pub fn run(args: DemoArgs, ui: &Ui) -> Result<()> {
         &[1e-2, 1e-3, 1e-4],
         ui,
     )?;
+    // A far view: every pixel 4 voxels wide, exact at 16 × 16 rays against the learned level of
+    // detail and the mip-map.
+    let far = crate::shared::far_view::far_view(
+        &sparse,
+        &exact,
+        grid.voxel_size().max_element(),
+        FAR_FOOTPRINT,
+        (30.0, 60.0),
+        &args.out.join(FAR_VIEW),
+        ui,
+    )?;
+    let far_text = format!(
+        "## A far view: every pixel a beam of {} voxels
+
+The view at (φ, θ) = (30°, 60°) at {}×{} pixels, each the mean τ over its square (`voxtau render --footprint {}`), answered three ways (`{FAR_VIEW}`: exact with 16 × 16 rays per pixel | the learned level of detail, `--method lod` | the mip-map of σ, `--method lod-mip` | both |error| heat maps). wMAPE of τ over the covered pixels: learned {:.4}, mip-map {:.4}; {:.3} s exact, {:.3} s learned, {:.3} s mip-map (each level-of-detail pyramid built beforehand). When to use which: docs/lod.md.\n",
+        far.footprint,
+        far.width,
+        far.height,
+        far.footprint,
+        far.learned_wmape,
+        far.mip_wmape,
+        far.reference_seconds,
+        far.learned_seconds,
+        far.mip_seconds,
+    );
     let text = format!(
         "# voxtau demo\n\nScene: {} ({}).\n\n{}\n## Run time against error\n\nOn the 262,144 rays of a 512×512 view at (φ, θ) = (30°, 60°); errors against the exact DDA over the rays it finds occluded.\n\n{}\n## The compact file against the volume compressors\n\n`{}` is the scene at `voxtau encode --max-error 0.001`: {} bytes. The peers are measured when their tools are installed (`{}`); the plot is `codec/codec.png`.\n\n{}\n\nFiles: `view_*.png` (exact | learned bricks | linear code | both |error| heat maps with their colour bar, each panel labelled), `view_*_{{exact,neural,error}}.exr` (linear f32), `summary.json`, `tradeoff.json`, `codec/` (the files measured and their table), the grid itself and its compact file.\n",
         path.display(),
@@ -135,7 +164,7 @@ pub fn run(args: DemoArgs, ui: &Ui) -> Result<()> {
         encoded.bytes,
         crate::bench_codec::INSTALL_HINT,
         codec,
-    );
+    ) + "\n" + &far_text;
     let report_path = args.out.join("report.md");
     write_atomically(&report_path, |w| {
         std::io::Write::write_all(w, text.as_bytes())

@@ -32,6 +32,12 @@ pub struct EncodeArgs {
     /// volumes where the searches' repeated encodes take long.
     #[arg(long, group = "rate", allow_negative_numbers = true)]
     step: Option<f64>,
+    /// Also store the learned level-of-detail codes of this level and coarser (cells of
+    /// 2^LEVEL voxels, 1 to 4; 3 when given bare), so `--method lod` reads a far view from them
+    /// alone (docs/lod.md). Computed from the grid given, before any lossy coding.
+    #[arg(long, value_name = "LEVEL", num_args = 0..=1, default_missing_value = "3",
+          value_parser = clap::value_parser!(u32).range(1..=neural_model::lod::TOP_LEVEL as i64))]
+    lod: Option<u32>,
     /// Also write the encoder's report as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -64,7 +70,28 @@ pub fn run(args: EncodeArgs, ui: &Ui) -> Result<()> {
     let volume = read_volume(&args.input.grid, &args.input.read, None)?;
     let spinner = ui.spinner("encoding");
     let sparse = volume.sparse()?;
-    let (bytes, report) = vtx::encode(&sparse, rate)?;
+    let (mut bytes, report) = vtx::encode(&sparse, rate)?;
+    let levels = match args.lod {
+        None => None,
+        Some(level) => {
+            spinner.set_message("encoding the levels of detail");
+            let lod =
+                compositor::lod::Lod::build(&sparse, compositor::lod::LodMethod::Learned, None)?;
+            let before = bytes.len();
+            match lod.stored_level(level)? {
+                Some(stored) => {
+                    vtx::append_levels(&mut bytes, &stored)?;
+                    Some((level, stored.cells.len(), bytes.len() - before))
+                }
+                None => {
+                    return Err(bad_argument(format!(
+                        "--lod {level}: this grid has no level {level} (its coarsest is {})",
+                        lod.pyramid().top()
+                    )));
+                }
+            }
+        }
+    };
     voxel_grid::files::write_atomically(&args.out, |w| w.write_all(&bytes))?;
     spinner.finish_and_clear();
     if let Some(j) = &args.json {
@@ -83,6 +110,13 @@ pub fn run(args: EncodeArgs, ui: &Ui) -> Result<()> {
         start.elapsed().as_secs_f64()
     ));
     ui.say_with(|| describe_report(&report, dense));
+    if let Some((level, cells, added)) = levels {
+        ui.say(format!(
+            "levels       level {level} and coarser: {cells} cells, {added} bytes ({:.1} % of the bricks' {})",
+            100.0 * added as f64 / report.bytes.max(1) as f64,
+            report.bytes
+        ));
+    }
     Ok(())
 }
 

@@ -174,13 +174,23 @@ pub fn info(args: InfoArgs, _ui: &Ui) -> Result<()> {
                 source,
             }
         })?;
-        print_line(&describe_compact(&file, &summary));
+        let stored =
+            file.stored_levels()
+                .map_err(|source| compositor::volume::VolumeError::Vtx {
+                    path: args.grid.clone(),
+                    source,
+                })?;
+        print_line(&describe_compact(&file, &summary, stored.as_ref()));
     }
     Ok(())
 }
 
 /// How a compact file is coded, in words.
-fn describe_compact(file: &compositor::vtx::CompactFile, summary: &GridSummary) -> String {
+fn describe_compact(
+    file: &compositor::vtx::CompactFile,
+    summary: &GridSummary,
+    stored: Option<&compositor::vtx::levels::StoredLevel>,
+) -> String {
     let [bx, by, bz] = file.bricks_per_axis();
     let chunks = file.chunk_counts();
     let quality = if file.step() > 0.0 {
@@ -197,7 +207,8 @@ fn describe_compact(file: &compositor::vtx::CompactFile, summary: &GridSummary) 
          bricks       {bx} x {by} x {bz} of 8³: {} coded, {} constant, the rest empty; {} chunks of 4³ bricks ({} zstd of palette bytes, {} zstd of f32, {} interpolated)\n\
          palette      {}\n\
          decoder      none (no model weights)\n\
-         decoded      {} bytes of bricks for a cache holding all of them",
+         decoded      {} bytes of bricks for a cache holding all of them\n\
+         levels       {}",
         file.version(),
         file.len(),
         summary.memory_bytes() as f64 / file.len().max(1) as f64,
@@ -212,6 +223,18 @@ fn describe_compact(file: &compositor::vtx::CompactFile, summary: &GridSummary) 
             n => format!("{n} values"),
         },
         file.decoded_bytes(),
+        match stored {
+            Some(stored) => format!(
+                "learned level-of-detail codes of level {} ({} cells of {}³ voxels) and coarser: {} bytes ({:.1} % of the file)",
+                stored.level,
+                stored.cells.len(),
+                1u32 << stored.level,
+                file.levels_bytes(),
+                100.0 * file.levels_bytes() as f64 / file.len().max(1) as f64
+            ),
+            None =>
+                "none (--method lod builds them in memory; encode --lod stores them)".to_owned(),
+        },
     )
 }
 

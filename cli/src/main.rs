@@ -10,6 +10,7 @@
 
 mod bench_cmds;
 mod bench_codec;
+mod bench_lod;
 mod compare_cmds;
 mod dataset_cmds;
 mod demo;
@@ -21,6 +22,7 @@ mod shared;
 mod trace_cmds;
 mod train_bricks_cmds;
 mod train_cmds;
+mod train_lod_cmds;
 mod tsne_cmds;
 
 use clap::{Parser, Subcommand};
@@ -64,6 +66,8 @@ enum Command {
     Train(train_cmds::TrainArgs),
     /// Train the learned brick model (the compositor's default) on its generated corpus.
     TrainBricks(train_bricks_cmds::TrainBricksArgs),
+    /// Train the learned level-of-detail model (`--method lod`) on cells of its generated corpus.
+    TrainLod(train_lod_cmds::TrainLodArgs),
     /// Score a model per cube size and family, beside the paper and a block-mean baseline.
     Eval(eval_cmds::EvalArgs),
     /// Exact and neural renders of the same pixels, an error heat map and a summary.
@@ -123,6 +127,7 @@ fn main() -> ExitCode {
         Command::Dataset(args) => dataset_cmds::dataset(args, &ui),
         Command::Train(args) => train_cmds::run(args, &ui),
         Command::TrainBricks(args) => train_bricks_cmds::run(args, &ui),
+        Command::TrainLod(args) => train_lod_cmds::run(args, &ui),
         Command::Eval(args) => eval_cmds::run(args, &ui),
         Command::Bench(command) => bench_cmds::run(command, &ui),
         Command::Export(command) => export_cmds::run(command, &ui),

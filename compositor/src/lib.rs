@@ -217,6 +217,7 @@ pub struct Compositor<'a> {
 pub mod baseline;
 mod encode;
 mod learned;
+pub mod lod;
 mod query;
 mod refine;
 pub mod representation;

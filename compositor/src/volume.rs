@@ -142,6 +142,13 @@ impl Volume {
         }
     }
 
+    /// The largest edge of a voxel, world units.
+    pub fn voxel_size(&self) -> f64 {
+        let res = self.resolution();
+        let e = self.bounds().extent();
+        (0..3).map(|a| e[a] / res[a] as f64).fold(0.0, f64::max)
+    }
+
     /// How the voxels are held, in words.
     pub fn storage(&self) -> &'static str {
         match self {

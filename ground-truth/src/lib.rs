@@ -42,12 +42,15 @@
 
 #![deny(missing_docs)]
 
+pub mod beam;
 mod dda;
 pub mod lattice;
 pub mod mitsuba;
 pub mod rays_io;
 pub mod render;
+pub mod shadow;
 
+pub use beam::{Beam, BeamEstimator, BeamThroughput};
 pub use dda::{
     BrickCursor, BrickTable, DdaTracer, Dense, DenseCursor, Skipping, Tracer, VoxelStore,
 };
@@ -86,6 +89,24 @@ pub enum TraceError {
     InvalidTMax {
         /// The value given.
         t_max: f64,
+    },
+    #[error(
+        "beam width {width} is invalid: it must be a finite number > 0 (world units) that keeps the beam within ±{MAX_ORIGIN:e}"
+    )]
+    /// A beam width that is not a positive finite number, or so large that the beam's lines
+    /// leave the range of origins.
+    InvalidWidth {
+        /// The width given.
+        width: f64,
+    },
+    #[error(
+        "{samples} rays per beam axis is invalid: it must lie in 1..={}",
+        beam::MAX_SAMPLES
+    )]
+    /// A count of rays per beam axis outside `1..=MAX_SAMPLES`.
+    InvalidSamples {
+        /// The count given.
+        samples: usize,
     },
     #[error("brick size {brick_size} is invalid: it must be at least 1")]
     /// A brick size of zero.
@@ -203,6 +224,12 @@ impl Ray {
             given_length: scale * scaled_length,
             t_max,
         })
+    }
+
+    /// The same ray from another origin (inside ±[`MAX_ORIGIN`], which the caller ensures).
+    pub(crate) fn moved_to(&self, origin: DVec3) -> Ray {
+        debug_assert!(origin.is_finite() && origin.abs().max_element() <= MAX_ORIGIN);
+        Ray { origin, ..*self }
     }
 
     /// The direction as given (not normalised), and its length (possibly infinite for

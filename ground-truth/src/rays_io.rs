@@ -2,19 +2,24 @@
 //!
 //! - Rays CSV: header `ox,oy,oz,dx,dy,dz`, one ray per row, world units (directions need not be
 //!   normalised). Rays `.npy`: `[n, 6]` float32 or float64, the same columns.
+//! - Beams: the same with a seventh column, `width` (world units, finite and > 0): header
+//!   `ox,oy,oz,dx,dy,dz,width`, or `.npy` `[n, 7]` ([`crate::beam::Beam`]).
 //! - Throughput CSV: header `tau,optical_depth,occluded`, one row per ray in input order, floats in
 //!   the shortest form that reads back to the same f64, `occluded` as 0/1. Throughput `.npy`:
 //!   `[n, 3]` float64, the same columns (float64 because optical depths can exceed f32's range).
+//!   For beams the same columns hold the mean τ over the beam, its equivalent optical depth
+//!   `−ln τ` and the occluded fraction in [0, 1].
 //!
 //! Parsing is parallel (the file is cut at line boundaries into one chunk per thread), and every
 //! error names the file and the 1-based line.
 
+use crate::beam::{Beam, BeamThroughput};
 use crate::{DVec3, Ray, Throughput, TraceError};
 use rayon::prelude::*;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use voxel_grid::files::write_atomically;
-use voxel_grid::io::{IoError, lowercase_extension, read_npy_matrix, write_npy_matrix_f64};
+use voxel_grid::io::{IoError, lowercase_extension, read_npy_matrix_of, write_npy_matrix_f64};
 
 /// Errors from ray and throughput files.
 #[derive(Debug, thiserror::Error)]
@@ -22,8 +27,10 @@ pub enum RaysFileError {
     #[error(transparent)]
     /// Reading or writing the file failed.
     Io(#[from] IoError),
-    #[error("'{path}' line 1: expected the header 'ox,oy,oz,dx,dy,dz', found {found:?}")]
-    /// The CSV header is not `ox,oy,oz,dx,dy,dz`.
+    #[error(
+        "'{path}' line 1: expected the header 'ox,oy,oz,dx,dy,dz' (or with ',width' for beams), found {found:?}"
+    )]
+    /// The CSV header is not `ox,oy,oz,dx,dy,dz` or `ox,oy,oz,dx,dy,dz,width`.
     BadHeader {
         /// The file.
         path: PathBuf,
@@ -41,7 +48,7 @@ pub enum RaysFileError {
         reason: String,
     },
     #[error("'{path}' line {line}: {source}")]
-    /// A row that is six numbers but not a valid ray.
+    /// A row that is six (or seven) numbers but not a valid ray (or beam).
     BadRay {
         /// The file.
         path: PathBuf,
@@ -49,6 +56,12 @@ pub enum RaysFileError {
         line: usize,
         /// Why the ray is invalid.
         source: TraceError,
+    },
+    #[error("'{path}' holds beams (a width column); this command traces rays")]
+    /// A beams file where rays are needed.
+    BeamsNotRays {
+        /// The file.
+        path: PathBuf,
     },
     #[error("'{path}' is not a ray file this tool knows: use a .csv or .npy extension")]
     /// The extension is neither `.csv` nor `.npy`.
@@ -94,8 +107,42 @@ impl RaysFormat {
     }
 }
 
-/// Reads rays from a `.csv` or `.npy` file.
+/// What a rays file holds: rays, or beams when it has a width column.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RaysOrBeams {
+    /// Rays (six columns).
+    Rays(Vec<Ray>),
+    /// Beams (seven columns, the last the width).
+    Beams(Vec<Beam>),
+}
+
+impl RaysOrBeams {
+    /// How many rays or beams.
+    pub fn len(&self) -> usize {
+        match self {
+            RaysOrBeams::Rays(r) => r.len(),
+            RaysOrBeams::Beams(b) => b.len(),
+        }
+    }
+
+    /// Whether there are none.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// Reads rays from a `.csv` or `.npy` file (a file of beams is an error).
 pub fn read_rays(path: &Path) -> Result<Vec<Ray>, RaysFileError> {
+    match read_rays_or_beams(path)? {
+        RaysOrBeams::Rays(r) => Ok(r),
+        RaysOrBeams::Beams(_) => Err(RaysFileError::BeamsNotRays {
+            path: path.to_owned(),
+        }),
+    }
+}
+
+/// Reads rays, or beams (a seventh column, the width), from a `.csv` or `.npy` file.
+pub fn read_rays_or_beams(path: &Path) -> Result<RaysOrBeams, RaysFileError> {
     match RaysFormat::from_path(path)? {
         RaysFormat::Csv => {
             let read_error = |source| IoError::Read {
@@ -110,17 +157,26 @@ pub fn read_rays(path: &Path) -> Result<Vec<Ray>, RaysFileError> {
                 },
             )?;
             let bytes = std::fs::read(path).map_err(read_error)?;
-            parse_rays_csv(&bytes, path)
+            parse_rays_or_beams_csv(&bytes, path)
         }
         RaysFormat::Npy => {
-            let (rows, values) = read_npy_matrix(path, 6)?;
-            (0..rows)
-                .into_par_iter()
-                .map(|r| {
-                    let v = &values[6 * r..6 * r + 6];
-                    make_ray(v, path, r + 1)
-                })
-                .collect()
+            let (rows, columns, values) = read_npy_matrix_of(path, &[6, 7])?;
+            let rows: Vec<&[f64]> = values.chunks_exact(columns).take(rows).collect();
+            if columns == 6 {
+                Ok(RaysOrBeams::Rays(
+                    rows.par_iter()
+                        .enumerate()
+                        .map(|(r, v)| make_ray(v, path, r + 1))
+                        .collect::<Result<_, _>>()?,
+                ))
+            } else {
+                Ok(RaysOrBeams::Beams(
+                    rows.par_iter()
+                        .enumerate()
+                        .map(|(r, v)| make_beam(v, path, r + 1))
+                        .collect::<Result<_, _>>()?,
+                ))
+            }
         }
     }
 }
@@ -135,8 +191,26 @@ fn make_ray(v: &[f64], path: &Path, line: usize) -> Result<Ray, RaysFileError> {
     })
 }
 
-/// Parses a rays CSV held in memory; `path` names it in errors.
+fn make_beam(v: &[f64], path: &Path, line: usize) -> Result<Beam, RaysFileError> {
+    Beam::new(make_ray(v, path, line)?, v[6]).map_err(|source| RaysFileError::BadRay {
+        path: path.to_owned(),
+        line,
+        source,
+    })
+}
+
+/// Parses a rays CSV held in memory; `path` names it in errors (a file of beams is an error).
 pub fn parse_rays_csv(bytes: &[u8], path: &Path) -> Result<Vec<Ray>, RaysFileError> {
+    match parse_rays_or_beams_csv(bytes, path)? {
+        RaysOrBeams::Rays(r) => Ok(r),
+        RaysOrBeams::Beams(_) => Err(RaysFileError::BeamsNotRays {
+            path: path.to_owned(),
+        }),
+    }
+}
+
+/// Parses a rays (or beams) CSV held in memory; `path` names it in errors.
+pub fn parse_rays_or_beams_csv(bytes: &[u8], path: &Path) -> Result<RaysOrBeams, RaysFileError> {
     let text = std::str::from_utf8(bytes).map_err(|e| {
         let line = bytes[..e.valid_up_to()]
             .iter()
@@ -155,32 +229,43 @@ pub fn parse_rays_csv(bytes: &[u8], path: &Path) -> Result<Vec<Ray>, RaysFileErr
         .split(',')
         .map(str::trim)
         .collect();
-    if header_fields != ["ox", "oy", "oz", "dx", "dy", "dz"] {
+    const RAY: [&str; 6] = ["ox", "oy", "oz", "dx", "dy", "dz"];
+    let beams = if header_fields == RAY {
+        false
+    } else if header_fields.len() == 7 && header_fields[..6] == RAY && header_fields[6] == "width" {
+        true
+    } else {
         return Err(RaysFileError::BadHeader {
             path: path.to_owned(),
             found: header.trim_end().chars().take(80).collect(),
         });
-    }
+    };
+    let columns = if beams { 7 } else { 6 };
+    let names = if beams {
+        "ox,oy,oz,dx,dy,dz,width"
+    } else {
+        "ox,oy,oz,dx,dy,dz"
+    };
     // Cut the body into chunks at line ends, one per thread or so, and note each chunk's first
     // line number.
     let chunks = line_chunks(body, rayon::current_num_threads() * 4);
-    let parsed: Vec<Vec<Ray>> = chunks
+    let parsed: Vec<Vec<([f64; 7], usize)>> = chunks
         .par_iter()
         .map(|&(first_line, chunk)| {
-            let mut rays = Vec::with_capacity(chunk.len() / 60 + 1);
+            let mut rows = Vec::with_capacity(chunk.len() / 60 + 1);
             for (k, line) in chunk.split('\n').enumerate() {
                 let line = line.trim_end_matches('\r');
                 if line.trim().is_empty() {
                     continue;
                 }
                 let line_no = first_line + k;
-                let mut v = [0.0f64; 6];
+                let mut v = [0.0f64; 7];
                 let mut fields = line.split(',');
-                for (i, slot) in v.iter_mut().enumerate() {
+                for (i, slot) in v.iter_mut().take(columns).enumerate() {
                     let field = fields.next().ok_or_else(|| RaysFileError::BadRow {
                         path: path.to_owned(),
                         line: line_no,
-                        reason: format!("{} fields, expected 6 (ox,oy,oz,dx,dy,dz)", i),
+                        reason: format!("{i} fields, expected {columns} ({names})"),
                     })?;
                     *slot = field
                         .trim()
@@ -195,15 +280,28 @@ pub fn parse_rays_csv(bytes: &[u8], path: &Path) -> Result<Vec<Ray>, RaysFileErr
                     return Err(RaysFileError::BadRow {
                         path: path.to_owned(),
                         line: line_no,
-                        reason: "more than 6 fields".to_owned(),
+                        reason: format!("more than {columns} fields"),
                     });
                 }
-                rays.push(make_ray(&v, path, line_no)?);
+                rows.push((v, line_no));
             }
-            Ok(rays)
+            Ok(rows)
         })
         .collect::<Result<_, RaysFileError>>()?;
-    Ok(parsed.concat())
+    let rows = parsed.concat();
+    Ok(if beams {
+        RaysOrBeams::Beams(
+            rows.par_iter()
+                .map(|(v, line)| make_beam(v, path, *line))
+                .collect::<Result<_, _>>()?,
+        )
+    } else {
+        RaysOrBeams::Rays(
+            rows.par_iter()
+                .map(|(v, line)| make_ray(v, path, *line))
+                .collect::<Result<_, _>>()?,
+        )
+    })
 }
 
 /// Splits `body` (which starts on file line 2) into about `parts` pieces at line boundaries,
@@ -248,6 +346,48 @@ pub fn throughput_csv(results: &[Throughput]) -> Vec<u8> {
         out.extend_from_slice(&p);
     }
     out
+}
+
+/// The throughput CSV text of beams: mean τ, `−ln τ`, occluded fraction.
+pub fn beam_throughput_csv(results: &[BeamThroughput]) -> Vec<u8> {
+    let pieces: Vec<Vec<u8>> = results
+        .par_chunks(4096)
+        .map(|chunk| {
+            let mut s = Vec::with_capacity(chunk.len() * 48);
+            for t in chunk {
+                writeln!(s, "{},{},{}", t.tau, t.optical_depth(), t.occluded)
+                    .expect("writing to memory");
+            }
+            s
+        })
+        .collect();
+    let mut out = b"tau,optical_depth,occluded\n".to_vec();
+    for p in pieces {
+        out.extend_from_slice(&p);
+    }
+    out
+}
+
+/// Writes beams' throughputs to a `.csv` or `.npy` file, atomically (the columns of
+/// [`beam_throughput_csv`]).
+pub fn write_beam_throughputs(
+    path: &Path,
+    results: &[BeamThroughput],
+) -> Result<(), RaysFileError> {
+    match RaysFormat::from_path(path)? {
+        RaysFormat::Csv => {
+            let text = beam_throughput_csv(results);
+            write_atomically(path, |w| w.write_all(&text)).map_err(IoError::from)?;
+        }
+        RaysFormat::Npy => {
+            let values: Vec<f64> = results
+                .iter()
+                .flat_map(|t| [t.tau, t.optical_depth(), t.occluded])
+                .collect();
+            write_npy_matrix_f64(path, results.len(), 3, &values)?;
+        }
+    }
+    Ok(())
 }
 
 /// Writes throughputs to a `.csv` or `.npy` file, atomically.

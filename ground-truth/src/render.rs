@@ -5,11 +5,14 @@
 //! is the world +z projected onto the plane (or +y when the light is within ~8° of the z axis),
 //! "right" is `d × up`, and rows run from the top (most "up") down. The image covers the bounding
 //! rectangle of the projected corners of the grid's box, with square pixels: the rectangle is
-//! centred and grown along its shorter side to the image's aspect ratio. Each pixel is the τ (and
-//! occlusion) of the ray through its centre, or the mean over an `s × s` grid of sub-pixel rays
-//! with supersampling `s`.
+//! centred and grown along its shorter side to the image's aspect ratio. Each pixel is a
+//! [`Beam`] of the pixel's width through its centre: answered by a beam estimator (a
+//! level-of-detail method) as a whole, or by a ray estimator as the τ (and occlusion) of the ray
+//! through its centre, or with supersampling `s` as the mean over `s × s` stratified, jittered
+//! rays ([`Beam::sample_lines`]).
 
-use crate::{DVec3, Ray, Throughput, ThroughputEstimator, TraceError, light_travel_direction};
+use crate::beam::{Beam, BeamEstimator, Supersampled, image_axes};
+use crate::{DVec3, Ray, ThroughputEstimator, TraceError, light_travel_direction};
 use std::ops::Range;
 use voxel_grid::Bounds;
 
@@ -33,24 +36,42 @@ pub struct OrthoView {
 impl OrthoView {
     /// The view of `bounds` for light from `(phi, theta)`, radians, at `width × height` pixels.
     pub fn new(bounds: Bounds, phi: f64, theta: f64, width: usize, height: usize) -> Self {
-        let d = light_travel_direction(phi, theta);
-        let reference = if d.z.abs() < 0.99 { DVec3::Z } else { DVec3::Y };
-        let up = (reference - d * reference.dot(d)).normalize();
-        let right = d.cross(up);
-        let lo = bounds.min();
-        let hi = bounds.max();
-        let centre = (lo + hi) * 0.5;
-        let (mut half_u, mut half_v) = (0.0f64, 0.0f64);
-        for corner in 0..8 {
-            let p = DVec3::new(
-                if corner & 1 == 0 { lo.x } else { hi.x },
-                if corner & 2 == 0 { lo.y } else { hi.y },
-                if corner & 4 == 0 { lo.z } else { hi.z },
-            ) - centre;
-            half_u = half_u.max(p.dot(right).abs());
-            half_v = half_v.max(p.dot(up).abs());
-        }
+        let (half_u, half_v) = projected_half_extents(bounds, phi, theta);
         let pixel = (2.0 * half_u / width as f64).max(2.0 * half_v / height as f64);
+        Self::centred(bounds, phi, theta, width, height, pixel)
+    }
+
+    /// The view of `bounds` for light from `(phi, theta)`, radians, with square pixels of side
+    /// `pixel` (world units, > 0): as many pixels as cover the projected box (at most `max_edge`
+    /// along each axis; `None` when more are needed).
+    pub fn with_pixel(
+        bounds: Bounds,
+        phi: f64,
+        theta: f64,
+        pixel: f64,
+        max_edge: usize,
+    ) -> Option<Self> {
+        let (half_u, half_v) = projected_half_extents(bounds, phi, theta);
+        let edge = |half: f64| {
+            let n = (2.0 * half / pixel).ceil();
+            (n.is_finite() && n <= max_edge as f64).then_some((n as usize).max(1))
+        };
+        let (width, height) = (edge(half_u)?, edge(half_v)?);
+        Some(Self::centred(bounds, phi, theta, width, height, pixel))
+    }
+
+    fn centred(
+        bounds: Bounds,
+        phi: f64,
+        theta: f64,
+        width: usize,
+        height: usize,
+        pixel: f64,
+    ) -> Self {
+        let d = light_travel_direction(phi, theta);
+        let (right, up) = image_axes(d);
+        let (lo, hi) = (bounds.min(), bounds.max());
+        let centre = (lo + hi) * 0.5;
         // Start the rays a box diagonal before the centre so every one begins outside the volume.
         let back = (hi - lo).length();
         Self {
@@ -71,6 +92,39 @@ impl OrthoView {
             + self.down * (y - self.height as f64 * 0.5);
         Ray::new(origin, self.direction)
     }
+
+    /// The side of a pixel, world units.
+    pub fn pixel_size(&self) -> f64 {
+        self.right.length()
+    }
+
+    /// The beam of pixel `(x, y)` (column, row from the top-left): the ray through its centre,
+    /// as wide as the pixel, whose sides run along the image's axes.
+    pub fn pixel_beam(&self, x: usize, y: usize) -> Beam {
+        let ray = self
+            .ray(x as f64 + 0.5, y as f64 + 0.5)
+            .expect("view directions are unit vectors");
+        Beam::new(ray, self.pixel_size()).expect("a view's pixels have a positive finite size")
+    }
+}
+
+/// Half the width and height of `bounds` projected on the image plane of light from
+/// `(phi, theta)`, world units.
+fn projected_half_extents(bounds: Bounds, phi: f64, theta: f64) -> (f64, f64) {
+    let (right, up) = image_axes(light_travel_direction(phi, theta));
+    let (lo, hi) = (bounds.min(), bounds.max());
+    let centre = (lo + hi) * 0.5;
+    let (mut half_u, mut half_v) = (0.0f64, 0.0f64);
+    for corner in 0..8 {
+        let p = DVec3::new(
+            if corner & 1 == 0 { lo.x } else { hi.x },
+            if corner & 2 == 0 { lo.y } else { hi.y },
+            if corner & 4 == 0 { lo.z } else { hi.z },
+        ) - centre;
+        half_u = half_u.max(p.dot(right).abs());
+        half_v = half_v.max(p.dot(up).abs());
+    }
+    (half_u, half_v)
 }
 
 /// A rendered image: τ and the occluded fraction per pixel, row-major from the top-left.
@@ -86,50 +140,22 @@ pub struct ThroughputImage {
     pub occlusion: Vec<f32>,
 }
 
-/// All rays of a render, `samples²` per pixel, pixel by pixel.
+/// All rays of a render, `samples²` per pixel ([`Beam::sample_lines`]), pixel by pixel.
 pub fn view_rays(view: &OrthoView, samples: usize) -> Vec<Ray> {
-    view_rays_of_rows(view, samples, 0..view.height)
-}
-
-/// The rays of the pixels of rows `rows`, `samples²` per pixel, pixel by pixel.
-pub fn view_rays_of_rows(view: &OrthoView, samples: usize, rows: Range<usize>) -> Vec<Ray> {
-    let s = samples.max(1);
-    let mut rays = Vec::with_capacity(view.width * rows.len() * s * s);
-    for y in rows {
-        for x in 0..view.width {
-            for sy in 0..s {
-                for sx in 0..s {
-                    let fx = x as f64 + (sx as f64 + 0.5) / s as f64;
-                    let fy = y as f64 + (sy as f64 + 0.5) / s as f64;
-                    rays.push(view.ray(fx, fy).expect("view directions are unit vectors"));
-                }
-            }
-        }
+    let mut rays = Vec::with_capacity(view.width * view.height * samples.max(1).pow(2));
+    for beam in view_beams_of_rows(view, 0..view.height) {
+        beam.sample_lines(samples, &mut rays);
     }
     rays
 }
 
-/// Averages `samples²` consecutive results per pixel into an image.
-pub fn resolve(view: &OrthoView, samples: usize, results: &[Throughput]) -> ThroughputImage {
-    let per_pixel = samples.max(1).pow(2);
-    let (tau, occlusion) = results
-        .chunks(per_pixel)
-        .map(|c| {
-            let n = c.len() as f64;
-            let tau = c.iter().map(|t| t.tau).sum::<f64>() / n;
-            let occ = c.iter().filter(|t| t.occluded).count() as f64 / n;
-            (tau as f32, occ as f32)
-        })
-        .unzip();
-    ThroughputImage {
-        width: view.width,
-        height: view.height,
-        tau,
-        occlusion,
-    }
+/// The beams of the pixels of rows `rows`, pixel by pixel.
+pub fn view_beams_of_rows(view: &OrthoView, rows: Range<usize>) -> Vec<Beam> {
+    rows.flat_map(|y| (0..view.width).map(move |x| view.pixel_beam(x, y)))
+        .collect()
 }
 
-/// Renders `view` with any estimator, `samples²` rays per pixel.
+/// Renders `view` with any estimator, `samples²` stratified rays per pixel.
 pub fn render(
     estimator: &dyn ThroughputEstimator,
     view: &OrthoView,
@@ -138,19 +164,31 @@ pub fn render(
     render_with_progress(estimator, view, samples, |_| {})
 }
 
-/// Rays traced at a time by [`render_with_progress`]: about 60 MiB of rays and results.
-const RAYS_PER_BAND: usize = 1 << 20;
-
-/// [`render`] in bands of rows of about a million rays, calling `progress(rows)` after each band:
-/// memory is the image (checked against the budget first) and one band, whatever the size and the
-/// supersampling.
+/// [`render`] calling `progress(rows)` after each band of rows ([`render_beams_with_progress`]).
 pub fn render_with_progress(
     estimator: &dyn ThroughputEstimator,
     view: &OrthoView,
     samples: usize,
+    progress: impl FnMut(usize),
+) -> Result<ThroughputImage, TraceError> {
+    let sampled = Supersampled::new(estimator, samples.max(1))?;
+    render_beams_with_progress(&sampled, view, samples.max(1).pow(2), progress)
+}
+
+/// Rays traced at a time by [`render_beams_with_progress`]: about 100 MiB of rays and results.
+const RAYS_PER_BAND: usize = 1 << 20;
+
+/// Renders `view` with a beam estimator, one beam per pixel, in bands of rows of about a million
+/// rays (`rays_per_pixel` of them per pixel, for the band's size), calling `progress(rows)` after
+/// each band: memory is the image (checked against the budget first) and one band, whatever the
+/// size and the supersampling.
+pub fn render_beams_with_progress(
+    estimator: &dyn BeamEstimator,
+    view: &OrthoView,
+    rays_per_pixel: usize,
     mut progress: impl FnMut(usize),
 ) -> Result<ThroughputImage, TraceError> {
-    let per_pixel = samples.max(1).pow(2);
+    let per_pixel = rays_per_pixel.max(1);
     let pixels = view.width as u128 * view.height as u128;
     // The image, and one band: a small image's band is all its rays.
     let band_rays = (pixels * per_pixel as u128).min(RAYS_PER_BAND as u128);
@@ -169,10 +207,11 @@ pub fn render_with_progress(
     let mut y = 0;
     while y < view.height {
         let rows = y..(y + band).min(view.height);
-        let rays = view_rays_of_rows(view, samples, rows.clone());
-        let part = resolve(view, samples, &estimator.trace(&rays)?);
-        image.tau.extend(part.tau);
-        image.occlusion.extend(part.occlusion);
+        let beams = view_beams_of_rows(view, rows.clone());
+        for t in estimator.trace_beams(&beams)? {
+            image.tau.push(t.tau as f32);
+            image.occlusion.push(t.occluded as f32);
+        }
         progress(rows.len());
         y = rows.end;
     }

@@ -23,5 +23,6 @@ pub mod dataset;
 pub mod estimator;
 pub mod eval;
 pub mod lattice;
+pub mod lod;
 pub mod model;
 pub mod train;

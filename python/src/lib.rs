@@ -10,7 +10,9 @@
 use compositor::representation::{self, Composited, Representation};
 use compositor::volume::Volume;
 use compositor::{Options, OutOfDomain};
-use ground_truth::render::OrthoView;
+use ground_truth::beam::{Beam, BeamEstimator, BeamThroughput, SubBeams, Supersampled};
+use ground_truth::rays_io::RaysOrBeams;
+use ground_truth::render::{OrthoView, ThroughputImage};
 use ground_truth::{DVec3, Ray, Skipping, Throughput, ThroughputEstimator};
 use numpy::ndarray::{Array2, Array3};
 use numpy::{IntoPyArray, PyArray2, PyArray3, PyReadonlyArray2, PyUntypedArrayMethods};
@@ -63,6 +65,7 @@ classified!(
     compositor::CompositorError,
     compositor::volume::VolumeError,
     compositor::vtx::VtxError,
+    compositor::lod::LodError,
 );
 
 /// A library error as a Python exception.
@@ -79,37 +82,68 @@ fn bad(message: impl Into<String>) -> PyErr {
     PyValueError::new_err(message.into())
 }
 
-/// Rays from an `(n, 6)` array of origins and directions (float64 or float32), as the CLI reads
-/// a rays file.
-fn rays_from(rays: &Bound<'_, PyAny>) -> PyResult<Vec<Ray>> {
-    let values: Vec<f64> = if let Ok(a) = rays.extract::<PyReadonlyArray2<'_, f64>>() {
-        check_rays_shape(a.shape())?;
-        a.as_array().iter().copied().collect()
-    } else if let Ok(a) = rays.extract::<PyReadonlyArray2<'_, f32>>() {
-        check_rays_shape(a.shape())?;
-        a.as_array().iter().map(|&v| v as f64).collect()
-    } else {
-        return Err(bad(
-            "rays must be an (n, 6) float64 or float32 array of ox, oy, oz, dx, dy, dz",
-        ));
+/// Rays from an `(n, 6)` array of origins and directions, or beams from an `(n, 7)` one with
+/// the width last (float64 or float32), as the CLI reads a rays file.
+fn rays_from(rays: &Bound<'_, PyAny>) -> PyResult<RaysOrBeams> {
+    let (columns, values): (usize, Vec<f64>) =
+        if let Ok(a) = rays.extract::<PyReadonlyArray2<'_, f64>>() {
+            (check_rays_shape(a.shape())?, a.as_array().iter().copied().collect())
+        } else if let Ok(a) = rays.extract::<PyReadonlyArray2<'_, f32>>() {
+            (
+                check_rays_shape(a.shape())?,
+                a.as_array().iter().map(|&v| v as f64).collect(),
+            )
+        } else {
+            return Err(bad(
+                "rays must be an (n, 6) float64 or float32 array of ox, oy, oz, dx, dy, dz (or (n, 7) beams, the width last)",
+            ));
+        };
+    let ray = |i: usize, v: &[f64]| {
+        Ray::new(DVec3::new(v[0], v[1], v[2]), DVec3::new(v[3], v[4], v[5]))
+            .map_err(|e| bad(format!("ray {i}: {}", one_line(&e))))
     };
-    values
-        .chunks_exact(6)
-        .enumerate()
-        .map(|(i, v)| {
-            Ray::new(DVec3::new(v[0], v[1], v[2]), DVec3::new(v[3], v[4], v[5]))
-                .map_err(|e| bad(format!("ray {i}: {}", one_line(&e))))
-        })
-        .collect()
+    if columns == 6 {
+        return Ok(RaysOrBeams::Rays(
+            values
+                .chunks_exact(6)
+                .enumerate()
+                .map(|(i, v)| ray(i, v))
+                .collect::<PyResult<_>>()?,
+        ));
+    }
+    Ok(RaysOrBeams::Beams(
+        values
+            .chunks_exact(7)
+            .enumerate()
+            .map(|(i, v)| {
+                Beam::new(ray(i, v)?, v[6]).map_err(|e| bad(format!("beam {i}: {}", one_line(&e))))
+            })
+            .collect::<PyResult<_>>()?,
+    ))
 }
 
-fn check_rays_shape(shape: &[usize]) -> PyResult<()> {
-    if shape.len() != 2 || shape[1] != 6 {
+/// The columns of a rays array: 6 (rays) or 7 (beams).
+fn check_rays_shape(shape: &[usize]) -> PyResult<usize> {
+    if shape.len() != 2 || !(shape[1] == 6 || shape[1] == 7) {
         return Err(bad(format!(
-            "rays must have shape (n, 6) (ox, oy, oz, dx, dy, dz); got {shape:?}"
+            "rays must have shape (n, 6) (ox, oy, oz, dx, dy, dz) or (n, 7) (beams: the width last); got {shape:?}"
         )));
     }
-    Ok(())
+    Ok(shape[1])
+}
+
+/// Beams' results as an `(n, 3)` float64 array: mean τ, `−ln τ`, occluded fraction.
+fn beam_results_array<'py>(
+    py: Python<'py>,
+    results: &[BeamThroughput],
+) -> Bound<'py, PyArray2<f64>> {
+    let flat: Vec<f64> = results
+        .iter()
+        .flat_map(|r| [r.tau, r.optical_depth(), r.occluded])
+        .collect();
+    Array2::from_shape_vec((results.len(), 3), flat)
+        .expect("3 values per result")
+        .into_pyarray(py)
 }
 
 /// Results as an `(n, 3)` float64 array: τ, optical depth, occluded (0 or 1).
@@ -123,17 +157,56 @@ fn results_array<'py>(py: Python<'py>, results: &[Throughput]) -> Bound<'py, PyA
         .into_pyarray(py)
 }
 
-/// Traces `rays` (a Python array) with `estimator`, without the GIL.
+/// Traces `rays` (a Python array of rays, or of beams answered by `samples × samples` rays
+/// each) with `estimator`, without the GIL.
 fn trace_with<'py>(
     py: Python<'py>,
     estimator: &(dyn ThroughputEstimator + Sync),
     rays: &Bound<'py, PyAny>,
+    samples: usize,
 ) -> PyResult<Bound<'py, PyArray2<f64>>> {
-    let rays = rays_from(rays)?;
-    let results = py
-        .allow_threads(|| estimator.trace(&rays))
-        .map_err(py_err)?;
-    Ok(results_array(py, &results))
+    match rays_from(rays)? {
+        RaysOrBeams::Rays(rays) => {
+            if samples != 1 {
+                return Err(bad(format!(
+                    "samples {samples} needs beams: an (n, 7) array with the width last"
+                )));
+            }
+            let results = py
+                .allow_threads(|| estimator.trace(&rays))
+                .map_err(py_err)?;
+            Ok(results_array(py, &results))
+        }
+        RaysOrBeams::Beams(beams) => {
+            let sampled = Supersampled::new(estimator, samples).map_err(py_err)?;
+            let results = py
+                .allow_threads(|| sampled.trace_beams(&beams))
+                .map_err(py_err)?;
+            Ok(beam_results_array(py, &results))
+        }
+    }
+}
+
+/// Checks an image size (as the CLI's `--size`) and angles.
+fn check_view(phi: f64, theta: f64, width: usize, height: usize) -> PyResult<()> {
+    if !(phi.is_finite() && theta.is_finite()) {
+        return Err(bad(format!(
+            "angles phi {phi} and theta {theta} must be finite"
+        )));
+    }
+    if !(1..=MAX_IMAGE_EDGE).contains(&width) || !(1..=MAX_IMAGE_EDGE).contains(&height) {
+        return Err(bad(format!(
+            "image size {width}x{height}: both must be in 1..={MAX_IMAGE_EDGE}"
+        )));
+    }
+    Ok(())
+}
+
+/// A rendered image's τ as a `(height, width)` float32 array.
+fn image_array(py: Python<'_>, image: ThroughputImage) -> Bound<'_, PyArray2<f32>> {
+    Array2::from_shape_vec((image.height, image.width), image.tau)
+        .expect("one value per pixel")
+        .into_pyarray(py)
 }
 
 /// `trace` and `render` on a class that answers rays, one Python API wherever it appears:
@@ -145,14 +218,18 @@ macro_rules! ray_methods {
         impl $class {
             #[doc = concat!("Throughput of `rays` (`(n, 6)`: origin, direction) ", $what, ":")]
             #[doc = "an `(n, 3)` float64 array of τ, optical depth and occluded (0/1), the"]
-            #[doc = "answers of `voxtau trace`."]
+            #[doc = "answers of `voxtau trace`. Beams (`(n, 7)`, the width last) get the mean"]
+            #[doc = "τ of `samples × samples` stratified rays, `−ln` of it and the occluded"]
+            #[doc = "fraction, as `voxtau trace --samples`."]
+            #[pyo3(signature = (rays, samples = 1))]
             fn trace<'py>(
                 &self,
                 py: Python<'py>,
                 rays: &Bound<'py, PyAny>,
+                samples: usize,
             ) -> PyResult<Bound<'py, PyArray2<f64>>> {
                 let $this = self;
-                trace_with(py, &*$estimator, rays)
+                trace_with(py, &*$estimator, rays, samples)
             }
 
             #[doc = "τ of an orthographic view under a directional light from (φ, θ) degrees,"]
@@ -168,20 +245,8 @@ macro_rules! ray_methods {
                 height: usize,
                 samples: usize,
             ) -> PyResult<Bound<'py, PyArray2<f32>>> {
-                if !(phi.is_finite() && theta.is_finite()) {
-                    return Err(bad(format!(
-                        "angles phi {phi} and theta {theta} must be finite"
-                    )));
-                }
-                if !(1..=MAX_IMAGE_EDGE).contains(&width) || !(1..=MAX_IMAGE_EDGE).contains(&height)
-                {
-                    return Err(bad(format!(
-                        "image size {width}x{height}: both must be in 1..={MAX_IMAGE_EDGE}"
-                    )));
-                }
-                if !(1..=16).contains(&samples) {
-                    return Err(bad(format!("samples {samples} must lie in 1..=16")));
-                }
+                check_view(phi, theta, width, height)?;
+                ground_truth::beam::check_samples(samples).map_err(py_err)?;
                 let $this = self;
                 let estimator = &*$estimator;
                 let view =
@@ -189,9 +254,7 @@ macro_rules! ray_methods {
                 let image = py
                     .allow_threads(|| ground_truth::render::render(estimator, &view, samples))
                     .map_err(py_err)?;
-                Ok(Array2::from_shape_vec((height, width), image.tau)
-                    .expect("one value per pixel")
-                    .into_pyarray(py))
+                Ok(image_array(py, image))
             }
         }
     };
@@ -553,11 +616,139 @@ ray_methods!(
     c.built.borrow_owner().grid.bounds()
 );
 
+/// A level-of-detail method over a grid, as `voxtau trace --method METHOD` builds it.
+#[pyclass(frozen, module = "voxtau")]
+struct Lod {
+    grid: Py<Grid>,
+    lod: compositor::lod::Lod,
+}
+
+impl Lod {
+    /// Runs `work` with the beam estimator of `samples × samples` sub-beams per beam.
+    fn with_estimator<T>(
+        &self,
+        samples: usize,
+        work: impl FnOnce(&dyn BeamEstimator) -> Result<T, ground_truth::TraceError>,
+    ) -> PyResult<T> {
+        let grid = self.grid.get();
+        let exact = grid.exact_tracer()?;
+        let sub = SubBeams::new(self.lod.estimator(&*exact), samples).map_err(py_err)?;
+        work(&sub).map_err(py_err)
+    }
+}
+
+#[pymethods]
+impl Lod {
+    /// `method` over `grid`: `"lod"` (learned: the built-in model, or `model`, a file of
+    /// `voxtau train-lod`), `"lod-mip"`, `"lod-table"` or `"lod-gamma"` (non-learned). A grid
+    /// read from a `.vtx` with stored levels (`voxtau encode --lod`) is read from them.
+    #[new]
+    #[pyo3(signature = (grid, method = "lod", model = None))]
+    fn new(py: Python<'_>, grid: Py<Grid>, method: &str, model: Option<PathBuf>) -> PyResult<Self> {
+        use compositor::lod::classic::Classic;
+        use compositor::lod::{Lod as Built, LodMethod};
+        let method = match method {
+            "lod" => LodMethod::Learned,
+            "lod-mip" => LodMethod::Classic(Classic::Mip),
+            "lod-table" => LodMethod::Classic(Classic::Table),
+            "lod-gamma" => LodMethod::Classic(Classic::Gamma),
+            other => {
+                return Err(bad(format!(
+                    "method {other:?} is none of \"lod\", \"lod-mip\", \"lod-table\", \"lod-gamma\""
+                )));
+            }
+        };
+        if model.is_some() && method != LodMethod::Learned {
+            return Err(bad("the non-learned lod methods take no model"));
+        }
+        let g = grid.get();
+        let lod = py.allow_threads(|| -> PyResult<Built> {
+            if let (LodMethod::Learned, Volume::Compact(c)) = (method, &g.inner) {
+                let stored = c.file().stored_levels().map_err(py_err)?;
+                if let Some(stored) = stored {
+                    return Built::from_stored(c.file(), stored, model.as_deref()).map_err(py_err);
+                }
+            }
+            let sparse = g.inner.sparse().map_err(py_err)?;
+            Built::build(&sparse, method, model.as_deref()).map_err(py_err)
+        })?;
+        Ok(Lod { grid, lod })
+    }
+
+    /// The mean τ, `−ln` of it and the occluded fraction of beams (`(n, 7)`: origin, direction,
+    /// width), each split into `samples × samples` sub-beams, as `voxtau trace`: an `(n, 3)`
+    /// float64 array. Rays (`(n, 6)`) are traced exactly.
+    #[pyo3(signature = (rays, samples = 1))]
+    fn trace<'py>(
+        &self,
+        py: Python<'py>,
+        rays: &Bound<'py, PyAny>,
+        samples: usize,
+    ) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        match rays_from(rays)? {
+            RaysOrBeams::Rays(_) => {
+                let grid = self.grid.get();
+                trace_with(py, &*grid.exact_tracer()?, rays, samples)
+            }
+            RaysOrBeams::Beams(beams) => {
+                let results =
+                    py.allow_threads(|| self.with_estimator(samples, |e| e.trace_beams(&beams)))?;
+                Ok(beam_results_array(py, &results))
+            }
+        }
+    }
+
+    /// τ of an orthographic view under a light from (φ, θ) degrees, each pixel a beam of its
+    /// footprint, as `voxtau render --method METHOD`: `width × height` pixels, or pixels
+    /// `footprint` voxels wide covering the grid. A `(height, width)` float32 array.
+    #[pyo3(signature = (phi, theta, width = None, height = None, *, footprint = None, samples = 1))]
+    #[allow(clippy::too_many_arguments)]
+    fn render<'py>(
+        &self,
+        py: Python<'py>,
+        phi: f64,
+        theta: f64,
+        width: Option<usize>,
+        height: Option<usize>,
+        footprint: Option<f64>,
+        samples: usize,
+    ) -> PyResult<Bound<'py, PyArray2<f32>>> {
+        let bounds = self.grid.get().inner.bounds();
+        let (p, t) = (phi.to_radians(), theta.to_radians());
+        let view = match (width, height, footprint) {
+            (Some(w), Some(h), None) => {
+                check_view(phi, theta, w, h)?;
+                OrthoView::new(bounds, p, t, w, h)
+            }
+            (None, None, Some(f)) => {
+                check_view(phi, theta, 1, 1)?;
+                if !(f.is_finite() && f > 0.0) {
+                    return Err(bad(format!("footprint {f} must be a finite number of voxels > 0")));
+                }
+                let voxel = self.grid.get().inner.voxel_size();
+                OrthoView::with_pixel(bounds, p, t, f * voxel, MAX_IMAGE_EDGE).ok_or_else(|| {
+                    bad(format!(
+                        "footprint {f}: pixels of {f} voxels need an image over {MAX_IMAGE_EDGE} pixels wide"
+                    ))
+                })?
+            }
+            _ => return Err(bad("give width and height, or footprint")),
+        };
+        let image = py.allow_threads(|| {
+            self.with_estimator(samples, |e| {
+                ground_truth::render::render_beams_with_progress(e, &view, 1, |_| {})
+            })
+        })?;
+        Ok(image_array(py, image))
+    }
+}
+
 /// The voxtau module.
 #[pymodule]
 fn voxtau(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Grid>()?;
     m.add_class::<Compositor>()?;
+    m.add_class::<Lod>()?;
     m.add_function(wrap_pyfunction!(read_grid, m)?)?;
     m.add_function(wrap_pyfunction!(voxelize, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;

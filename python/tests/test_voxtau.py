@@ -108,6 +108,49 @@ def test_render_matches_the_cli_exr(tmp_path, grid):
     assert np.array_equal(got, want.reshape(24, 40, -1)[:, :, 0])
 
 
+def beams_through(lo, hi, width, n=300, seed=4):
+    rays = rays_through(lo, hi, n=n, seed=seed)
+    return np.hstack([rays, np.full((n, 1), width)])
+
+
+def test_beams_answer_as_the_cli_for_every_method(tmp_path):
+    # A grid of cubic voxels (the level-of-detail methods need them), beams 3 voxels wide.
+    grid = voxtau.Grid(varied_sigma((24, 24, 24), seed=7), lo=(0, 0, 0), hi=(1.2, 1.2, 1.2))
+    grid.write(tmp_path / "g.vol")
+    beams = beams_through(grid.lo, grid.hi, width=0.15)
+    np.save(tmp_path / "beams.npy", beams)
+    trace = ["trace", "--grid", tmp_path / "g.vol", "--rays", tmp_path / "beams.npy"]
+    run(*trace, "--samples", 3, "--out", tmp_path / "exact.npy")
+    got = grid.trace(beams, samples=3)
+    assert np.array_equal(got, np.load(tmp_path / "exact.npy"))
+    # The mean τ of 3 × 3 rays lies in [0, 1]; the occluded fraction is a ninth at a time.
+    assert np.all((got[:, 0] >= 0) & (got[:, 0] <= 1))
+    assert np.allclose(got[:, 2] * 9, np.round(got[:, 2] * 9))
+    for method in ("lod", "lod-mip", "lod-table", "lod-gamma"):
+        run(*trace, "--method", method, "--out", tmp_path / f"{method}.npy")
+        lod = voxtau.Lod(grid, method=method)
+        assert np.array_equal(lod.trace(beams), np.load(tmp_path / f"{method}.npy")), method
+    # Rays (six columns) through a level-of-detail method are traced exactly.
+    rays = beams[:, :6]
+    assert np.array_equal(voxtau.Lod(grid, method="lod-mip").trace(rays), grid.trace(rays))
+
+
+def test_lod_render_matches_the_cli_exr(tmp_path):
+    import mitsuba as mi
+
+    mi.set_variant("scalar_rgb")
+    grid = voxtau.Grid(varied_sigma((32, 32, 32), seed=8) * 0.3)
+    grid.write(tmp_path / "g.vol")
+    run("render", "--grid", tmp_path / "g.vol", "--phi", 30, "--theta", 60, "--footprint", 4,
+        "--method", "lod", "--out", tmp_path / "v.exr")
+    want = np.array(mi.Bitmap(str(tmp_path / "v.exr")), dtype=np.float32)
+    got = voxtau.Lod(grid).render(30.0, 60.0, footprint=4.0)
+    assert got.shape == want.shape[:2]
+    assert np.array_equal(got, want[:, :, 0])
+    with pytest.raises(ValueError, match="footprint"):
+        voxtau.Lod(grid).render(30.0, 60.0, 40)
+
+
 def test_voxelize_matches_the_cli(tmp_path):
     mesh = tmp_path / "tetra.obj"
     mesh.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n")
@@ -204,6 +247,13 @@ def test_errors_are_python_exceptions_with_the_cli_message(tmp_path):
     g = voxtau.Grid(np.ones((2, 2, 2), np.float32))
     with pytest.raises(ValueError, match=r"shape \(n, 6\)"):
         g.trace(np.zeros((3, 5)))
+    for width in (0.0, -1.0, np.nan, np.inf):
+        with pytest.raises(ValueError, match="beam 0: beam width"):
+            g.trace(np.array([[0, 0, 0, 1, 0, 0, width]], float))
+    with pytest.raises(ValueError, match="rays per beam axis"):
+        g.trace(np.array([[0, 0, 0, 1, 0, 0, 0.1]], float), samples=0)
+    with pytest.raises(ValueError, match="none of"):
+        voxtau.Lod(g, method="magic")
     with pytest.raises(ValueError, match="ray 1"):
         g.trace(np.array([[0, 0, 0, 1, 0, 0], [0, 0, 0, 0, 0, 0]], float))
     bad = tmp_path / "cut.vdb"

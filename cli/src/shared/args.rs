@@ -5,7 +5,7 @@ use super::failure::{Result, bad_argument};
 use clap::{Args, ValueEnum};
 use compositor::representation::Representation;
 use compositor::volume::Volume;
-use ground_truth::{DdaTracer, Skipping, ThroughputEstimator};
+use ground_truth::{BeamEstimator, DdaTracer, Skipping, ThroughputEstimator};
 use neural_model::model::Model;
 use std::path::PathBuf;
 use voxel_grid::{Bounds, VoxelGrid};
@@ -123,6 +123,35 @@ pub enum MethodArg {
     /// The non-learned baseline: the least-squares 64-number linear code of each brick (the
     /// same defaults), read along each ray's exact chords; no `--model`.
     Linear,
+    /// Level of detail, learned: each beam walks the cells of its footprint's level, each cell's
+    /// learned latent decoded for the beam's direction (docs/lod.md).
+    Lod,
+    /// Level of detail, non-learned: the mip-map of σ (mean per cell), traced along the centre ray.
+    LodMip,
+    /// Level of detail, non-learned: per cell the equivalent σ along each axis, blended by the
+    /// direction.
+    LodTable,
+    /// Level of detail, non-learned: per cell a non-exponential (Gamma) transmittance from the
+    /// mean σ and the column variance.
+    LodGamma,
+}
+
+impl MethodArg {
+    /// The non-learned level-of-detail method this names, if it is one.
+    pub fn classic_lod(self) -> Option<compositor::lod::classic::Classic> {
+        use compositor::lod::classic::Classic;
+        match self {
+            MethodArg::LodMip => Some(Classic::Mip),
+            MethodArg::LodTable => Some(Classic::Table),
+            MethodArg::LodGamma => Some(Classic::Gamma),
+            _ => None,
+        }
+    }
+
+    /// Whether this is a level-of-detail method (it answers beams itself).
+    pub fn is_lod(self) -> bool {
+        self == MethodArg::Lod || self.classic_lod().is_some()
+    }
 }
 
 /// The representation `compare` and `bench tradeoff` measure against the exact answer.
@@ -249,6 +278,12 @@ pub struct MethodArgs {
     /// How to compute throughput.
     #[arg(long, value_enum, default_value = "dda")]
     pub method: MethodArg,
+    /// Per beam (a pixel, or a ray with a width): `k × k` stratified rays, jittered within their
+    /// squares by a generator seeded from the beam, for `dda`, `neural` and `linear`; `k × k`
+    /// beams of a k-th of the width for the `lod` methods, each at its own footprint's level.
+    /// 1 to 64; 1 is the centre ray (or the whole beam).
+    #[arg(long, default_value_t = 1)]
+    pub samples: usize,
     #[command(flatten)]
     pub neural: NeuralArgs,
     #[command(flatten)]
@@ -256,7 +291,8 @@ pub struct MethodArgs {
 }
 
 impl MethodArgs {
-    /// The representation when the method needs one: `--model`, or the built-in brick model.
+    /// The representation when the method needs one: `--model`, or the built-in brick model
+    /// (the level-of-detail methods read theirs in [`Self::lod`]).
     pub fn load_model(&self) -> Result<Option<Representation>> {
         match self.method {
             MethodArg::Neural => Ok(Some(Representation::load_or_builtin(
@@ -265,13 +301,78 @@ impl MethodArgs {
             MethodArg::Linear => Ok(Some(
                 ModelMethodArg::Linear.model(self.neural.model.as_deref())?,
             )),
-            MethodArg::Dda => Ok(None),
+            MethodArg::Dda
+            | MethodArg::Lod
+            | MethodArg::LodMip
+            | MethodArg::LodTable
+            | MethodArg::LodGamma => Ok(None),
         }
     }
 
-    /// Whether the method reads the dense grid (every method but the exact tracer).
+    /// Whether the method reads the dense grid (the neural and linear compositors).
     pub fn needs_dense(&self) -> bool {
-        self.method != MethodArg::Dda
+        matches!(self.method, MethodArg::Neural | MethodArg::Linear)
+    }
+
+    /// The level-of-detail method over `volume`, for the level-of-detail methods: the learned
+    /// one from the levels a `.vtx` stores, or built in memory from the voxels (saying so).
+    pub fn lod(
+        &self,
+        volume: &Volume,
+        ui: &super::progress::Ui,
+    ) -> Result<Option<compositor::lod::Lod>> {
+        use compositor::lod::{Lod, LodMethod};
+        let method = match (self.method, self.method.classic_lod()) {
+            (MethodArg::Lod, _) => LodMethod::Learned,
+            (_, Some(c)) => {
+                if self.neural.model.is_some() {
+                    return Err(bad_argument("the non-learned lod methods take no --model"));
+                }
+                LodMethod::Classic(c)
+            }
+            (_, None) => return Ok(None),
+        };
+        if let (LodMethod::Learned, Volume::Compact(grid)) = (method, volume) {
+            let stored = grid.file().stored_levels().map_err(|source| {
+                compositor::volume::VolumeError::Vtx {
+                    path: grid.file().path().to_owned(),
+                    source,
+                }
+            })?;
+            if let Some(stored) = stored {
+                let level = stored.level;
+                let lod = Lod::from_stored(grid.file(), stored, self.neural.model.as_deref())?;
+                ui.say(format!(
+                    "levels of detail: level {level} and coarser, from the file's {} bytes of levels",
+                    grid.file().levels_bytes()
+                ));
+                return Ok(Some(lod));
+            }
+            ui.say(
+                "levels of detail: the file stores none (encode --lod); built in memory from its voxels",
+            );
+        }
+        Ok(Some(Lod::build(
+            &*volume.sparse()?,
+            method,
+            self.neural.model.as_deref(),
+        )?))
+    }
+
+    /// The beam estimator: `rays` (from [`Self::estimator`]) through `--samples` lines per beam,
+    /// or the level-of-detail method `lod` (beams narrower than two voxels through `rays`),
+    /// `--samples` sub-beams per beam.
+    pub fn beam_estimator<'a>(
+        &self,
+        rays: &'a dyn ThroughputEstimator,
+        lod: Option<&'a compositor::lod::Lod>,
+    ) -> Result<Box<dyn BeamEstimator + 'a>> {
+        use ground_truth::beam::{SubBeams, Supersampled};
+        ground_truth::beam::check_samples(self.samples)?;
+        Ok(match lod {
+            None => Box::new(Supersampled::new(rays, self.samples)?),
+            Some(lod) => Box::new(SubBeams::new(lod.estimator(rays), self.samples)?),
+        })
     }
 
     /// The estimator for `volume`, behind the common interface (`model` from
@@ -282,14 +383,14 @@ impl MethodArgs {
         dense: Option<&'a VoxelGrid>,
         model: Option<&'a Representation>,
     ) -> Result<Box<dyn ThroughputEstimator + 'a>> {
-        if self.method == MethodArg::Dda {
+        if self.method == MethodArg::Dda || self.method.is_lod() {
             if self.neural.brick.is_some()
                 || self.neural.latent_bits.is_some()
                 || self.neural.max_bytes.is_some()
                 || self.neural.out_of_domain != OutOfDomainArg::Exact
             {
                 return Err(bad_argument(
-                    "--brick, --latent-bits, --max-bytes and --out-of-domain set up --method neural or linear, not the exact tracer",
+                    "--brick, --latent-bits, --max-bytes and --out-of-domain set up --method neural or linear, not the exact tracer or the lod methods",
                 ));
             }
             return Ok(volume.exact(self.tracer.skipping()?, self.tracer.early_exit)?);
@@ -322,7 +423,7 @@ impl MethodArgs {
             (MethodArg::Neural | MethodArg::Linear, _, None) => {
                 return Err(bad_argument("--method neural needs --model M.safetensors"));
             }
-            (MethodArg::Dda, _, _) => unreachable!("answered above"),
+            (_, _, _) => unreachable!("the exact and lod methods are answered above"),
         })
     }
 }

@@ -118,6 +118,7 @@ classified!(
     neural_model::train::TrainError,
     compositor::CompositorError,
     compositor::volume::VolumeError,
+    compositor::lod::LodError,
     compositor::vtx::VtxError,
     voxel_grid::sparse::SparseError,
 );

@@ -3,8 +3,8 @@
 
 use super::failure::{Failure, Result, bad_argument};
 use super::progress::Ui;
-use ground_truth::ThroughputEstimator;
 use ground_truth::render::{OrthoView, ThroughputImage};
+use ground_truth::{BeamEstimator, ThroughputEstimator};
 use std::path::Path;
 use voxel_grid::files::write_atomically;
 
@@ -78,17 +78,32 @@ pub fn write_image(path: &Path, width: usize, height: usize, values: &[f32]) -> 
     Ok(())
 }
 
-/// Renders `view` with `estimator` in bands of rows, with a progress bar.
+/// Renders `view` with a ray estimator, `samples²` rays per pixel, with a progress bar.
 pub fn render_image(
     estimator: &dyn ThroughputEstimator,
     view: &OrthoView,
     samples: usize,
     ui: &Ui,
 ) -> Result<ThroughputImage> {
+    let sampled = ground_truth::beam::Supersampled::new(estimator, samples)?;
+    render_beam_image(&sampled, view, samples * samples, ui)
+}
+
+/// Renders `view` with `estimator`, one beam per pixel (`rays_per_pixel` rays each, for the size
+/// of a band), in bands of rows, with a progress bar.
+pub fn render_beam_image(
+    estimator: &dyn BeamEstimator,
+    view: &OrthoView,
+    rays_per_pixel: usize,
+    ui: &Ui,
+) -> Result<ThroughputImage> {
     let bar = ui.bar(view.height as u64, "rendering");
-    let image = ground_truth::render::render_with_progress(estimator, view, samples, |rows| {
-        bar.inc(rows as u64)
-    })?;
+    let image = ground_truth::render::render_beams_with_progress(
+        estimator,
+        view,
+        rays_per_pixel,
+        |rows| bar.inc(rows as u64),
+    )?;
     bar.finish_and_clear();
     Ok(image)
 }

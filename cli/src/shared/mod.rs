@@ -6,6 +6,7 @@
 pub mod args;
 pub mod describe;
 pub mod failure;
+pub mod far_view;
 pub mod images;
 pub mod load;
 pub mod paths;

@@ -6,7 +6,7 @@
 //! | bytes | what |
 //! | --- | --- |
 //! | 8 | magic `VOXTAUvx` |
-//! | 2, 2 | format version (3; files of versions 1 and 2 are read too: version 1 has no interpolated chunks, neither has zstd chunks of f32 voxels, and both adapt their models at fixed rates), flags (0) |
+//! | 2, 2 | format version (3; files of versions 1 and 2 are read too: version 1 has no interpolated chunks, neither has zstd chunks of f32 voxels, and both adapt their models at fixed rates), flags (bit 0: a levels section follows the chunks; the other bits 0) |
 //! | 3 × 4 | resolution (voxels along x, y, z) |
 //! | 3, 1, 1, 3 | the brick lattice's phase, brick edge (8), chunk edge in bricks (4), zeros |
 //! | 6 × 8 | bounds `xmin ymin zmin xmax ymax zmax`, f64 |
@@ -20,6 +20,7 @@
 //! | 4 | the header's CRC-32 (everything before) |
 //! | … | the index: per brick of the lattice (x fastest) empty, constant (which) or coded; then, for each chunk that holds coded bricks, how it is coded and its length in bytes |
 //! | … | per such chunk, in chunk raster order: its stream, then its CRC-32 |
+//! | … | with flags bit 0: the levels section ([`super::levels`]), its length (8 bytes) and its CRC-32 (4) |
 //!
 //! A reader checks every part before trusting it: magic, version, the header's CRC and sizes
 //! against the file's length before allocating, the index's CRC, the chunk lengths against the
@@ -248,12 +249,23 @@ pub(crate) struct Index {
     pub(crate) chunks: Vec<(u64, u32, ChunkKind)>,
 }
 
-/// Reads the header of `bytes` (the file's first bytes, at least [`header_length`] of them) and
-/// returns it with the index's length, CRC and offset.
-pub(crate) fn read_header(
-    bytes: &[u8],
-    file_len: u64,
-) -> Result<(Header, u64, u32, usize), VtxError> {
+/// The header flag of a file with a levels section.
+pub(crate) const LEVELS_FLAG: u16 = 1;
+/// Bytes after a levels section: its length and its CRC-32.
+pub(crate) const LEVELS_TRAILER: u64 = 12;
+
+/// What [`read_header`] finds: the header, the index's length, CRC and offset, and whether a
+/// levels section follows the chunks.
+pub(crate) struct HeaderRead {
+    pub(crate) header: Header,
+    pub(crate) index_len: u64,
+    pub(crate) index_crc: u32,
+    pub(crate) header_len: usize,
+    pub(crate) levels: bool,
+}
+
+/// Reads the header of `bytes` (the file's first bytes, at least [`header_length`] of them).
+pub(crate) fn read_header(bytes: &[u8], file_len: u64) -> Result<HeaderRead, VtxError> {
     let corrupt = |reason: String| VtxError::Corrupt { reason };
     if bytes.len() < 8 || &bytes[..8] != MAGIC {
         return Err(VtxError::NotVtx {
@@ -289,7 +301,8 @@ pub(crate) fn read_header(
     if crc32fast::hash(&bytes[..header_len - 4]) != crc {
         return Err(corrupt("the header's checksum does not match".to_owned()));
     }
-    if u16_at(10) != 0 || bytes[27] as usize != BRICK || bytes[28] as usize != CHUNK {
+    let flags = u16_at(10);
+    if flags & !LEVELS_FLAG != 0 || bytes[27] as usize != BRICK || bytes[28] as usize != CHUNK {
         return Err(corrupt(
             "the header's flags or brick sizes are not this version's".to_owned(),
         ));
@@ -347,8 +360,8 @@ pub(crate) fn read_header(
             "the resolution {resolution:?} has a zero axis"
         )));
     }
-    Ok((
-        Header {
+    Ok(HeaderRead {
+        header: Header {
             version,
             resolution,
             phase,
@@ -359,7 +372,55 @@ pub(crate) fn read_header(
         index_len,
         index_crc,
         header_len,
-    ))
+        levels: flags & LEVELS_FLAG != 0,
+    })
+}
+
+/// Where the chunks of a file end: before its levels section when `levels` (the section's
+/// payload then spans the returned offset to `file_len − 12`, and the length it declares is
+/// returned too), at the end of the file otherwise. `trailer` is the file's last 12 bytes.
+pub(crate) fn chunks_end(
+    levels: bool,
+    trailer: &[u8],
+    data_start: u64,
+    file_len: u64,
+) -> Result<(u64, u64, u32), VtxError> {
+    if !levels {
+        return Ok((file_len, 0, 0));
+    }
+    if file_len < data_start + LEVELS_TRAILER || trailer.len() != LEVELS_TRAILER as usize {
+        return Err(VtxError::Truncated {
+            expected: data_start + LEVELS_TRAILER,
+            found: file_len,
+        });
+    }
+    let len = u64::from_le_bytes(trailer[..8].try_into().expect("8 bytes"));
+    let crc = u32::from_le_bytes(trailer[8..].try_into().expect("4 bytes"));
+    if len > file_len - LEVELS_TRAILER - data_start {
+        return Err(VtxError::Corrupt {
+            reason: format!("the levels section declares {len} bytes, more than the file holds"),
+        });
+    }
+    Ok((file_len - LEVELS_TRAILER - len, len, crc))
+}
+
+/// Appends a levels section of `payload` to a whole file `bytes` (one without a section),
+/// flagging it in the header.
+pub(crate) fn append_levels(bytes: &mut Vec<u8>, payload: &[u8]) -> Result<(), VtxError> {
+    let read = read_header(bytes, bytes.len() as u64)?;
+    if read.levels {
+        return Err(VtxError::Corrupt {
+            reason: "the file already has a levels section".to_owned(),
+        });
+    }
+    let header_len = read.header_len;
+    bytes[10..12].copy_from_slice(&LEVELS_FLAG.to_le_bytes());
+    let crc = crc32fast::hash(&bytes[..header_len - 4]);
+    bytes[header_len - 4..header_len].copy_from_slice(&crc.to_le_bytes());
+    bytes.extend_from_slice(payload);
+    bytes.extend_from_slice(&(payload.len() as u64).to_le_bytes());
+    bytes.extend_from_slice(&crc32fast::hash(payload).to_le_bytes());
+    Ok(())
 }
 
 /// Decodes the index (`bytes`, already checked against its CRC) of a file with `header`; the
@@ -499,14 +560,28 @@ pub fn reseal(bytes: &mut [u8]) -> bool {
     let header_crc = crc32fast::hash(&bytes[..header_len - 4]);
     bytes[header_len - 4..header_len].copy_from_slice(&header_crc.to_le_bytes());
     let file_len = bytes.len() as u64;
-    let Ok((header, ..)) = read_header(bytes, file_len) else {
+    let Ok(read) = read_header(bytes, file_len) else {
         return true;
     };
-    let Ok(index) = decode_index(
-        &header,
-        &bytes[header_len..index_end],
+    let trailer_at = bytes.len().saturating_sub(LEVELS_TRAILER as usize);
+    let Ok((end, levels_len, _)) = chunks_end(
+        read.levels,
+        &bytes[trailer_at..],
         index_end as u64,
         file_len,
+    ) else {
+        return true;
+    };
+    if read.levels {
+        let (o, l) = (end as usize, levels_len as usize);
+        let crc = crc32fast::hash(&bytes[o..o + l]);
+        bytes[o + l + 8..o + l + 12].copy_from_slice(&crc.to_le_bytes());
+    }
+    let Ok(index) = decode_index(
+        &read.header,
+        &bytes[header_len..index_end],
+        index_end as u64,
+        end,
     ) else {
         return true;
     };

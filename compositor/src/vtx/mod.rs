@@ -22,6 +22,7 @@ mod cache;
 pub(crate) mod codec;
 pub(crate) mod entropy;
 pub mod file;
+pub mod levels;
 
 pub use cache::CompactGrid;
 use cache::ResidentBricks;
@@ -149,6 +150,13 @@ pub enum Rate {
     MaxError(f64),
     /// Quantised at exactly this step Δ (1/world units): the benchmarks' fixed points.
     Step(f64),
+}
+
+/// Appends the levels section `stored` to the whole file `bytes` (one written by [`encode`]).
+pub fn append_levels(bytes: &mut Vec<u8>, stored: &levels::StoredLevel) -> Result<(), VtxError> {
+    let read = file::read_header(bytes, bytes.len() as u64)?;
+    let payload = levels::encode_section(read.header.resolution, stored);
+    file::append_levels(bytes, &payload)
 }
 
 /// What the encoder wrote.
@@ -854,6 +862,8 @@ pub struct CompactFile {
     index: Index,
     source: Source,
     len: u64,
+    /// The levels section's offset, length and CRC, when the file has one.
+    levels: Option<(u64, u64, u32)>,
 }
 
 impl CompactFile {
@@ -877,7 +887,13 @@ impl CompactFile {
     fn from_source(source: Source, len: u64) -> Result<CompactFile, VtxError> {
         // The fixed header and its lists: at most this much is read before the lengths are known.
         let head = read_at(&source, 0, len.min(1 << 16) as usize)?;
-        let (header, index_len, index_crc, header_len) = file::read_header(&head, len)?;
+        let file::HeaderRead {
+            header,
+            index_len,
+            index_crc,
+            header_len,
+            levels,
+        } = file::read_header(&head, len)?;
         let bricks: u128 = header.bricks().iter().map(|&n| n as u128).product();
         if bricks > voxel_grid::sparse::MAX_BRICKS as u128 {
             return Err(VtxError::Grid(SparseError::TooManyBricks {
@@ -899,12 +915,24 @@ impl CompactFile {
                 reason: "the index's checksum does not match".to_owned(),
             });
         }
-        let index = file::decode_index(&header, &index_bytes, header_len as u64 + index_len, len)?;
+        let data_start = header_len as u64 + index_len;
+        let trailer = if levels && len >= file::LEVELS_TRAILER {
+            read_at(
+                &source,
+                len - file::LEVELS_TRAILER,
+                file::LEVELS_TRAILER as usize,
+            )?
+        } else {
+            Vec::new()
+        };
+        let (end, levels_len, levels_crc) = file::chunks_end(levels, &trailer, data_start, len)?;
+        let index = file::decode_index(&header, &index_bytes, data_start, end)?;
         Ok(CompactFile {
             header,
             index,
             source,
             len,
+            levels: levels.then_some((end, levels_len, levels_crc)),
         })
     }
 
@@ -967,6 +995,29 @@ impl CompactFile {
             }
         }
         counts
+    }
+
+    /// Bytes of the levels section (0 when the file has none), its length and CRC included.
+    pub fn levels_bytes(&self) -> u64 {
+        self.levels
+            .map_or(0, |(_, len, _)| len + file::LEVELS_TRAILER)
+    }
+
+    /// The stored level-of-detail codes, read and checked (none when the file has no levels
+    /// section). Only the section is read: not the chunks.
+    pub fn stored_levels(&self) -> Result<Option<levels::StoredLevel>, VtxError> {
+        let Some((offset, len, crc)) = self.levels else {
+            return Ok(None);
+        };
+        voxel_grid::budget::check("the levels section of a .vtx file", len as u128)
+            .map_err(SparseError::from)?;
+        let payload = read_at(&self.source, offset, len as usize)?;
+        if crc32fast::hash(&payload) != crc {
+            return Err(VtxError::Corrupt {
+                reason: "the levels section's checksum does not match".to_owned(),
+            });
+        }
+        levels::decode_section(self.header.resolution, &payload).map(Some)
     }
 
     /// The format version the file was written in.

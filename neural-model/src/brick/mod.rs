@@ -259,13 +259,16 @@ impl Scene {
     }
 }
 /// A three-layer perceptron with ReLU between layers.
-struct Mlp3 {
+pub(crate) struct Mlp3 {
     layers: [Linear; 3],
 }
 
 impl Mlp3 {
     /// Layers `input → hidden → hidden → output`, their variables `0`, `1` and `2` under `vb`.
-    fn new([input, hidden, output]: [usize; 3], vb: VarBuilder) -> candle_core::Result<Self> {
+    pub(crate) fn new(
+        [input, hidden, output]: [usize; 3],
+        vb: VarBuilder,
+    ) -> candle_core::Result<Self> {
         let widths = [input, hidden, hidden, output];
         let layer = |k: usize| linear(widths[k], widths[k + 1], vb.pp(k.to_string()));
         Ok(Self {
@@ -273,14 +276,14 @@ impl Mlp3 {
         })
     }
 
-    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+    pub(crate) fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let h = self.layers[0].forward(x)?.relu()?;
         let h = self.layers[1].forward(&h)?.relu()?;
         self.layers[2].forward(&h)
     }
 
     /// The weights as plain matrices, transposed (`[in, out]`), for inference without tensors.
-    fn plain(&self) -> candle_core::Result<PlainMlp3> {
+    pub(crate) fn plain(&self) -> candle_core::Result<PlainMlp3> {
         let layer = |l: &Linear| -> candle_core::Result<(Array2<f32>, Array1<f32>)> {
             let (out, input) = l.weight().dims2()?;
             let w = l
@@ -309,13 +312,13 @@ impl Mlp3 {
 
 /// [`Mlp3`] as plain matrices (per layer the transposed weights `[in, out]` and the bias), for
 /// batched inference with ndarray's matrix product (runtime-detected SIMD kernels, no tensors).
-struct PlainMlp3 {
+pub(crate) struct PlainMlp3 {
     layers: [(Array2<f32>, Array1<f32>); 3],
 }
 
 impl PlainMlp3 {
     /// The outputs of `rows` (each `input` wide), row-major.
-    fn forward(&self, rows: Vec<f32>, input: usize) -> Vec<f32> {
+    pub(crate) fn forward(&self, rows: Vec<f32>, input: usize) -> Vec<f32> {
         let m = rows.len() / input;
         let mut x = Array2::from_shape_vec((m, input), rows).expect("whole rows");
         for (k, (w, b)) in self.layers.iter().enumerate() {

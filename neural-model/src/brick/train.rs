@@ -311,7 +311,7 @@ pub fn random_line(r: &mut SplitMix64) -> Vec<(u32, f64)> {
 }
 
 /// One of the 48 symmetries of the cube applied to a window: axes permuted, then flipped.
-fn symmetry(pattern: &[f32], code: u64) -> Vec<f32> {
+pub(crate) fn symmetry(pattern: &[f32], code: u64) -> Vec<f32> {
     const PERMS: [[usize; 3]; 6] = [
         [0, 1, 2],
         [0, 2, 1],

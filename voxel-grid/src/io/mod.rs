@@ -32,8 +32,8 @@ mod vol;
 #[cfg(test)]
 use npy::parse_npy_header;
 pub use npy::{
-    MAX_NPY_VALUES, npy_header, read_npy, read_npy_matrix, write_npy, write_npy_matrix_f32,
-    write_npy_matrix_f64,
+    MAX_NPY_VALUES, npy_header, read_npy, read_npy_matrix, read_npy_matrix_of, write_npy,
+    write_npy_matrix_f32, write_npy_matrix_f64,
 };
 use npy::{npy_header_of, open_npy_grid};
 use vol::open_vol;

@@ -143,10 +143,25 @@ pub(super) fn open_npy_grid(path: &Path) -> Result<(File, [usize; 3]), IoError> 
 /// The most values [`read_npy_matrix`] accepts (2³⁰, 8 GiB as f64).
 pub const MAX_NPY_VALUES: u64 = 1 << 30;
 
-/// Reads a 2D `.npy` array of little-endian `f32` or `f64` (C order) as `(rows, columns, values)`,
+/// Reads a 2D `.npy` array of little-endian `f32` or `f64` (C order) as `(rows, values)`,
 /// values row-major in f64, checking the column count against `columns`.
 pub fn read_npy_matrix(path: &Path, columns: usize) -> Result<(usize, Vec<f64>), IoError> {
+    let (rows, _, values) = read_npy_matrix_of(path, &[columns])?;
+    Ok((rows, values))
+}
+
+/// [`read_npy_matrix`] for an array of any of the column counts `columns` (at least one), as
+/// `(rows, columns, values)`.
+pub fn read_npy_matrix_of(
+    path: &Path,
+    columns: &[usize],
+) -> Result<(usize, usize, Vec<f64>), IoError> {
     let mut npy = open_npy(path)?;
+    let wanted = columns
+        .iter()
+        .map(|c| format!("[n, {c}]"))
+        .collect::<Vec<_>>()
+        .join(" or ");
     let header_err = |reason: String| IoError::NpyHeader {
         path: path.to_owned(),
         reason,
@@ -161,16 +176,10 @@ pub fn read_npy_matrix(path: &Path, columns: usize) -> Result<(usize, Vec<f64>),
         }
     };
     let [rows, cols] = npy.shape[..] else {
-        return Err(header_err(format!(
-            "shape {:?} is not [n, {columns}]",
-            npy.shape
-        )));
+        return Err(header_err(format!("shape {:?} is not {wanted}", npy.shape)));
     };
-    if cols != columns as u64 {
-        return Err(header_err(format!(
-            "shape {:?} is not [n, {columns}]",
-            npy.shape
-        )));
+    if !columns.iter().any(|&c| c as u64 == cols) {
+        return Err(header_err(format!("shape {:?} is not {wanted}", npy.shape)));
     }
     let count = rows.saturating_mul(cols);
     if count > MAX_NPY_VALUES {
@@ -212,7 +221,7 @@ pub fn read_npy_matrix(path: &Path, columns: usize) -> Result<(usize, Vec<f64>),
             );
         }
     }
-    Ok((rows as usize, values))
+    Ok((rows as usize, cols as usize, values))
 }
 
 /// Writes an `.npy` file of dtype `descr` and `shape` whose data `values` writes, atomically.
