@@ -78,9 +78,10 @@ class Compositor:
     def stats(self) -> Dict[str, int]: ...
 
 class Lod:
-    """A level-of-detail method over a grid, as `voxtau trace --method METHOD`: "lod" (learned:
-    the built-in model, or `model`), "lod-mip", "lod-table" or "lod-gamma" (non-learned). A grid
-    read from a .vtx with stored levels is read from them."""
+    """A level-of-detail method over a grid, as `voxtau trace --method METHOD`: "lod" (the
+    default, non-learned, as "lod-table"), "lod-learned" (the built-in model, or `model`),
+    "lod-mip", "lod-table" or "lod-gamma". A grid read from a .vtx with stored levels gives
+    "lod-learned" its codes."""
 
     def __init__(self, grid: Grid, method: str = "lod", model: Optional[_Path] = None) -> None: ...
     def trace(self, rays: _Rays, samples: int = 1) -> npt.NDArray[np.float64]:

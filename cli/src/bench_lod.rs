@@ -87,7 +87,7 @@ const METHODS: &[Method] = &[
     },
     Method {
         label: "learned",
-        flags: &["--method", "lod"],
+        flags: &["--method", "lod-learned"],
     },
 ];
 

@@ -143,7 +143,7 @@ pub fn run(args: DemoArgs, ui: &Ui) -> Result<()> {
     let far_text = format!(
         "## A far view: every pixel a beam of {} voxels
 
-The view at (φ, θ) = (30°, 60°) at {}×{} pixels, each the mean τ over its square (`voxtau render --footprint {}`), answered three ways (`{FAR_VIEW}`: exact with 16 × 16 rays per pixel | the learned level of detail, `--method lod` | the mip-map of σ, `--method lod-mip` | both |error| heat maps). wMAPE of τ over the covered pixels: learned {:.4}, mip-map {:.4}; {:.3} s exact, {:.3} s learned, {:.3} s mip-map (each level-of-detail pyramid built beforehand). When to use which: docs/lod.md.\n",
+The view at (φ, θ) = (30°, 60°) at {}×{} pixels, each the mean τ over its square (`voxtau render --footprint {}`), answered three ways (`{FAR_VIEW}`: exact with 16 × 16 rays per pixel | the learned level of detail, `--method lod-learned` | the mip-map of σ, `--method lod-mip` | both |error| heat maps). wMAPE of τ over the covered pixels: learned {:.4}, mip-map {:.4}; {:.3} s exact, {:.3} s learned, {:.3} s mip-map (each level-of-detail pyramid built beforehand). When to use which: docs/lod.md.\n",
         far.footprint,
         far.width,
         far.height,
@@ -164,7 +164,8 @@ The view at (φ, θ) = (30°, 60°) at {}×{} pixels, each the mean τ over its 
         encoded.bytes,
         crate::bench_codec::INSTALL_HINT,
         codec,
-    ) + "\n" + &far_text;
+    ) + "\n"
+        + &far_text;
     let report_path = args.out.join("report.md");
     write_atomically(&report_path, |w| {
         std::io::Write::write_all(w, text.as_bytes())

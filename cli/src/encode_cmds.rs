@@ -33,7 +33,7 @@ pub struct EncodeArgs {
     #[arg(long, group = "rate", allow_negative_numbers = true)]
     step: Option<f64>,
     /// Also store the learned level-of-detail codes of this level and coarser (cells of
-    /// 2^LEVEL voxels, 1 to 4; 3 when given bare), so `--method lod` reads a far view from them
+    /// 2^LEVEL voxels, 1 to 4; 3 when given bare), so `--method lod-learned` reads a far view from them
     /// alone (docs/lod.md). Computed from the grid given, before any lossy coding.
     #[arg(long, value_name = "LEVEL", num_args = 0..=1, default_missing_value = "3",
           value_parser = clap::value_parser!(u32).range(1..=neural_model::lod::TOP_LEVEL as i64))]

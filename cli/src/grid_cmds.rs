@@ -232,8 +232,8 @@ fn describe_compact(
                 file.levels_bytes(),
                 100.0 * file.levels_bytes() as f64 / file.len().max(1) as f64
             ),
-            None =>
-                "none (--method lod builds them in memory; encode --lod stores them)".to_owned(),
+            None => "none (--method lod-learned builds them in memory; encode --lod stores them)"
+                .to_owned(),
         },
     )
 }

@@ -66,7 +66,7 @@ enum Command {
     Train(train_cmds::TrainArgs),
     /// Train the learned brick model (the compositor's default) on its generated corpus.
     TrainBricks(train_bricks_cmds::TrainBricksArgs),
-    /// Train the learned level-of-detail model (`--method lod`) on cells of its generated corpus.
+    /// Train the learned level-of-detail model (`--method lod-learned`) on cells of its generated corpus.
     TrainLod(train_lod_cmds::TrainLodArgs),
     /// Score a model per cube size and family, beside the paper and a block-mean baseline.
     Eval(eval_cmds::EvalArgs),

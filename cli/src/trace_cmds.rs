@@ -140,7 +140,11 @@ pub fn render(args: RenderArgs, ui: &Ui) -> Result<()> {
         }
     };
     if let Some((width, height)) = size {
-        check_image_budget(&format!("--size {width}x{height}: the image"), width, height)?;
+        check_image_budget(
+            &format!("--size {width}x{height}: the image"),
+            width,
+            height,
+        )?;
     }
     image_is_png(&args.out)?;
     let mut outputs = vec![("--out", args.out.as_path())];
@@ -179,7 +183,11 @@ pub fn render(args: RenderArgs, ui: &Ui) -> Result<()> {
     };
     let (width, height) = (view.width, view.height);
     if let Some(f) = args.footprint {
-        check_image_budget(&format!("--footprint {f}: a {width}x{height} image"), width, height)?;
+        check_image_budget(
+            &format!("--footprint {f}: a {width}x{height} image"),
+            width,
+            height,
+        )?;
     }
     let reference = args
         .against

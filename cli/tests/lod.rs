@@ -54,6 +54,7 @@ fn beams_are_traced_by_every_method_and_a_narrow_one_is_its_ray() {
         "neural",
         "linear",
         "lod",
+        "lod-learned",
         "lod-mip",
         "lod-table",
         "lod-gamma",
@@ -101,7 +102,7 @@ fn beams_are_traced_by_every_method_and_a_narrow_one_is_its_ray() {
     ));
     let lod = d.join("narrow.csv");
     assert_ok(&run(
-        "trace --method lod",
+        "trace --method lod-learned",
         &[
             ("--grid", path(&grid)),
             ("--rays", &narrow),
@@ -133,7 +134,7 @@ fn stored_levels_answer_a_far_view_as_the_levels_built_in_memory() {
     );
     let render = |grid: &Path, out: &Path| {
         run(
-            "render --method lod --phi 30 --theta 60 --footprint 8",
+            "render --method lod-learned --phi 30 --theta 60 --footprint 8",
             &[("--grid", path(grid)), ("--out", path(out))],
         )
     };

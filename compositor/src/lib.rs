@@ -1,6 +1,9 @@
 //! Neural throughput of big grids: split into bricks, encode each distinct brick once, walk every
 //! ray through the bricks it crosses and composite `τ = Π τ_b`, `M = any M_b`.
 //!
+//! Module [`lod`] answers wide beams (a far view's pixels) from coarse cells instead: the levels
+//! of detail, learned and not.
+//!
 //! Two representations composite here. The learned brick model ([`BrickCompositor`], the
 //! default) decodes every brick once into σ on its voxels and traces the decoded grid exactly, so
 //! it answers at the DDA's speed (module `learned`). A cube model or the linear code

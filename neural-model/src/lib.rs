@@ -8,7 +8,9 @@
 //! - [`train`], [`eval`] (beside the non-learned linear code, the block mean, two linear
 //!   references and the paper) and
 //!   [`estimator`] (batched queries; a whole grid behind `ThroughputEstimator`);
-//! - [`analysis`]: z_τ of optically equivalent structures, t-SNE and k-NN accuracy by angle.
+//! - [`analysis`]: z_τ of optically equivalent structures, t-SNE and k-NN accuracy by angle;
+//! - [`lod`]: the learned level of detail (a latent per cell, decoded into its shadow maps for
+//!   a direction) and its training.
 //!
 //! It leans on `ground-truth` for labels, baselines and the ray/throughput types, so every method
 //! answers through the same interface.

@@ -639,27 +639,28 @@ impl Lod {
 
 #[pymethods]
 impl Lod {
-    /// `method` over `grid`: `"lod"` (learned: the built-in model, or `model`, a file of
-    /// `voxtau train-lod`), `"lod-mip"`, `"lod-table"` or `"lod-gamma"` (non-learned). A grid
-    /// read from a `.vtx` with stored levels (`voxtau encode --lod`) is read from them.
+    /// `method` over `grid`: `"lod"` (the default: the non-learned method that measured best,
+    /// as `"lod-table"`), `"lod-learned"` (the built-in model, or `model`, a file of
+    /// `voxtau train-lod`), `"lod-mip"`, `"lod-table"` or `"lod-gamma"`. A grid read from a
+    /// `.vtx` with stored levels (`voxtau encode --lod`) gives `"lod-learned"` its codes.
     #[new]
     #[pyo3(signature = (grid, method = "lod", model = None))]
     fn new(py: Python<'_>, grid: Py<Grid>, method: &str, model: Option<PathBuf>) -> PyResult<Self> {
         use compositor::lod::classic::Classic;
         use compositor::lod::{Lod as Built, LodMethod};
         let method = match method {
-            "lod" => LodMethod::Learned,
+            "lod" | "lod-table" => LodMethod::Classic(Classic::Table),
+            "lod-learned" => LodMethod::Learned,
             "lod-mip" => LodMethod::Classic(Classic::Mip),
-            "lod-table" => LodMethod::Classic(Classic::Table),
             "lod-gamma" => LodMethod::Classic(Classic::Gamma),
             other => {
                 return Err(bad(format!(
-                    "method {other:?} is none of \"lod\", \"lod-mip\", \"lod-table\", \"lod-gamma\""
+                    "method {other:?} is none of \"lod\", \"lod-learned\", \"lod-mip\", \"lod-table\", \"lod-gamma\""
                 )));
             }
         };
         if model.is_some() && method != LodMethod::Learned {
-            return Err(bad("the non-learned lod methods take no model"));
+            return Err(bad("only method \"lod-learned\" takes a model"));
         }
         let g = grid.get();
         let lod = py.allow_threads(|| -> PyResult<Built> {

@@ -126,7 +126,7 @@ def test_beams_answer_as_the_cli_for_every_method(tmp_path):
     # The mean τ of 3 × 3 rays lies in [0, 1]; the occluded fraction is a ninth at a time.
     assert np.all((got[:, 0] >= 0) & (got[:, 0] <= 1))
     assert np.allclose(got[:, 2] * 9, np.round(got[:, 2] * 9))
-    for method in ("lod", "lod-mip", "lod-table", "lod-gamma"):
+    for method in ("lod", "lod-learned", "lod-mip", "lod-table", "lod-gamma"):
         run(*trace, "--method", method, "--out", tmp_path / f"{method}.npy")
         lod = voxtau.Lod(grid, method=method)
         assert np.array_equal(lod.trace(beams), np.load(tmp_path / f"{method}.npy")), method
@@ -142,9 +142,9 @@ def test_lod_render_matches_the_cli_exr(tmp_path):
     grid = voxtau.Grid(varied_sigma((32, 32, 32), seed=8) * 0.3)
     grid.write(tmp_path / "g.vol")
     run("render", "--grid", tmp_path / "g.vol", "--phi", 30, "--theta", 60, "--footprint", 4,
-        "--method", "lod", "--out", tmp_path / "v.exr")
+        "--method", "lod-learned", "--out", tmp_path / "v.exr")
     want = np.array(mi.Bitmap(str(tmp_path / "v.exr")), dtype=np.float32)
-    got = voxtau.Lod(grid).render(30.0, 60.0, footprint=4.0)
+    got = voxtau.Lod(grid, method="lod-learned").render(30.0, 60.0, footprint=4.0)
     assert got.shape == want.shape[:2]
     assert np.array_equal(got, want[:, :, 0])
     with pytest.raises(ValueError, match="footprint"):

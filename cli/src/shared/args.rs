@@ -123,9 +123,12 @@ pub enum MethodArg {
     /// The non-learned baseline: the least-squares 64-number linear code of each brick (the
     /// same defaults), read along each ray's exact chords; no `--model`.
     Linear,
-    /// Level of detail, learned: each beam walks the cells of its footprint's level, each cell's
-    /// learned latent decoded for the beam's direction (docs/lod.md).
+    /// Level of detail, the default: the non-learned method that measured best (per-cell
+    /// equivalent σ along each axis, as `lod-table`; docs/lod.md says why it is not the learned one).
     Lod,
+    /// Level of detail, learned: each beam walks the cells of its footprint's level, each cell's
+    /// learned latent decoded for the beam's direction (the built-in model, or `--model`).
+    LodLearned,
     /// Level of detail, non-learned: the mip-map of σ (mean per cell), traced along the centre ray.
     LodMip,
     /// Level of detail, non-learned: per cell the equivalent σ along each axis, blended by the
@@ -142,7 +145,7 @@ impl MethodArg {
         use compositor::lod::classic::Classic;
         match self {
             MethodArg::LodMip => Some(Classic::Mip),
-            MethodArg::LodTable => Some(Classic::Table),
+            MethodArg::Lod | MethodArg::LodTable => Some(Classic::Table),
             MethodArg::LodGamma => Some(Classic::Gamma),
             _ => None,
         }
@@ -150,7 +153,7 @@ impl MethodArg {
 
     /// Whether this is a level-of-detail method (it answers beams itself).
     pub fn is_lod(self) -> bool {
-        self == MethodArg::Lod || self.classic_lod().is_some()
+        self == MethodArg::LodLearned || self.classic_lod().is_some()
     }
 }
 
@@ -303,6 +306,7 @@ impl MethodArgs {
             )),
             MethodArg::Dda
             | MethodArg::Lod
+            | MethodArg::LodLearned
             | MethodArg::LodMip
             | MethodArg::LodTable
             | MethodArg::LodGamma => Ok(None),
@@ -323,10 +327,12 @@ impl MethodArgs {
     ) -> Result<Option<compositor::lod::Lod>> {
         use compositor::lod::{Lod, LodMethod};
         let method = match (self.method, self.method.classic_lod()) {
-            (MethodArg::Lod, _) => LodMethod::Learned,
+            (MethodArg::LodLearned, _) => LodMethod::Learned,
             (_, Some(c)) => {
                 if self.neural.model.is_some() {
-                    return Err(bad_argument("the non-learned lod methods take no --model"));
+                    return Err(bad_argument(
+                        "the non-learned lod methods (lod, lod-mip, lod-table, lod-gamma) take no --model",
+                    ));
                 }
                 LodMethod::Classic(c)
             }
@@ -351,6 +357,8 @@ impl MethodArgs {
             ui.say(
                 "levels of detail: the file stores none (encode --lod); built in memory from its voxels",
             );
+        } else if let Volume::Compact(_) = volume {
+            ui.say("levels of detail: non-learned, built in memory from the file's voxels");
         }
         Ok(Some(Lod::build(
             &*volume.sparse()?,

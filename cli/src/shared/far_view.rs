@@ -7,9 +7,9 @@ use super::images::{Panel, write_panels};
 use super::progress::Ui;
 use compositor::lod::classic::Classic;
 use compositor::lod::{Lod, LodMethod};
+use ground_truth::ThroughputEstimator;
 use ground_truth::beam::{BeamEstimator, Supersampled};
 use ground_truth::render::{OrthoView, ThroughputImage, render_beams_with_progress};
-use ground_truth::ThroughputEstimator;
 use serde::Serialize;
 use std::path::Path;
 use std::time::Instant;
@@ -34,7 +34,11 @@ pub struct FarView {
 /// Rays per pixel axis of the reference.
 const REFERENCE_SAMPLES: usize = 16;
 
-fn timed(estimator: &dyn BeamEstimator, view: &OrthoView, rays: usize) -> Result<(ThroughputImage, f64)> {
+fn timed(
+    estimator: &dyn BeamEstimator,
+    view: &OrthoView,
+    rays: usize,
+) -> Result<(ThroughputImage, f64)> {
     let start = Instant::now();
     let image = render_beams_with_progress(estimator, view, rays, |_| {})?;
     Ok((image, start.elapsed().as_secs_f64()))
@@ -95,13 +99,21 @@ pub fn far_view(
     let (flat, mip_seconds) = timed(&*mip.estimator(exact), &view, 1)?;
     spinner.finish_and_clear();
     let error = |img: &ThroughputImage| -> Vec<f32> {
-        want.tau.iter().zip(&img.tau).map(|(a, b)| (a - b).abs()).collect()
+        want.tau
+            .iter()
+            .zip(&img.tau)
+            .map(|(a, b)| (a - b).abs())
+            .collect()
     };
     let k = (256 / view.width.max(1)).clamp(1, 16);
     let big = |v: &[f32]| enlarge(v, view.width, k);
     let (e_learned, e_mip) = (error(&got), error(&flat));
     let panels = [
-        (format!("exact {REFERENCE_SAMPLES}×{REFERENCE_SAMPLES}"), big(&want.tau), false),
+        (
+            format!("exact {REFERENCE_SAMPLES}×{REFERENCE_SAMPLES}"),
+            big(&want.tau),
+            false,
+        ),
         ("learned level of detail".to_owned(), big(&got.tau), false),
         ("mip-map".to_owned(), big(&flat.tau), false),
         ("|error|, learned".to_owned(), big(&e_learned), true),

@@ -354,6 +354,9 @@ impl Lod {
 
 /// `floor(log2(voxels))` clamped to `0 ..= top`, for a beam `voxels` fine voxels wide.
 pub fn level_for(voxels: f64, top: u32) -> u32 {
+    // A part in 10⁹ of slack: a pixel of exactly 2^l voxels, its width the length of a rotated
+    // vector, is often a rounding error short of 2^l.
+    let voxels = voxels * (1.0 + 1e-9);
     if voxels.is_nan() || voxels < 2.0 {
         return 0;
     }
@@ -387,6 +390,7 @@ mod tests {
         assert_eq!(level_for(0.3, 6), 0);
         assert_eq!(level_for(1.99, 6), 0);
         assert_eq!(level_for(2.0, 6), 1);
+        assert_eq!(level_for(4.0 * (1.0 - 1e-15), 6), 2);
         assert_eq!(level_for(7.9, 6), 2);
         assert_eq!(level_for(8.0, 6), 3);
         assert_eq!(level_for(1e9, 6), 6);

@@ -479,7 +479,9 @@ impl LodModel {
         }
         let h = p.content.forward(rows, CONTENT_INPUT);
         // The frame network's matrix: `hidden` rows of weights, then the bias row.
-        let mut k = p.frames.forward(frame_input(frame, level).to_vec(), FRAME_INPUT);
+        let mut k = p
+            .frames
+            .forward(frame_input(frame, level).to_vec(), FRAME_INPUT);
         let b = Array1::from(k.split_off(self.hidden * MAP_VALUES));
         let w = Array2::from_shape_vec((self.hidden, MAP_VALUES), k)
             .expect("the frame network writes (hidden + 1) × 128 numbers");
