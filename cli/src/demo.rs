@@ -143,16 +143,20 @@ pub fn run(args: DemoArgs, ui: &Ui) -> Result<()> {
     let far_text = format!(
         "## A far view: every pixel a beam of {} voxels
 
-The view at (φ, θ) = (30°, 60°) at {}×{} pixels, each the mean τ over its square (`voxtau render --footprint {}`), answered three ways (`{FAR_VIEW}`: exact with 16 × 16 rays per pixel | the learned level of detail, `--method lod-learned` | the mip-map of σ, `--method lod-mip` | both |error| heat maps). wMAPE of τ over the covered pixels: learned {:.4}, mip-map {:.4}; {:.3} s exact, {:.3} s learned, {:.3} s mip-map (each level-of-detail pyramid built beforehand). When to use which: docs/lod.md.\n",
+The view at (φ, θ) = (30°, 60°) at {}×{} pixels, each the mean τ over its square (`voxtau render --footprint {}`), answered three ways (`{FAR_VIEW}`: exact with 16 × 16 rays per pixel | the learned level of detail, `--method lod-learned` | the mip-map of σ, `--method lod-mip` | both |error| heat maps). wMAPE of τ over the covered pixels: learned {:.4}, mip-map {:.4}, and exact with 4 × 4 rays per pixel {:.4}; {:.3} s exact 16 × 16, {:.3} s learned, {:.3} s mip-map, {:.3} s exact 4 × 4 (each level-of-detail pyramid built beforehand). Stored in the `.vtx` (`voxtau encode --lod`), the learned levels would add {} bytes to its {}. When to use which — on the volumes measured, exact supersampling was faster at equal error: docs/lod.md.\n",
         far.footprint,
         far.width,
         far.height,
         far.footprint,
         far.learned_wmape,
         far.mip_wmape,
+        far.exact4_wmape,
         far.reference_seconds,
         far.learned_seconds,
         far.mip_seconds,
+        far.exact4_seconds,
+        far.levels_bytes,
+        encoded.bytes,
     );
     let text = format!(
         "# voxtau demo\n\nScene: {} ({}).\n\n{}\n## Run time against error\n\nOn the 262,144 rays of a 512×512 view at (φ, θ) = (30°, 60°); errors against the exact DDA over the rays it finds occluded.\n\n{}\n## The compact file against the volume compressors\n\n`{}` is the scene at `voxtau encode --max-error 0.001`: {} bytes. The peers are measured when their tools are installed (`{}`); the plot is `codec/codec.png`.\n\n{}\n\nFiles: `view_*.png` (exact | learned bricks | linear code | both |error| heat maps with their colour bar, each panel labelled), `view_*_{{exact,neural,error}}.exr` (linear f32), `summary.json`, `tradeoff.json`, `codec/` (the files measured and their table), the grid itself and its compact file.\n",

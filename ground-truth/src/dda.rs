@@ -695,6 +695,77 @@ mod tests {
         .collect()
     }
 
+    /// Two 8³ bricks side by side along x: the first of σ_t 1.5 per unit, the second *poison*
+    /// (every voxel NaN), as a cache of decoded bricks holds one it has not loaded.
+    struct Poisoned {
+        table: Vec<u32>,
+        pool: Vec<f32>,
+    }
+
+    impl BrickTable for Poisoned {
+        fn resolution(&self) -> [usize; 3] {
+            [16, 8, 8]
+        }
+        fn bounds(&self) -> Bounds {
+            Bounds::new([0.0; 3], [2.0, 1.0, 1.0]).unwrap()
+        }
+        fn phase(&self) -> [usize; 3] {
+            [0; 3]
+        }
+        fn bricks_per_axis(&self) -> [usize; 3] {
+            [2, 1, 1]
+        }
+        fn table(&self) -> &[u32] {
+            &self.table
+        }
+        fn pool(&self) -> &[f32] {
+            &self.pool
+        }
+        // As a cache says of a brick it has not loaded: it may hold medium.
+        fn occupied_bricks(&self, size: usize) -> Vec<bool> {
+            vec![true; [16usize, 8, 8].map(|n| n.div_ceil(size)).iter().product()]
+        }
+    }
+
+    #[test]
+    fn a_nan_voxel_reaches_the_optical_depth_on_the_scalar_and_the_simd_walks() {
+        let mut pool = vec![0.0f32; 512];
+        pool.extend([1.5f32; 512]);
+        pool.extend([f32::NAN; 512]);
+        let store = Poisoned {
+            table: vec![1, 2],
+            pool,
+        };
+        // Rays along +x cross both bricks; rays along +z in x < 1 only the first.
+        let mut through = Vec::new();
+        let mut clean = Vec::new();
+        for k in 0..64 {
+            let (u, v) = ((k % 8) as f64 / 8.0 + 0.06, (k / 8) as f64 / 8.0 + 0.03);
+            through.push(ray([-1.0, u, v], [1.0, 0.01 * u, -0.02 * v]));
+            clean.push(ray([0.9 * u + 0.02, v, -1.0], [0.0, 0.0, 1.0]));
+        }
+        for skipping in [
+            Skipping::None,
+            Skipping::BrickBvh { brick_size: 8 },
+            Skipping::BrickDda { brick_size: 8 },
+        ] {
+            let tracer = Tracer::build(&store, skipping, None).unwrap();
+            let batch = tracer.trace_rays(&through);
+            for (r, b) in through.iter().zip(&batch) {
+                assert!(
+                    tracer.trace_ray(r).optical_depth.is_nan(),
+                    "{skipping:?} scalar"
+                );
+                assert!(b.optical_depth.is_nan(), "{skipping:?} batch {b:?}");
+            }
+            for (r, b) in clean.iter().zip(tracer.trace_rays(&clean)) {
+                let want = tracer.trace_ray(r).optical_depth;
+                assert!((want - 1.5).abs() < 1e-9, "{skipping:?} {want}");
+                assert_eq!(b.optical_depth.to_bits(), want.to_bits(), "{skipping:?}");
+            }
+        }
+    }
+
     #[test]
     fn homogeneous_cube_gives_beer_lambert() {
         let g = VoxelGrid::filled([4, 4, 4], Bounds::unit(), 2.0).unwrap();

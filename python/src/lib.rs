@@ -85,19 +85,23 @@ fn bad(message: impl Into<String>) -> PyErr {
 /// Rays from an `(n, 6)` array of origins and directions, or beams from an `(n, 7)` one with
 /// the width last (float64 or float32), as the CLI reads a rays file.
 fn rays_from(rays: &Bound<'_, PyAny>) -> PyResult<RaysOrBeams> {
-    let (columns, values): (usize, Vec<f64>) =
-        if let Ok(a) = rays.extract::<PyReadonlyArray2<'_, f64>>() {
-            (check_rays_shape(a.shape())?, a.as_array().iter().copied().collect())
-        } else if let Ok(a) = rays.extract::<PyReadonlyArray2<'_, f32>>() {
-            (
-                check_rays_shape(a.shape())?,
-                a.as_array().iter().map(|&v| v as f64).collect(),
-            )
-        } else {
-            return Err(bad(
-                "rays must be an (n, 6) float64 or float32 array of ox, oy, oz, dx, dy, dz (or (n, 7) beams, the width last)",
-            ));
-        };
+    let (columns, values): (usize, Vec<f64>) = if let Ok(a) =
+        rays.extract::<PyReadonlyArray2<'_, f64>>()
+    {
+        (
+            check_rays_shape(a.shape())?,
+            a.as_array().iter().copied().collect(),
+        )
+    } else if let Ok(a) = rays.extract::<PyReadonlyArray2<'_, f32>>() {
+        (
+            check_rays_shape(a.shape())?,
+            a.as_array().iter().map(|&v| v as f64).collect(),
+        )
+    } else {
+        return Err(bad(
+            "rays must be an (n, 6) float64 or float32 array of ox, oy, oz, dx, dy, dz (or (n, 7) beams, the width last)",
+        ));
+    };
     let ray = |i: usize, v: &[f64]| {
         Ray::new(DVec3::new(v[0], v[1], v[2]), DVec3::new(v[3], v[4], v[5]))
             .map_err(|e| bad(format!("ray {i}: {}", one_line(&e))))
@@ -724,7 +728,9 @@ impl Lod {
             (None, None, Some(f)) => {
                 check_view(phi, theta, 1, 1)?;
                 if !(f.is_finite() && f > 0.0) {
-                    return Err(bad(format!("footprint {f} must be a finite number of voxels > 0")));
+                    return Err(bad(format!(
+                        "footprint {f} must be a finite number of voxels > 0"
+                    )));
                 }
                 let voxel = self.grid.get().inner.voxel_size();
                 OrthoView::with_pixel(bounds, p, t, f * voxel, MAX_IMAGE_EDGE).ok_or_else(|| {

@@ -114,10 +114,11 @@ def beams_through(lo, hi, width, n=300, seed=4):
 
 
 def test_beams_answer_as_the_cli_for_every_method(tmp_path):
-    # A grid of cubic voxels (the level-of-detail methods need them), beams 3 voxels wide.
-    grid = voxtau.Grid(varied_sigma((24, 24, 24), seed=7), lo=(0, 0, 0), hi=(1.2, 1.2, 1.2))
+    # A grid of cubic voxels (the level-of-detail methods need them) in a box f32 holds exactly
+    # (a .vol stores it in f32), beams 3 voxels wide.
+    grid = voxtau.Grid(varied_sigma((24, 24, 24), seed=7), lo=(0, 0, 0), hi=(1.5, 1.5, 1.5))
     grid.write(tmp_path / "g.vol")
-    beams = beams_through(grid.lo, grid.hi, width=0.15)
+    beams = beams_through(grid.lo, grid.hi, width=0.1875)
     np.save(tmp_path / "beams.npy", beams)
     trace = ["trace", "--grid", tmp_path / "g.vol", "--rays", tmp_path / "beams.npy"]
     run(*trace, "--samples", 3, "--out", tmp_path / "exact.npy")

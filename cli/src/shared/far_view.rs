@@ -25,14 +25,21 @@ pub struct FarView {
     /// wMAPE of pixel τ over the covered pixels (reference τ < 0.999).
     pub learned_wmape: f64,
     pub mip_wmape: f64,
+    /// The same for exact 4 × 4 rays per pixel, the cheaper exact answer.
+    pub exact4_wmape: f64,
     /// Seconds to render each (the level-of-detail methods' pyramids built before).
     pub reference_seconds: f64,
     pub learned_seconds: f64,
     pub mip_seconds: f64,
+    pub exact4_seconds: f64,
+    /// Bytes the learned levels (level 3 and coarser) add to a `.vtx` (`encode --lod`).
+    pub levels_bytes: usize,
 }
 
 /// Rays per pixel axis of the reference.
 const REFERENCE_SAMPLES: usize = 16;
+/// The level `encode --lod` stores by default.
+const STORED_LEVEL: u32 = 3;
 
 fn timed(
     estimator: &dyn BeamEstimator,
@@ -97,6 +104,11 @@ pub fn far_view(
         timed(&reference, &view, REFERENCE_SAMPLES * REFERENCE_SAMPLES)?;
     let (got, learned_seconds) = timed(&*learned.estimator(exact), &view, 1)?;
     let (flat, mip_seconds) = timed(&*mip.estimator(exact), &view, 1)?;
+    let (four, exact4_seconds) = timed(&Supersampled::new(exact, 4)?, &view, 16)?;
+    let levels_bytes = match learned.stored_level(STORED_LEVEL)? {
+        Some(stored) => compositor::vtx::levels::encode_section(grid.resolution(), &stored).len(),
+        None => 0,
+    };
     spinner.finish_and_clear();
     let error = |img: &ThroughputImage| -> Vec<f32> {
         want.tau
@@ -134,8 +146,11 @@ pub fn far_view(
         height: view.height,
         learned_wmape: covered_wmape(&want.tau, &got.tau),
         mip_wmape: covered_wmape(&want.tau, &flat.tau),
+        exact4_wmape: covered_wmape(&want.tau, &four.tau),
         reference_seconds,
         learned_seconds,
         mip_seconds,
+        exact4_seconds,
+        levels_bytes,
     })
 }

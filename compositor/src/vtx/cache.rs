@@ -170,6 +170,9 @@ pub struct CompactGrid {
     coded_bricks: usize,
     /// Chunks of the file with coded bricks.
     coded_chunks: usize,
+    /// A planner bug seeded by tests: this chunk is never made resident.
+    #[cfg(test)]
+    forgotten_chunk: Option<usize>,
 }
 
 /// Rays traced between two looks at the cache.
@@ -209,6 +212,8 @@ impl CompactGrid {
             slots,
             coded_bricks: coded,
             coded_chunks,
+            #[cfg(test)]
+            forgotten_chunk: None,
         })
     }
 
@@ -410,6 +415,10 @@ impl CompactGrid {
                 }
             });
         });
+        #[cfg(test)]
+        if let Some(c) = self.forgotten_chunk {
+            crossed[c].store(false, Ordering::Relaxed);
+        }
         crossed
             .iter()
             .enumerate()
@@ -658,6 +667,52 @@ mod tests {
             "{decodes} decodes for the view, {row_decodes} row by row, {} chunks",
             cached.coded_chunks
         );
+    }
+
+    #[test]
+    fn a_ray_that_reads_a_brick_the_planner_missed_is_refused_on_both_walks() {
+        let dense = voxel_grid::generate::octave_cloud(64, 3.0, 7).unwrap();
+        let grid = SparseGrid::from_dense(&dense).unwrap();
+        let (bytes, _) = encode(&grid, Rate::Step(0.05)).unwrap();
+        let view = OrthoView::new(grid.bounds(), 0.5, 1.0, 48, 48);
+        let rays = view_rays(&view, 1);
+        for skipping in [
+            ground_truth::Skipping::None,
+            ground_truth::Skipping::BrickBvh { brick_size: 8 },
+            // The brick walk is the scalar path.
+            ground_truth::Skipping::BrickDda { brick_size: 8 },
+        ] {
+            let file = CompactFile::from_bytes(bytes.clone()).unwrap();
+            let cache = CompactGrid::minimum_cache_bytes(&file);
+            let mut cached = CompactGrid::new(file, cache).unwrap();
+            cached.set_tracing(skipping, None).unwrap();
+            // The planner's bug: the coded chunk the most rays cross is never loaded.
+            let guard = cached.lock();
+            let needed = cached.chunks_needed(&guard.0, &rays);
+            drop(guard);
+            let busiest = *needed
+                .iter()
+                .max_by_key(|&&c| {
+                    let guard = cached.lock();
+                    let n = rays
+                        .iter()
+                        .filter(|r| {
+                            cached
+                                .chunks_needed(&guard.0, std::slice::from_ref(r))
+                                .contains(&c)
+                        })
+                        .count();
+                    drop(guard);
+                    n
+                })
+                .unwrap();
+            cached.forgotten_chunk = Some(busiest);
+            let err = cached.trace(&rays).unwrap_err().to_string();
+            assert!(
+                err.contains("a brick the cache had not loaded"),
+                "{skipping:?}: {err}"
+            );
+        }
     }
 
     #[test]

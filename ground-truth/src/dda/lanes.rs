@@ -407,11 +407,12 @@ fn walk_4<const EARLY_EXIT: bool>(
         // an inert lane's is 0.
         let s = _mm256_cvtps_pd(f32_lanes(unsafe { load_4(sigma, voxel_lanes_4(voxel)) }));
         // A piece longer than a sliver in a voxel of another σ_t ends the run (see `walk.rs`);
-        // elsewhere `od + 0`, which is `od`.
+        // elsewhere `od + 0`, which is `od`. The comparison is unordered, as the scalar walk's
+        // `!=`: a NaN voxel (a cache's poison) is another σ_t, and reaches the optical depth.
         let length = _mm256_sub_pd(end, t);
         let change = _mm256_and_pd(
             _mm256_cmp_pd::<_CMP_GT_OQ>(length, sliver),
-            _mm256_cmp_pd::<_CMP_NEQ_OQ>(s, run_sigma),
+            _mm256_cmp_pd::<_CMP_NEQ_UQ>(s, run_sigma),
         );
         let term = _mm256_mul_pd(run_sigma, _mm256_sub_pd(t, run_start));
         od = _mm256_add_pd(od, _mm256_and_pd(term, change));
@@ -501,10 +502,11 @@ fn walk_8<const EARLY_EXIT: bool>(
         // SAFETY: every live lane's index lies in the grid (`start_voxel_walk` spells out why);
         // an inert lane's is 0.
         let s = _mm512_cvtps_pd(unsafe { _mm512_i64gather_ps::<4>(voxel, sigma.as_ptr()) });
-        // A piece longer than a sliver in a voxel of another σ_t ends the run (see `walk.rs`).
+        // A piece longer than a sliver in a voxel of another σ_t ends the run (see `walk.rs`);
+        // unordered, so a NaN voxel does too.
         let length = _mm512_sub_pd(end, t);
         let change = _mm512_cmp_pd_mask::<_CMP_GT_OQ>(length, sliver)
-            & _mm512_cmp_pd_mask::<_CMP_NEQ_OQ>(s, run_sigma);
+            & _mm512_cmp_pd_mask::<_CMP_NEQ_UQ>(s, run_sigma);
         let term = _mm512_mul_pd(run_sigma, _mm512_sub_pd(t, run_start));
         od = _mm512_mask_add_pd(od, change, od, term);
         run_sigma = _mm512_mask_mov_pd(run_sigma, change, s);
@@ -667,10 +669,12 @@ fn walk_bricks_4<const EARLY_EXIT: bool>(
         let s = _mm256_cvtps_pd(f32_lanes(unsafe {
             load_4(view.pool, voxel_lanes_4(index))
         }));
+        // As in the dense walk: the unordered `!=` makes a NaN voxel (the poison of a brick
+        // the cache has not loaded) end the run, so it reaches the optical depth.
         let length = _mm256_sub_pd(end, t);
         let change = _mm256_and_pd(
             _mm256_cmp_pd::<_CMP_GT_OQ>(length, sliver),
-            _mm256_cmp_pd::<_CMP_NEQ_OQ>(s, run_sigma),
+            _mm256_cmp_pd::<_CMP_NEQ_UQ>(s, run_sigma),
         );
         let term = _mm256_mul_pd(run_sigma, _mm256_sub_pd(t, run_start));
         od = _mm256_add_pd(od, _mm256_and_pd(term, change));
