@@ -14,7 +14,8 @@
 //! other, along a Hilbert curve, so a small cache decodes each chunk a few times rather than once
 //! per row. A walk reads a brick over a positive length only where the planner saw
 //! its chunk, so the poison is never summed; if it were (a bug), the ray's optical depth would be
-//! NaN, and the batch is refused as an internal failure rather than answered.
+//! NaN, and the batch is refused as an internal failure rather than answered. Debug builds (the
+//! tests) check after every batch that every brick of a chunk not resident points at the poison.
 //!
 //! The answers are the exact tracer's on the decoded voxels, bit for bit whatever the cache's
 //! size or eviction order (tested against the decoded sparse grid).
@@ -372,6 +373,9 @@ impl CompactGrid {
         state.batch += 1;
         self.make_resident(tracer, state, &needed)?;
         let results = tracer.trace_rays(rays);
+        if cfg!(debug_assertions) {
+            self.check_poison(tracer, state);
+        }
         if results.iter().any(|t| t.optical_depth.is_nan()) {
             return Err(VtxError::Trace(TraceError::estimator(
                 false,
@@ -380,6 +384,35 @@ impl CompactGrid {
         }
         out.extend(results);
         Ok(())
+    }
+
+    /// The invariant the poison guard rests on, checked after every batch in debug builds (the
+    /// tests): every coded brick of a chunk that is not resident points at the poison, and every
+    /// brick of a resident one at its own slot.
+    fn check_poison(&self, tracer: &Tracer<ResidentBricks>, state: &CacheState) {
+        let table = &tracer.store().table;
+        let dims = self.file.header.chunks();
+        for (c, &(_, coded, _)) in self.file.index.chunks.iter().enumerate() {
+            if coded == 0 {
+                continue;
+            }
+            match state.resident.get(&c) {
+                Some((bricks, _)) => {
+                    for &(i, slot) in bricks {
+                        assert_eq!(table[i], slot, "resident chunk {c}: brick {i}'s slot");
+                    }
+                }
+                None => {
+                    for i in self.file.coded_bricks_of(voxel_grid::unflatten(c, dims)) {
+                        assert_eq!(
+                            table[i], POISON,
+                            "chunk {c} is not resident, yet brick {i} has slot {}",
+                            table[i]
+                        );
+                    }
+                }
+            }
+        }
     }
 
     fn coded_in_chunk(&self, c: usize) -> usize {
