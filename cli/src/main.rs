@@ -115,6 +115,13 @@ fn main() -> ExitCode {
             return ExitCode::from(2);
         }
     };
+    if let Err(e) = voxel_grid::budget::check_limit_variable() {
+        eprintln!(
+            "voxtau: error: {}",
+            shared::failure::escape_controls(&e.to_string())
+        );
+        return ExitCode::from(2);
+    }
     let ui = shared::progress::Ui::new(cli.quiet);
     let result = match cli.command {
         Command::Voxelize(args) => grid_cmds::voxelize(args, &ui),

@@ -748,3 +748,22 @@ fn outputs_write_through_links_and_refuse_devices() {
             .is_symlink()
     );
 }
+
+#[test]
+fn a_memory_limit_that_is_not_a_size_is_refused_naming_the_variable() {
+    let d = scratch("rel-limit");
+    let out = d.join("g.vol");
+    let generate = args(
+        "generate --shape sphere --res 8",
+        &[("--out", out.to_str().unwrap())],
+    );
+    for bad in ["1MB", "1MiB", "-1", "garbage", "", "nan"] {
+        let o = voxtau_with(&generate, &[("VOXTAU_MEMORY_LIMIT", bad)]);
+        assert_bad_input(&o, &["VOXTAU_MEMORY_LIMIT", "not a size in bytes"]);
+        assert!(!out.exists(), "{bad:?}: nothing is written");
+    }
+    for good in ["64M", "1.5G", "100000000", " 2g "] {
+        let o = voxtau_with(&generate, &[("VOXTAU_MEMORY_LIMIT", good)]);
+        assert!(o.status.success(), "{good:?}: {}", stderr(&o));
+    }
+}

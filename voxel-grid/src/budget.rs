@@ -30,6 +30,31 @@ pub struct MemoryError {
     pub limit: u64,
 }
 
+/// `VOXTAU_MEMORY_LIMIT` is set to something that is not a size in bytes. It is the user's doing.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "VOXTAU_MEMORY_LIMIT={value:?} is not a size in bytes (a number, optionally with K, M, G or T: powers of 1024)"
+)]
+pub struct LimitVariableError {
+    /// The variable's value, as set.
+    pub value: String,
+}
+
+/// Checks `VOXTAU_MEMORY_LIMIT`: unset, or a size [`parse_bytes`] reads. A program calls it
+/// before its first allocation, so a limit it cannot read is refused rather than silently
+/// replaced by the default.
+pub fn check_limit_variable() -> Result<(), LimitVariableError> {
+    match std::env::var_os("VOXTAU_MEMORY_LIMIT") {
+        None => Ok(()),
+        Some(value) => match value.to_str().and_then(parse_bytes) {
+            Some(_) => Ok(()),
+            None => Err(LimitVariableError {
+                value: value.to_string_lossy().into_owned(),
+            }),
+        },
+    }
+}
+
 /// `0` means "not read yet"; the limit itself is never 0.
 static LIMIT: AtomicU64 = AtomicU64::new(0);
 
