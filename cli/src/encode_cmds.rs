@@ -44,8 +44,7 @@ pub struct EncodeArgs {
 }
 
 fn parse_size_bytes(text: &str) -> std::result::Result<u64, String> {
-    voxel_grid::budget::parse_bytes(text)
-        .ok_or_else(|| format!("{text:?} is not a size in bytes (e.g. 40000, 64K, 2M)"))
+    crate::shared::args::size_in_bytes(text, "40000, 64K, 2M")
 }
 
 pub fn run(args: EncodeArgs, ui: &Ui) -> Result<()> {

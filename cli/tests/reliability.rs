@@ -767,3 +767,34 @@ fn a_memory_limit_that_is_not_a_size_is_refused_naming_the_variable() {
         assert!(o.status.success(), "{good:?}: {}", stderr(&o));
     }
 }
+
+#[test]
+fn a_size_too_large_for_64_bits_is_called_too_large() {
+    let d = scratch("rel-size");
+    let grid = d.join("g.vol");
+    assert!(
+        voxtau(&args(
+            "generate --shape sphere --res 8",
+            &[("--out", grid.to_str().unwrap())]
+        ))
+        .status
+        .success()
+    );
+    let out = d.join("g.vtx");
+    let (grid, out) = (grid.to_str().unwrap(), out.to_str().unwrap());
+    for (words, value) in [
+        ("encode --max-bytes", "18446744073709551615"),
+        ("encode --max-bytes", "18E9G"),
+        ("render --cache-bytes", "99999999T"),
+    ] {
+        let mut a = args(words, &[("--grid", grid), ("--out", out)]);
+        a.insert(2, value);
+        let o = voxtau(&a);
+        assert_bad_input(&o, &["too large", value]);
+    }
+    let o = voxtau(&args(
+        "encode --max-bytes 12Q",
+        &[("--grid", grid), ("--out", out)],
+    ));
+    assert_bad_input(&o, &["not a size in bytes"]);
+}

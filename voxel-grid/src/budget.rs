@@ -109,19 +109,39 @@ fn physical_memory() -> Option<u64> {
     kib.checked_mul(1024)
 }
 
+/// Why a text is not a size in bytes ([`parse_size`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SizeError {
+    /// Not a number ≥ 0 with an optional suffix.
+    NotASize,
+    /// A size, but not below 2⁶⁴ bytes.
+    TooLarge,
+}
+
 /// `123`, `64K`, `1.5G` (powers of 1024) as bytes.
-pub fn parse_bytes(text: &str) -> Option<u64> {
+pub fn parse_size(text: &str) -> Result<u64, SizeError> {
     let text = text.trim();
-    let (number, scale) = match text.char_indices().last()? {
+    let (number, scale) = match text.char_indices().last().ok_or(SizeError::NotASize)? {
         (i, 'k' | 'K') => (&text[..i], 1u64 << 10),
         (i, 'm' | 'M') => (&text[..i], 1 << 20),
         (i, 'g' | 'G') => (&text[..i], 1 << 30),
         (i, 't' | 'T') => (&text[..i], 1 << 40),
         _ => (text, 1),
     };
-    let value: f64 = number.trim().parse().ok()?;
+    let value: f64 = number.trim().parse().map_err(|_| SizeError::NotASize)?;
+    if value.is_nan() || value < 0.0 {
+        return Err(SizeError::NotASize);
+    }
     let bytes = value * scale as f64;
-    (value.is_finite() && value >= 0.0 && bytes < u64::MAX as f64).then_some(bytes as u64)
+    if bytes >= u64::MAX as f64 {
+        return Err(SizeError::TooLarge);
+    }
+    Ok(bytes as u64)
+}
+
+/// [`parse_size`], without the reason.
+pub fn parse_bytes(text: &str) -> Option<u64> {
+    parse_size(text).ok()
 }
 
 /// `1536` → `1.5 KiB`; whole bytes below 1 KiB.

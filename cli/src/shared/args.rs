@@ -46,8 +46,16 @@ pub struct CacheArgs {
 }
 
 fn parse_cache_bytes(text: &str) -> std::result::Result<u64, String> {
-    voxel_grid::budget::parse_bytes(text)
-        .ok_or_else(|| format!("{text:?} is not a size in bytes (e.g. 8000000, 64M, 2G)"))
+    size_in_bytes(text, "8000000, 64M, 2G")
+}
+
+/// A flag's size in bytes (`123`, `64K`, `1.5G`), or why not, with `example` values.
+pub fn size_in_bytes(text: &str, example: &str) -> std::result::Result<u64, String> {
+    use voxel_grid::budget::{SizeError, parse_size};
+    parse_size(text).map_err(|e| match e {
+        SizeError::TooLarge => format!("{text:?} is too large: sizes go up to just under 16 EiB"),
+        SizeError::NotASize => format!("{text:?} is not a size in bytes (e.g. {example})"),
+    })
 }
 
 /// Checks that encoding `volumes` volumes of `n`³ voxels with `model` fits the memory budget (the
