@@ -798,3 +798,32 @@ fn a_size_too_large_for_64_bits_is_called_too_large() {
     ));
     assert_bad_input(&o, &["not a size in bytes"]);
 }
+
+#[test]
+fn a_fifo_or_a_directory_as_the_grid_is_refused_without_blocking() {
+    let d = scratch("rel-fifo");
+    let fifo = d.join("g.vol");
+    // A FIFO with no writer: opening it would block forever.
+    assert!(
+        std::process::Command::new("mkfifo")
+            .arg(&fifo)
+            .status()
+            .unwrap()
+            .success()
+    );
+    let folder = d.join("dir.vtx");
+    std::fs::create_dir(&folder).unwrap();
+    for grid in [&fifo, &folder] {
+        let g = grid.to_str().unwrap();
+        for a in [
+            vec!["info", g],
+            vec![
+                "render", "--grid", g, "--phi", "0", "--theta", "0", "--out", "x.png",
+            ],
+            vec!["encode", "--grid", g, "--lossless", "--out", "x.vtx"],
+        ] {
+            let o = voxtau(&a);
+            assert_bad_input(&o, &["not a regular file", g]);
+        }
+    }
+}

@@ -103,6 +103,8 @@ impl Volume {
             path: path.to_owned(),
             source,
         };
+        // Before opening: opening a FIFO with no writer blocks forever.
+        io::check_regular_file(path)?;
         match GridFormat::from_path(path)? {
             GridFormat::Vtx => {
                 let file = CompactFile::open(path).map_err(in_file)?;

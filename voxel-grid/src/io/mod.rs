@@ -53,6 +53,14 @@ pub enum IoError {
         /// The cause.
         source: std::io::Error,
     },
+    #[error(
+        "'{path}' is not a regular file (a directory, a FIFO or a device): grids are read from files"
+    )]
+    /// The path names something other than a regular file, which could block or never end.
+    NotAFile {
+        /// The path.
+        path: PathBuf,
+    },
     #[error("cannot write '{path}': {source}")]
     /// The file cannot be written.
     Write {
@@ -313,6 +321,17 @@ pub fn write_grid(path: &Path, grid: &VoxelGrid) -> Result<(), IoError> {
     }
 }
 
+/// Refuses a path that exists but is not a regular file, before anything opens it: opening a
+/// FIFO with no writer blocks forever, and a device may never end.
+pub fn check_regular_file(path: &Path) -> Result<(), IoError> {
+    if std::fs::metadata(path).is_ok_and(|m| !m.is_file()) {
+        return Err(IoError::NotAFile {
+            path: path.to_owned(),
+        });
+    }
+    Ok(())
+}
+
 /// A grid as [`read_grid_choosing`] built it.
 #[derive(Debug)]
 pub enum HeldGrid {
@@ -336,6 +355,7 @@ pub fn read_grid_choosing(
     vdb_grid: Option<&str>,
     dense: impl Fn([usize; 3], f64) -> bool,
 ) -> Result<HeldGrid, IoError> {
+    check_regular_file(path)?;
     let (mut file, resolution, bounds) = match GridFormat::from_path(path)? {
         GridFormat::Vdb => return vdb::read_vdb_choosing(path, vdb_grid, dense),
         format => open_voxels(path, format, npy_bounds)?,
@@ -417,6 +437,7 @@ fn open_voxels(
 
 /// Opens a file and returns it with its length in bytes.
 pub(super) fn open_with_len(path: &Path) -> Result<(File, u64), IoError> {
+    check_regular_file(path)?;
     let read_err = |source| IoError::Read {
         path: path.to_owned(),
         source,
@@ -510,6 +531,7 @@ pub fn summarise(
     npy_bounds: Option<Bounds>,
     vdb_grid: Option<&str>,
 ) -> Result<GridSummary, IoError> {
+    check_regular_file(path)?;
     let (mut file, resolution, bounds) = match GridFormat::from_path(path)? {
         GridFormat::Vdb => return vdb::summarise_vdb(path, vdb_grid),
         format => open_voxels(path, format, npy_bounds)?,
