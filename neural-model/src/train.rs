@@ -199,6 +199,39 @@ pub(crate) fn warmup_cosine(step: usize, steps: usize, warmup: usize, start: f64
     end + 0.5 * (start - end) * (1.0 + (std::f64::consts::PI * progress).cos())
 }
 
+/// Checks the values of a [`warmup_cosine`] schedule a config file gives: a peak learning rate
+/// in (0, 1], a final one in (0, peak], and a warm-up shorter than the run.
+pub(crate) fn check_warmup_cosine(
+    learning_rate: f64,
+    final_learning_rate: f64,
+    warmup_steps: usize,
+    steps: usize,
+) -> Result<(), TrainError> {
+    let check = |ok, field, value: String, requirement| {
+        crate::model::check_config_value(ok, field, value, requirement).map_err(TrainError::Model)
+    };
+    check(
+        learning_rate.is_finite() && learning_rate > 0.0 && learning_rate <= 1.0,
+        "learning_rate",
+        learning_rate.to_string(),
+        "it must lie in (0, 1]",
+    )?;
+    check(
+        final_learning_rate.is_finite()
+            && final_learning_rate > 0.0
+            && final_learning_rate <= learning_rate,
+        "final_learning_rate",
+        final_learning_rate.to_string(),
+        "it must lie in (0, learning_rate]",
+    )?;
+    check(
+        warmup_steps < steps,
+        "warmup_steps",
+        warmup_steps.to_string(),
+        "it must be below steps",
+    )
+}
+
 impl TrainingConfig {
     /// The learning rate at `step`: linear warm-up, then cosine decay to the final rate (or
     /// constant without one).

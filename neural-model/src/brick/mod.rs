@@ -427,15 +427,7 @@ impl BrickModel {
     }
 
     fn sorted_vars(&self) -> Vec<(String, candle_core::Var)> {
-        let data = self
-            .vars
-            .data()
-            .lock()
-            .expect("the variable map is never poisoned");
-        let mut vars: Vec<(String, candle_core::Var)> =
-            data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
-        vars.sort_by(|a, b| a.0.cmp(&b.0));
-        vars
+        sorted_vars(&self.vars)
     }
 
     /// The trainable variables.
@@ -886,6 +878,19 @@ fn logit_tensor(z: &Tensor) -> candle_core::Result<Tensor> {
 /// The logistic function.
 fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
+}
+
+/// A variable map's variables, sorted by name: the order weights are saved, hashed and optimised
+/// in, the same on every run.
+pub(crate) fn sorted_vars(vars: &VarMap) -> Vec<(String, candle_core::Var)> {
+    let data = vars
+        .data()
+        .lock()
+        .expect("the variable map is never poisoned");
+    let mut vars: Vec<(String, candle_core::Var)> =
+        data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    vars
 }
 
 #[cfg(test)]

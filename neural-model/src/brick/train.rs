@@ -112,25 +112,11 @@ impl BrickTrainingConfig {
             self.rays_per_window.to_string(),
             "it must lie in 1..=1024",
         )?;
-        check(
-            self.learning_rate.is_finite() && self.learning_rate > 0.0 && self.learning_rate <= 1.0,
-            "learning_rate",
-            self.learning_rate.to_string(),
-            "it must lie in (0, 1]",
-        )?;
-        check(
-            self.final_learning_rate.is_finite()
-                && self.final_learning_rate > 0.0
-                && self.final_learning_rate <= self.learning_rate,
-            "final_learning_rate",
-            self.final_learning_rate.to_string(),
-            "it must lie in (0, learning_rate]",
-        )?;
-        check(
-            self.warmup_steps < self.steps,
-            "warmup_steps",
-            self.warmup_steps.to_string(),
-            "it must be below steps",
+        crate::train::check_warmup_cosine(
+            self.learning_rate,
+            self.final_learning_rate,
+            self.warmup_steps,
+            self.steps,
         )?;
         check(
             self.occupancy_weight.is_finite() && (0.0..=100.0).contains(&self.occupancy_weight),

@@ -295,15 +295,7 @@ impl LodModel {
     }
 
     fn sorted_vars(&self) -> Vec<(String, candle_core::Var)> {
-        let data = self
-            .vars
-            .data()
-            .lock()
-            .expect("the variable map is never poisoned");
-        let mut vars: Vec<(String, candle_core::Var)> =
-            data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
-        vars.sort_by(|a, b| a.0.cmp(&b.0));
-        vars
+        crate::brick::sorted_vars(&self.vars)
     }
 
     /// The trainable variables.
