@@ -96,32 +96,19 @@ pub fn exact_maps(sigma: &[f32], edge: usize, frame: &Frame, lines: usize) -> Ve
     .expect("σ of a valid grid");
     let tracer =
         DdaTracer::with_options(&grid, Skipping::None, None).expect("no skipping structure");
-    let start = frame.shadow_start();
-    let width = frame.shadow_width();
     let mut dir = [0.0f64; 3];
     dir[frame.axis] = 1.0;
     dir[frame.across[0]] = frame.shear[0];
     dir[frame.across[1]] = frame.shear[1];
     let dir = DVec3::from_array(dir);
     let mut rays = Vec::with_capacity(MAP * MAP * lines * lines);
-    for tv in 0..MAP {
-        for tu in 0..MAP {
-            for j in 0..lines {
-                for i in 0..lines {
-                    let u = start[0]
-                        + width[0] * (tu as f64 + (i as f64 + 0.5) / lines as f64) / MAP as f64;
-                    let v = start[1]
-                        + width[1] * (tv as f64 + (j as f64 + 0.5) / lines as f64) / MAP as f64;
-                    // The line through (u, v) on the plane x_a = 0 (voxel units), from one
-                    // voxel before it.
-                    let mut o = [0.0f64; 3];
-                    o[frame.axis] = -1.0;
-                    o[frame.across[0]] = u * n - frame.shear[0];
-                    o[frame.across[1]] = v * n - frame.shear[1];
-                    rays.push(Ray::new(DVec3::from_array(o), dir).expect("a valid line"));
-                }
-            }
-        }
+    for [u, v] in texel_lines(frame, lines) {
+        // The line through (u, v) on the plane x_a = 0 (voxel units), from one voxel before it.
+        let mut o = [0.0f64; 3];
+        o[frame.axis] = -1.0;
+        o[frame.across[0]] = u * n - frame.shear[0];
+        o[frame.across[1]] = v * n - frame.shear[1];
+        rays.push(Ray::new(DVec3::from_array(o), dir).expect("a valid line"));
     }
     let answers = tracer.trace_rays(&rays);
     let per = (lines * lines) as f32;
@@ -132,27 +119,28 @@ pub fn exact_maps(sigma: &[f32], edge: usize, frame: &Frame, lines: usize) -> Ve
     out
 }
 
+/// Where each texel's `lines × lines` lines cross the plane `x_a = 0` (cell units), texel by
+/// texel (rows of texels, then rows of lines within each): the one order [`exact_maps`] and
+/// [`texel_chords`] share.
+fn texel_lines(frame: &Frame, lines: usize) -> impl Iterator<Item = [f64; 2]> {
+    let (start, width) = (frame.shadow_start(), frame.shadow_width());
+    let at = move |a: usize, texel: usize, line: usize| {
+        start[a] + width[a] * (texel as f64 + (line as f64 + 0.5) / lines as f64) / MAP as f64
+    };
+    (0..MAP).flat_map(move |tv| {
+        (0..MAP).flat_map(move |tu| {
+            (0..lines).flat_map(move |j| (0..lines).map(move |i| [at(0, tu, i), at(1, tv, j)]))
+        })
+    })
+}
+
 /// The chords (cell edges) through the unit cell of each texel's `lines × lines` lines (the
 /// lines [`exact_maps`] averages), texel by texel: `MAP² · lines²` numbers, 0 for a line that
 /// misses the cell.
 pub fn texel_chords(frame: &Frame, lines: usize) -> Vec<f32> {
-    let start = frame.shadow_start();
-    let width = frame.shadow_width();
-    let mut out = Vec::with_capacity(MAP * MAP * lines * lines);
-    for tv in 0..MAP {
-        for tu in 0..MAP {
-            for j in 0..lines {
-                for i in 0..lines {
-                    let u = start[0]
-                        + width[0] * (tu as f64 + (i as f64 + 0.5) / lines as f64) / MAP as f64;
-                    let v = start[1]
-                        + width[1] * (tv as f64 + (j as f64 + 0.5) / lines as f64) / MAP as f64;
-                    out.push(unit_chord(u, v, frame.shear) as f32);
-                }
-            }
-        }
-    }
-    out
+    texel_lines(frame, lines)
+        .map(|[u, v]| unit_chord(u, v, frame.shear) as f32)
+        .collect()
 }
 
 /// The length (cell edges) inside the unit cell of the line through `(u, v)` at `x_a = 0` with
