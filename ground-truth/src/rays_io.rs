@@ -328,15 +328,18 @@ fn line_chunks(body: &str, parts: usize) -> Vec<(usize, &str)> {
     out
 }
 
-/// The throughput CSV text.
-pub fn throughput_csv(results: &[Throughput]) -> Vec<u8> {
+/// The `tau,optical_depth,occluded` header and one row per result, written by `row`, rows
+/// formatted in parallel.
+fn csv_rows<T: Sync>(
+    results: &[T],
+    row: impl Fn(&mut Vec<u8>, &T) -> std::io::Result<()> + Sync,
+) -> Vec<u8> {
     let pieces: Vec<Vec<u8>> = results
         .par_chunks(4096)
         .map(|chunk| {
             let mut s = Vec::with_capacity(chunk.len() * 48);
             for t in chunk {
-                writeln!(s, "{},{},{}", t.tau, t.optical_depth, t.occluded as u8)
-                    .expect("writing to memory");
+                row(&mut s, t).expect("writing to memory");
             }
             s
         })
@@ -348,24 +351,18 @@ pub fn throughput_csv(results: &[Throughput]) -> Vec<u8> {
     out
 }
 
+/// The throughput CSV text.
+pub fn throughput_csv(results: &[Throughput]) -> Vec<u8> {
+    csv_rows(results, |s, t| {
+        writeln!(s, "{},{},{}", t.tau, t.optical_depth, t.occluded as u8)
+    })
+}
+
 /// The throughput CSV text of beams: mean τ, `−ln τ`, occluded fraction.
 pub fn beam_throughput_csv(results: &[BeamThroughput]) -> Vec<u8> {
-    let pieces: Vec<Vec<u8>> = results
-        .par_chunks(4096)
-        .map(|chunk| {
-            let mut s = Vec::with_capacity(chunk.len() * 48);
-            for t in chunk {
-                writeln!(s, "{},{},{}", t.tau, t.optical_depth(), t.occluded)
-                    .expect("writing to memory");
-            }
-            s
-        })
-        .collect();
-    let mut out = b"tau,optical_depth,occluded\n".to_vec();
-    for p in pieces {
-        out.extend_from_slice(&p);
-    }
-    out
+    csv_rows(results, |s, t| {
+        writeln!(s, "{},{},{}", t.tau, t.optical_depth(), t.occluded)
+    })
 }
 
 /// Writes beams' throughputs to a `.csv` or `.npy` file, atomically (the columns of
