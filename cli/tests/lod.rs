@@ -35,15 +35,6 @@ fn beams_csv(d: &Path, width: f64) -> String {
     write(d, "beams.csv", text.as_bytes())
 }
 
-fn rows(p: &Path) -> Vec<Vec<f64>> {
-    std::fs::read_to_string(p)
-        .unwrap()
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
-        .collect()
-}
-
 #[test]
 fn beams_are_traced_by_every_method_and_a_narrow_one_is_its_ray() {
     let d = scratch("lod-trace");
@@ -69,7 +60,7 @@ fn beams_are_traced_by_every_method_and_a_narrow_one_is_its_ray() {
             ],
         );
         assert_ok(&o);
-        let r = rows(&out);
+        let r = read_results(&out);
         assert_eq!(r.len(), 150, "{method}");
         for row in &r {
             // Mean τ in [0, 1], −ln of it, an occluded fraction in [0, 1].
@@ -109,7 +100,7 @@ fn beams_are_traced_by_every_method_and_a_narrow_one_is_its_ray() {
             ("--out", path(&lod)),
         ],
     ));
-    for (a, b) in rows(&exact).iter().zip(rows(&lod)) {
+    for (a, b) in read_results(&exact).iter().zip(read_results(&lod)) {
         assert_eq!(a[0], b[0]);
         assert_eq!(a[2], b[2]);
     }

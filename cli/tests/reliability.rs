@@ -20,16 +20,6 @@ fn grid_file(d: &Path, name: &str, sigma_at: impl FnMut([usize; 3]) -> f32) -> S
     p.to_str().unwrap().to_owned()
 }
 
-/// `tau,optical_depth,occluded` rows of a trace output.
-fn read_results(path: &Path) -> Vec<Vec<f64>> {
-    std::fs::read_to_string(path)
-        .unwrap()
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
-        .collect()
-}
-
 #[test]
 fn subnormal_direction_components_give_the_right_answer_in_every_mode() {
     let d = scratch("rel-subnormal");

@@ -87,3 +87,13 @@ pub fn committed_model() -> String {
         .unwrap()
         .to_owned()
 }
+
+/// `tau,optical_depth,occluded` rows of a trace output.
+pub fn read_results(path: &Path) -> Vec<Vec<f64>> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+        .collect()
+}
