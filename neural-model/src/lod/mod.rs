@@ -509,21 +509,12 @@ impl LodModel {
         for (k, v) in extra {
             metadata.insert((*k).to_owned(), v.clone());
         }
-        let bytes = safetensors::serialize(
-            vars.iter().map(|(k, v)| (k.as_str(), v.as_tensor())),
-            Some(metadata),
-        )
-        .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
-        voxel_grid::files::write_atomically(path, |w| std::io::Write::write_all(w, &bytes))?;
-        Ok(())
+        crate::model::save_weights(path, &vars, metadata)
     }
 
     /// Loads a file written by [`LodModel::save`].
     pub fn load(path: &Path) -> Result<Self, ModelError> {
-        let bytes = std::fs::read(path).map_err(|source| voxel_grid::io::IoError::Read {
-            path: path.to_owned(),
-            source,
-        })?;
+        let bytes = crate::model::read_model_file(path)?;
         Self::from_bytes(&bytes, path)
     }
 
@@ -544,20 +535,12 @@ impl LodModel {
             )));
         }
         let model = Self::build(hidden).map_err(|e| bad(e.to_string()))?;
-        let stored = candle_core::safetensors::load_buffer(bytes, &model.device)
-            .map_err(|e| bad(e.to_string()))?;
-        let vars = model.sorted_vars();
-        if stored.len() != vars.len() {
-            return Err(bad(format!(
-                "{} tensors stored, a level-of-detail model has {}",
-                stored.len(),
-                vars.len()
-            )));
-        }
-        crate::model::set_checked(
-            &stored,
-            vars,
-            &format!("a level-of-detail model of width {hidden} needs"),
+        crate::model::load_weights(
+            bytes,
+            &model.device,
+            model.sorted_vars(),
+            "a level-of-detail model",
+            hidden,
             &bad,
         )?;
         Ok(model)

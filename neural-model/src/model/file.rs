@@ -83,6 +83,59 @@ impl Model {
     }
 }
 
+/// Writes `vars` (sorted by name) and `metadata` to a safetensors file at `path`, atomically:
+/// the save of the brick and level-of-detail models.
+pub(crate) fn save_weights(
+    path: &Path,
+    vars: &[(String, candle_core::Var)],
+    metadata: HashMap<String, String>,
+) -> Result<(), ModelError> {
+    let bytes = safetensors::serialize(
+        vars.iter().map(|(k, v)| (k.as_str(), v.as_tensor())),
+        Some(metadata),
+    )
+    .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+    voxel_grid::files::write_atomically(path, |w| std::io::Write::write_all(w, &bytes))?;
+    Ok(())
+}
+
+/// The bytes of the model file at `path`.
+pub(crate) fn read_model_file(path: &Path) -> Result<Vec<u8>, ModelError> {
+    Ok(
+        std::fs::read(path).map_err(|source| voxel_grid::io::IoError::Read {
+            path: path.to_owned(),
+            source,
+        })?,
+    )
+}
+
+/// Sets `vars` from the tensors of a saved file's `bytes`: exactly as many as the model has
+/// (`model` names it, as in "a brick model"), each checked by [`set_checked`].
+pub(crate) fn load_weights(
+    bytes: &[u8],
+    device: &candle_core::Device,
+    vars: Vec<(String, candle_core::Var)>,
+    model: &str,
+    hidden: usize,
+    bad: &dyn Fn(String) -> ModelError,
+) -> Result<(), ModelError> {
+    let stored =
+        candle_core::safetensors::load_buffer(bytes, device).map_err(|e| bad(e.to_string()))?;
+    if stored.len() != vars.len() {
+        return Err(bad(format!(
+            "{} tensors stored, {model} has {}",
+            stored.len(),
+            vars.len()
+        )));
+    }
+    set_checked(
+        &stored,
+        vars,
+        &format!("{model} of width {hidden} needs"),
+        bad,
+    )
+}
+
 /// Sets every variable from its stored tensor, checking that it is there, has the variable's
 /// shape (`needs` says who asks for it, as in "the config needs") and holds only finite weights
 /// within ±[`MAX_WEIGHT`]; `bad` makes the error that names the file.

@@ -32,7 +32,9 @@ pub(crate) mod tests;
 pub(crate) use config::check as check_config_value;
 pub use config::{Encoder, InputEncoding, ModelConfig, Readout};
 pub use error::ModelError;
-pub(crate) use file::{bad_model_file, safetensors_metadata, set_checked};
+pub(crate) use file::{
+    bad_model_file, load_weights, read_model_file, safetensors_metadata, save_weights,
+};
 pub use layers::MAX_WEIGHT;
 use layers::*;
 
